@@ -1,0 +1,28 @@
+"""``online-lmn simulate``: make a drive with the two-track simulator."""
+
+from __future__ import annotations
+
+import json
+
+
+def add_subparser(subparsers) -> None:
+    from ..simulator import SCENARIOS
+    p = subparsers.add_parser("simulate", help="simulate a drive (10 Hz CSV in the data schema)",
+                              description="Simulate a drive with the two-track vehicle model (eq. 14).")
+    p.add_argument("-n", "--samples", type=int, default=2500, help="number of 10 Hz samples (default 2500)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="default")
+    p.add_argument("--no-noise", action="store_true", help="leave out the sensor noise")
+    p.add_argument("-o", "--output", required=True, help="CSV file to write")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..schema import write_drive_csv
+    from ..simulator import SCENARIOS, simulate
+    df = simulate(args.samples, seed=args.seed, scenario=args.scenario, noise=not args.no_noise)
+    write_drive_csv(df, args.output)
+    meta = {"rows": len(df), "scenario": args.scenario, "description": SCENARIOS[args.scenario].description,
+            **df.attrs}
+    print(json.dumps(meta))
+    return 0

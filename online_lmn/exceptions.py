@@ -1,0 +1,38 @@
+"""Exceptions raised by online_lmn.
+
+One tree, rooted at :class:`LMNError`; each leaf also inherits the matching standard-library type, so callers
+can catch either::
+
+    LMNError
+     +-- DataValidationError (ValueError)   a drive table breaks the schema (names column and row)
+     +-- ModelFileError (ValueError)        a model or state file is corrupt, of another version or kind
+     +-- NotFittedError (AttributeError)    predict before fit
+     +-- ConfigurationError (ValueError)    an invalid hyperparameter, preset or signal map
+     +-- BusError (RuntimeError)            wraps python-can / cantools failures at the CAN edge
+"""
+
+from __future__ import annotations
+
+
+class LMNError(Exception):
+    """Root of every error online_lmn raises on purpose."""
+
+
+class DataValidationError(LMNError, ValueError):
+    """A drive table does not follow the schema; the message names the column and row at fault."""
+
+
+class ModelFileError(LMNError, ValueError):
+    """A model or state file cannot be loaded; the message names the file and the problem."""
+
+
+class NotFittedError(LMNError, AttributeError):
+    """An estimator was used before ``fit``."""
+
+
+class ConfigurationError(LMNError, ValueError):
+    """An invalid hyperparameter, regressor preset or signal map."""
+
+
+class BusError(LMNError, RuntimeError):
+    """A CAN bus or DBC operation failed (wraps python-can and cantools errors)."""

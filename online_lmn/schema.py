@@ -1,0 +1,103 @@
+"""The drive schema: a table sampled at 10 Hz, and its validation.
+
+Columns (SI units, ISO 8855 axes: x forward, y left, z up):
+
+========== ======= ==========================================================
+``t``      s       time stamp, strictly increasing, uniform period
+``slip_fl`` ratio  longitudinal slip of the front-left wheel
+``slip_fr`` ratio  longitudinal slip of the front-right wheel
+``steer``  rad     road-wheel steering angle, positive to the left
+``vx``     m/s     longitudinal velocity
+``ay``     m/s^2   lateral acceleration, positive to the left
+``yaw_rate`` rad/s yaw rate, positive counter-clockwise seen from above
+========== ======= ==========================================================
+
+Optional: ``slip_rl``, ``slip_rr``. Other columns are kept and ignored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from .exceptions import DataValidationError
+
+__all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive",
+           "read_drive_csv", "write_drive_csv"]
+
+INPUTS = ("slip_fl", "slip_fr", "steer")
+OUTPUTS = ("vx", "ay", "yaw_rate")
+REQUIRED = ("t",) + INPUTS + OUTPUTS
+OPTIONAL = ("slip_rl", "slip_rr")
+UNITS = {"t": "s", "slip_fl": "1", "slip_fr": "1", "slip_rl": "1", "slip_rr": "1", "steer": "rad",
+         "vx": "m/s", "ay": "m/s^2", "yaw_rate": "rad/s"}
+SAMPLE_PERIOD = 0.1
+
+
+def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPLE_PERIOD,
+                   tolerance: float = 0.01, source: str = "data", columns=REQUIRED,
+                   allow_missing_outputs: bool = False) -> pd.DataFrame:
+    """Check a drive table against the schema and return it (columns cast to float).
+
+    Raises
+    ------
+    DataValidationError
+        A missing column; a non-numeric, NaN or infinite value (names column and row); non-monotonic or non-uniform
+        ``t`` (names the row and gives the measured period); fewer than ``min_rows`` rows.
+        With ``allow_missing_outputs`` a NaN in an output column is allowed (the online identifier treats it as a
+        missing measurement).
+    """
+    if not isinstance(df, pd.DataFrame):
+        raise DataValidationError(f"{source}: expected a pandas DataFrame, got {type(df).__name__}")
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise DataValidationError(f"{source}: missing column(s) {missing}; the schema needs {list(columns)}")
+    if len(df) < min_rows:
+        raise DataValidationError(f"{source}: {len(df)} rows, but at least {min_rows} are needed "
+                                  f"(the regressors' lags and the fit)")
+    out = df.copy()
+    for c in list(columns) + [c for c in OPTIONAL if c in df.columns]:
+        try:
+            vals = pd.to_numeric(out[c], errors="raise").to_numpy(dtype=float)
+        except (ValueError, TypeError):
+            bad = pd.to_numeric(out[c], errors="coerce").isna() & out[c].notna()
+            row = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
+            raise DataValidationError(f"{source}: column {c!r}, row {row}: not a number ({out[c].iloc[row]!r})")
+        bad = ~np.isfinite(vals)
+        if allow_missing_outputs and c in OUTPUTS:
+            bad = np.isinf(vals)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise DataValidationError(f"{source}: column {c!r}, row {row}: {vals[row]} is not finite "
+                                      f"({int(bad.sum())} such value(s) in the column)")
+        out[c] = vals
+    t = out["t"].to_numpy()
+    if len(t) >= 2:
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            row = int(np.flatnonzero(dt <= 0)[0]) + 1
+            raise DataValidationError(f"{source}: column 't', row {row}: time is not strictly increasing "
+                                      f"({t[row - 1]!r} then {t[row]!r})")
+        measured = float(np.median(dt))
+        off = np.abs(dt - period) > tolerance * period
+        if off.any():
+            row = int(np.flatnonzero(off)[0]) + 1
+            raise DataValidationError(
+                f"{source}: column 't', row {row}: the sample period must be uniform {period} s "
+                f"({1 / period:g} Hz); measured median period {measured:.6g} s, step at row {row} is "
+                f"{dt[row - 1]:.6g} s. Resample the drive to {1 / period:g} Hz first")
+    return out
+
+
+def read_drive_csv(path, **kwargs) -> pd.DataFrame:
+    """Read and validate a drive CSV; errors name the file."""
+    try:
+        df = pd.read_csv(path)
+    except (OSError, ValueError, pd.errors.ParserError) as err:
+        raise DataValidationError(f"{path}: cannot read CSV: {err}") from err
+    return validate_drive(df, source=str(path), **kwargs)
+
+
+def write_drive_csv(df: pd.DataFrame, path) -> None:
+    """Write a drive table as CSV with exact (round-trip) floats."""
+    df.to_csv(path, index=False, float_format="%.17g")

@@ -1,0 +1,271 @@
+"""Two-track vehicle simulator that makes drives of the seed paper's kind (its Volvo V70 data is not ours).
+
+The model is the paper's eq. 14, a planar two-track (four-wheel) model with states (vx, vy, r) in ISO 8855 body
+axes (x forward, y left, z up; positive r and ay in a left turn)::
+
+    m (dvx/dt - r vy) = sum_w Fx_body,w - C_A vx^2 - f_r m g            (longitudinal)
+    m (dvy/dt + r vx) = sum_w Fy_body,w                                  (lateral)
+    I_z dr/dt         = sum_w (x_w Fy_body,w - y_w Fx_body,w)             (yaw)
+
+with body forces of the front wheels rotated by the road-wheel angle delta. Tyres are Pacejka "magic formula"
+curves scaled by the friction coefficient mu (longitudinal force from slip ratio, lateral force from slip angle),
+combined by a friction ellipse (the lateral force shrinks as the longitudinal force uses up the friction budget).
+Front-wheel drive: the inputs are the two front slips and the steering angle; rear slips are zero, as the paper's
+data set was built (rear wheels taken as slip-free).
+
+A "driver" makes smooth inputs: a speed controller with an actuator lag produces the front slips from a random
+smooth target speed, plus independent left/right slip fluctuations (road, differential); the steering angle is
+band-limited noise with lane changes and curves. Integration is RK4 at 100 Hz; the outputs are sampled at 10 Hz
+and measured with Gaussian sensor noise of known standard deviation (:data:`NOISE_STD`).
+
+Everything is deterministic given ``seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from .exceptions import ConfigurationError
+
+__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "simulate", "TS"]
+
+TS = 0.1
+"""Sample period of the produced data, s (10 Hz)."""
+
+SUBSTEPS = 10
+"""RK4 steps per sample: 100 Hz integration."""
+
+G = 9.81
+
+NOISE_STD = {"vx": 0.01, "ay": 0.05, "yaw_rate": 0.002}
+"""Standard deviation of the sensor noise added to each measured output (m/s, m/s^2, rad/s)."""
+
+
+@dataclass(frozen=True)
+class VehicleParameters:
+    """Volvo-V70-like front-wheel-drive estate car (SI units)."""
+
+    mass: float = 1700.0  # kg
+    yaw_inertia: float = 2900.0  # kg m^2
+    a: float = 1.10  # CG to front axle, m (about 60 % of the weight on the front axle)
+    b: float = 1.66  # CG to rear axle, m (wheelbase 2.76 m)
+    track: float = 1.56  # m
+    drag: float = 0.43  # C_A = 0.5 rho c_w A, kg/m
+    rolling: float = 0.012  # rolling resistance coefficient
+    # magic formula F = mu Fz D sin(C atan(B x)); longitudinal (x = slip ratio), lateral (x = slip angle, rad)
+    bx: float = 12.0
+    cx: float = 1.65
+    by: float = 10.0
+    cy: float = 1.30
+
+    @property
+    def wheelbase(self) -> float:
+        return self.a + self.b
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Driver and road settings of a scenario."""
+
+    speed_range: tuple[float, float]
+    steer_std: float  # rad, road-wheel angle, of the band-limited part
+    steer_events: float  # rad, amplitude of curves / lane changes
+    event_rate: float  # events per second
+    mu_start: float = 1.0
+    mu_end: float = 1.0
+    drop_at: float = 1.0  # fraction of the run at which mu ramps from mu_start to mu_end
+    description: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "default": Scenario(
+        speed_range=(12.0, 28.0), steer_std=0.004, steer_events=0.02, event_rate=0.05,
+        description="moderate driving, mostly straight ahead with curves and lane changes (like the paper's)"),
+    "limit": Scenario(
+        speed_range=(12.0, 22.0), steer_std=0.01, steer_events=0.09, event_rate=0.12,
+        description="strong lateral excitation up to tyre saturation"),
+    "drift": Scenario(
+        speed_range=(12.0, 28.0), steer_std=0.004, steer_events=0.025, event_rate=0.06,
+        mu_start=1.0, mu_end=0.45, drop_at=0.5,
+        description="moderate driving; the friction coefficient drops from 1.0 to 0.45 half-way (wet road)"),
+}
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, dt: float, tau: float, std: float) -> np.ndarray:
+    """Second-order low-pass filtered white noise with time constant ``tau`` and stationary std ``std``."""
+    a = np.exp(-dt / tau)
+    w = rng.standard_normal(n)
+    x1 = np.empty(n)
+    x2 = np.empty(n)
+    s1 = s2 = 0.0
+    for k in range(n):
+        s1 = a * s1 + (1 - a) * w[k]
+        s2 = a * s2 + (1 - a) * s1
+        x1[k] = s1
+        x2[k] = s2
+    # stationary std of the cascade, computed empirically on a long burn-in would cost time; normalise instead
+    burn = min(n, int(5 * tau / dt))
+    sd = x2[burn:].std() if n - burn > 10 else x2.std()
+    return x2 / (sd if sd > 0 else 1.0) * std
+
+
+def _events(rng: np.random.Generator, n: int, dt: float, rate: float, amp: float) -> np.ndarray:
+    """Curves (held) and lane changes (one sine period) at random times: the driver's deliberate steering."""
+    out = np.zeros(n)
+    t = 0.0
+    total = n * dt
+    while True:
+        t += rng.exponential(1.0 / rate)
+        if t >= total:
+            break
+        k0 = int(t / dt)
+        kind = rng.random()
+        sign = rng.choice([-1.0, 1.0])
+        a = amp * rng.uniform(0.4, 1.0) * sign
+        if kind < 0.5:  # lane change: one period of a sine, 3-5 s
+            dur = rng.uniform(3.0, 5.0)
+            k = np.arange(k0, min(n, k0 + int(dur / dt)))
+            out[k] += a * np.sin(2 * np.pi * (k - k0) * dt / dur)
+        else:  # curve: raised-cosine entry, hold, exit, 6-14 s in all
+            dur = rng.uniform(6.0, 14.0)
+            k = np.arange(k0, min(n, k0 + int(dur / dt)))
+            ph = (k - k0) * dt / dur
+            out[k] += a * np.sin(np.pi * ph) ** 2
+    return out
+
+
+def _tyre_forces(p: VehicleParameters, mu: float, fz: np.ndarray, slip: np.ndarray, alpha: np.ndarray):
+    """Longitudinal and lateral force of each wheel, magic formula with a friction ellipse (N)."""
+    fmax = mu * fz
+    fx0 = fmax * np.sin(p.cx * np.arctan(p.bx * slip))
+    fy0 = fmax * np.sin(p.cy * np.arctan(p.by * alpha))
+    use = np.clip(fx0 / fmax, -0.99, 0.99)
+    fy = fy0 * np.sqrt(1.0 - use * use)
+    return fx0, fy
+
+
+def _derivatives(p: VehicleParameters, mu: float, fz, pos_x, pos_y, state, slip, delta):
+    vx, vy, r = state
+    # wheel velocities in body axes, then slip angles (positive alpha gives a force to the left)
+    wvx = vx - r * pos_y
+    wvy = vy + r * pos_x
+    steer = np.array([delta, delta, 0.0, 0.0])
+    alpha = steer - np.arctan2(wvy, np.maximum(wvx, 0.5))
+    fx, fy = _tyre_forces(p, mu, fz, slip, alpha)
+    c, s = np.cos(steer), np.sin(steer)
+    fxb = fx * c - fy * s
+    fyb = fx * s + fy * c
+    fx_tot = fxb.sum() - p.drag * vx * abs(vx) - p.rolling * p.mass * G * np.tanh(vx)
+    fy_tot = fyb.sum()
+    mz = float(np.sum(pos_x * fyb - pos_y * fxb))
+    dvx = fx_tot / p.mass + r * vy
+    dvy = fy_tot / p.mass - r * vx
+    dr = mz / p.yaw_inertia
+    ay = fy_tot / p.mass  # what a body-fixed accelerometer measures: dvy/dt + r vx
+    return np.array([dvx, dvy, dr]), ay
+
+
+def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
+             params: VehicleParameters | None = None, noise: bool = True) -> pd.DataFrame:
+    """Simulate a drive sampled at 10 Hz.
+
+    Parameters
+    ----------
+    n_samples : int
+        Number of 10 Hz samples.
+    seed : int
+        Seed of every random choice (driver, noise): the same seed gives the same data.
+    scenario : {"default", "limit", "drift"}
+        See :data:`SCENARIOS`.
+    params : VehicleParameters, optional
+        The vehicle; Volvo-V70-like by default.
+    noise : bool
+        Add sensor noise (:data:`NOISE_STD`) to the measured outputs.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``t, slip_fl, slip_fr, steer, vx, ay, yaw_rate`` (the schema) and ``mu`` (ground truth friction).
+        ``df.attrs`` holds ``noise_std``, ``scenario``, ``seed`` and, for ``drift``, ``drop_index`` (first sample of
+        the friction ramp).
+
+    Examples
+    --------
+    >>> df = simulate(50, seed=1)
+    >>> list(df.columns)[:7]
+    ['t', 'slip_fl', 'slip_fr', 'steer', 'vx', 'ay', 'yaw_rate']
+    """
+    if scenario not in SCENARIOS:
+        raise ConfigurationError(f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIOS)}")
+    if int(n_samples) < 1:
+        raise ConfigurationError(f"n_samples must be at least 1, got {n_samples}")
+    n_samples = int(n_samples)
+    sc = SCENARIOS[scenario]
+    p = params or VehicleParameters()
+    rng = np.random.default_rng(seed)
+    dt = TS / SUBSTEPS
+    n_fine = n_samples * SUBSTEPS
+
+    # driver: target speed, steering, left/right slip fluctuations, all smooth
+    lo, hi = sc.speed_range
+    v_target = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.tanh(_smooth_noise(rng, n_fine, dt, 6.0, 1.0))
+    delta = _smooth_noise(rng, n_fine, dt, 0.6, sc.steer_std) + _events(rng, n_fine, dt, sc.event_rate,
+                                                                           sc.steer_events)
+    slip_diff = _smooth_noise(rng, n_fine, dt, 0.4, 0.0015)
+    slip_common = _smooth_noise(rng, n_fine, dt, 0.8, 0.002)
+    t_fine = np.arange(n_fine) * dt
+    drop_k = int(sc.drop_at * n_fine)
+    ramp = np.clip((np.arange(n_fine) - drop_k) / (2.0 / dt), 0.0, 1.0)
+    mu_fine = sc.mu_start + (sc.mu_end - sc.mu_start) * ramp
+
+    # geometry and static wheel loads (FL, FR, RL, RR)
+    pos_x = np.array([p.a, p.a, -p.b, -p.b])
+    pos_y = np.array([p.track / 2, -p.track / 2, p.track / 2, -p.track / 2])
+    fz = p.mass * G * np.array([p.b, p.b, p.a, p.a]) / (2 * p.wheelbase)
+
+    state = np.array([v_target[0], 0.0, 0.0])
+    slip_cmd = 0.0
+    out = np.empty((n_samples, 7))
+    mu_out = np.empty(n_samples)
+    ay = 0.0
+    for k in range(n_fine):
+        vx = state[0]
+        # speed controller: feed-forward for drag and rolling, proportional feedback, actuator lag 0.3 s
+        f_need = p.drag * vx * vx + p.rolling * p.mass * G + 0.35 * p.mass * (v_target[k] - vx)
+        s_des = f_need / (2 * fz[0] * p.bx * p.cx * mu_fine[k])
+        s_des = float(np.clip(s_des, -0.08, 0.08))
+        slip_cmd += dt / 0.3 * (s_des - slip_cmd)
+        s_fl = slip_cmd + slip_common[k] * 0.25 + slip_diff[k]
+        s_fr = slip_cmd + slip_common[k] * 0.25 - slip_diff[k]
+        slip = np.array([s_fl, s_fr, 0.0, 0.0])
+        if k % SUBSTEPS == 0:
+            i = k // SUBSTEPS
+            # the sample of tick i: inputs as applied now, outputs measured now
+            _, ay = _derivatives(p, mu_fine[k], fz, pos_x, pos_y, state, slip, delta[k])
+            out[i] = (t_fine[k], s_fl, s_fr, delta[k], state[0], ay, state[2])
+            mu_out[i] = mu_fine[k]
+        # RK4 with inputs held over the 10 ms step
+        args = (p, mu_fine[k], fz, pos_x, pos_y)
+        k1, _ = _derivatives(*args, state, slip, delta[k])
+        k2, _ = _derivatives(*args, state + 0.5 * dt * k1, slip, delta[k])
+        k3, _ = _derivatives(*args, state + 0.5 * dt * k2, slip, delta[k])
+        k4, _ = _derivatives(*args, state + dt * k3, slip, delta[k])
+        state = state + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    df = pd.DataFrame(out, columns=["t", "slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate"])
+    df["t"] = np.round(np.arange(n_samples) * TS, 10)
+    if noise:
+        nrng = np.random.default_rng([seed, 7919])
+        for col, sd in NOISE_STD.items():
+            df[col] = df[col] + nrng.normal(0.0, sd, n_samples)
+    df["mu"] = mu_out
+    df.attrs["noise_std"] = dict(NOISE_STD) if noise else {k: 0.0 for k in NOISE_STD}
+    df.attrs["scenario"] = scenario
+    df.attrs["seed"] = int(seed)
+    if sc.mu_end != sc.mu_start:
+        df.attrs["drop_index"] = int(np.ceil(drop_k / SUBSTEPS))
+    return df
