@@ -1,0 +1,62 @@
+import json
+
+import pandas as pd
+import pytest
+
+from online_lmn.cli import main
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    assert main(["simulate", "-n", "600", "--seed", "3", "-o", str(d / "drive.csv")]) == 0
+    assert main(["fit", str(d / "drive.csv"), "-o", str(d / "model.json"), "--regressors", "extended"]) == 0
+    return d
+
+
+def test_evaluate_json_and_predictions(files, capsys):
+    capsys.readouterr()
+    pred = files / "pred.csv"
+    rc = main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--json", "--predictions", str(pred)])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["outputs"]) == {"vx", "ay", "yaw_rate"}
+    for s in report["outputs"].values():
+        assert set(s) >= {"rmse", "nmse", "n"} and s["n"] == 598
+    p = pd.read_csv(pred)
+    assert list(p.columns) == ["t", "vx", "ay", "yaw_rate"]
+    assert len(p) == 600
+    assert p.iloc[:2, 1:].isna().all().all() and p.iloc[2:, 1:].notna().all().all()
+
+
+def test_evaluate_simulation_mode_text(files, capsys):
+    capsys.readouterr()
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--mode", "simulation"]) == 0
+    assert "simulation" in capsys.readouterr().out
+
+
+def test_bad_input_gives_clear_error(files, tmp_path, capsys):
+    df = pd.read_csv(files / "drive.csv")
+    df.loc[10, "steer"] = float("nan")
+    bad = tmp_path / "bad.csv"
+    df.to_csv(bad, index=False)
+    capsys.readouterr()
+    assert main(["evaluate", str(files / "model.json"), str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "'steer', row 10" in err
+    assert main(["evaluate", str(tmp_path / "missing.json"), str(bad)]) == 2
+    assert "missing.json" in capsys.readouterr().err
+
+
+def test_demo_runs_and_writes_report(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("sklearn")
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "FAIL" not in text and "Tables 2-4" in text
+    report = json.loads((out / "report.json").read_text())
+    assert all(c["ok"] for c in report["checks"])
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert len(pngs) >= 7 and pngs[0].startswith("fig05")
+    assert (out / "model_paper.json").exists()

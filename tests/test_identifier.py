@@ -1,0 +1,84 @@
+import json
+
+import numpy as np
+import pytest
+
+import online_lmn
+from online_lmn import ConfigurationError, ModelFileError, NotFittedError, VehicleIdentifier
+from online_lmn.simulator import NOISE_STD
+
+
+def test_one_step_and_simulation_agree_on_the_first_step(fitted_extended, train_test):
+    test = train_test[1]
+    a = fitted_extended.predict(test, "one-step")
+    b = fitted_extended.predict(test, "simulation")
+    lag = fitted_extended.max_lag_
+    assert a.iloc[:lag].isna().all().drop("t").all()
+    for c in ("vx", "ay", "yaw_rate"):
+        assert a[c].iloc[lag] == pytest.approx(b[c].iloc[lag], abs=1e-12)
+        assert not np.allclose(a[c].iloc[lag + 5:], b[c].iloc[lag + 5:])  # free run departs afterwards
+
+
+def test_predict_does_not_change_the_model(fitted_paper, train_test):
+    before = json.dumps(fitted_paper.to_dict())
+    fitted_paper.predict(train_test[1], "simulation")
+    assert json.dumps(fitted_paper.to_dict()) == before
+
+
+def test_save_load_round_trip_is_exact(fitted_extended, train_test, tmp_path):
+    p = tmp_path / "model.json"
+    fitted_extended.save(p)
+    back = VehicleIdentifier.load(p)
+    assert back.to_dict()["outputs"].keys() == fitted_extended.to_dict()["outputs"].keys()
+    for mode in ("one-step", "simulation"):
+        a, b = fitted_extended.predict(train_test[1], mode), back.predict(train_test[1], mode)
+        assert a.equals(b)
+
+
+def test_corrupt_model_file(fitted_paper, tmp_path):
+    p = tmp_path / "model.json"
+    fitted_paper.save(p)
+    d = json.loads(p.read_text())
+    d["outputs"]["ay"]["network"]["theta"] = [[1.0, 2.0]]
+    p.write_text(json.dumps(d))
+    with pytest.raises(ModelFileError, match=r"model\.json \[ay\].*corrupt"):
+        VehicleIdentifier.load(p)
+    p.write_text("{")
+    with pytest.raises(ModelFileError, match=r"model\.json: corrupt JSON"):
+        VehicleIdentifier.load(p)
+    p.write_text(json.dumps({"format": "online_lmn.VehicleIdentifier", "version": 2}))
+    with pytest.raises(ModelFileError, match="version 2 is not supported"):
+        VehicleIdentifier.load(p)
+
+
+def test_same_seed_same_model():
+    df = online_lmn.simulate(400, seed=5)
+    a = VehicleIdentifier("extended").fit(df).to_dict()
+    b = VehicleIdentifier("extended").fit(online_lmn.simulate(400, seed=5)).to_dict()
+    assert a == b
+
+
+def test_not_fitted_and_bad_mode(train_test):
+    with pytest.raises(NotFittedError):
+        VehicleIdentifier().predict(train_test[1])
+    with pytest.raises(ConfigurationError):
+        VehicleIdentifier().fit(train_test[0]).predict(train_test[1], mode="free")
+
+
+def test_paper_protocol_lmn_beats_arx_and_mlp(default_df):
+    """Issue 2: with the paper preset, LMN test RMSE <= linear ARX and < MLP for every output."""
+    pytest.importorskip("sklearn")
+    from online_lmn.report import offline_study
+    study = offline_study(default_df, presets=("paper",))
+    r = study["results"]["paper"]
+    for out in ("vx", "ay", "yaw_rate"):
+        lmn = r["LMN"]["scores"]["one-step"][out]["rmse"]
+        assert lmn <= r["ARX"]["scores"]["one-step"][out]["rmse"]
+        assert lmn < r["MLP"]["scores"]["one-step"][out]["rmse"]
+
+
+def test_extended_preset_reaches_twice_the_noise_floor(fitted_extended, train_test):
+    scores = fitted_extended.score(train_test[1], "one-step")
+    for out, sd in NOISE_STD.items():
+        assert scores[out]["rmse"] <= 2 * sd, (out, scores[out]["rmse"])
+    assert scores["ay"]["n"] == len(train_test[1]) - fitted_extended.max_lag_
