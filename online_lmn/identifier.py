@@ -28,6 +28,20 @@ VERSION = 1
 MODES = ("one-step", "simulation")
 
 
+def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
+    """Each leaf's weighted information matrix ``R' D_i R`` (eqs. 5-6) over rows ``u`` in the network's scaled
+    coordinates, shape (M, p + 1, p + 1), and the residual variance of the network on those rows.
+
+    Kept with the model so the online learner can start each leaf as confident as its data allows.
+    """
+    z = net.transform(u)
+    r = np.column_stack([np.ones(len(z)), z])
+    phi = net.validity_scaled(z)
+    info = np.einsum("nm,ni,nj->mij", phi, r, r)
+    resid = y - np.einsum("nm,nm->n", phi, r @ net.theta.T)
+    return info, float(np.mean(resid ** 2))
+
+
 class VehicleIdentifier:
     """Three local model networks, grown by HBT, that identify vx, ay and yaw_rate from slips and steering.
 
@@ -70,6 +84,8 @@ class VehicleIdentifier:
         self.networks_: dict[str, LocalModelNetwork] = {}
         self.history_ = {}
         self.fit_time_ = {}
+        self.leaf_information_: dict[str, np.ndarray] = {}
+        self.noise_var_: dict[str, float] = {}
         for name, spec in specs.items():
             t0 = time.perf_counter()
             u = regressor_matrix(signals, spec, lag)
@@ -80,6 +96,7 @@ class VehicleIdentifier:
                                 split_features=spec.split_terms, feature_names=spec.names)
             self.networks_[name] = net
             self.history_[name] = hist
+            self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)
             self.fit_time_[name] = time.perf_counter() - t0
             if progress is not None:
                 progress(name)
@@ -158,7 +175,10 @@ class VehicleIdentifier:
         return {"format": FORMAT, "version": VERSION, "params": params, "max_lag": self.max_lag_,
                 "n_train": self.n_train_,
                 "outputs": {name: {"regressors": self.specs_[name].to_dict(), "network": net.to_dict(),
-                                   "history": self.history_[name].as_dict() if name in self.history_ else None}
+                                   "history": self.history_[name].as_dict() if name in self.history_ else None,
+                                   "noise_var": self.noise_var_.get(name),
+                                   "leaf_information": self.leaf_information_[name].tolist()
+                                   if name in self.leaf_information_ else None}
                             for name, net in self.networks_.items()}}
 
     @classmethod
@@ -172,6 +192,15 @@ class VehicleIdentifier:
             obj.networks_ = {name: LocalModelNetwork.from_dict(o["network"], source=f"{source} [{name}]")
                              for name, o in d["outputs"].items()}
             obj.max_lag_ = int(d["max_lag"])
+            obj.noise_var_ = {name: float(o["noise_var"]) for name, o in d["outputs"].items()
+                              if o.get("noise_var") is not None}
+            obj.leaf_information_ = {}
+            for name, o in d["outputs"].items():
+                if o.get("leaf_information") is not None:
+                    net = obj.networks_[name]
+                    q = net.n_features + 1
+                    obj.leaf_information_[name] = np.asarray(o["leaf_information"], dtype=float).reshape(
+                        net.n_leaves, q, q)
             obj.n_train_ = int(d.get("n_train", 0))
         except ModelFileError:
             raise

@@ -132,7 +132,8 @@ class LocalModelNetwork:
         """Scaled inputs ``z = (u - offset) / scale``."""
         return (np.asarray(u, dtype=float) - self.offset) / self.scale
 
-    def _validity_scaled(self, z: np.ndarray) -> np.ndarray:
+    def validity_scaled(self, z: np.ndarray) -> np.ndarray:
+        """Validities (n, M) of scaled inputs ``z`` (n, p)."""
         n = z.shape[0]
         if not self.splits:
             return np.ones((n, 1))
@@ -143,7 +144,7 @@ class LocalModelNetwork:
     def validity(self, u: np.ndarray) -> np.ndarray:
         """Validity functions Phi_i(u) of every leaf, shape (n, M); rows sum to one (eq. 12)."""
         u = np.atleast_2d(np.asarray(u, dtype=float))
-        return self._validity_scaled(self.transform(u))
+        return self.validity_scaled(self.transform(u))
 
     def local_outputs(self, u: np.ndarray) -> np.ndarray:
         """Every local model's output f_i(u) (eq. 2), shape (n, M)."""
@@ -153,7 +154,7 @@ class LocalModelNetwork:
     def predict(self, u: np.ndarray) -> np.ndarray:
         """Network output for a batch (eq. 1), shape (n,)."""
         z = self.transform(np.atleast_2d(u))
-        phi = self._validity_scaled(z)
+        phi = self.validity_scaled(z)
         f = self.theta[:, 0] + z @ self.theta[:, 1:].T
         return np.einsum("ij,ij->i", phi, f)
 

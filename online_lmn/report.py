@@ -175,3 +175,91 @@ def jsonable_results(results: dict) -> dict:
             return None
         return o
     return conv(results)
+
+
+def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: dict | None = None, **online_kw):
+    """Offline (one-step) against online (prequential RLS) estimates on ``test``, scored per segment.
+
+    ``segments`` maps a name to a slice of rows (default: the whole drive). Returns ``(scores, offline, online)``
+    with ``scores[segment][model][output] = {rmse, nmse, n}``.
+    """
+    from .metrics import score_outputs
+    from .online import OnlineIdentifier
+
+    offline = ident.predict(test, "one-step")
+    online = OnlineIdentifier(ident, **online_kw).run(test)
+    segments = segments or {"all": slice(0, len(test))}
+    scores = {}
+    for seg, sl in segments.items():
+        meas = {c: test[c].to_numpy()[sl] for c in OUTPUTS}
+        scores[seg] = {"offline": score_outputs(meas, {c: offline[c].to_numpy()[sl] for c in OUTPUTS}),
+                       "online": score_outputs(meas, {c: online[c].to_numpy()[sl] for c in OUTPUTS})}
+    return scores, offline, online
+
+
+DRIFT_SETTINGS = {"n_samples": 4000, "seed": 0, "fit_fraction": 0.7, "settle_s": 2.0}
+
+
+def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_samples"],
+                seed: int = DRIFT_SETTINGS["seed"], **online_kw) -> dict:
+    """The ``drift`` scenario: fit offline on the first 70 % of the rows before the friction drop, then run the
+    offline and the online identifier over the rest of the drive, across the drop.
+
+    Scored separately before the drop (rows after the fit, before the ramp starts) and after it (from the end
+    of the 2 s ramp on).
+    """
+    from .simulator import simulate
+
+    df = simulate(n_samples, seed=seed, scenario="drift")
+    k_drop = df.attrs["drop_index"]
+    n_fit = int(DRIFT_SETTINGS["fit_fraction"] * k_drop)
+    fit, run = df.iloc[:n_fit], df.iloc[n_fit:].reset_index(drop=True)
+    ident = VehicleIdentifier(preset).fit(fit)
+    k = k_drop - n_fit
+    settle = int(round(DRIFT_SETTINGS["settle_s"] / 0.1))
+    segments = {"before": slice(0, k), "after": slice(k + settle, len(run))}
+    scores, offline, online = online_vs_offline(ident, run, segments, **online_kw)
+    ratios = {seg: {c: scores[seg]["online"][c]["rmse"] / scores[seg]["offline"][c]["rmse"] for c in OUTPUTS}
+              for seg in segments}
+    return {"preset": preset, "scores": scores, "ratios": ratios, "run": run, "offline": offline,
+            "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples, "seed": seed}
+
+
+def format_online_table(rows: dict) -> str:
+    """``rows[label] = scores`` (as from :func:`online_vs_offline`): RMSE offline vs online and the ratio."""
+    head = f"{'case':<28} {'output':<9} {'offline RMSE':>12} {'online RMSE':>12} {'online/offline':>15}"
+    lines = [head, "-" * len(head)]
+    for label, scores in rows.items():
+        for out in OUTPUTS:
+            a, b = scores["offline"][out]["rmse"], scores["online"][out]["rmse"]
+            lines.append(f"{label:<28} {out:<9} {a:>12.5f} {b:>12.5f} {b / a:>15.3f}")
+    return "\n".join(lines)
+
+
+def plot_drift(study: dict, out_dir) -> Path:
+    """Offline vs online estimation error across the friction drop (one panel per output)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run, off, on = study["run"], study["offline"], study["online"]
+    fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
+    axes[0].plot(run["t"], run["mu"], color="k")
+    axes[0].set_ylabel("mu [1]")
+    axes[0].set_title(f"Drift: friction drop at t = {run['t'].iloc[study['drop_row']]:.0f} s; offline vs online "
+                      f"({study['preset']} regressors)")
+    for ax, out in zip(axes[1:], OUTPUTS):
+        ax.plot(run["t"], run[out] - off[out], color="tab:red", lw=0.6, label="offline error")
+        ax.plot(run["t"], run[out] - on[out], color="tab:blue", lw=0.6, label="online error")
+        ax.axvline(run["t"].iloc[study["drop_row"]], color="k", ls="--", lw=0.8)
+        ax.set_ylabel(f"{out} error [{UNITS[out]}]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left")
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p = out_dir / f"fig12_drift_{study['preset']}.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p

@@ -23,7 +23,9 @@ Everything is deterministic given ``seed``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+
 
 import numpy as np
 import pandas as pd
@@ -138,35 +140,37 @@ def _events(rng: np.random.Generator, n: int, dt: float, rate: float, amp: float
     return out
 
 
-def _tyre_forces(p: VehicleParameters, mu: float, fz: np.ndarray, slip: np.ndarray, alpha: np.ndarray):
-    """Longitudinal and lateral force of each wheel, magic formula with a friction ellipse (N)."""
-    fmax = mu * fz
-    fx0 = fmax * np.sin(p.cx * np.arctan(p.bx * slip))
-    fy0 = fmax * np.sin(p.cy * np.arctan(p.by * alpha))
-    use = np.clip(fx0 / fmax, -0.99, 0.99)
-    fy = fy0 * np.sqrt(1.0 - use * use)
-    return fx0, fy
-
-
 def _derivatives(p: VehicleParameters, mu: float, fz, pos_x, pos_y, state, slip, delta):
+    """State derivative (dvx, dvy, dr) and the lateral acceleration a body-fixed accelerometer measures.
+
+    Scalar Python arithmetic over the four wheels (FL, FR, RL, RR): for four elements it is several times faster
+    than numpy, and the simulator calls it four times per 10 ms step.
+    """
     vx, vy, r = state
-    # wheel velocities in body axes, then slip angles (positive alpha gives a force to the left)
-    wvx = vx - r * pos_y
-    wvy = vy + r * pos_x
-    steer = np.array([delta, delta, 0.0, 0.0])
-    alpha = steer - np.arctan2(wvy, np.maximum(wvx, 0.5))
-    fx, fy = _tyre_forces(p, mu, fz, slip, alpha)
-    c, s = np.cos(steer), np.sin(steer)
-    fxb = fx * c - fy * s
-    fyb = fx * s + fy * c
-    fx_tot = fxb.sum() - p.drag * vx * abs(vx) - p.rolling * p.mass * G * np.tanh(vx)
-    fy_tot = fyb.sum()
-    mz = float(np.sum(pos_x * fyb - pos_y * fxb))
-    dvx = fx_tot / p.mass + r * vy
-    dvy = fy_tot / p.mass - r * vx
-    dr = mz / p.yaw_inertia
-    ay = fy_tot / p.mass  # what a body-fixed accelerometer measures: dvy/dt + r vx
-    return np.array([dvx, dvy, dr]), ay
+    cd, sd = math.cos(delta), math.sin(delta)
+    fx_tot = fy_tot = mz = 0.0
+    for w in range(4):
+        # wheel velocity in body axes, then slip angle (positive alpha gives a force to the left)
+        wvx = vx - r * pos_y[w]
+        wvy = vy + r * pos_x[w]
+        steer = delta if w < 2 else 0.0
+        alpha = steer - math.atan2(wvy, max(wvx, 0.5))
+        fmax = mu * fz[w]
+        # magic formula, pure slip; then the friction ellipse: lateral force shrinks as Fx uses the budget
+        fx = fmax * math.sin(p.cx * math.atan(p.bx * slip[w]))
+        fy0 = fmax * math.sin(p.cy * math.atan(p.by * alpha))
+        use = min(max(fx / fmax, -0.99), 0.99)
+        fy = fy0 * math.sqrt(1.0 - use * use)
+        if w < 2:  # front wheels: rotate by the road-wheel angle into body axes
+            fxb, fyb = fx * cd - fy * sd, fx * sd + fy * cd
+        else:
+            fxb, fyb = fx, fy
+        fx_tot += fxb
+        fy_tot += fyb
+        mz += pos_x[w] * fyb - pos_y[w] * fxb
+    fx_tot -= p.drag * vx * abs(vx) + p.rolling * p.mass * G * math.tanh(vx)
+    ay = fy_tot / p.mass  # dvy/dt + r vx
+    return (fx_tot / p.mass + r * vy, ay - r * vx, mz / p.yaw_inertia), ay
 
 
 def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
@@ -223,11 +227,13 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     mu_fine = sc.mu_start + (sc.mu_end - sc.mu_start) * ramp
 
     # geometry and static wheel loads (FL, FR, RL, RR)
-    pos_x = np.array([p.a, p.a, -p.b, -p.b])
-    pos_y = np.array([p.track / 2, -p.track / 2, p.track / 2, -p.track / 2])
-    fz = p.mass * G * np.array([p.b, p.b, p.a, p.a]) / (2 * p.wheelbase)
+    pos_x = (p.a, p.a, -p.b, -p.b)
+    pos_y = (p.track / 2, -p.track / 2, p.track / 2, -p.track / 2)
+    fz = tuple(p.mass * G * np.array([p.b, p.b, p.a, p.a]) / (2 * p.wheelbase))
+    v_target, delta, slip_diff, slip_common, mu_fine = (a.tolist() for a in (v_target, delta, slip_diff,
+                                                                               slip_common, mu_fine))
 
-    state = np.array([v_target[0], 0.0, 0.0])
+    state = (v_target[0], 0.0, 0.0)
     slip_cmd = 0.0
     out = np.empty((n_samples, 7))
     mu_out = np.empty(n_samples)
@@ -237,11 +243,11 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
         # speed controller: feed-forward for drag and rolling, proportional feedback, actuator lag 0.3 s
         f_need = p.drag * vx * vx + p.rolling * p.mass * G + 0.35 * p.mass * (v_target[k] - vx)
         s_des = f_need / (2 * fz[0] * p.bx * p.cx * mu_fine[k])
-        s_des = float(np.clip(s_des, -0.08, 0.08))
+        s_des = min(max(s_des, -0.08), 0.08)
         slip_cmd += dt / 0.3 * (s_des - slip_cmd)
         s_fl = slip_cmd + slip_common[k] * 0.25 + slip_diff[k]
         s_fr = slip_cmd + slip_common[k] * 0.25 - slip_diff[k]
-        slip = np.array([s_fl, s_fr, 0.0, 0.0])
+        slip = (s_fl, s_fr, 0.0, 0.0)
         if k % SUBSTEPS == 0:
             i = k // SUBSTEPS
             # the sample of tick i: inputs as applied now, outputs measured now
@@ -250,11 +256,12 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
             mu_out[i] = mu_fine[k]
         # RK4 with inputs held over the 10 ms step
         args = (p, mu_fine[k], fz, pos_x, pos_y)
-        k1, _ = _derivatives(*args, state, slip, delta[k])
-        k2, _ = _derivatives(*args, state + 0.5 * dt * k1, slip, delta[k])
-        k3, _ = _derivatives(*args, state + 0.5 * dt * k2, slip, delta[k])
-        k4, _ = _derivatives(*args, state + dt * k3, slip, delta[k])
-        state = state + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        d = delta[k]
+        k1, _ = _derivatives(*args, state, slip, d)
+        k2, _ = _derivatives(*args, tuple(s + 0.5 * dt * g for s, g in zip(state, k1)), slip, d)
+        k3, _ = _derivatives(*args, tuple(s + 0.5 * dt * g for s, g in zip(state, k2)), slip, d)
+        k4, _ = _derivatives(*args, tuple(s + dt * g for s, g in zip(state, k3)), slip, d)
+        state = tuple(s + dt / 6.0 * (a + 2 * b + 2 * c + e) for s, a, b, c, e in zip(state, k1, k2, k3, k4))
 
     df = pd.DataFrame(out, columns=["t", "slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate"])
     df["t"] = np.round(np.arange(n_samples) * TS, 10)

@@ -1,0 +1,99 @@
+"""Validity-weighted recursive least squares of local linear models: the kernel of the online learner.
+
+Local weighted RLS (Nelles, *Nonlinear System Identification*, Springer 2001, sec. 14.6; also Nelles 1997), for
+leaf i with validity Phi_i, regressor x = [1, z] and forgetting factor lambda_i::
+
+    gamma_i = P_i x / (x' P_i x + r lambda_i / Phi_i)
+    theta_i <- theta_i + gamma_i e_i
+    P_i     <- (I - gamma_i x') P_i / lambda_i
+
+``r`` is the measurement-noise variance of the output. With r = 1 this is Nelles' formula with P the inverse of the
+forgetting-weighted information matrix; we carry P in the units of the parameter covariance instead (the offline
+fit's sigma^2 (R' D_i R)^-1, see :func:`seed_covariance`), which is the same recursion for P / r: theta's trajectory
+is identical, and trace(P) reads as a variance.
+
+Anti-windup:
+
+- validity-weighted forgetting ``lambda_i = 1 - (1 - lambda) Phi_i`` (:func:`leaf_forgetting`): a leaf forgets only
+  as fast as it learns, so a barely active leaf keeps its memory;
+- leaves whose validity is below an activity threshold are not touched at all (the caller masks them);
+- a trace bound (:func:`bound_trace`): when trace(P_i) exceeds its bound, P_i is scaled down to it, so directions
+  that are not excited cannot grow without limit;
+- P is symmetrised after every update, ``P <- (P + P') / 2``: the update ``P - gamma (P x)'`` is symmetric in exact
+  arithmetic only, and rounding would otherwise accumulate an antisymmetric part. With Phi_i > 0, lambda_i in (0, 1]
+  and the trace bound, P stays symmetric positive definite (the update is a rank-one downdate by less than P's own
+  Rayleigh quotient, then a scaling).
+
+Every function works on a batch of leaves (leading axis) and returns new arrays; nothing here does I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["rls_update", "leaf_forgetting", "bound_trace", "seed_covariance"]
+
+
+def leaf_forgetting(phi: np.ndarray, lam: float) -> np.ndarray:
+    """Validity-weighted forgetting factor ``lambda_i = 1 - (1 - lambda) Phi_i``."""
+    return 1.0 - (1.0 - lam) * phi
+
+
+def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, phi: np.ndarray,
+               lam_i: np.ndarray, r: np.ndarray | float = 1.0):
+    """One local weighted RLS step for a batch of leaves.
+
+    Parameters
+    ----------
+    theta : ndarray, shape (m, q)
+    p : ndarray, shape (m, q, q)
+        Symmetric positive definite covariances.
+    x : ndarray, shape (m, q)
+        Each leaf's regressor (intercept first).
+    e : ndarray, shape (m,)
+        Error driving the update: local ``y - x' theta_i`` or global ``y - y_hat``.
+    phi : ndarray, shape (m,)
+        Validities, > 0.
+    lam_i : ndarray, shape (m,)
+        Forgetting factors in (0, 1].
+    r : float or ndarray, shape (m,)
+        Measurement-noise variance.
+
+    Returns
+    -------
+    theta, p, gamma : new arrays (the inputs are not modified)
+    """
+    px = np.einsum("mij,mj->mi", p, x)  # P x, (m, q)
+    denom = np.einsum("mi,mi->m", x, px) + r * lam_i / phi  # x' P x + r lambda / Phi
+    gamma = px / denom[:, None]
+    theta = theta + gamma * e[:, None]
+    # (I - gamma x') P = P - gamma (P x)'  since P is symmetric; then the forgetting
+    p = (p - gamma[:, :, None] * px[:, None, :]) / lam_i[:, None, None]
+    p = 0.5 * (p + p.transpose(0, 2, 1))
+    return theta, p, gamma
+
+
+def bound_trace(p: np.ndarray, trace_max: np.ndarray) -> np.ndarray:
+    """Scale each P_i whose trace exceeds ``trace_max[i]`` down to it (returns a new array only if needed)."""
+    tr = np.einsum("mii->m", p)
+    over = tr > trace_max
+    if not over.any():
+        return p
+    p = p.copy()
+    p[over] *= (trace_max[over] / tr[over])[:, None, None]
+    return p
+
+
+def seed_covariance(info: np.ndarray, noise_var: float, ridge: float = 1e-4) -> np.ndarray:
+    """Initial covariance of a leaf from the offline fit: ``sigma^2 (R' D_i R + rho I)^-1``.
+
+    ``info`` is the leaf's weighted information matrix (q, q) over the training rows; the relative ridge
+    ``rho = ridge * trace(info) / q`` keeps directions the training data never excited bounded instead of
+    infinitely uncertain. Solved by Cholesky, not by an explicit inverse of an ill-conditioned matrix.
+    """
+    q = info.shape[0]
+    a = info + ridge * max(np.trace(info) / q, 1e-12) * np.eye(q)
+    c = np.linalg.cholesky(a)
+    ci = np.linalg.solve(c, np.eye(q))  # C^-1 (triangular)
+    p = noise_var * (ci.T @ ci)
+    return 0.5 * (p + p.T)
