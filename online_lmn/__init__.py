@@ -12,12 +12,13 @@ from .hbt import HBTHistory, fit_hbt
 from .identifier import VehicleIdentifier
 from .metrics import nmse, rmse
 from .network import LocalModelNetwork
+from .online import Flags, OnlineIdentifier, OutputEstimate
 from .schema import INPUTS, OUTPUTS, read_drive_csv, validate_drive, write_drive_csv
 from .simulator import NOISE_STD, simulate
 
 __version__ = "0.1.0"
 
 __all__ = ["simulate", "NOISE_STD", "load_default_dataset", "LocalModelNetwork", "fit_hbt", "HBTHistory",
-           "LMNRegressor", "VehicleIdentifier", "rmse", "nmse", "INPUTS", "OUTPUTS", "validate_drive",
+           "LMNRegressor", "VehicleIdentifier", "OnlineIdentifier", "OutputEstimate", "Flags", "rmse", "nmse", "INPUTS", "OUTPUTS", "validate_drive",
            "read_drive_csv", "write_drive_csv", "LMNError", "DataValidationError", "ModelFileError",
            "NotFittedError", "ConfigurationError", "BusError", "__version__"]
