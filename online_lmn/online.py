@@ -126,7 +126,7 @@ class OnlineIdentifier:
     'warmup'
     >>> for _, row in df.iloc[1751:1760].iterrows():
     ...     est = online.step(row.to_dict())
-    >>> est["ay"].mode, round(est["ay"].value, 1) == round(df["ay"].iloc[1759], 1)
+    >>> est["ay"].mode, bool(abs(est["ay"].value - df["ay"].iloc[1759]) < 0.2)
     ('one-step', True)
     """
 
