@@ -52,6 +52,7 @@ class Flags(enum.IntFlag):
     EXTRAPOLATION = 16  #: a regressor lies outside the training range by more than the margin
     NOT_UPDATED = 32  #: the network was not updated this tick
     REJECTED = 64  #: an update gave a non-finite result and was discarded (never expected)
+    NOT_EXCITED = 128  #: the network's inputs have not varied enough recently to learn from (no update)
 
 
 class OutputEstimate(NamedTuple):
@@ -79,6 +80,7 @@ _VIRTUAL = int(Flags.VIRTUAL)
 _EXTRAPOLATION = int(Flags.EXTRAPOLATION)
 _NOT_UPDATED = int(Flags.NOT_UPDATED)
 _REJECTED = int(Flags.REJECTED)
+_NOT_EXCITED = int(Flags.NOT_EXCITED)
 
 
 def _as_float(v) -> float:
@@ -113,6 +115,13 @@ class OnlineIdentifier:
         Relative ridge of the seed covariance (see :func:`online_lmn.rls.seed_covariance`).
     extrapolation_margin : float
         A regressor further than this share of the training range outside it sets ``Flags.EXTRAPOLATION``.
+    min_excitation : float
+        Conditional updating (Astrom & Wittenmark, *Adaptive Control*, 2nd ed., sec. 11.2): a network learns only
+        while the exponentially weighted variance (memory 1 / (1 - lambda)) of its input regressors (slips,
+        steering; scaled to the training range) summed over them is at least this (default 1e-4: a standard
+        deviation of 1 % of the training range). Without excitation there is nothing to learn, and the sensor
+        noise on the output lags would otherwise pull the parameters towards a noise regression (errors in
+        variables) while the estimate itself looks fine: the classic drift behind covariance windup.
     learn : bool
         False freezes the parameters (the networks only estimate: the offline model run tick by tick).
 
@@ -132,7 +141,8 @@ class OnlineIdentifier:
 
     def __init__(self, identifier: VehicleIdentifier, *, forgetting: float = 0.995,
                  activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "local",
-                 seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, learn: bool = True):
+                 seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, min_excitation: float = 1e-4,
+                 learn: bool = True):
         if not hasattr(identifier, "networks_"):
             raise ConfigurationError("OnlineIdentifier needs a fitted VehicleIdentifier")
         if not 0.0 < forgetting <= 1.0:
@@ -150,6 +160,7 @@ class OnlineIdentifier:
         self.error = error
         self.seed_ridge = seed_ridge
         self.extrapolation_margin = extrapolation_margin
+        self.min_excitation = min_excitation
         self.learn = learn
         self._compile()
         self.reset()
@@ -215,7 +226,10 @@ class OnlineIdentifier:
         self._term_net = np.array(term_net, dtype=np.intp)
         self._no_net = np.zeros(len(nets), dtype=bool)
         self._term_onehot = (np.arange(len(nets))[:, None] == self._term_net[None, :]).astype(float)
+
         self._term_is_output = np.array(term_is_output, dtype=bool)
+        self._input_terms = np.flatnonzero(~self._term_is_output)
+        self._input_onehot = self._term_onehot[:, self._input_terms]
         self._leaf_net = np.array(leaf_net, dtype=np.intp)
         self._leaf_x = leaf_x
         self._feat = np.array(feat, dtype=np.intp)
@@ -261,10 +275,14 @@ class OnlineIdentifier:
         self.last_valid_ = np.zeros(n_sig)
         self.have_valid_ = np.zeros(n_sig, dtype=bool)
         self.last_estimate_ = np.full(self._n_nets, np.nan)
+        n_in_terms = int((~self._term_is_output).sum())
+        self.input_mean_ = np.zeros(n_in_terms)  # exponentially weighted mean of the input regressors (scaled)
+        self.input_var_ = np.zeros(n_in_terms)  # and their variance: the excitation
+        self.input_seen_ = False
         self.filled_ = 0
         self.counters_ = {"ticks": 0, "estimates": 0, "warmup": 0, "held": 0, "virtual": 0,
                           "invalid_inputs": 0, "missing_outputs": 0, "updates": 0, "leaf_updates": 0,
-                          "rejected_updates": 0}
+                          "rejected_updates": 0, "unexcited": 0}
 
     # ------------------------------------------------------------------ the tick
     def _prepare(self, sample):
@@ -313,7 +331,7 @@ class OnlineIdentifier:
             per_term = np.stack((term_bad & ~self._term_is_output, term_bad & self._term_is_output,
                                  (z < -m) | (z > 1 + m)), axis=1)
             in_bad, out_virtual, extra = (self._term_onehot @ per_term > 0).T
-        tick.update(x=x, phi=phi, f=f, yhat=yhat, in_bad=in_bad, out_virtual=out_virtual, extra=extra)
+        tick.update(z=z, x=x, phi=phi, f=f, yhat=yhat, in_bad=in_bad, out_virtual=out_virtual, extra=extra)
         return tick
 
     def _commit(self, tick, measured: np.ndarray) -> dict:
@@ -343,7 +361,10 @@ class OnlineIdentifier:
             extra = tick["extra"].tolist()
             yhat = tick["yhat"].tolist()
             values = [last[k] if held[k] else yhat[k] for k in range(self._n_nets)]
-            update = [self.learn and not held[k] and not virt[k] and meas_ok[k] for k in range(self._n_nets)]
+            excited = self._excitation(tick)
+            c["unexcited"] += excited.count(False)
+            update = [self.learn and not held[k] and not virt[k] and meas_ok[k] and excited[k]
+                      for k in range(self._n_nets)]
             rejected = self._update(tick, measured, np.array(update)).tolist() if any(update) \
                 else [False] * self._n_nets
             self.validity_ = tick["phi"]
@@ -352,7 +373,7 @@ class OnlineIdentifier:
                 fl = ((_INPUT_INVALID if held[k] else 0) | (0 if meas_ok[k] else _MISSING)
                       | (_VIRTUAL if virt[k] else 0) | (_EXTRAPOLATION if extra[k] else 0)
                       | (_NOT_UPDATED if (rejected[k] or not update[k]) else 0)
-                      | (_REJECTED if rejected[k] else 0))
+                      | (_REJECTED if rejected[k] else 0) | (0 if excited[k] else _NOT_EXCITED))
                 if held[k]:
                     mode = "held"
                     c["held"] += 1
@@ -384,6 +405,20 @@ class OnlineIdentifier:
         if self.filled_ < self.max_lag:
             self.filled_ += 1
         return result
+
+    def _excitation(self, tick) -> list:
+        """Update the exponentially weighted mean and variance of the input regressors (only from valid inputs)
+        and say, per network, whether they are excited enough to learn from."""
+        if tick["bad_inputs"] == 0:
+            lam = self.forgetting
+            zi = tick["z"][self._input_terms]
+            if not self.input_seen_:  # the mean starts at the first valid sample, the variance at zero
+                self.input_mean_ = zi.copy()
+                self.input_seen_ = True
+            d = zi - self.input_mean_
+            self.input_mean_ = self.input_mean_ + (1.0 - lam) * d
+            self.input_var_ = lam * (self.input_var_ + (1.0 - lam) * d * d)
+        return (self._input_onehot @ self.input_var_ >= self.min_excitation).tolist()
 
     def _update(self, tick, measured, update) -> np.ndarray:
         """RLS on the active leaves of the networks in ``update``; returns the networks whose update was rejected."""
@@ -502,7 +537,8 @@ class OnlineIdentifier:
     def get_params(self) -> dict:
         return {"forgetting": self.forgetting, "activity_threshold": self.activity_threshold,
                 "trace_factor": self.trace_factor, "error": self.error, "seed_ridge": self.seed_ridge,
-                "extrapolation_margin": self.extrapolation_margin, "learn": self.learn}
+                "extrapolation_margin": self.extrapolation_margin, "min_excitation": self.min_excitation,
+                "learn": self.learn}
 
     def clone(self) -> "OnlineIdentifier":
         """A fresh learner with the same hyperparameters, started from the offline fit."""
@@ -520,6 +556,8 @@ class OnlineIdentifier:
                           "history": arr(self.history_), "history_ok": self.history_ok_.ravel().tolist(),
                           "last_valid": arr(self.last_valid_), "have_valid": self.have_valid_.tolist(),
                           "last_estimate": arr(self.last_estimate_), "filled": self.filled_,
+                          "input_mean": arr(self.input_mean_), "input_var": arr(self.input_var_),
+                          "input_seen": self.input_seen_,
                           "counters": dict(self.counters_)}}
 
     @classmethod
@@ -548,13 +586,17 @@ class OnlineIdentifier:
             obj.last_valid_ = arr("last_valid", (len(SIGNALS),))
             obj.have_valid_ = arr("have_valid", (len(SIGNALS),), bool)
             obj.last_estimate_ = arr("last_estimate", (obj._n_nets,))
+            obj.input_mean_ = arr("input_mean", obj.input_mean_.shape)
+            obj.input_var_ = arr("input_var", obj.input_var_.shape)
+            obj.input_seen_ = bool(st["input_seen"])
             obj.filled_ = int(st["filled"])
             obj.counters_ = {k: int(v) for k, v in st["counters"].items()}
         except ModelFileError:
             raise
         except (KeyError, TypeError, ValueError, ConfigurationError) as err:
             raise ModelFileError(f"{source}: corrupt online state: {type(err).__name__}: {err}") from err
-        finite = [k for k, a in (("theta", obj.theta_), ("P", obj.P_), ("history", obj.history_))
+        finite = [k for k, a in (("theta", obj.theta_), ("P", obj.P_), ("history", obj.history_),
+                                 ("input_var", obj.input_var_))
                   if not np.all(np.isfinite(a))]
         if finite:
             raise ModelFileError(f"{source}: corrupt online state: non-finite values in {finite}")

@@ -1,0 +1,349 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+import online_lmn
+from online_lmn import Flags, ModelFileError, OnlineIdentifier
+from online_lmn.rls import bound_trace, leaf_forgetting, rls_update, seed_covariance
+from online_lmn.wls import weighted_least_squares
+
+
+def random_spd(rng, q):
+    a = rng.normal(size=(q, q))
+    return a @ a.T + q * np.eye(q)
+
+
+# ---------------------------------------------------------------- the RLS kernel
+def test_rls_step_equals_filterpy_kalman_filter(rng):
+    """Each leaf's update equals filterpy's KalmanFilter as an RLS: x = theta, F = I, Q = 0, H = x',
+    R = lambda_i / Phi_i, fading memory alpha = 1 / sqrt(lambda_i); update, then predict."""
+    from filterpy.kalman import KalmanFilter
+
+    q = 6
+    theta = rng.normal(size=q)
+    p = random_spd(rng, q) * 0.1
+    kf = KalmanFilter(dim_x=q, dim_z=1)
+    kf.x = theta.copy()[:, None]
+    kf.P = p.copy()
+    kf.F = np.eye(q)
+    kf.Q = np.zeros((q, q))
+    true = rng.normal(size=q)
+    for _ in range(1000):
+        x = np.concatenate([[1.0], rng.normal(size=q - 1)])
+        y = x @ true + rng.normal(0, 0.1)
+        phi = rng.uniform(0.05, 1.0)
+        lam = float(leaf_forgetting(np.array([phi]), 0.98)[0])
+        e = y - x @ theta
+        t_new, p_new, _ = rls_update(theta[None], p[None], x[None], np.array([e]), np.array([phi]),
+                                     np.array([lam]))
+        theta, p = t_new[0], p_new[0]
+        kf.H = x[None, :]
+        kf.R = np.array([[lam / phi]])
+        kf.alpha = 1.0 / math.sqrt(lam)
+        kf.update(np.array([[y]]))
+        kf.predict()
+        np.testing.assert_allclose(theta, kf.x.ravel(), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(p, kf.P, rtol=1e-9, atol=1e-9 * np.abs(kf.P).max())
+    assert np.linalg.norm(theta - true) < 0.1  # and it identified the parameters
+
+
+def test_online_rls_equals_batch_weighted_least_squares(rng):
+    """One kernel, two drivers: RLS without forgetting, started from the WLS of the first rows, ends at the WLS
+    of all rows (eq. 4) with the same validity weights."""
+    n, q = 600, 4
+    r = np.column_stack([np.ones(n), rng.normal(size=(n, q - 1))])
+    y = r @ rng.normal(size=q) + rng.normal(0, 0.2, n)
+    w = rng.uniform(0.02, 1.0, n)
+    theta, info = weighted_least_squares(r[:50], y[:50], w[:50], ridge=0.0)
+    p = np.linalg.inv(info)  # r = 1: P is the inverse information matrix
+    theta, p = theta[None], p[None]
+    for k in range(50, n):
+        e = np.array([y[k] - r[k] @ theta[0]])
+        theta, p, _ = rls_update(theta, p, r[k][None], e, w[k:k + 1], np.ones(1))
+    batch, _ = weighted_least_squares(r, y, w, ridge=0.0)
+    np.testing.assert_allclose(theta[0], batch, rtol=1e-9, atol=1e-10)
+
+
+def test_bound_trace_and_seed_covariance(rng):
+    p = np.stack([random_spd(rng, 3) for _ in range(4)])
+    tr = np.einsum("mii->m", p)
+    bounded = bound_trace(p, tr * np.array([2.0, 0.5, 1.0, 0.1]))
+    assert np.allclose(np.einsum("mii->m", bounded), tr * np.array([1.0, 0.5, 1.0, 0.1]))
+    info = random_spd(rng, 3)
+    s = seed_covariance(info, 0.04, ridge=0.0)
+    np.testing.assert_allclose(s, 0.04 * np.linalg.inv(info), rtol=1e-10)
+    # a singular information matrix (a direction never excited) still gives a bounded SPD seed
+    singular = np.diag([5.0, 2.0, 0.0])
+    s2 = seed_covariance(singular, 1.0)
+    assert np.all(np.linalg.eigvalsh(s2) > 0) and np.isfinite(s2).all()
+
+
+# ---------------------------------------------------------------- the identifier
+@pytest.fixture(scope="module")
+def ident():
+    df = online_lmn.load_default_dataset()
+    return online_lmn.VehicleIdentifier("extended").fit(df.iloc[:1750])
+
+
+@pytest.fixture(scope="module")
+def test_rows():
+    return online_lmn.load_default_dataset().iloc[1750:].reset_index(drop=True)
+
+
+def test_frozen_online_run_equals_offline_one_step(ident, test_rows):
+    frozen = OnlineIdentifier(ident, learn=False).run(test_rows)
+    offline = ident.predict(test_rows, "one-step")
+    for c in ("vx", "ay", "yaw_rate"):
+        np.testing.assert_allclose(frozen[c][2:], offline[c][2:], rtol=0, atol=1e-12)
+    assert (frozen["ay_mode"][:2] == "warmup").all() and (frozen["ay_mode"][2:] == "one-step").all()
+
+
+def test_seed_covariance_comes_from_the_offline_fit(ident):
+    online = OnlineIdentifier(ident)
+    k = online.outputs.index("ay")
+    info = ident.leaf_information_["ay"][0]
+    expected = seed_covariance(info, ident.noise_var_["ay"], online.seed_ridge)
+    np.testing.assert_array_equal(online.covariances("ay")[0], expected)
+    # the one-step residual variance: at least the sensor noise, at most (2 sigma)^2 on the default data
+    assert 0.05 ** 2 <= ident.noise_var_["ay"] <= (2 * 0.05) ** 2
+    assert k == 1
+
+
+def test_covariances_stay_symmetric_positive_definite(ident, test_rows):
+    online = OnlineIdentifier(ident, forgetting=0.98)
+    online.run(test_rows)
+    for out in online.outputs:
+        for p in online.covariances(out):
+            assert np.array_equal(p, p.T)
+            assert np.linalg.eigvalsh(p).min() > 0
+
+
+def _consistent_operating_point(ident, vx0=20.0):
+    """Constant inputs and outputs that the fitted model itself holds stationary: straight ahead at vx0 with the
+    slip that keeps vx0 (bisection) and ay, yaw_rate at the model's fixed point. Measurements of the model's own
+    steady state carry no error to learn from: whatever the parameters do there is drift."""
+    def f(o, vals):
+        return ident.networks_[o].predict_one(np.array([vals[t.signal] for t in ident.specs_[o].terms]))
+    vals = {"slip_fl": 0.0, "slip_fr": 0.0, "steer": 0.0, "vx": vx0, "ay": 0.0, "yaw_rate": 0.0}
+    for _ in range(30):
+        for _ in range(100):
+            vals["ay"], vals["yaw_rate"] = f("ay", vals), f("yaw_rate", vals)
+        lo, hi = -0.03, 0.03
+        for _ in range(60):
+            vals["slip_fl"] = vals["slip_fr"] = 0.5 * (lo + hi)
+            lo, hi = (lo, vals["slip_fl"]) if f("vx", vals) > vx0 else (vals["slip_fl"], hi)
+    for o in ("vx", "ay", "yaw_rate"):
+        assert f(o, vals) == pytest.approx(vals[o], abs=1e-9)
+        z = ident.networks_[o].transform(np.array([vals[t.signal] for t in ident.specs_[o].terms]))
+        assert np.all((z > 0) & (z < 1))  # inside the training range
+    return vals
+
+
+def _noisy(point, rng):
+    inputs = {k: point[k] for k in ("slip_fl", "slip_fr", "steer")}
+    return dict(inputs, **{o: point[o] + rng.normal(0, sd) for o, sd in online_lmn.NOISE_STD.items()})
+
+
+def test_an_hour_without_excitation_changes_nothing(ident):
+    """36,000 ticks (an hour) of constant inputs with noisy measurements of the model's own steady state:
+    trace(P) bounded, theta unchanged, estimates finite (the default learner: conditional updating)."""
+    point = _consistent_operating_point(ident)
+    online = OnlineIdentifier(ident)
+    theta0, p0 = online.theta_.copy(), online.P_.copy()
+    rng = np.random.default_rng(7)
+    for i in range(36_000):
+        est = online.step(_noisy(point, rng))
+        assert i < 2 or all(math.isfinite(e.value) for e in est.values())
+    assert all(e.flags & Flags.NOT_EXCITED for e in est.values())
+    assert np.array_equal(online.theta_, theta0) and np.array_equal(online.P_, p0)
+    for o in online.outputs:
+        assert abs(est[o].value - point[o]) < 4 * online_lmn.NOISE_STD[o]
+
+
+def test_windup_bounded_when_learning_without_excitation(ident):
+    """The same hour with conditional updating switched off: the validity-weighted forgetting, activity threshold
+    and trace bound still keep every P symmetric positive definite with trace(P) under its bound; without the
+    bound (and with every leaf updated) the covariance winds up."""
+    point = _consistent_operating_point(ident)
+    online = OnlineIdentifier(ident, min_excitation=0.0)
+    bound = online.trace_max_.copy()
+    rng = np.random.default_rng(8)
+    for i in range(36_000):
+        est = online.step(_noisy(point, rng))
+        assert i < 2 or all(math.isfinite(e.value) for e in est.values())
+    assert online.counters_["leaf_updates"] >= 3 * (36_000 - 2)
+    tr = np.einsum("mii->m", online.P_)
+    assert np.all(tr <= bound * (1 + 1e-12)) and tr.max() > 0
+    for o in online.outputs:
+        for p in online.covariances(o):
+            assert np.linalg.eigvalsh(p).min() > 0
+        assert np.isfinite(online.network_parameters(o)).all()
+        assert abs(est[o].value - point[o]) < 4 * online_lmn.NOISE_STD[o]
+    free = OnlineIdentifier(ident, min_excitation=0.0, trace_factor=1e30, activity_threshold=1e-12)
+    for i in range(3000):
+        free.step(_noisy(point, rng))
+    assert np.einsum("mii->m", free.P_).max() > 10 * bound.max()
+
+
+def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
+    online = OnlineIdentifier(ident)
+    rows = test_rows.to_dict("records")
+    for r in rows[:20]:
+        online.step(r)
+    theta = online.theta_.copy()
+    last = {o: online.last_estimate_[k] for k, o in enumerate(online.outputs)}
+    bad = dict(rows[20], steer=float("nan"))
+    est = online.step(bad)
+    for o in ("ay", "yaw_rate"):  # both need steer(k)
+        assert est[o].mode == "held" and est[o].flags & Flags.INPUT_INVALID and est[o].flags & Flags.NOT_UPDATED
+        assert est[o].value == last[o]
+    assert est["vx"].mode == "one-step"  # vx's regressors do not include the steering
+    k_vx = online.outputs.index("vx")
+    sl = online._leaf_slices
+    assert not np.array_equal(online.theta_[sl[k_vx]], theta[sl[k_vx]])  # vx still learned
+    for k in (1, 2):
+        assert np.array_equal(online.theta_[sl[k]], theta[sl[k]])
+    assert online.counters_["invalid_inputs"] == 1 and online.counters_["held"] == 2
+    # the substituted steering must not count as a measurement in the next ticks either
+    est = online.step(rows[21])
+    assert est["ay"].mode == "held" and est["ay"].flags & Flags.INPUT_INVALID  # steer(k-1) was invalid
+    for k in (22, 23, 24):
+        est = online.step(rows[k])
+    assert est["ay"].mode == "one-step"
+    # a key missing altogether, an inf and a string are bad inputs too
+    for bad_value in (None, float("inf"), "x"):
+        r = dict(rows[25])
+        r["slip_fl"] = bad_value
+        online.step(r)
+    assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all() and np.isfinite(online.history_).all()
+
+
+def test_missing_measurement_is_a_virtual_sensor(ident, test_rows):
+    """With learning off, an outage of all measured outputs makes the online identifier run exactly the offline
+    simulation mode from the outage on; when measurements return it goes back to one-step."""
+    online = OnlineIdentifier(ident, learn=False)
+    rows = test_rows.to_dict("records")
+    k0, k1 = 100, 160
+    ests = []
+    for i, r in enumerate(rows[:k1 + 5]):
+        if k0 <= i < k1:
+            r = {k: v for k, v in r.items() if k not in ("vx", "ay", "yaw_rate")}
+        ests.append(online.step(r))
+    sim = ident.predict(test_rows.iloc[k0 - ident.max_lag_:k1].reset_index(drop=True), "simulation")
+    for o in online.outputs:
+        got = np.array([e[o].value for e in ests[k0:k1]])
+        np.testing.assert_allclose(got, sim[o].to_numpy()[ident.max_lag_:], rtol=0, atol=1e-12)
+        assert all(e[o].mode == "virtual-sensor" for e in ests[k0:k1])
+        assert ests[k0][o].flags & Flags.OUTPUT_MISSING
+        assert ests[k0 + 1][o].flags & Flags.VIRTUAL
+        assert ests[k1][o].mode == "virtual-sensor"  # lag regressors still virtual
+        assert ests[k1 + ident.max_lag_][o].mode == "one-step"
+    assert online.counters_["missing_outputs"] == 3 * (k1 - k0)
+
+
+def test_missing_single_output_does_not_update_that_network(ident, test_rows):
+    online = OnlineIdentifier(ident)
+    rows = test_rows.to_dict("records")
+    for r in rows[:10]:
+        online.step(r)
+    before = online.network_parameters("ay")
+    est = online.step(dict(rows[10], ay=float("nan")))
+    assert est["ay"].mode == "virtual-sensor" and est["ay"].flags & Flags.NOT_UPDATED
+    assert math.isnan(est["ay"].innovation)
+    assert np.array_equal(online.network_parameters("ay"), before)
+    assert est["vx"].mode == "one-step"
+
+
+def test_predict_one_does_not_change_state_and_learn_one_equals_step(ident, test_rows):
+    rows = test_rows.to_dict("records")
+    a, b = OnlineIdentifier(ident), OnlineIdentifier(ident)
+    for r in rows[:50]:
+        before = json.dumps(a.to_dict())
+        pred = a.predict_one({k: r[k] for k in ("slip_fl", "slip_fr", "steer")})
+        assert json.dumps(a.to_dict()) == before
+        est = a.step(r)
+        if not math.isnan(pred["ay"]):
+            assert pred == {o: e.value for o, e in est.items()}
+        b.learn_one({k: r[k] for k in ("slip_fl", "slip_fr", "steer")}, {o: r[o] for o in ("vx", "ay", "yaw_rate")})
+    assert np.array_equal(a.theta_, b.theta_) and np.array_equal(a.P_, b.P_)
+    c = a.clone()
+    assert c.get_params() == a.get_params() and c.counters_["ticks"] == 0
+
+
+def test_save_resume_is_bit_identical(ident, test_rows, tmp_path):
+    rows = test_rows.to_dict("records")
+    whole = OnlineIdentifier(ident, forgetting=0.99)
+    ref = [whole.step(r) for r in rows]
+    first = OnlineIdentifier(ident, forgetting=0.99)
+    got = [first.step(r) for r in rows[:333]]
+    path = tmp_path / "state.json"
+    first.save(path)
+    resumed = OnlineIdentifier.load(path)
+    got += [resumed.step(r) for r in rows[333:]]
+    assert got == ref  # NamedTuples: value, mode, flags and innovation, bit for bit (NaN innovations aside)
+    assert np.array_equal(resumed.theta_, whole.theta_) and np.array_equal(resumed.P_, whole.P_)
+    assert resumed.counters_ == whole.counters_
+
+
+def test_corrupt_state_file_gives_clear_error(ident, test_rows, tmp_path):
+    online = OnlineIdentifier(ident)
+    for r in test_rows.to_dict("records")[:5]:
+        online.step(r)
+    path = tmp_path / "state.json"
+    online.save(path)
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2])
+    with pytest.raises(ModelFileError, match=r"state\.json: corrupt JSON"):
+        OnlineIdentifier.load(path)
+    d = json.loads(text)
+    d["state"]["P"] = d["state"]["P"][:-3]
+    path.write_text(json.dumps(d))
+    with pytest.raises(ModelFileError, match=r"state\.json: corrupt online state.*'P' has"):
+        OnlineIdentifier.load(path)
+    d = json.loads(text)
+    d["state"]["theta"][0] = None
+    path.write_text(json.dumps(d))
+    with pytest.raises(ModelFileError, match="non-finite values in \\['theta'\\]"):
+        OnlineIdentifier.load(path)
+    ident.save(path)
+    with pytest.raises(ModelFileError, match="not a online_lmn.OnlineIdentifier file"):
+        OnlineIdentifier.load(path)
+
+
+def test_atomic_save_leaves_no_partial_file(ident, tmp_path, monkeypatch):
+    online = OnlineIdentifier(ident)
+    path = tmp_path / "state.json"
+    online.save(path)
+    good = path.read_text()
+    import online_lmn.persistence as pers
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+    monkeypatch.setattr(pers.os, "fsync", boom)
+    with pytest.raises(OSError):
+        online.save(path)
+    assert path.read_text() == good
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]
+
+
+def test_diagnostics(ident, test_rows):
+    online = OnlineIdentifier(ident)
+    for r in test_rows.to_dict("records")[:100]:
+        online.step(r)
+    d = online.diagnostics()
+    assert d["counters"]["ticks"] == 100
+    leaf = max(d["outputs"]["ay"], key=lambda s: s["updates"])
+    assert leaf["updates"] > 0 and 0 < leaf["lambda"] < 1
+    assert leaf["effective_memory"] == pytest.approx(1 / (1 - leaf["lambda"]))
+    assert leaf["trace_P"] <= leaf["trace_bound"] and math.isfinite(leaf["last_innovation"])
+
+
+def test_drift_online_tracks_the_friction_drop():
+    """Issue 3: after the drop online RMSE <= 0.75 x offline for ay and yaw_rate; before, at most 5 % worse."""
+    from online_lmn.report import drift_study
+    study = drift_study("paper")
+    r = study["ratios"]
+    assert r["after"]["ay"] <= 0.75 and r["after"]["yaw_rate"] <= 0.75
+    assert all(v <= 1.05 for v in r["before"].values()), r["before"]
