@@ -29,6 +29,27 @@ def test_evaluate_json_and_predictions(files, capsys):
     assert p.iloc[:2, 1:].isna().all().all() and p.iloc[2:, 1:].notna().all().all()
 
 
+def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
+    df = pd.read_csv(files / "drive.csv")
+    df.loc[100:120, "ay"] = float("nan")  # a measurement outage: the online identifier bridges it
+    data = tmp_path / "gap.csv"
+    df.to_csv(data, index=False)
+    capsys.readouterr()
+    pred, state = tmp_path / "pred.csv", tmp_path / "state.json"
+    rc = main(["evaluate", str(files / "model.json"), str(data), "--online", "--json", "--predictions", str(pred),
+               "--state", str(state)])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"] == "online" and report["counters"]["missing_outputs"] == 21
+    assert report["modes"]["ay"]["virtual-sensor"] >= 21
+    assert report["outputs"]["ay"]["n"] == 600 - 2 - 21  # scored where a measurement exists
+    p = pd.read_csv(pred)
+    assert list(p.columns) == ["t", "vx", "ay", "yaw_rate"] and len(p) == 600
+    assert p["ay"].iloc[100:121].notna().all()  # estimates exist through the outage
+    from online_lmn import OnlineIdentifier
+    assert OnlineIdentifier.load(state).counters_["ticks"] == 600
+
+
 def test_evaluate_simulation_mode_text(files, capsys):
     capsys.readouterr()
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--mode", "simulation"]) == 0

@@ -54,6 +54,34 @@ def run(args) -> int:
     if "MLP" in study["results"]["paper"]:
         print(f"MLP: {study['results']['paper']['MLP']['description']}")
     checks = offline_checks(study["results"], noise)
+    # online: offline vs online on the default test data, and across the friction drop of the drift scenario
+    from ..report import DRIFT_SETTINGS, drift_study, format_online_table, online_vs_offline, plot_drift
+    bar.step("online identifier on the default test data")
+    online_rows, online_report = {}, {}
+    for preset in study["models"]:
+        scores, _, _ = online_vs_offline(study["models"][preset]["LMN"], study["test"])
+        online_rows[f"default test, {preset}"] = scores["all"]
+        online_report[f"default_{preset}"] = scores["all"]
+    drifts = {}
+    for preset in study["models"]:
+        bar.step(f"drift scenario ({preset} regressors)")
+        d = drift_study(preset)
+        drifts[preset] = d
+        for seg in ("before", "after"):
+            online_rows[f"drift {seg} drop, {preset}"] = d["scores"][seg]
+        online_report[f"drift_{preset}"] = {"scores": d["scores"], "ratios": d["ratios"], "fit_rows": d["fit_rows"],
+                                            "drop_row": d["drop_row"], **DRIFT_SETTINGS}
+    print("\nOnline identifier (validity-weighted RLS, lambda 0.995) vs the offline network, one-step, prequential")
+    print(f"drift: simulate({DRIFT_SETTINGS['n_samples']}, seed={DRIFT_SETTINGS['seed']}, scenario='drift'), "
+          f"mu 1.0 -> 0.45 at row {drifts['paper']['drop_row'] + drifts['paper']['fit_rows']}; fit on the first "
+          f"{drifts['paper']['fit_rows']} rows; 'after' starts when the 2 s ramp ends")
+    print(format_online_table(online_rows))
+    for preset, d in drifts.items():
+        r = d["ratios"]
+        checks.append((f"drift, {preset}: after the drop online/offline RMSE ay {r['after']['ay']:.3f}, yaw_rate "
+                       f"{r['after']['yaw_rate']:.3f} (<= 0.75)", max(r["after"]["ay"], r["after"]["yaw_rate"]) <= 0.75))
+        checks.append((f"drift, {preset}: before the drop online/offline RMSE at most "
+                       f"{max(r['before'].values()):.3f} (<= 1.05)", max(r["before"].values()) <= 1.05))
     print("\nChecks:")
     for text, ok in checks:
         print(f"  [{'ok' if ok else 'FAIL'}] {text}")
@@ -61,9 +89,11 @@ def run(args) -> int:
     if not args.no_figures:
         bar.step("writing figures")
         figures = [str(p) for p in plot_paper_figures(study, out)]
+        figures += [str(plot_drift(d, out)) for d in drifts.values()]
     report = {"data": {"rows": len(df), "noise_std": noise, "generator": df.attrs.get("generator")},
               "protocol": {"train_fraction": 0.7, "train_rows": len(study["train"]), "test_rows": len(study["test"])},
               "offline": jsonable_results(study["results"]),
+              "online": jsonable_results(online_report),
               "checks": [{"check": t, "ok": bool(ok)} for t, ok in checks],
               "figures": figures}
     for preset, models in study["models"].items():

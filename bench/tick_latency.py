@@ -1,0 +1,146 @@
+"""Latency of one online tick, and memory over a million ticks.
+
+Run: ``python bench/tick_latency.py [--ticks 1000000]``.
+
+1. Median and 99th percentile of one ``OnlineIdentifier.step`` (three networks, estimate + update), at the
+   default model sizes (the ``extended`` and ``paper`` presets fitted on the default data's training rows), over
+   the default test rows, against a straightforward implementation measured in the same run: the same networks'
+   validities per network, and a per-leaf loop over filterpy ``KalmanFilter`` objects used as RLS (x = theta,
+   F = I, Q = 0, H = x', R = lambda_i / Phi_i, alpha = 1 / sqrt(lambda_i); update then predict), which is what
+   the online identifier computes.
+2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+
+import numpy as np
+
+import online_lmn
+from online_lmn import OnlineIdentifier
+from online_lmn.report import split_train_test
+from online_lmn.rls import leaf_forgetting
+
+
+class FilterpyBaseline:
+    """Per-leaf loop over filterpy KalmanFilter objects; estimates and learns like OnlineIdentifier (local error,
+    same activity threshold, same forgetting, no excitation gate)."""
+
+    def __init__(self, ident, forgetting=0.995, threshold=0.01):
+        from filterpy.kalman import KalmanFilter
+        self.ident, self.lam, self.threshold = ident, forgetting, threshold
+        seed = OnlineIdentifier(ident, forgetting=forgetting)
+        self.filters = {}
+        for o in ident.networks_:
+            net = ident.networks_[o]
+            q = net.n_features + 1
+            kfs = []
+            for i, (theta, p) in enumerate(zip(net.theta, seed.covariances(o))):
+                kf = KalmanFilter(dim_x=q, dim_z=1)
+                kf.x = theta.copy()[:, None]
+                kf.P = p.copy()
+                kf.F = np.eye(q)
+                kf.Q = np.zeros((q, q))
+                kfs.append(kf)
+            self.filters[o] = kfs
+        self.r = {o: ident.noise_var_[o] for o in ident.networks_}
+        self.hist = []
+
+    def step(self, sample):
+        lag = self.ident.max_lag_
+        self.hist.append(sample)
+        self.hist = self.hist[-(lag + 1):]
+        out = {}
+        if len(self.hist) <= lag:
+            return out
+        for o, net in self.ident.networks_.items():
+            terms = self.ident.specs_[o].terms
+            u = np.array([self.hist[-1 - t.lag][t.signal] for t in terms])
+            z = net.transform(u)
+            x = np.concatenate([[1.0], z])
+            phi = net.validity_one_scaled(z)
+            kfs = self.filters[o]
+            y_hat = sum(p * float(kf.x[:, 0] @ x) for p, kf in zip(phi, kfs))
+            out[o] = y_hat
+            y = sample[o]
+            for p, kf in zip(phi, kfs):
+                if p < self.threshold:
+                    continue
+                lam = float(leaf_forgetting(np.array([p]), self.lam)[0])
+                kf.H = x[None, :]
+                kf.R = np.array([[self.r[o] * lam / p]])
+                kf.alpha = 1.0 / math.sqrt(lam)
+                kf.update(np.array([[y]]))
+                kf.predict()
+        return out
+
+
+def time_steps(step, rows, repeat):
+    ts = np.empty(len(rows) * repeat)
+    k = 0
+    for _ in range(repeat):
+        for r in rows:
+            t0 = time.perf_counter()
+            step(r)
+            ts[k] = time.perf_counter() - t0
+            k += 1
+    return ts * 1e6
+
+
+def rss_mib():
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=1_000_000, help="ticks of the memory run (default 1,000,000)")
+    ap.add_argument("--repeat", type=int, default=5, help="passes over the test rows for the latency")
+    args = ap.parse_args(argv)
+    df = online_lmn.load_default_dataset()
+    train, test = split_train_test(df)
+    rows = test.to_dict("records")
+    print("1. one tick (three networks, estimate + update), default test rows, microseconds")
+    print(f"{'preset':<9} {'leaves':<34} {'median':>8} {'p99':>8} | {'filterpy loop median':>21} {'p99':>8} | "
+          f"{'speed-up':>8}")
+    for preset in ("extended", "paper"):
+        ident = online_lmn.VehicleIdentifier(preset).fit(train)
+        leaves = {o: n.n_leaves for o, n in ident.networks_.items()}
+        online = OnlineIdentifier(ident, min_excitation=0.0)  # always learn: the worst case per tick
+        ours = time_steps(online.step, rows, args.repeat)
+        base = FilterpyBaseline(ident)
+        ref = time_steps(base.step, rows, max(1, args.repeat // 2))
+        # the two compute the same thing: same estimates on a fresh pass
+        a, b = OnlineIdentifier(ident, min_excitation=0.0), FilterpyBaseline(ident)
+        diff = 0.0
+        for r in rows:
+            ea, eb = a.step(r), b.step(r)
+            if eb:
+                diff = max(diff, max(abs(ea[o].value - eb[o]) for o in eb))
+        assert diff < 1e-6, f"baseline and online identifier disagree by {diff}"
+        print(f"{preset:<9} {str(leaves):<34} {np.median(ours):>8.1f} {np.percentile(ours, 99):>8.1f} | "
+              f"{np.median(ref):>21.1f} {np.percentile(ref, 99):>8.1f} | {np.median(ref) / np.median(ours):>7.1f}x")
+    print("   budget: one tick is 100,000 us at 10 Hz; both implementations give the same estimates (checked)")
+
+    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning)")
+    ident = online_lmn.VehicleIdentifier("extended").fit(train)
+    online = OnlineIdentifier(ident, min_excitation=0.0)
+    t0 = time.perf_counter()
+    marks = []
+    for k in range(args.ticks):
+        online.step(rows[k % len(rows)])
+        if k % 100_000 == 0 or k == args.ticks - 1:
+            marks.append((k + 1, rss_mib()))
+            print(f"   tick {k + 1:>9,}: RSS {marks[-1][1]:7.1f} MiB", flush=True)
+    dt = time.perf_counter() - t0
+    growth = marks[-1][1] - marks[1][1] if len(marks) > 1 else 0.0
+    print(f"   {args.ticks:,} ticks in {dt:.1f} s ({dt / args.ticks * 1e6:.1f} us per tick); "
+          f"RSS growth after the first 100k ticks: {growth:+.2f} MiB")
+
+
+if __name__ == "__main__":
+    main()
