@@ -1,0 +1,55 @@
+"""A drive table (our schema) as frames of our DBC: what a car running online_lmn's messages would put on the bus.
+
+Each row is one 100 ms cycle: LMN_WHEEL_SLIP, LMN_STEERING and LMN_MOTION, sharing the alive counter (row number
+modulo 16), 1 ms apart. A NaN measured output is sent with its validity bit 0; a NaN input drops that frame (a lost
+frame: the receiver sees the signal go stale, and the next frame's counter jump).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from .database import LMNCodec
+
+__all__ = ["drive_frames", "quantised_drive"]
+
+_SLIP = (("SLIP_FL", "slip_fl"), ("SLIP_FR", "slip_fr"), ("SLIP_RL", "slip_rl"), ("SLIP_RR", "slip_rr"))
+_MOTION = (("VX", "vx"), ("AY", "ay"), ("YAW_RATE", "yaw_rate"))
+
+
+def drive_frames(df: pd.DataFrame, codec: LMNCodec | None = None, t0: float | None = None):
+    """Yield the frames of a drive, timestamps ``t0 + t`` (default: the table's own ``t``)."""
+    codec = codec or LMNCodec()
+    cols = {c: df[c].to_numpy(dtype=float) if c in df.columns else np.zeros(len(df))
+            for c in ("t", "slip_fl", "slip_fr", "slip_rl", "slip_rr", "steer", "vx", "ay", "yaw_rate")}
+    base = 0.0 if t0 is None else t0
+    for k in range(len(df)):
+        t = base + cols["t"][k]
+        counter = k % 16
+        slips = {sig: cols[col][k] for sig, col in _SLIP}
+        if all(math.isfinite(v) for v in slips.values()):
+            yield codec.encode("LMN_WHEEL_SLIP", slips, counter, t)
+        steer = cols["steer"][k]
+        if math.isfinite(steer):
+            yield codec.encode("LMN_STEERING", {"STEER": steer}, counter, t + 0.001)
+        motion = {}
+        for sig, col in _MOTION:
+            v = cols[col][k]
+            ok = math.isfinite(v)
+            motion[sig] = v if ok else 0.0
+            motion[f"{sig}_VALID"] = int(ok)
+        yield codec.encode("LMN_MOTION", motion, counter, t + 0.002)
+
+
+def quantised_drive(df: pd.DataFrame, codec: LMNCodec | None = None) -> pd.DataFrame:
+    """The drive as the receiver decodes it: every signal rounded to its DBC resolution (and range)."""
+    codec = codec or LMNCodec()
+    out = df.copy()
+    for msg, pairs in (("LMN_WHEEL_SLIP", _SLIP[:2]), ("LMN_STEERING", (("STEER", "steer"),)),
+                       ("LMN_MOTION", _MOTION)):
+        for sig, col in pairs:
+            out[col] = [codec.quantise(msg, sig, v) if math.isfinite(v) else v for v in df[col].to_numpy(float)]
+    return out

@@ -1,0 +1,176 @@
+"""The in-vehicle service: frames -> ticks (:class:`TickAdapter`) -> online identifier -> estimate and status frames.
+
+:class:`IdentifierService` owns no thread and no bus of its own choosing: :meth:`IdentifierService.serve` runs it on
+a python-can bus with a ``Notifier`` until asked to stop; :meth:`IdentifierService.process` feeds it frames
+directly (conversion of logs, tests, benchmarks).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from ..online import OnlineIdentifier
+from ..persistence import dump_json_atomic
+from ..schema import INPUTS, OUTPUTS
+from .adapter import REJECT_REASONS, Tick, TickAdapter
+from .database import MODE_CODES, LMNCodec
+
+__all__ = ["IdentifierService"]
+
+logger = logging.getLogger(__name__)
+
+_EST = {"vx": "VX_EST", "ay": "AY_EST", "yaw_rate": "YAW_RATE_EST"}
+_MODE = {"vx": "MODE_VX", "ay": "MODE_AY", "yaw_rate": "MODE_YAW_RATE"}
+
+
+class _Recorder:
+    """``--record``: one CSV row per published estimate."""
+
+    def __init__(self, path, outputs):
+        self.fh = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        self.outputs = outputs
+        self.writer = csv.writer(self.fh)
+        self.writer.writerow(["t", "tick", "counter", *outputs, *(f"{o}_mode" for o in outputs),
+                              *(f"{o}_flags" for o in outputs), "complete", "stale"])
+
+    def write(self, tick: Tick, est: dict) -> None:
+        vals = ["" if math.isnan(est[o].value) else repr(est[o].value) for o in self.outputs]
+        self.writer.writerow([repr(tick.t), tick.index, "" if tick.counter is None else tick.counter, *vals,
+                              *(est[o].mode for o in self.outputs), *(est[o].flags for o in self.outputs),
+                              int(tick.complete), " ".join(tick.stale)])
+
+    def close(self) -> None:
+        if not self.fh.closed:
+            self.fh.close()
+
+
+class IdentifierService:
+    """Decode, tick, estimate, learn, publish.
+
+    Parameters
+    ----------
+    online : OnlineIdentifier
+    signal_map, db
+        The signal map and the DBC it reads (ours or a car's).
+    codec : LMNCodec, optional
+        Our messages (estimates and status are always published in online_lmn's DBC); default ids.
+    bus : can.BusABC, optional
+        Where estimate and status frames go each tick (none: estimates are only returned / recorded).
+    record : path, optional
+        CSV of every published estimate.
+    state_path : path, optional
+        Online state saved here by :meth:`save_state` (periodically and at exit when serving).
+    """
+
+    def __init__(self, online: OnlineIdentifier, signal_map, db, codec: LMNCodec | None = None, bus=None,
+                 record=None, state_path=None, on_estimate=None):
+        self.online = online
+        self.codec = codec or LMNCodec()
+        self.bus = bus
+        self.state_path = Path(state_path) if state_path else None
+        self.on_estimate = on_estimate
+        self.adapter = TickAdapter(signal_map, db, self._on_tick, codec=self.codec)
+        self.recorder = _Recorder(record, online.outputs) if record else None
+        self.counters = {"estimates_published": 0, "send_errors": 0, "ticks_processed": 0}
+        self._sigma = {o: math.sqrt(v) for o, v in zip(online.outputs, online._noise_var)}
+        self._leaf_updates = online.counters_["leaf_updates"]
+        self.last_estimate = None
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ one tick
+    def _on_tick(self, tick: Tick) -> None:
+        est = self.online.step(tick.sample)
+        self.counters["ticks_processed"] += 1
+        self.last_estimate = (tick, est)
+        if self.bus is not None:
+            self._publish(tick, est)
+        if self.recorder is not None:
+            self.recorder.write(tick, est)
+        self.counters["estimates_published"] += 1
+        if self.on_estimate is not None:
+            self.on_estimate(tick, est)
+
+    def _publish(self, tick: Tick, est: dict) -> None:
+        values = {}
+        for o, sig in _EST.items():
+            v = est[o].value if o in est else math.nan
+            ok = math.isfinite(v)
+            values[sig] = v if ok else 0.0
+            values[f"{sig}_VALID"] = 1 if ok and est[o].valid else 0
+        st = self.adapter.stats
+        leaf_updates = self.online.counters_["leaf_updates"]
+        innov = [abs(e.innovation) / self._sigma[o] for o, e in est.items()
+                 if math.isfinite(e.innovation) and self._sigma[o] > 0]
+        status = {**{_MODE[o]: MODE_CODES[e.mode] for o, e in est.items()},
+                  "ACTIVE_LEAVES": min(leaf_updates - self._leaf_updates, 63),
+                  "INNOVATION_MAX": min(max(innov, default=0.0), 25.5),
+                  "REJ_CRC_COUNTER": min(st["rejected_crc"] + st["rejected_counter"], 255),
+                  "REJ_LENGTH": min(st["rejected_length"] + st["rejected_decode"], 255),
+                  "REJ_RANGE": min(st["rejected_range"], 255),
+                  "STALE_INPUTS": min(sum(1 for s in tick.stale if s in INPUTS), 7),
+                  "STALE_OUTPUTS": min(sum(1 for s in tick.stale if s in OUTPUTS), 7)}
+        self._leaf_updates = leaf_updates
+        for name, vals in (("LMN_ESTIMATE", values), ("LMN_STATUS", status)):
+            try:
+                self.bus.send(self.codec.encode(name, vals, counter=tick.index))
+            except (can.CanError, OSError) as err:  # a full queue or a bus-off must not stop the estimates
+                self.counters["send_errors"] += 1
+                logger.warning("cannot send %s: %s", name, err)
+
+    # ------------------------------------------------------------------ drivers
+    def process(self, messages) -> None:
+        """Feed frames directly (no bus, no thread), then emit what is pending."""
+        receive = self.adapter.on_message_received
+        for msg in messages:
+            receive(msg)
+        self.adapter.finish()
+
+    def serve(self, bus, *, state_interval: float = 30.0, max_ticks: int | None = None, ready=None) -> None:
+        """Listen on ``bus`` (a python-can ``Notifier`` thread) until :meth:`stop` or ``max_ticks`` ticks; flush
+        cycles whose deadline passed on a silent bus; save the state every ``state_interval`` s and at the end."""
+        notifier = can.Notifier(bus, [self.adapter], timeout=0.05)
+        last_save = time.monotonic()
+        if ready is not None:
+            ready()
+        try:
+            while not self._stop.wait(0.02):
+                self.adapter.flush()
+                if max_ticks is not None and self.counters["ticks_processed"] >= max_ticks:
+                    break
+                if self.state_path and time.monotonic() - last_save >= state_interval:
+                    self.save_state()
+                    last_save = time.monotonic()
+        finally:
+            notifier.stop()
+            self.adapter.stop()
+            self.save_state()
+
+    def stop(self) -> None:
+        """Ask :meth:`serve` to return (safe from a signal handler; idempotent)."""
+        self._stop.set()
+
+    def save_state(self) -> None:
+        if self.state_path is not None:
+            with self.adapter._lock:  # the notifier thread must not step the identifier while we copy it
+                self.online.save(self.state_path)
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def stats(self) -> dict:
+        """Frames seen, decoded, rejected by reason, ticks and estimates; the online identifier's counters."""
+        st = dict(self.adapter.stats)
+        rejected = {r: st.pop(f"rejected_{r}") for r in REJECT_REASONS}
+        return {"frames": {**{k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "not_data")},
+                           "rejected": rejected, "rejected_total": sum(rejected.values()),
+                           "recv_errors": st.pop("recv_errors")},
+                "ticks": st, **self.counters, "identifier": dict(self.online.counters_),
+                "clamped_on_encode": self.codec.clamped}

@@ -1,0 +1,255 @@
+"""Signal maps: how our signals (slips, steering, measured motion) come out of some DBC's signals.
+
+A map is a TOML file (read with ``tomllib``)::
+
+    [bus]
+    timing = "cycle"          # "cycle": our DBC, one tick per alive-counter cycle; "resample": foreign frames
+                              # at their own rates, ticks every 100 ms of frame time
+    reduce = "mean"           # resample: how the frames inside a tick's 100 ms become one value ("mean", "last")
+    strict = true             # load the DBC strictly (opendbc files need false)
+    check_ranges = true       # reject frames whose signals leave the DBC's [min|max] (false where the DBC's
+                              # ranges are not physical, as in opendbc's)
+
+    [signals.steer]           # one table per signal of ours
+    message = "STEER_ANGLE_SENSOR"
+    signal = ["STEER_ANGLE", "STEER_FRACTION"]   # one name, or several that are summed
+    unit = "deg"              # the DBC signal's unit, converted to ours (rad)
+    steering_ratio = 16.88    # steering-wheel angle / road-wheel angle
+    sign = 1                  # -1 where the car's convention is not ISO 8855
+    scale = 1.0               # extra factor, and offset (in our units, added last)
+    offset = 0.0
+    valid = "STEER_VALID"     # optional: a bit that is 1 when the value is valid
+    range = [-1.0, 1.0]       # optional: plausible range in our units; a frame outside it is rejected
+
+    [slip]                    # optional: front slips from wheel speeds, as the paper's data set was made:
+    message = "WHEEL_SPEEDS"  # s = (v_wheel - v_ref) / max(v_ref, v_min), v_ref = mean of the rear wheels
+    fl = "WHEEL_SPEED_FL"
+    fr = "WHEEL_SPEED_FR"
+    rl = "WHEEL_SPEED_RL"
+    rr = "WHEEL_SPEED_RR"
+    unit = "km/h"
+    v_min = 1.0               # m/s
+
+    [frame_ids]               # optional: where our own messages sit on this bus (DBC ids otherwise)
+    LMN_ESTIMATE = 0x6B0
+
+Shipped: ``identity.toml`` (our DBC) and ``toyota_rav4.toml`` (the comma2k19 RAV4 log with opendbc's
+``toyota_2017.dbc``).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from ..exceptions import ConfigurationError
+from ..schema import INPUTS, OUTPUTS, UNITS
+
+__all__ = ["SignalSource", "SlipSource", "SignalMap", "load_signal_map", "shipped_map_path", "UNIT_FACTORS"]
+
+# factor from a DBC unit to our SI unit, by our unit
+UNIT_FACTORS = {
+    "rad": {"rad": 1.0, "deg": math.pi / 180.0, "mrad": 1e-3},
+    "m/s": {"m/s": 1.0, "km/h": 1 / 3.6, "kph": 1 / 3.6, "mph": 0.44704},
+    "m/s^2": {"m/s^2": 1.0, "m/s2": 1.0, "g": 9.80665},
+    "rad/s": {"rad/s": 1.0, "deg/s": math.pi / 180.0},
+    "1": {"1": 1.0, "": 1.0, "%": 0.01},
+}
+SIGNALS = INPUTS + OUTPUTS + ("slip_rl", "slip_rr")
+
+
+@dataclass(frozen=True)
+class SignalSource:
+    """One of our signals as ``factor * sum(DBC signals) + offset``."""
+
+    name: str
+    message: str
+    signals: tuple[str, ...]
+    factor: float = 1.0
+    offset: float = 0.0
+    valid: str | None = None
+    lo: float = -math.inf  # plausible range in our units: a frame outside it is rejected ("range")
+    hi: float = math.inf
+
+    def value(self, decoded: dict) -> float:
+        if self.valid is not None and not decoded.get(self.valid):
+            return math.nan
+        total = 0.0
+        for s in self.signals:
+            total += decoded[s]
+        return self.factor * total + self.offset
+
+
+@dataclass(frozen=True)
+class SlipSource:
+    """Front slips from the four wheel speeds of one message."""
+
+    message: str
+    fl: str
+    fr: str
+    rl: str
+    rr: str
+    factor: float = 1.0  # to m/s
+    v_min: float = 1.0
+    lo: float = -1.0  # plausible slip range
+    hi: float = 1.0
+
+    def values(self, decoded: dict) -> tuple[float, float]:
+        f = self.factor
+        v_ref = 0.5 * (decoded[self.rl] + decoded[self.rr]) * f
+        den = max(v_ref, self.v_min)
+        return (decoded[self.fl] * f - v_ref) / den, (decoded[self.fr] * f - v_ref) / den
+
+
+@dataclass
+class SignalMap:
+    name: str
+    timing: str = "cycle"
+    reduce: str = "mean"
+    strict: bool = True
+    check_ranges: bool = True
+    sources: dict[str, SignalSource] = field(default_factory=dict)
+    slip: SlipSource | None = None
+    frame_ids: dict[str, int] = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def messages(self) -> set[str]:
+        """DBC messages this map reads."""
+        out = {s.message for s in self.sources.values()}
+        if self.slip is not None:
+            out.add(self.slip.message)
+        return out
+
+    @property
+    def provides(self) -> set[str]:
+        out = set(self.sources)
+        if self.slip is not None:
+            out |= {"slip_fl", "slip_fr"}
+        return out
+
+    def check_against(self, db) -> None:
+        """Every message and signal named must exist in the DBC (errors name them)."""
+        where = f"{self.path or self.name}"
+        for msg_name in self.messages:
+            try:
+                msg = db.get_message_by_name(msg_name)
+            except KeyError as err:
+                raise ConfigurationError(f"{where}: message {msg_name!r} is not in the DBC") from err
+            names = {s.name for s in msg.signals}
+            wanted = []
+            for src in self.sources.values():
+                if src.message == msg_name:
+                    wanted += list(src.signals) + ([src.valid] if src.valid else [])
+            if self.slip is not None and self.slip.message == msg_name:
+                wanted += [self.slip.fl, self.slip.fr, self.slip.rl, self.slip.rr]
+            missing = [w for w in wanted if w not in names]
+            if missing:
+                raise ConfigurationError(f"{where}: message {msg_name!r} has no signal(s) {missing}")
+
+
+def shipped_map_path(name: str) -> Path:
+    return Path(str(resources.files("online_lmn") / "dbc" / "maps" / f"{name}.toml"))
+
+
+def _factor(where: str, ours: str, table: dict) -> float:
+    unit = str(table.get("unit", "")).strip()
+    target = UNITS[ours]
+    options = UNIT_FACTORS[target]
+    if unit == "" and target != "1":
+        unit = target
+    if unit not in options:
+        raise ConfigurationError(f"{where}: unit {unit!r} cannot be converted to {target} (known: {sorted(options)})")
+    f = options[unit] * float(table.get("scale", 1.0))
+    sign = float(table.get("sign", 1))
+    if sign not in (1.0, -1.0):
+        raise ConfigurationError(f"{where}: sign must be 1 or -1, got {sign}")
+    f *= sign
+    if "steering_ratio" in table:
+        if ours != "steer":
+            raise ConfigurationError(f"{where}: steering_ratio only applies to steer")
+        ratio = float(table["steering_ratio"])
+        if not ratio > 0:
+            raise ConfigurationError(f"{where}: steering_ratio must be positive, got {ratio}")
+        f /= ratio
+    return f
+
+
+def _range(where: str, table: dict) -> tuple[float, float]:
+    r = table.get("range")
+    if r is None:
+        return -math.inf, math.inf
+    try:
+        lo, hi = float(r[0]), float(r[1])
+    except (TypeError, ValueError, IndexError) as err:
+        raise ConfigurationError(f"{where}: range must be [low, high], got {r!r}") from err
+    if not lo < hi:
+        raise ConfigurationError(f"{where}: range {r!r} is empty")
+    return lo, hi
+
+
+def load_signal_map(path) -> SignalMap:
+    """Read a TOML signal map; a name without a suffix or folder is a shipped map (``identity``,
+    ``toyota_rav4``). Errors name the file and the key."""
+    p = Path(path)
+    if not p.suffix and len(p.parts) == 1:
+        p = shipped_map_path(str(path))
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        raise ConfigurationError(f"{p}: signal map not found") from err
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigurationError(f"{p}: not a valid TOML signal map: {err}") from err
+    known = {"bus", "signals", "slip", "frame_ids", "name"}
+    extra = set(raw) - known
+    if extra:
+        raise ConfigurationError(f"{p}: unknown section(s) {sorted(extra)}; known: {sorted(known)}")
+    bus = raw.get("bus", {})
+    timing = bus.get("timing", "cycle")
+    if timing not in ("cycle", "resample"):
+        raise ConfigurationError(f"{p}: [bus] timing must be 'cycle' or 'resample', got {timing!r}")
+    reduce = bus.get("reduce", "mean")
+    if reduce not in ("mean", "last"):
+        raise ConfigurationError(f"{p}: [bus] reduce must be 'mean' or 'last', got {reduce!r}")
+    sources = {}
+    for ours, table in raw.get("signals", {}).items():
+        where = f"{p}: [signals.{ours}]"
+        if ours not in SIGNALS:
+            raise ConfigurationError(f"{where}: unknown signal; ours are {list(SIGNALS)}")
+        unknown = set(table) - {"message", "signal", "unit", "scale", "sign", "offset", "steering_ratio", "valid",
+                                "range"}
+        if unknown:
+            raise ConfigurationError(f"{where}: unknown key(s) {sorted(unknown)}")
+        if "message" not in table or "signal" not in table:
+            raise ConfigurationError(f"{where}: needs 'message' and 'signal'")
+        sig = table["signal"]
+        sigs = (sig,) if isinstance(sig, str) else tuple(str(s) for s in sig)
+        lo, hi = _range(where, table)
+        sources[ours] = SignalSource(ours, str(table["message"]), sigs, _factor(where, ours, table),
+                                     float(table.get("offset", 0.0)), table.get("valid"), lo, hi)
+    slip = None
+    if "slip" in raw:
+        t = raw["slip"]
+        where = f"{p}: [slip]"
+        missing = [k for k in ("message", "fl", "fr", "rl", "rr") if k not in t]
+        if missing:
+            raise ConfigurationError(f"{where}: missing key(s) {missing}")
+        unit = str(t.get("unit", "m/s"))
+        if unit not in UNIT_FACTORS["m/s"]:
+            raise ConfigurationError(f"{where}: wheel-speed unit {unit!r} unknown (known: {sorted(UNIT_FACTORS['m/s'])})")
+        lo, hi = _range(where, t) if "range" in t else (-1.0, 1.0)
+        slip = SlipSource(str(t["message"]), str(t["fl"]), str(t["fr"]), str(t["rl"]), str(t["rr"]),
+                          UNIT_FACTORS["m/s"][unit], float(t.get("v_min", 1.0)), lo, hi)
+        if {"slip_fl", "slip_fr"} & set(sources):
+            raise ConfigurationError(f"{p}: slip_fl / slip_fr come either from [signals] or from [slip], not both")
+    m = SignalMap(name=str(raw.get("name", p.stem)), timing=timing, reduce=reduce,
+                  strict=bool(bus.get("strict", True)), check_ranges=bool(bus.get("check_ranges", True)),
+                  sources=sources, slip=slip,
+                  frame_ids={str(k): int(v) for k, v in raw.get("frame_ids", {}).items()}, path=p)
+    missing = [s for s in INPUTS if s not in m.provides]
+    if missing:
+        raise ConfigurationError(f"{p}: the map does not provide the input(s) {missing}")
+    return m
