@@ -14,8 +14,8 @@ __all__ = ["main"]
 
 
 def _subcommands():
-    from . import demo, evaluate, fit, simulate
-    return [simulate, fit, evaluate, demo]
+    from . import convert, demo, evaluate, fit, serve, simulate
+    return [simulate, fit, evaluate, convert, serve, demo]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,92 @@
+"""Bus and DBC options shared by ``serve``, ``convert`` and ``lmn-replay``, spelled as python-can's own tools."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..exceptions import ConfigurationError
+
+
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-i", "--interface", default="virtual",
+                   help="python-can interface (socketcan, pcan, vector, kvaser, udp_multicast, virtual, ...)")
+    p.add_argument("-c", "--channel", default="lmn", help="channel of the interface (default 'lmn')")
+    p.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s")
+    p.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="further keyword arguments of can.Bus, e.g. receive_own_messages=False")
+
+
+def add_map_arguments(p: argparse.ArgumentParser, dbc_required: bool = False) -> None:
+    p.add_argument("--dbc", required=dbc_required,
+                   help="the DBC the signal map reads (default: online_lmn's vehicle_dynamics.dbc)")
+    p.add_argument("--map", default="identity",
+                   help="signal map TOML, or a shipped one by name: identity (default), toyota_rav4")
+    p.add_argument("--frame-id", nargs="+", default=[], metavar="MESSAGE=ID",
+                   help="move one of our messages to another frame id, e.g. LMN_ESTIMATE=0x7B0")
+
+
+def _value(text: str):
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    for conv in (int, lambda s: int(s, 0), float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_kwargs(items) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigurationError(f"--bus-kwargs: {item!r} is not KEY=VALUE")
+        k, v = item.split("=", 1)
+        out[k.strip()] = _value(v.strip())
+    return out
+
+
+def parse_frame_ids(items) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigurationError(f"--frame-id: {item!r} is not MESSAGE=ID")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = int(v.strip(), 0)
+        except ValueError as err:
+            raise ConfigurationError(f"--frame-id: {v!r} is not a frame id") from err
+    return out
+
+
+def open_bus(args):
+    """``can.Bus`` from the options; python-can errors become BusError naming the interface and channel."""
+    import can
+
+    from ..exceptions import BusError
+    kwargs = parse_kwargs(args.bus_kwargs)
+    if args.bitrate is not None:
+        kwargs["bitrate"] = args.bitrate
+    if args.interface == "virtual":
+        kwargs.setdefault("preserve_timestamps", True)  # keep the sender's frame times on the in-process bus
+    try:
+        return can.Bus(interface=args.interface, channel=args.channel, **kwargs)
+    except Exception as err:  # python-can raises CanError, ImportError, OSError, ValueError... per interface
+        raise BusError(f"cannot open {args.interface} bus on channel {args.channel!r}: "
+                       f"{type(err).__name__}: {err}") from err
+
+
+def load_map_and_dbc(args):
+    """(signal map, its DBC, our codec) from ``--map``, ``--dbc`` and ``--frame-id``."""
+    from ..canbus.database import LMNCodec, load_dbc
+    from ..canbus.signal_map import load_signal_map
+    smap = load_signal_map(args.map)
+    frame_ids = {**smap.frame_ids, **parse_frame_ids(args.frame_id)}
+    ours = {n: frame_ids.pop(n) for n in list(frame_ids) if n.startswith("LMN_")}
+    smap.frame_ids = frame_ids
+    codec = LMNCodec(frame_ids=ours)
+    db = load_dbc(args.dbc, strict=smap.strict) if args.dbc else codec.db
+    return smap, db, codec

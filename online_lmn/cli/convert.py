@@ -1,0 +1,41 @@
+"""``online-lmn convert LOG --dbc DBC --map MAP -o DATA.csv``: a recorded drive to a 10 Hz table in our schema."""
+
+from __future__ import annotations
+
+import json
+
+from .canopts import add_map_arguments, load_map_and_dbc
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("convert", help="decode a CAN log to a 10 Hz drive CSV",
+                              description="Decode a CAN log (any format python-can reads: asc, blf, log, csv, "
+                                          "trc, .gz) with a DBC and a signal map into a drive CSV, through the "
+                                          "same adapter as 'serve'.")
+    p.add_argument("log", help="CAN log file")
+    add_map_arguments(p)
+    p.add_argument("-o", "--output", required=True, help="drive CSV to write")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import can
+
+    from ..canbus.convert import convert_messages
+    from ..exceptions import DataValidationError
+    from ..schema import write_drive_csv
+    smap, db, codec = load_map_and_dbc(args)
+    try:
+        reader = can.LogReader(args.log)
+    except (ValueError, OSError) as err:
+        raise DataValidationError(f"{args.log}: cannot read CAN log: {err}") from err
+    with reader:
+        try:
+            df, stats = convert_messages(reader, smap, db, codec)
+        except (ValueError, can.CanError) as err:
+            if isinstance(err, DataValidationError):
+                raise DataValidationError(f"{args.log}: {err}") from err
+            raise DataValidationError(f"{args.log}: corrupt CAN log: {err}") from err
+    write_drive_csv(df, args.output)
+    print(json.dumps({"rows": len(df), "output": args.output, "frames": stats}))
+    return 0

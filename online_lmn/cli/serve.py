@@ -1,0 +1,72 @@
+"""``online-lmn serve``: the in-vehicle service on a CAN bus."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from .canopts import add_bus_arguments, add_map_arguments, load_map_and_dbc, open_bus
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve", help="identify on a CAN bus: decode slips and steering, adapt, publish estimates",
+        description="Decode the configured frames, tick at 10 Hz, run the online identifier and publish "
+                    "LMN_ESTIMATE and LMN_STATUS every tick. SIGINT / SIGTERM save the state, write the stats "
+                    "and exit 0.")
+    p.add_argument("--model", required=True, help="model JSON written by 'online-lmn fit'")
+    add_map_arguments(p)
+    add_bus_arguments(p)
+    p.add_argument("--state", metavar="STATE.json",
+                   help="resume from this online state if it exists; save it periodically and on exit")
+    p.add_argument("--state-interval", type=float, default=30.0, help="seconds between state saves (default 30)")
+    p.add_argument("--record", metavar="EST.csv", help="write every published estimate (t, vx, ay, yaw_rate, flags)")
+    p.add_argument("--stats-json", metavar="STATS.json", help="write frame and tick statistics on exit")
+    p.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda of a new state")
+    p.add_argument("--max-ticks", type=int, default=None, help="exit after this many ticks")
+    p.add_argument("-v", "--verbose", action="store_true", help="log rejected frames (rate-limited)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..canbus.service import IdentifierService
+    from ..identifier import VehicleIdentifier
+    from ..online import OnlineIdentifier
+    from ..persistence import dump_json_atomic
+
+    logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    smap, db, codec = load_map_and_dbc(args)
+    if args.state and Path(args.state).exists():
+        online = OnlineIdentifier.load(args.state)
+        resumed = True
+    else:
+        online = OnlineIdentifier(VehicleIdentifier.load(args.model), forgetting=args.forgetting)
+        resumed = False
+    bus = open_bus(args)
+    service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)
+
+    def on_signal(signum, frame):
+        service.stop()
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def ready():
+        print(f"serving on {args.interface} channel {args.channel} ({smap.name} map, "
+              f"{'resumed from ' + args.state if resumed else 'fresh state'})", file=sys.stderr, flush=True)
+    try:
+        service.serve(bus, state_interval=args.state_interval, max_ticks=args.max_ticks, ready=ready)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        service.close()
+        bus.shutdown()
+    stats = service.stats()
+    if args.stats_json:
+        dump_json_atomic(stats, args.stats_json)
+    print(json.dumps({"ticks": stats["ticks_processed"], "estimates_published": stats["estimates_published"],
+                      "frames": stats["frames"]["frames"], "rejected": stats["frames"]["rejected_total"]}),
+          file=sys.stderr)
+    return 0

@@ -1,0 +1,62 @@
+"""``lmn-replay SOURCE [-i IFACE] [-c CHANNEL] [--rate R] [--loop] [--dbc DBC] [--map MAP]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+from online_lmn.cli.canopts import add_bus_arguments, open_bus, parse_frame_ids
+from online_lmn.exceptions import LMNError
+
+from .daemon import ReplayDaemon, load_source
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lmn-replay", description="Replay a CAN log or a drive CSV onto a CAN bus.")
+    p.add_argument("source", help="CAN log (asc, blf, log, csv, trc, .gz) or a drive CSV in online_lmn's schema")
+    add_bus_arguments(p)
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice real time; 0 = no pacing)")
+    p.add_argument("--loop", action="store_true", help="repeat the source until stopped")
+    p.add_argument("--dbc", help="DBC to encode a drive CSV (default: online_lmn's vehicle_dynamics.dbc)")
+    p.add_argument("--map", help="signal map whose [frame_ids] place our messages (drive CSV only)")
+    p.add_argument("--frame-id", nargs="+", default=[], metavar="MESSAGE=ID", help="move one of our messages")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from online_lmn.canbus.database import LMNCodec, load_dbc
+        frame_ids = {}
+        if args.map:
+            from online_lmn.canbus.signal_map import load_signal_map
+            frame_ids.update(load_signal_map(args.map).frame_ids)
+        frame_ids.update(parse_frame_ids(args.frame_id))
+        codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None,
+                         frame_ids={k: v for k, v in frame_ids.items() if k.startswith("LMN_")})
+        frames = load_source(args.source, codec)
+        bus = open_bus(args)
+    except (LMNError, OSError, ValueError) as err:
+        if args.debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+    def progress(sent, total, elapsed):
+        print(f"\rreplay: {sent}/{total} frames, {elapsed:6.1f} s", end="", file=sys.stderr, flush=True)
+    daemon = ReplayDaemon(frames, bus, rate=args.rate, loop=args.loop, progress=None if args.quiet else progress)
+    old = {s: signal.signal(s, lambda *_: daemon.stop()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = daemon.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+    if not args.quiet:
+        print(file=sys.stderr)
+    print(json.dumps({"source": args.source, **summary}))
+    return 0

@@ -1,0 +1,148 @@
+"""Replay a drive onto a CAN bus.
+
+SOURCE is a CAN log in any format ``can.LogReader`` reads (asc, blf, log, csv, trc, also ``.gz``), or a drive CSV in
+online_lmn's schema (recognised by its ``t, slip_fl, ...`` header), which is encoded to frames of our DBC at the
+signals' 100 ms cycle, alive counters and CRCs included.
+
+Pacing: the frames' timestamps divided by ``rate`` drive ``can.MessageSync``, which sleeps towards absolute targets
+measured from the start of the replay, so lateness does not accumulate over long replays; ``rate=0`` sends as fast
+as the bus takes them. ``--loop`` repeats the source, shifting timestamps so time keeps increasing.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from pathlib import Path
+
+import can
+
+__all__ = ["ReplayDaemon", "load_source", "is_drive_csv"]
+
+
+def is_drive_csv(path) -> bool:
+    p = Path(path)
+    if not p.name.lower().endswith((".csv", ".csv.gz")):
+        return False
+    import gzip
+    opener = gzip.open if p.name.lower().endswith(".gz") else open
+    with opener(p, "rt", encoding="utf-8", errors="replace") as fh:
+        header = fh.readline().strip().split(",")
+    return {"t", "slip_fl", "slip_fr", "steer"} <= set(header)
+
+
+def load_source(path, codec=None) -> list:
+    """All frames of a source, in time order (a drive CSV is encoded with our DBC)."""
+    from online_lmn.exceptions import DataValidationError
+    p = Path(path)
+    if not p.exists():
+        raise DataValidationError(f"{p}: no such file")
+    if is_drive_csv(p):
+        from online_lmn.canbus.encode import drive_frames
+        from online_lmn.schema import read_drive_csv
+        df = read_drive_csv(p, allow_missing_outputs=True)
+        return list(drive_frames(df, codec))
+    try:
+        with can.LogReader(str(p)) as reader:
+            frames = list(reader)
+    except (ValueError, OSError, can.CanError) as err:
+        raise DataValidationError(f"{p}: cannot read CAN log: {type(err).__name__}: {err}") from err
+    return frames
+
+
+class ReplayDaemon:
+    """Send ``frames`` on ``bus`` at their recorded pace times ``rate``; ``stop()`` (idempotent, thread- and
+    signal-safe) ends the replay after the frame in flight.
+
+    Examples
+    --------
+    >>> import can
+    >>> frames = [can.Message(arbitration_id=0x10, data=[k], timestamp=k * 0.001) for k in range(5)]
+    >>> with can.Bus(interface="virtual", channel="doc") as bus:
+    ...     summary = ReplayDaemon(frames, bus, rate=0).run()
+    >>> summary["frames_sent"]
+    5
+    """
+
+    def __init__(self, frames, bus, rate: float = 1.0, loop: bool = False, progress=None):
+        if rate < 0 or not math.isfinite(rate):
+            raise ValueError(f"rate must be a finite number >= 0, got {rate}")
+        self.frames = frames
+        self.bus = bus
+        self.rate = rate
+        self.loop = loop
+        self.progress = progress
+        self._stop = threading.Event()
+        self.sent = 0
+        self.send_errors = 0
+        self.worst_lateness = 0.0
+        self.loops = 0
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def _timeline(self):
+        """Frames with timestamps scaled by 1 / rate and shifted per loop so that time keeps increasing."""
+        if not self.frames:
+            return
+        t0 = self.frames[0].timestamp
+        span = self.frames[-1].timestamp - t0 + 0.1
+        shift = 0.0
+        while not self._stop.is_set():
+            for f in self.frames:
+                ts = f.timestamp - t0 + shift
+                if shift:
+                    f = can.Message(timestamp=f.timestamp + shift, arbitration_id=f.arbitration_id, data=f.data,
+                                    is_extended_id=f.is_extended_id, is_remote_frame=f.is_remote_frame,
+                                    is_error_frame=f.is_error_frame, is_fd=f.is_fd, dlc=f.dlc)
+                yield ts, f
+            self.loops += 1
+            if not self.loop:
+                return
+            shift += span
+
+    def run(self) -> dict:
+        """Replay; returns the summary (frames sent, worst lateness in s, duration)."""
+        start = time.perf_counter()
+        last_progress = start
+        total = len(self.frames)
+        if self.rate == 0:
+            stream = ((ts, f) for ts, f in self._timeline())
+        else:
+            # MessageSync paces copies stamped with the scaled time; the bus gets the original frame, so receivers
+            # that keep the sender's timestamps see the recorded times whatever the rate
+            originals = collections.deque()
+
+            def scaled():
+                for ts, f in self._timeline():
+                    originals.append(f)
+                    yield can.Message(timestamp=ts / self.rate, arbitration_id=f.arbitration_id)
+            stream = ((m.timestamp, originals.popleft())
+                      for m in can.MessageSync(scaled(), timestamps=True, skip=3600.0))
+        for target, msg in stream:
+            if self._stop.is_set():
+                break
+            now = time.perf_counter()
+            if self.rate:
+                self.worst_lateness = max(self.worst_lateness, now - start - target)
+            try:
+                self.bus.send(msg)
+                self.sent += 1
+            except (can.CanError, OSError):
+                self.send_errors += 1
+            if self.progress is not None and now - last_progress >= 1.0:
+                last_progress = now
+                self.progress(self.sent, total, now - start)
+        return self.summary(time.perf_counter() - start)
+
+    def summary(self, duration: float) -> dict:
+        return {"frames_sent": self.sent, "send_errors": self.send_errors, "loops": self.loops,
+                "worst_lateness_s": float(self.worst_lateness), "duration_s": duration, "rate": self.rate}
