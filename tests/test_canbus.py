@@ -1,0 +1,270 @@
+import math
+import threading
+
+import can
+import numpy as np
+import pytest
+
+import online_lmn
+from online_lmn import ConfigurationError
+from online_lmn.canbus.adapter import TickAdapter
+from online_lmn.canbus.database import LMNCodec, load_dbc
+from online_lmn.canbus.e2e import crc8_j1850, e2e_crc
+from online_lmn.canbus.encode import drive_frames, quantised_drive
+from online_lmn.canbus.service import IdentifierService
+from online_lmn.canbus.signal_map import load_signal_map
+from online_lmn.simulator import NOISE_STD
+from replay import ReplayDaemon
+
+EST = {"vx": "VX_EST", "ay": "AY_EST", "yaw_rate": "YAW_RATE_EST"}
+
+
+@pytest.fixture(scope="module")
+def codec():
+    return LMNCodec()
+
+
+@pytest.fixture(scope="module")
+def ident(train_test):
+    return online_lmn.VehicleIdentifier("extended").fit(train_test[0])
+
+
+# ---------------------------------------------------------------- DBC and E2E
+def test_crc8_j1850_check_value_and_data_id():
+    assert crc8_j1850(b"123456789") == 0x4B  # the standard check value of CRC-8 SAE J1850
+    payload = bytes(range(7)) + b"\x00"
+    assert e2e_crc(0x6A0, payload) != e2e_crc(0x6A1, payload)
+
+
+def test_own_dbc_cycle_times_units_ranges_resolutions(codec):
+    db = load_dbc()  # strict load: no overlapping signals
+    for name in ("LMN_WHEEL_SLIP", "LMN_STEERING", "LMN_MOTION", "LMN_ESTIMATE", "LMN_STATUS"):
+        msg = db.get_message_by_name(name)
+        assert msg.cycle_time == 100 and msg.length == 8
+        assert {"COUNTER", "CRC"} <= {s.name for s in msg.signals}
+    motion = db.get_message_by_name("LMN_MOTION")
+    for sig, sd, wide, unit in (("VX", NOISE_STD["vx"], 80.0, "m/s"), ("AY", NOISE_STD["ay"], 15.0, "m/s^2"),
+                                ("YAW_RATE", NOISE_STD["yaw_rate"], 1.5, "rad/s")):
+        s = motion.get_signal_by_name(sig)
+        assert s.scale < sd / 2 and s.unit == unit  # resolution finer than the sensor noise
+        assert s.minimum <= -wide and s.maximum >= wide  # wide enough for real driving
+        assert s.dbc.attributes["GenSigTimeoutTime"].value == 250
+    slip = db.get_message_by_name("LMN_WHEEL_SLIP").get_signal_by_name("SLIP_FL")
+    assert slip.scale <= 2e-4 and slip.maximum >= 0.5
+    steer = db.get_message_by_name("LMN_STEERING").get_signal_by_name("STEER")
+    assert steer.scale <= 1e-4 and steer.maximum >= 0.6 and steer.unit == "rad"
+
+
+def test_codec_round_trip_crc_and_frame_id_remap():
+    codec = LMNCodec(frame_ids={"LMN_ESTIMATE": 0x7B0})
+    frame = codec.encode("LMN_ESTIMATE", {"VX_EST": 21.337, "AY_EST": -1.2345, "YAW_RATE_EST": 0.04321,
+                                          "VX_EST_VALID": 1}, counter=5)
+    assert frame.arbitration_id == 0x7B0 and codec.crc_ok("LMN_ESTIMATE", frame.data)
+    d = codec.decode("LMN_ESTIMATE", frame.data)
+    assert d["COUNTER"] == 5 and d["VX_EST"] == pytest.approx(21.337, abs=0.00125)
+    assert d["AY_EST"] == pytest.approx(-1.2345, abs=0.0005)
+    assert not codec.crc_ok("LMN_STATUS", frame.data)  # the data ID binds the CRC to the message
+    corrupted = bytearray(frame.data)
+    corrupted[2] ^= 0x10
+    assert not codec.crc_ok("LMN_ESTIMATE", bytes(corrupted))
+    with pytest.raises(ConfigurationError, match="collide"):
+        LMNCodec(frame_ids={"LMN_ESTIMATE": 0x6A0})
+    assert codec.encode("LMN_ESTIMATE", {"VX_EST": 500.0}).data and codec.clamped == 1
+
+
+# ---------------------------------------------------------------- signal maps
+def test_shipped_maps_load(tmp_path):
+    ident_map = load_signal_map("identity")
+    assert ident_map.timing == "cycle" and ident_map.provides >= {"slip_fl", "slip_fr", "steer", "vx", "ay"}
+    rav4 = load_signal_map("toyota_rav4")
+    assert rav4.timing == "resample" and rav4.slip is not None
+    steer = rav4.sources["steer"]
+    assert steer.value({"STEER_ANGLE": 16.88, "STEER_FRACTION": 0.0}) == pytest.approx(math.radians(1.0))
+    assert rav4.sources["ay"].value({"ACCEL_Y": 2.0}) == -2.0  # Toyota's ACCEL_Y is positive to the right
+    assert rav4.sources["yaw_rate"].value({"YAW_RATE": 10.0}) == pytest.approx(math.radians(10.0))
+    fl, fr = rav4.slip.values({"WHEEL_SPEED_FL": 101.0, "WHEEL_SPEED_FR": 99.0, "WHEEL_SPEED_RL": 100.0,
+                               "WHEEL_SPEED_RR": 100.0})
+    assert fl == pytest.approx(0.01) and fr == pytest.approx(-0.01)
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[signals.steer]\nmessage = "M"\nsignal = "S"\nunit = "furlong"\n', r"unit 'furlong'"),
+    ('[signals.speed]\nmessage = "M"\nsignal = "S"\n', r"\[signals.speed\]: unknown signal"),
+    ('[signals.steer]\nmessage = "M"\nsignal = "S"\nunit = "deg"\n', r"does not provide the input\(s\)"),
+    ('[bus]\ntiming = "sometimes"\n', "timing must be"),
+    ("[signals.steer\n", "not a valid TOML"),
+])
+def test_bad_signal_maps_name_file_and_key(tmp_path, text, match):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigurationError, match=match) as err:
+        load_signal_map(p)
+    assert "bad.toml" in str(err.value)
+
+
+def test_map_signals_must_exist_in_dbc(tmp_path, codec):
+    p = tmp_path / "m.toml"
+    p.write_text('[signals.slip_fl]\nmessage="LMN_WHEEL_SLIP"\nsignal="SLIP_XX"\n'
+                 '[signals.slip_fr]\nmessage="LMN_WHEEL_SLIP"\nsignal="SLIP_FR"\n'
+                 '[signals.steer]\nmessage="LMN_STEERING"\nsignal="STEER"\nunit="rad"\n')
+    with pytest.raises(ConfigurationError, match=r"has no signal\(s\) \['SLIP_XX'\]"):
+        TickAdapter(load_signal_map(p), codec.db, lambda t: None, codec=codec)
+
+
+# ---------------------------------------------------------------- the adapter, cycle timing
+def _adapter(codec):
+    ticks = []
+    return TickAdapter(load_signal_map("identity"), codec.db, ticks.append, codec=codec), ticks
+
+
+def test_cycle_ticks_and_lost_frames(default_df, codec):
+    frames = list(drive_frames(default_df.iloc[:40], LMNCodec()))
+    adapter, ticks = _adapter(codec)
+    lost = {3 * 10 + 2, 3 * 20, 3 * 21, 3 * 22, 3 * 23}  # motion of cycle 10; slips of cycles 20-23
+    for i, f in enumerate(frames):
+        if i not in lost:
+            adapter.on_message_received(f)
+    adapter.finish()
+    assert len(ticks) == 40 and [t.index for t in ticks] == list(range(40))
+    assert [t.counter for t in ticks] == [k % 16 for k in range(40)]
+    t10 = ticks[10]
+    assert not t10.complete and t10.sample["vx"] == ticks[9].sample["vx"]  # held within the 250 ms timeout
+    # strict E2E: the frame after a lost one jumps its counter by 2 and is rejected too (motion 9 -> 11,
+    # slips 19 -> 24), so cycles 10, 11 and 20-24 are incomplete
+    assert adapter.stats["rejected_counter"] == 2
+    assert adapter.stats["incomplete_cycles"] == 7
+    assert [t.complete for t in ticks[9:13]] == [True, False, False, True]
+    # slips last arrived in cycle 19: held for 1 and 2 cycles (<= 250 ms), stale from the third
+    assert ticks[20].sample["slip_fl"] == ticks[21].sample["slip_fl"] == ticks[19].sample["slip_fl"]
+    assert all(math.isnan(ticks[k].sample["slip_fl"]) and "slip_fl" in ticks[k].stale for k in (22, 23, 24))
+    assert ticks[25].complete and not math.isnan(ticks[25].sample["slip_fl"])
+    st = adapter.stats
+    assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + sum(
+        st[f"rejected_{r}"] for r in ("length", "decode", "range", "counter", "crc"))
+
+
+def test_missing_measurement_bit_means_virtual_sensor(default_df, ident, codec):
+    df = default_df.iloc[1750:1800].reset_index(drop=True).copy()
+    df.loc[20:29, "ay"] = float("nan")
+    est = []
+    service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db,
+                                LMNCodec(), on_estimate=lambda t, e: est.append(e))
+    service.process(drive_frames(df, LMNCodec()))
+    assert len(est) == 50
+    assert all(e["ay"].mode == "virtual-sensor" for e in est[20:30])
+    assert est[35]["ay"].mode == "one-step"
+    # vx's regressors include ay(k-1): during the outage vx too rests on a virtual value, though measured itself
+    from online_lmn import Flags
+    assert est[25]["vx"].flags & Flags.VIRTUAL and not est[25]["vx"].flags & Flags.OUTPUT_MISSING
+
+
+def test_wall_clock_deadline_flushes_a_silent_bus(default_df, codec):
+    adapter, ticks = _adapter(codec)
+    frames = list(drive_frames(default_df.iloc[:3], LMNCodec()))
+    for f in frames[:-1]:  # the last motion frame never comes
+        adapter.on_message_received(f)
+    assert len(ticks) == 2
+    assert adapter.flush(now=1e18) == 1 and len(ticks) == 3 and not ticks[2].complete
+
+
+# ---------------------------------------------------------------- in-process integration on a virtual bus
+def _serve_replay(ident, frames, rate, channel):
+    """Replay ``frames`` onto a virtual bus; the service listens on another end; a third end records what the
+    service publishes. Returns (decoded estimate frames, status frames, service)."""
+    codec = LMNCodec()
+    kw = {"interface": "virtual", "channel": channel, "preserve_timestamps": True}
+    with can.Bus(**kw) as tx, can.Bus(**kw) as rx, can.Bus(**kw) as mon:
+        service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db,
+                                    codec, bus=rx)
+        n_ticks = len({f.timestamp for f in frames if f.arbitration_id == 0x6A0})
+        th = threading.Thread(target=service.serve, args=(rx,), kwargs={"max_ticks": n_ticks})
+        th.start()
+        ReplayDaemon(frames, tx, rate=rate).run()
+        th.join(timeout=60)
+        assert not th.is_alive()
+        est, status = [], []
+        while (m := mon.recv(0.05)) is not None:
+            if m.arbitration_id == codec.frame_id["LMN_ESTIMATE"]:
+                assert codec.crc_ok("LMN_ESTIMATE", m.data)
+                est.append(codec.decode("LMN_ESTIMATE", m.data))
+            elif m.arbitration_id == codec.frame_id["LMN_STATUS"]:
+                status.append(codec.decode("LMN_STATUS", m.data))
+    return est, status, service
+
+
+def test_replayed_default_test_data_equals_online_identifier(train_test, ident, codec):
+    """Issue 4: published estimates equal OnlineIdentifier on the same data within the DBC's quantisation, no tick
+    lost."""
+    test = train_test[1]
+    frames = list(drive_frames(test, LMNCodec()))
+    est, status, service = _serve_replay(ident, frames, rate=20.0, channel="it-default")
+    assert len(est) == len(test) == len(status)  # no tick lost
+    assert [e["COUNTER"] for e in est] == [k % 16 for k in range(len(test))]
+    ref = online_lmn.OnlineIdentifier(ident).run(quantised_drive(test, codec))
+    unquantised = online_lmn.OnlineIdentifier(ident).run(test)
+    for o, sig in EST.items():
+        got = np.array([e[sig] if e[f"{sig}_VALID"] else np.nan for e in est])
+        want = ref[o].to_numpy()
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        half = codec.resolution("LMN_ESTIMATE", sig) / 2
+        assert np.nanmax(np.abs(got - want)) <= half * (1 + 1e-9)
+        # and against the run on the unquantised data: within the inputs' quantisation as it propagates
+        assert np.nanmax(np.abs(got - unquantised[o].to_numpy())) < 0.5 * NOISE_STD[o]
+    st = service.stats()
+    assert st["frames"]["decoded"] == len(frames) and st["frames"]["rejected_total"] == 0
+    assert st["ticks"]["incomplete_cycles"] == 0
+    assert all(s["MODE_AY"] == 0 for s in status[2:]) and status[0]["MODE_AY"] == 3  # one-step after warm-up
+
+
+def test_replay_speed_does_not_change_estimates(train_test, ident):
+    frames = list(drive_frames(train_test[1].iloc[:200], LMNCodec()))
+    fast, _, _ = _serve_replay(ident, frames, rate=0.0, channel="it-fast")
+    paced, _, _ = _serve_replay(ident, frames, rate=50.0, channel="it-paced")
+    assert fast == paced and len(fast) == 200
+
+
+# ---------------------------------------------------------------- fuzz
+def test_fuzz_100k_random_frames(ident, default_df):
+    """No exception escapes, the counters add up, no NaN is ever published."""
+    rng = np.random.default_rng(2024)
+    codec = LMNCodec()
+    published = []
+
+    class Sink:
+        def send(self, msg):
+            published.append(msg)
+
+    service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db,
+                                LMNCodec(), bus=Sink())
+    valid = list(drive_frames(default_df.iloc[:400], LMNCodec()))
+    ids = [0x6A0, 0x6A1, 0x6A2, 0x6B0, 0x6B1, 0x000, 0x7FF, 0x123, 0x6A3]
+    receive = service.adapter.on_message_received
+    n = 100_000
+    for k in range(n):
+        r = rng.random()
+        if r < 0.2:  # a real frame, sometimes with a flipped bit (bad CRC) or replayed out of order
+            f = valid[int(rng.integers(len(valid)))]
+            data = bytearray(f.data)
+            if rng.random() < 0.5:
+                data[int(rng.integers(8))] ^= 1 << int(rng.integers(8))
+            msg = can.Message(arbitration_id=f.arbitration_id, data=bytes(data), timestamp=k * 1e-3,
+                              is_extended_id=False)
+        else:
+            length = int(rng.integers(0, 9))
+            msg = can.Message(arbitration_id=int(rng.choice(ids)) if r < 0.7 else int(rng.integers(0, 0x800)),
+                              data=rng.integers(0, 256, length, dtype=np.uint8).tobytes(), timestamp=k * 1e-3,
+                              is_remote_frame=bool(rng.random() < 0.01), is_extended_id=bool(rng.random() < 0.05))
+        receive(msg)
+    service.adapter.finish()
+    st = service.adapter.stats
+    assert st["frames"] == n
+    rejected = sum(st[f"rejected_{r}"] for r in ("length", "decode", "range", "counter", "crc"))
+    assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + rejected
+    assert st["rejected_length"] > 0 and st["rejected_crc"] > 0 and st["rejected_counter"] > 0
+    assert st["ticks"] > 0 and len(published) == 2 * st["ticks"]
+    for msg in published:
+        if msg.arbitration_id == codec.frame_id["LMN_ESTIMATE"]:
+            d = codec.decode("LMN_ESTIMATE", msg.data)
+            assert all(math.isfinite(v) for v in d.values())
+    online = service.online
+    assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all()
