@@ -34,7 +34,8 @@ class _Recorder:
     """``--record``: one CSV row per published estimate."""
 
     def __init__(self, path, outputs):
-        self.fh = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        # line-buffered: each estimate reaches the file at once (a 10 Hz line costs nothing; a crash loses none)
+        self.fh = open(path, "w", newline="", encoding="utf-8", buffering=1)  # noqa: SIM115 - closed in close()
         self.outputs = outputs
         self.writer = csv.writer(self.fh)
         self.writer.writerow(["t", "tick", "counter", *outputs, *(f"{o}_mode" for o in outputs),

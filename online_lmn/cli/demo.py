@@ -82,6 +82,21 @@ def run(args) -> int:
                        f"{r['after']['yaw_rate']:.3f} (<= 0.75)", max(r["after"]["ay"], r["after"]["yaw_rate"]) <= 0.75))
         checks.append((f"drift, {preset}: before the drop online/offline RMSE at most "
                        f"{max(r['before'].values()):.3f} (<= 1.05)", max(r["before"].values()) <= 1.05))
+    # on the bus: replay -> virtual bus -> serve -> estimate frames, against the API's online run
+    from ..canbus.demo import bus_round_trip
+    bar.step("replaying the default test data through the CAN stack")
+    trip = bus_round_trip(study["models"]["extended"]["LMN"], study["test"])
+    print("\nOn the bus (in-process): lmn-replay -> virtual CAN bus -> serve -> LMN_ESTIMATE frames, extended model")
+    print(f"{trip['cycles_sent']} cycles ({trip['frames_sent']} frames) replayed, {trip['estimates_received']} "
+          f"estimate frames received, {trip['ticks_lost']} ticks lost, "
+          f"{trip['stats']['frames']['rejected_total']} frames rejected")
+    for o, d in trip["diff"].items():
+        print(f"  {o:<9} max |published - OnlineIdentifier| = {d['max_abs_diff']:.3g} "
+              f"(half the DBC resolution: {d['half_resolution']:.3g})")
+    checks.append((f"bus: {trip['ticks_lost']} ticks lost, published estimates within half the DBC resolution of "
+                   "the API's online run",
+                   trip["ticks_lost"] == 0 and all(d["max_abs_diff"] <= d["half_resolution"] * (1 + 1e-9)
+                                                   for d in trip["diff"].values())))
     print("\nChecks:")
     for text, ok in checks:
         print(f"  [{'ok' if ok else 'FAIL'}] {text}")
@@ -94,6 +109,7 @@ def run(args) -> int:
               "protocol": {"train_fraction": 0.7, "train_rows": len(study["train"]), "test_rows": len(study["test"])},
               "offline": jsonable_results(study["results"]),
               "online": jsonable_results(online_report),
+              "bus": jsonable_results({k: v for k, v in trip.items()}),
               "checks": [{"check": t, "ok": bool(ok)} for t, ok in checks],
               "figures": figures}
     for preset, models in study["models"].items():

@@ -1,0 +1,113 @@
+"""The real Toyota RAV4 log of ../shared/real (comma2k19, MIT): conversion, sign conventions, identification,
+replay through the service. Skipped with a reason when ../shared/real is absent; nothing of it is copied here."""
+
+import collections
+import json
+import math
+import threading
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import online_lmn
+from online_lmn.canbus.convert import convert_messages
+from online_lmn.canbus.database import LMNCodec, load_dbc
+from online_lmn.canbus.service import IdentifierService
+from online_lmn.canbus.signal_map import load_signal_map
+from online_lmn.cli import main
+from replay import ReplayDaemon
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+LOG, DBC = REAL / "comma2k19_rav4_seg40.log", REAL / "toyota_2017.dbc"
+pytestmark = pytest.mark.skipif(not (LOG.exists() and DBC.exists()),
+                                reason=f"the real RAV4 log is not at {REAL} (../shared/real beside the repository)")
+RELEVANT = {0x24, 0x25, 0xAA, 0xB4}  # KINEMATICS, STEER_ANGLE_SENSOR, WHEEL_SPEEDS, SPEED
+
+
+@pytest.fixture(scope="module")
+def frames():
+    with can.LogReader(str(LOG)) as reader:
+        return list(reader)
+
+
+@pytest.fixture(scope="module")
+def rav4(frames):
+    smap = load_signal_map("toyota_rav4")
+    db = load_dbc(DBC, strict=smap.strict)
+    df, stats = convert_messages(frames, smap, db, LMNCodec())
+    return df, stats, smap, db
+
+
+def test_convert_cli_makes_about_600_rows(tmp_path, capsys):
+    out = tmp_path / "rav4.csv"
+    assert main(["convert", str(LOG), "--dbc", str(DBC), "--map", "toyota_rav4", "-o", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    df = online_lmn.read_drive_csv(out)
+    assert 590 <= len(df) <= 605 and report["rows"] == len(df)
+
+
+def test_every_relevant_frame_is_decoded(frames, rav4):
+    _, stats, _, _ = rav4
+    n_relevant = sum(1 for f in frames if f.arbitration_id in RELEVANT)
+    assert stats["decoded"] == n_relevant and stats["frames"] == len(frames)
+    assert sum(v for k, v in stats.items() if k.startswith("rejected_")) == 0
+    assert stats["unknown"] == len(frames) - n_relevant
+
+
+def test_signals_are_si_and_iso_8855(rav4):
+    df = rav4[0]
+    assert 8 < df["vx"].min() and df["vx"].max() < 21  # 29-73 km/h
+    assert np.abs(df["steer"]).max() < math.radians(5.0) / 16.88 * 1.01 + 1e-9  # |steering wheel| <= 4.5 deg
+    # ISO 8855: yaw rate follows the (left-positive) steering, lateral acceleration follows vx * yaw rate
+    assert np.corrcoef(df["steer"], df["yaw_rate"])[0, 1] > 0.5
+    slope = np.polyfit(df["vx"] * df["yaw_rate"], df["ay"], 1)[0]
+    assert 0.5 < slope < 1.5
+    assert df["slip_fl"].abs().max() < 0.05
+
+
+def test_fit_and_evaluate_on_the_real_drive(rav4):
+    df = rav4[0]
+    n = int(0.7 * len(df))
+    for preset in ("paper", "extended"):
+        ident = online_lmn.VehicleIdentifier(preset).fit(df.iloc[:n])
+        scores = ident.score(df.iloc[n:])
+        for out, s in scores.items():
+            assert math.isfinite(s["rmse"]) and s["nmse"] < 1.0, (preset, out, s)  # better than the mean
+        online = online_lmn.OnlineIdentifier(ident).run(df.iloc[n:])
+        assert online[["vx", "ay", "yaw_rate"]].iloc[2:].notna().all().all()
+
+
+def test_out_of_range_frame_is_rejected(rav4):
+    _, _, smap, db = rav4
+    ticks = []
+    from online_lmn.canbus.adapter import TickAdapter
+    adapter = TickAdapter(smap, db, ticks.append)
+    kin = db.get_message_by_name("KINEMATICS")
+    data = kin.encode({"ACCEL_Y": 0.0, "YAW_RATE": 120.0, "ACCEL_X": 0.0}, strict=False)  # 120 deg/s: implausible
+    adapter.on_message_received(can.Message(arbitration_id=kin.frame_id, data=data, is_extended_id=False))
+    short = can.Message(arbitration_id=kin.frame_id, data=data[:5], is_extended_id=False)
+    adapter.on_message_received(short)
+    assert adapter.stats["rejected_range"] == 1 and adapter.stats["rejected_length"] == 1
+
+
+def test_real_log_replays_through_the_service(frames, rav4, tmp_path):
+    df, stats, smap, db = rav4
+    ident = online_lmn.VehicleIdentifier("paper").fit(df.iloc[: int(0.7 * len(df))])
+    codec = LMNCodec()
+    kw = {"interface": "virtual", "channel": "rav4", "preserve_timestamps": True}
+    with can.Bus(**kw) as tx, can.Bus(**kw) as rx:
+        service = IdentifierService(online_lmn.OnlineIdentifier(ident), smap, db, codec, bus=rx,
+                                    record=tmp_path / "est.csv")
+        th = threading.Thread(target=service.serve, args=(rx,), kwargs={"max_ticks": stats["ticks"] - 1})
+        th.start()
+        ReplayDaemon(frames, tx, rate=0).run()
+        th.join(timeout=120)
+        assert not th.is_alive()
+    st = service.stats()
+    assert st["frames"]["decoded"] == sum(1 for f in frames if f.arbitration_id in RELEVANT)
+    assert st["frames"]["rejected_total"] == 0
+    assert st["ticks_processed"] >= stats["ticks"] - 1
+    kinds = collections.Counter(service.online.counters_)
+    assert kinds["estimates"] > 500
