@@ -1,5 +1,6 @@
 import math
 import threading
+import time
 
 import can
 import numpy as np
@@ -268,3 +269,52 @@ def test_fuzz_100k_random_frames(ident, default_df):
             assert all(math.isfinite(v) for v in d.values())
     online = service.online
     assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all()
+
+
+# ---------------------------------------------------------------- robustness of the listener
+class _FlakyBus(can.BusABC):
+    """A bus whose recv sometimes raises, as udp_multicast does on a malformed datagram."""
+
+    def __init__(self, frames, **kw):
+        super().__init__(channel="flaky", **kw)
+        self._frames = list(frames)
+        self._k = 0
+
+    def _recv_internal(self, timeout):
+        self._k += 1
+        if self._k % 7 == 0:
+            raise can.CanOperationError("could not unpack received message")
+        if self._frames:
+            return self._frames.pop(0), False
+        time.sleep(min(timeout or 0.01, 0.01))
+        return None, False
+
+    def send(self, msg, timeout=None):
+        pass
+
+
+def test_recv_errors_do_not_stop_the_service(ident, train_test):
+    frames = list(drive_frames(train_test[1].iloc[:100], LMNCodec()))
+    bus = _FlakyBus(frames)
+    codec = LMNCodec()
+    service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db, codec,
+                                bus=bus)
+    th = threading.Thread(target=service.serve, args=(bus,), kwargs={"max_ticks": 100})
+    th.start()
+    th.join(timeout=30)
+    assert not th.is_alive()
+    st = service.stats()
+    assert st["ticks_processed"] == 100 and st["frames"]["recv_errors"] > 10
+    bus.shutdown()
+
+
+def test_rejections_are_logged_rate_limited(codec, caplog):
+    adapter, _ = _adapter(codec)
+    bad = can.Message(arbitration_id=0x6A0, data=b"\x00" * 3, is_extended_id=False)
+    with caplog.at_level("WARNING", logger="online_lmn.canbus.adapter"):
+        for _ in range(1000):
+            adapter.on_message_received(bad)
+    assert adapter.stats["rejected_length"] == 1000
+    lines = [r for r in caplog.records if "rejected frame (length)" in r.getMessage()]
+    assert 1 <= len(lines) <= 2
+    assert "LMN_WHEEL_SLIP" in lines[0].getMessage() and "3 bytes" in lines[0].getMessage()
