@@ -241,3 +241,14 @@ class LocalModelNetwork:
 
     def copy(self) -> "LocalModelNetwork":
         return LocalModelNetwork.from_dict(self.to_dict())
+
+    def save(self, path) -> None:
+        """Versioned JSON, written atomically (see :mod:`online_lmn.persistence`)."""
+        from .persistence import dump_json_atomic
+        dump_json_atomic(self.to_dict(), path)
+
+    @classmethod
+    def load(cls, path) -> "LocalModelNetwork":
+        """Read a file written by :meth:`save`; errors name the file and the problem."""
+        from .persistence import load_json
+        return cls.from_dict(load_json(path, FORMAT, (VERSION,)), source=str(path))

@@ -213,7 +213,6 @@ class OnlineIdentifier:
             z_base += p
             leaf_base += net.n_leaves
             split_base += j_n
-        self._n_z = z_base
         leaf_x = np.array(leaf_x, dtype=np.intp)
         leaf_x[leaf_x == -1] = z_base + 1  # the trailing 0 of [1, z_all, 0]
         depth = max(len(p) for p in paths)
@@ -226,7 +225,6 @@ class OnlineIdentifier:
         self._term_net = np.array(term_net, dtype=np.intp)
         self._no_net = np.zeros(len(nets), dtype=bool)
         self._term_onehot = (np.arange(len(nets))[:, None] == self._term_net[None, :]).astype(float)
-
         self._term_is_output = np.array(term_is_output, dtype=bool)
         self._input_terms = np.flatnonzero(~self._term_is_output)
         self._input_onehot = self._term_onehot[:, self._input_terms]
@@ -273,7 +271,6 @@ class OnlineIdentifier:
         self.history_ = np.zeros((self.max_lag + 1, n_sig))  # row l = lag l; values always finite
         self.history_ok_ = np.zeros((self.max_lag + 1, n_sig), dtype=bool)  # True: a real measurement
         self.last_valid_ = np.zeros(n_sig)
-        self.have_valid_ = np.zeros(n_sig, dtype=bool)
         self.last_estimate_ = np.full(self._n_nets, np.nan)
         n_in_terms = int((~self._term_is_output).sum())
         self.input_mean_ = np.zeros(n_in_terms)  # exponentially weighted mean of the input regressors (scaled)
@@ -395,12 +392,7 @@ class OnlineIdentifier:
                 hist[0, col] = values[k] if math.isfinite(values[k]) else hist[1, col]
                 ok[0, col] = False
         row_ok = ok[0]
-        if row_ok.all():
-            self.last_valid_ = hist[0].copy()
-            self.have_valid_[:] = True
-        else:
-            self.last_valid_ = np.where(row_ok, hist[0], self.last_valid_)
-            self.have_valid_ |= row_ok
+        self.last_valid_ = hist[0].copy() if row_ok.all() else np.where(row_ok, hist[0], self.last_valid_)
         self.history_, self.history_ok_ = hist, ok
         if self.filled_ < self.max_lag:
             self.filled_ += 1
@@ -554,7 +546,7 @@ class OnlineIdentifier:
                           "lambda": arr(self.lambda_), "innovation": arr(self.innovation_),
                           "n_updates": self.n_updates_.tolist(), "validity": arr(self.validity_),
                           "history": arr(self.history_), "history_ok": self.history_ok_.ravel().tolist(),
-                          "last_valid": arr(self.last_valid_), "have_valid": self.have_valid_.tolist(),
+                          "last_valid": arr(self.last_valid_),
                           "last_estimate": arr(self.last_estimate_), "filled": self.filled_,
                           "input_mean": arr(self.input_mean_), "input_var": arr(self.input_var_),
                           "input_seen": self.input_seen_,
@@ -584,7 +576,6 @@ class OnlineIdentifier:
             obj.history_ = arr("history", obj.history_.shape)
             obj.history_ok_ = arr("history_ok", obj.history_ok_.shape, bool)
             obj.last_valid_ = arr("last_valid", (len(SIGNALS),))
-            obj.have_valid_ = arr("have_valid", (len(SIGNALS),), bool)
             obj.last_estimate_ = arr("last_estimate", (obj._n_nets,))
             obj.input_mean_ = arr("input_mean", obj.input_mean_.shape)
             obj.input_var_ = arr("input_var", obj.input_var_.shape)

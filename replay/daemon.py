@@ -47,7 +47,7 @@ def load_source(path, codec=None) -> list:
     try:
         with can.LogReader(str(p)) as reader:
             frames = list(reader)
-    except (ValueError, OSError, can.CanError) as err:
+    except Exception as err:  # python-can's readers raise what their parsers raise (struct.error, ValueError...)
         raise DataValidationError(f"{p}: cannot read CAN log: {type(err).__name__}: {err}") from err
     return frames
 

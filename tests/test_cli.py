@@ -81,3 +81,17 @@ def test_demo_runs_and_writes_report(tmp_path, capsys):
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert len(pngs) >= 7 and pngs[0].startswith("fig05")
     assert (out / "model_paper.json").exists()
+
+
+def test_convert_errors_are_clear(tmp_path, capsys):
+    bad = tmp_path / "broken.blf"
+    bad.write_bytes(b"garbage")
+    assert main(["convert", str(bad), "-o", str(tmp_path / "x.csv")]) == 2
+    assert "broken.blf: cannot read CAN log" in capsys.readouterr().err
+    m = tmp_path / "m.toml"
+    m.write_text('[signals.steer]\nmessage = "NOPE"\nsignal = "S"\nunit = "rad"\n'
+                 '[signals.slip_fl]\nmessage = "NOPE"\nsignal = "A"\n[signals.slip_fr]\nmessage = "NOPE"\nsignal = "B"\n')
+    log = tmp_path / "empty.asc"
+    log.write_text("")
+    assert main(["convert", str(log), "--map", str(m), "-o", str(tmp_path / "x.csv")]) == 2
+    assert "message 'NOPE' is not in the DBC" in capsys.readouterr().err

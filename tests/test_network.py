@@ -77,8 +77,8 @@ def test_physical_leaf_parameters_reproduce_local_models(rng):
 def test_json_round_trip_is_exact(rng, tmp_path):
     net = random_tree(rng, p=5, m=11)
     path = tmp_path / "net.json"
-    dump_json_atomic(net.to_dict(), path)
-    back = LocalModelNetwork.from_dict(load_json(path, "online_lmn.LocalModelNetwork"), source=str(path))
+    net.save(path)
+    back = LocalModelNetwork.load(path)
     assert back.to_dict() == net.to_dict()
     u = rng.normal(size=(500, 5)) * 3
     assert np.array_equal(back.predict(u), net.predict(u))
@@ -90,7 +90,12 @@ def test_corrupt_and_wrong_version_files_name_file_and_problem(rng, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(d)[:-20])
     with pytest.raises(ModelFileError, match=r"bad\.json.*corrupt JSON"):
-        load_json(bad, "online_lmn.LocalModelNetwork")
+        LocalModelNetwork.load(bad)
+    dump_json_atomic(dict(d, version=2), bad)
+    with pytest.raises(ModelFileError, match=r"bad\.json.*version 2 is not supported"):
+        LocalModelNetwork.load(bad)
+    with pytest.raises(ModelFileError, match=r"missing\.json: cannot read"):
+        load_json(tmp_path / "missing.json", "online_lmn.LocalModelNetwork")
     d2 = dict(d, version=99)
     with pytest.raises(ModelFileError, match=r"m\.json.*version 99 is not supported"):
         LocalModelNetwork.from_dict(d2, source="m.json")

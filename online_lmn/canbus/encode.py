@@ -27,7 +27,7 @@ def drive_frames(df: pd.DataFrame, codec: LMNCodec | None = None, t0: float | No
             for c in ("t", "slip_fl", "slip_fr", "slip_rl", "slip_rr", "steer", "vx", "ay", "yaw_rate")}
     base = 0.0 if t0 is None else t0
     for k in range(len(df)):
-        t = base + cols["t"][k]
+        t = float(base + cols["t"][k])
         counter = k % 16
         slips = {sig: cols[col][k] for sig, col in _SLIP}
         if all(math.isfinite(v) for v in slips.values()):

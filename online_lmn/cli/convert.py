@@ -22,20 +22,18 @@ def run(args) -> int:
     import can
 
     from ..canbus.convert import convert_messages
-    from ..exceptions import DataValidationError
+    from ..exceptions import DataValidationError, LMNError
     from ..schema import write_drive_csv
     smap, db, codec = load_map_and_dbc(args)
     try:
-        reader = can.LogReader(args.log)
-    except (ValueError, OSError) as err:
-        raise DataValidationError(f"{args.log}: cannot read CAN log: {err}") from err
-    with reader:
-        try:
+        with can.LogReader(args.log) as reader:
             df, stats = convert_messages(reader, smap, db, codec)
-        except (ValueError, can.CanError) as err:
-            if isinstance(err, DataValidationError):
-                raise DataValidationError(f"{args.log}: {err}") from err
-            raise DataValidationError(f"{args.log}: corrupt CAN log: {err}") from err
+    except DataValidationError as err:
+        raise DataValidationError(f"{args.log}: {err}") from err
+    except LMNError:
+        raise
+    except Exception as err:  # python-can's readers raise what their parsers raise (struct.error, ValueError...)
+        raise DataValidationError(f"{args.log}: cannot read CAN log: {type(err).__name__}: {err}") from err
     write_drive_csv(df, args.output)
     print(json.dumps({"rows": len(df), "output": args.output, "frames": stats}))
     return 0

@@ -36,8 +36,11 @@ def run(args) -> int:
     if args.online:
         from ..online import OnlineIdentifier
         df = read_drive_csv(args.data, allow_missing_outputs=True)
+        from .progress import Progress
         online = OnlineIdentifier(model, forgetting=args.forgetting)
-        pred = online.run(df)
+        with Progress(len(df), "online") as bar:
+            pred = online.run(df, progress=bar.update)
+            bar.update(len(df))
         mode = "online"
         extra = {"counters": online.counters_,
                  "modes": {c: pred[f"{c}_mode"].value_counts().to_dict() for c in model.outputs}}
