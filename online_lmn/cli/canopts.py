@@ -39,24 +39,25 @@ def _value(text: str):
     return text
 
 
-def parse_kwargs(items) -> dict:
-    out = {}
+def _pairs(items, option: str, form: str):
+    """``KEY=VALUE`` words of a repeatable option, split once at the first ``=``."""
     for item in items:
         if "=" not in item:
-            raise ConfigurationError(f"--bus-kwargs: {item!r} is not KEY=VALUE")
+            raise ConfigurationError(f"{option}: {item!r} is not {form}")
         k, v = item.split("=", 1)
-        out[k.strip()] = _value(v.strip())
-    return out
+        yield k.strip(), v.strip()
+
+
+def parse_kwargs(items) -> dict:
+    """``--bus-kwargs`` values: int, float, true/false, none or a string."""
+    return {k: _value(v) for k, v in _pairs(items, "--bus-kwargs", "KEY=VALUE")}
 
 
 def parse_frame_ids(items) -> dict:
     out = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigurationError(f"--frame-id: {item!r} is not MESSAGE=ID")
-        k, v = item.split("=", 1)
+    for k, v in _pairs(items, "--frame-id", "MESSAGE=ID"):
         try:
-            out[k.strip()] = int(v.strip(), 0)
+            out[k] = int(v, 0)
         except ValueError as err:
             raise ConfigurationError(f"--frame-id: {v!r} is not a frame id") from err
     return out
