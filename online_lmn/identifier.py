@@ -37,7 +37,7 @@ def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tu
     z = net.transform(u)
     r = np.column_stack([np.ones(len(z)), z])
     phi = net.validity_scaled(z)
-    info = np.einsum("nm,ni,nj->mij", phi, r, r)
+    info = np.stack([(r * phi[:, i, None]).T @ r for i in range(net.n_leaves)])  # one BLAS product per leaf
     resid = y - np.einsum("nm,nm->n", phi, r @ net.theta.T)
     return info, float(np.mean(resid ** 2))
 

@@ -133,13 +133,26 @@ class LocalModelNetwork:
         return (np.asarray(u, dtype=float) - self.offset) / self.scale
 
     def validity_scaled(self, z: np.ndarray) -> np.ndarray:
-        """Validities (n, M) of scaled inputs ``z`` (n, p)."""
+        """Validities (n, M) of scaled inputs ``z`` (n, p).
+
+        Walks the tree from the root, multiplying each node's validity by psi_j or 1 - psi_j (eqs. 7-11, 13):
+        memory O(n (M + depth)), where gathering every path's factors at once would need O(n M depth).
+        """
         n = z.shape[0]
         if not self.splits:
             return np.ones((n, 1))
-        psi = sigmoid(self._steep * (z[:, self._feat] - self._center))  # eq. 13, (n, J)
-        cols = np.concatenate([psi, 1.0 - psi, np.ones((n, 1))], axis=1)
-        return cols[:, self._paths].prod(axis=2)  # eqs. 7-11, (n, M)
+        phi = np.empty((n, self.n_leaves))
+        stack = [(0, None)]  # (node, its validity; None for the root's 1)
+        while stack:
+            node, v = stack.pop()
+            if node < 0:
+                phi[:, ~node] = 1.0 if v is None else v
+                continue
+            s = self.splits[node]
+            psi = sigmoid(s.steepness * (z[:, s.feature] - s.center))  # eq. 13
+            stack.append((s.lower, 1.0 - psi if v is None else v * (1.0 - psi)))
+            stack.append((s.upper, psi if v is None else v * psi))
+        return phi
 
     def validity(self, u: np.ndarray) -> np.ndarray:
         """Validity functions Phi_i(u) of every leaf, shape (n, M); rows sum to one (eq. 12)."""
