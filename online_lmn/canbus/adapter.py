@@ -174,6 +174,8 @@ class TickAdapter(can.Listener):
 
     # ------------------------------------------------------------------ python-can Listener
     def on_message_received(self, msg: can.Message) -> None:
+        if self._stopped:  # python-can's Listener contract: no new messages after stop()
+            return
         try:
             with self._lock:
                 self._receive(msg)
@@ -186,9 +188,8 @@ class TickAdapter(can.Listener):
         self._report("recv_error", f"{type(exc).__name__}: {exc}")
 
     def stop(self) -> None:
-        with self._lock:
-            if not self._stopped:
-                self._stopped = True
+        """Stop handling frames (idempotent)."""
+        self._stopped = True
 
     # ------------------------------------------------------------------ the frame path
     def _receive(self, msg: can.Message) -> None:
@@ -208,23 +209,24 @@ class TickAdapter(can.Listener):
         data = msg.data
         if len(data) != h.length:
             return self._reject("length", f"{h.name} (0x{fid:X}): {len(data)} bytes, the DBC says {h.length}")
+        # integrity first (a corrupt frame's counter and values mean nothing), then sequence, then content
+        if h.e2e and data[7] != e2e_crc(h.data_id, bytes(data)):
+            return self._reject("crc", f"{h.name} (0x{fid:X}): CRC 0x{data[7]:02X} wrong")
         try:
             decoded = h.decode(data, decode_choices=False)
         except Exception as exc:  # cantools raises several types on bad payloads
             return self._reject("decode", f"{h.name} (0x{fid:X}): {exc}")
-        for name, lo, hi in h.checks:
-            v = decoded[name]
-            if not lo <= v <= hi:
-                return self._reject("range", f"{h.name}.{name} = {v} outside [{lo:g}, {hi:g}]")
         counter = None
         if h.e2e:
             counter = int(decoded["COUNTER"])
             previous = self._last_counter[h.name]
             self._last_counter[h.name] = counter
-            if data[7] != e2e_crc(h.data_id, bytes(data)):
-                return self._reject("crc", f"{h.name} (0x{fid:X}): CRC 0x{data[7]:02X} wrong")
             if not counter_step_ok(previous, counter):
                 return self._reject("counter", f"{h.name} (0x{fid:X}): counter {previous} -> {counter}")
+        for name, lo, hi in h.checks:
+            v = decoded[name]
+            if not lo <= v <= hi:
+                return self._reject("range", f"{h.name}.{name} = {v} outside [{lo:g}, {hi:g}]")
         values = {}
         for src in h.sources:
             v = src.value(decoded)
