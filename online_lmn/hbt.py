@@ -64,6 +64,14 @@ class HBTHistory:
                    selected=int(self.selected))
         return out
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "HBTHistory":
+        nan = float("nan")
+        fields = {k: [nan if x is None else x for x in d.get(k, [])]
+                  for k in ("train_rmse", "validation_rmse", "aicc", "effective_parameters")}
+        return cls(n_leaves=list(d.get("n_leaves", [])), split_feature=list(d.get("split_feature", [])),
+                   selected=int(d.get("selected", 1)), **fields)
+
 
 def _design(z: np.ndarray) -> np.ndarray:
     return np.column_stack([np.ones(z.shape[0]), z])

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
-from .hbt import fit_hbt
+from .hbt import HBTHistory, fit_hbt
 from .metrics import score_outputs
 from .network import LocalModelNetwork
 from .persistence import dump_json_atomic, load_json
@@ -210,7 +210,8 @@ class VehicleIdentifier:
             if net.n_features != len(obj.specs_[name].terms):
                 raise ModelFileError(f"{source}: network {name!r} has {net.n_features} inputs but "
                                      f"{len(obj.specs_[name].terms)} regressors")
-        obj.history_ = {}
+        obj.history_ = {name: HBTHistory.from_dict(o["history"]) for name, o in d["outputs"].items()
+                        if o.get("history")}
         obj.fit_time_ = {}
         return obj
 

@@ -29,7 +29,7 @@ def test_save_load_round_trip_is_exact(fitted_extended, train_test, tmp_path):
     p = tmp_path / "model.json"
     fitted_extended.save(p)
     back = VehicleIdentifier.load(p)
-    assert back.to_dict()["outputs"].keys() == fitted_extended.to_dict()["outputs"].keys()
+    assert back.to_dict() == fitted_extended.to_dict()  # history, information matrices and all
     for mode in ("one-step", "simulation"):
         a, b = fitted_extended.predict(train_test[1], mode), back.predict(train_test[1], mode)
         assert a.equals(b)
