@@ -490,6 +490,11 @@ class OnlineIdentifier:
             out[f"{name}_flags"] = flags[:, k]
         return out
 
+    @property
+    def noise_var(self) -> dict:
+        """Measurement-noise variance r of each output (the offline fit's one-step residual variance)."""
+        return {o: float(v) for o, v in zip(self.outputs, self._noise_var)}
+
     def network_parameters(self, output: str) -> np.ndarray:
         """Current local model parameters of one output's network (M, p + 1), scaled coordinates."""
         k = self.outputs.index(output)

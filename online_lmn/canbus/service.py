@@ -80,16 +80,14 @@ class IdentifierService:
         self.adapter = TickAdapter(signal_map, db, self._on_tick, codec=self.codec)
         self.recorder = _Recorder(record, online.outputs) if record else None
         self.counters = {"estimates_published": 0, "send_errors": 0, "ticks_processed": 0}
-        self._sigma = {o: math.sqrt(v) for o, v in zip(online.outputs, online._noise_var)}
+        self._sigma = {o: math.sqrt(v) for o, v in online.noise_var.items()}
         self._leaf_updates = online.counters_["leaf_updates"]
-        self.last_estimate = None
         self._stop = threading.Event()
 
     # ------------------------------------------------------------------ one tick
     def _on_tick(self, tick: Tick) -> None:
         est = self.online.step(tick.sample)
         self.counters["ticks_processed"] += 1
-        self.last_estimate = (tick, est)
         if self.bus is not None:
             self._publish(tick, est)
         if self.recorder is not None:

@@ -27,7 +27,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--stats-json", metavar="STATS.json", help="write frame and tick statistics on exit")
     p.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda of a new state")
     p.add_argument("--max-ticks", type=int, default=None, help="exit after this many ticks")
-    p.add_argument("-v", "--verbose", action="store_true", help="log rejected frames (rate-limited)")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="do not log rejected frames (they are logged at most once a second per reason, and counted)")
     p.set_defaults(func=run)
 
 
@@ -37,7 +38,7 @@ def run(args) -> int:
     from ..online import OnlineIdentifier
     from ..persistence import dump_json_atomic
 
-    logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
+    logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     smap, db, codec = load_map_and_dbc(args)
     if args.state and Path(args.state).exists():
