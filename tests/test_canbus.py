@@ -318,3 +318,22 @@ def test_rejections_are_logged_rate_limited(codec, caplog):
     lines = [r for r in caplog.records if "rejected frame (length)" in r.getMessage()]
     assert 1 <= len(lines) <= 2
     assert "LMN_WHEEL_SLIP" in lines[0].getMessage() and "3 bytes" in lines[0].getMessage()
+
+
+def test_frame_ids_can_be_moved_off_a_cars_ids(ident, train_test):
+    moved = {"LMN_WHEEL_SLIP": 0x700, "LMN_STEERING": 0x701, "LMN_MOTION": 0x702, "LMN_ESTIMATE": 0x710,
+             "LMN_STATUS": 0x711}
+    codec = LMNCodec(frame_ids=moved)
+    frames = list(drive_frames(train_test[1].iloc[:30], LMNCodec(frame_ids=moved)))
+    assert {f.arbitration_id for f in frames} == {0x700, 0x701, 0x702}
+    published = []
+
+    class Sink:
+        def send(self, msg):
+            published.append(msg)
+    service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db, codec,
+                                bus=Sink())
+    service.process(frames + list(drive_frames(train_test[1].iloc[:3], LMNCodec())))  # old ids: unknown now
+    assert service.adapter.stats["ticks"] == 30 and service.adapter.stats["unknown"] == 9
+    assert {m.arbitration_id for m in published} == {0x710, 0x711}
+    assert all(codec.crc_ok(codec.by_frame_id[m.arbitration_id], m.data) for m in published)

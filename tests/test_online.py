@@ -347,3 +347,15 @@ def test_drift_online_tracks_the_friction_drop():
     r = study["ratios"]
     assert r["after"]["ay"] <= 0.75 and r["after"]["yaw_rate"] <= 0.75
     assert all(v <= 1.05 for v in r["before"].values()), r["before"]
+
+
+def test_global_error_option(ident, test_rows):
+    local = OnlineIdentifier(ident).run(test_rows)
+    glob = OnlineIdentifier(ident, error="global").run(test_rows)
+    assert not np.allclose(local["ay"][2:], glob["ay"][2:])
+    for o in ("vx", "ay", "yaw_rate"):  # both learn; neither is far off the other on this drive
+        r_local = online_lmn.rmse(test_rows[o][2:], local[o][2:])
+        r_glob = online_lmn.rmse(test_rows[o][2:], glob[o][2:])
+        assert r_glob < 1.5 * r_local
+    with pytest.raises(online_lmn.ConfigurationError):
+        OnlineIdentifier(ident, error="both")
