@@ -162,10 +162,24 @@ class VehicleIdentifier:
                 for name, net in self.networks_.items()}
 
     # ------------------------------------------------------------------ persistence
-    def get_params(self) -> dict:
+    def get_params(self, deep: bool = True) -> dict:
+        """Hyperparameters as given to ``__init__`` (scikit-learn's convention)."""
         return {"regressors": self.regressors, "max_leaves": self.max_leaves, "smoothness": self.smoothness,
                 "criterion": self.criterion, "validation_fraction": self.validation_fraction,
                 "patience": self.patience, "min_improvement": self.min_improvement}
+
+    def set_params(self, **params) -> "VehicleIdentifier":
+        valid = self.get_params()
+        for k, v in params.items():
+            if k not in valid:
+                raise ConfigurationError(f"invalid parameter {k!r} for {type(self).__name__}; valid: {sorted(valid)}")
+            setattr(self, k, v)
+        return self
+
+    def clone(self) -> "VehicleIdentifier":
+        """An unfitted identifier with the same hyperparameters."""
+        params = self.get_params()
+        return type(self)(params.pop("regressors"), **params)
 
     def to_dict(self) -> dict:
         self._check_fitted()
