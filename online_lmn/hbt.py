@@ -7,6 +7,10 @@ III. Every division of that leaf: halve its hyper-rectangle on each allowed axis
      models by WLS and compute the loss of the whole network (III c). The other leaves stay as they are.
 IV.  Keep the best division (M -> M + 1) and go to II until the termination criterion holds.
 
+A division is admissible when both new leaves carry a validity sum of at least ``min_samples_leaf`` (default
+2 (p + 1)): a local model needs data. When the worst leaf has no admissible division, the next worst is divided
+(the paper does not say what to do then; stopping would waste the rest of the model).
+
 Steepness (eq. 13): the sigmoid's transition width is ``smoothness`` times the new hyper-rectangles' length on the
 split axis (half the parent's), ``s = 1 / (smoothness * length)``: wide regions get soft splits, small ones sharp.
 With the default 0.25 the validity of a child at its own centre is sigmoid(2) = 0.88.
