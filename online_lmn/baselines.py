@@ -54,10 +54,6 @@ class MLPIdentifier(VehicleIdentifier):
         self.n_seeds = n_seeds
         self.random_state = random_state
 
-    def get_params(self, deep: bool = True) -> dict:
-        return {"regressors": self.regressors, "hidden": self.hidden, "alpha": self.alpha,
-                "max_iter": self.max_iter, "n_seeds": self.n_seeds, "random_state": self.random_state}
-
     def describe(self) -> str:
         return (f"MLP {self.hidden} tanh units, L-BFGS {self.max_iter} it., alpha {self.alpha:g}, standardised, "
                 f"best of {self.n_seeds} seeds by training loss")

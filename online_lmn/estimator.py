@@ -9,8 +9,6 @@ pipelines, grid search and ``check_estimator`` work); otherwise from a small sta
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 
 from .exceptions import NotFittedError
@@ -28,26 +26,7 @@ except ImportError:  # pragma: no cover
     _HAVE_SKLEARN = False
     _validate_data = _check_is_fitted = None
 
-    class _Base:  # minimal stand-in for sklearn.base.BaseEstimator
-        @classmethod
-        def _get_param_names(cls):
-            sig = inspect.signature(cls.__init__)
-            return sorted(p.name for p in sig.parameters.values() if p.name != "self")
-
-        def get_params(self, deep=True):
-            return {k: getattr(self, k) for k in self._get_param_names()}
-
-        def set_params(self, **params):
-            valid = self._get_param_names()
-            for k, v in params.items():
-                if k not in valid:
-                    raise ValueError(f"invalid parameter {k!r} for {type(self).__name__}; valid: {valid}")
-                setattr(self, k, v)
-            return self
-
-        def __repr__(self):
-            args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
-            return f"{type(self).__name__}({args})"
+    from .params import Hyperparameters as _Base  # the same get_params / set_params / clone contract
 
     class _Mixin:
         def score(self, X, y, sample_weight=None):

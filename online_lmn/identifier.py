@@ -17,6 +17,7 @@ from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .hbt import HBTHistory, fit_hbt
 from .metrics import score_outputs
 from .network import LocalModelNetwork
+from .params import Hyperparameters
 from .persistence import dump_json_atomic, load_json
 from .regressors import RegressorSpec, max_lag, regressor_matrix, resolve_regressors
 from .schema import INPUTS, OUTPUTS, validate_drive
@@ -42,7 +43,7 @@ def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tu
     return info, float(np.mean(resid ** 2))
 
 
-class VehicleIdentifier:
+class VehicleIdentifier(Hyperparameters):
     """Three local model networks, grown by HBT, that identify vx, ay and yaw_rate from slips and steering.
 
     Parameters
@@ -162,25 +163,6 @@ class VehicleIdentifier:
                 for name, net in self.networks_.items()}
 
     # ------------------------------------------------------------------ persistence
-    def get_params(self, deep: bool = True) -> dict:
-        """Hyperparameters as given to ``__init__`` (scikit-learn's convention)."""
-        return {"regressors": self.regressors, "max_leaves": self.max_leaves, "smoothness": self.smoothness,
-                "criterion": self.criterion, "validation_fraction": self.validation_fraction,
-                "patience": self.patience, "min_improvement": self.min_improvement}
-
-    def set_params(self, **params) -> "VehicleIdentifier":
-        valid = self.get_params()
-        for k, v in params.items():
-            if k not in valid:
-                raise ConfigurationError(f"invalid parameter {k!r} for {type(self).__name__}; valid: {sorted(valid)}")
-            setattr(self, k, v)
-        return self
-
-    def clone(self) -> "VehicleIdentifier":
-        """An unfitted identifier with the same hyperparameters."""
-        params = self.get_params()
-        return type(self)(params.pop("regressors"), **params)
-
     def to_dict(self) -> dict:
         self._check_fitted()
         params = self.get_params()
@@ -201,7 +183,7 @@ class VehicleIdentifier:
             params = dict(d["params"])
             if isinstance(params["regressors"], dict):
                 params["regressors"] = {k: RegressorSpec.from_dict(v) for k, v in params["regressors"].items()}
-            obj = cls(params.pop("regressors"), **params)
+            obj = cls(**params)
             obj.specs_ = {name: RegressorSpec.from_dict(o["regressors"]) for name, o in d["outputs"].items()}
             obj.networks_ = {name: LocalModelNetwork.from_dict(o["network"], source=f"{source} [{name}]")
                              for name, o in d["outputs"].items()}

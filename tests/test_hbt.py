@@ -131,3 +131,18 @@ def test_sklearn_estimator_checks_pass():
     failed = [(r["check_name"], str(r["exception"])[:200]) for r in results if r["status"] == "failed"]
     assert not failed
     assert len(results) > 30
+
+
+def test_runs_without_scikit_learn():
+    """The in-vehicle runtime does not need scikit-learn: block it and use the estimator contract."""
+    import subprocess
+    import sys
+    code = ("import sys; sys.modules['sklearn'] = None\n"
+            "import numpy as np, online_lmn\n"
+            "X = np.random.default_rng(0).uniform(-1, 1, (400, 2)); y = np.abs(X[:, 0])\n"
+            "m = online_lmn.LMNRegressor(max_leaves=4).fit(X, y)\n"
+            "assert m.get_params()['max_leaves'] == 4 and m.clone().get_params() == m.get_params()\n"
+            "assert m.score(X, y) > 0.8 and 'LMNRegressor(' in repr(m)\n"
+            "try:\n    online_lmn.LMNRegressor().predict(X)\nexcept online_lmn.NotFittedError:\n    print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
