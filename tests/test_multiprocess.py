@@ -115,3 +115,35 @@ def test_serve_saves_state_on_sigterm_and_resumes(tmp_path, model_and_data):
     ref_run = ref.run(q)
     for o in ("vx", "ay", "yaw_rate"):
         np.testing.assert_array_equal(est_b[o].to_numpy(), ref_run[o].to_numpy()[300:])
+
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+
+
+@pytest.mark.skipif(not (REAL / "comma2k19_rav4_seg40.log").exists(), reason=f"no real log at {REAL}")
+def test_real_log_through_separate_processes(tmp_path, model_and_data):
+    """The RAV4 log (its first 8 s, written to a temporary candump file) replayed in real time by one process and
+    served with the Toyota map by another: every relevant frame decoded, a tick every 100 ms. (udp_multicast stamps
+    frames on receipt, so a car's frames must be replayed at rate 1 for their own timing to hold.)"""
+    import can
+    d, _, _ = model_and_data
+    with can.LogReader(str(REAL / "comma2k19_rav4_seg40.log")) as reader:
+        frames = [f for f in reader]
+    t0 = frames[0].timestamp
+    part = [f for f in frames if f.timestamp - t0 < 8.0]
+    log = tmp_path / "rav4_8s.log"
+    with can.Logger(str(log)) as logger:
+        for f in part:
+            logger.on_message_received(f)
+    record, stats = tmp_path / "est.csv", tmp_path / "stats.json"
+    res = run_phases(tmp_path, [{
+        "serve": ["serve", "--model", str(d / "model.json"), "--map", "toyota_rav4", "--dbc",
+                  str(REAL / "toyota_2017.dbc"), *_bus(), "--record", str(record), "--stats-json", str(stats)],
+        "replay": [str(log), *_bus(), "--rate", "1", "-q"], "record": str(record), "expect_ticks": 79}])[0]
+    assert res["serve_rc"] == 0 and res["replay_rc"] == 0, res
+    st = json.loads(stats.read_text())
+    relevant = sum(1 for f in part if f.arbitration_id in (0x24, 0x25, 0xAA, 0xB4))
+    assert st["frames"]["decoded"] == relevant and st["frames"]["rejected_total"] == 0
+    assert 75 <= st["ticks_processed"] <= 81
+    est = pd.read_csv(record)
+    assert est[["vx", "ay", "yaw_rate"]].iloc[5:].notna().all().all()
