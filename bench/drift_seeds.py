@@ -32,7 +32,8 @@ def main(argv=None):
             ok = a["ay"] <= 0.75 and a["yaw_rate"] <= 0.75 and max(b.values()) <= 1.05
             passed += ok
             print(f"{preset:<9} {seed:>4} | {b['vx']:>9.3f} {b['ay']:>6.3f} {b['yaw_rate']:>6.3f} | "
-                  f"{a['vx']:>8.3f} {a['ay']:>6.3f} {a['yaw_rate']:>6.3f} | {hurt:>23.2f} | {'met' if ok else 'missed'}")
+                  f"{a['vx']:>8.3f} {a['ay']:>6.3f} {a['yaw_rate']:>6.3f} | {hurt:>23.2f} | "
+                  f"{'met' if ok else 'missed'}")
         print(f"{preset}: bar met on {passed} of {len(seeds)} drives")
 
 

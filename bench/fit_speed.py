@@ -60,9 +60,9 @@ def main(argv=None):
     print(f"{'preset':<9} {'HBT s':>9} {'MLP s':>9} {'MLP/HBT':>9}   leaves")
     for preset in ("paper", "extended"):
         ident = online_lmn.VehicleIdentifier(preset)
-        t_hbt = best_time(lambda: ident.fit(train), args.repeat)
+        t_hbt = best_time(lambda ident=ident: ident.fit(train), args.repeat)
         mlp = MLPIdentifier(preset)
-        t_mlp = best_time(lambda: mlp.fit(train), args.repeat)
+        t_mlp = best_time(lambda mlp=mlp: mlp.fit(train), args.repeat)
         leaves = {k: v.n_leaves for k, v in ident.networks_.items()}
         print(f"{preset:<9} {t_hbt:>9.4f} {t_mlp:>9.3f} {t_mlp / t_hbt:>8.0f}x   {leaves}")
     print(f"   MLP: {MLPIdentifier().describe()}")
@@ -74,7 +74,7 @@ def main(argv=None):
     for n in [int(s) for s in args.sizes.split(",")]:
         data = big_drive(n, clean)
         ident = online_lmn.VehicleIdentifier("extended")
-        t = best_time(lambda: ident.fit(data), 1 if n > 50000 else args.repeat)
+        t = best_time(lambda ident=ident, data=data: ident.fit(data), 1 if n > 50000 else args.repeat)
         tracemalloc.start()
         online_lmn.VehicleIdentifier("extended").fit(data)
         _, peak = tracemalloc.get_traced_memory()

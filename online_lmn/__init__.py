@@ -19,6 +19,7 @@ from .simulator import NOISE_STD, simulate
 __version__ = "0.1.0"
 
 __all__ = ["simulate", "NOISE_STD", "load_default_dataset", "LocalModelNetwork", "fit_hbt", "HBTHistory",
-           "LMNRegressor", "VehicleIdentifier", "OnlineIdentifier", "OutputEstimate", "Flags", "rmse", "nmse", "INPUTS", "OUTPUTS", "validate_drive",
+           "LMNRegressor", "VehicleIdentifier", "OnlineIdentifier", "OutputEstimate", "Flags", "rmse", "nmse",
+           "INPUTS", "OUTPUTS", "validate_drive",
            "read_drive_csv", "write_drive_csv", "LMNError", "DataValidationError", "ModelFileError",
            "NotFittedError", "ConfigurationError", "BusError", "__version__"]

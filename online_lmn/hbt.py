@@ -121,8 +121,9 @@ class _Tree:
 
 def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: float = 0.25,
             criterion: str = "validation", validation_fraction: float = 0.2, patience: int = 3,
-            min_improvement: float = 0.005, split_features=None, min_samples_leaf: float | None = None, ridge: float = DEFAULT_RIDGE,
-            feature_names=None, allow_underdetermined: bool = False) -> tuple[LocalModelNetwork, HBTHistory]:
+            min_improvement: float = 0.005, split_features=None, min_samples_leaf: float | None = None,
+            ridge: float = DEFAULT_RIDGE, feature_names=None,
+            allow_underdetermined: bool = False) -> tuple[LocalModelNetwork, HBTHistory]:
     """Grow a local model network by the HBT algorithm (steps I-IV, see the module docstring).
 
     Parameters

@@ -230,7 +230,8 @@ class LocalModelNetwork:
     def from_dict(cls, d: dict, source: str = "<dict>") -> "LocalModelNetwork":
         """Inverse of :meth:`to_dict`; raises :class:`ModelFileError` naming ``source`` on any problem."""
         if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ModelFileError(f"{source}: not a local model network (format {d.get('format') if isinstance(d, dict) else type(d).__name__!r})")
+            what = d.get("format") if isinstance(d, dict) else type(d).__name__
+            raise ModelFileError(f"{source}: not a local model network (format {what!r})")
         if d.get("version") != VERSION:
             raise ModelFileError(f"{source}: local model network version {d.get('version')!r} is not supported "
                                  f"(this online_lmn reads version {VERSION})")

@@ -170,7 +170,7 @@ class OnlineIdentifier:
         ident = self.identifier
         self.outputs = list(ident.networks_)
         self._out_sig = np.array([SIGNALS.index(o) for o in self.outputs], dtype=np.intp)
-        lag = self.max_lag = ident.max_lag_
+        self.max_lag = ident.max_lag_
         n_sig = len(SIGNALS)
         nets = [ident.networks_[o] for o in self.outputs]
         q_max = max(n.n_features for n in nets) + 1

@@ -59,10 +59,11 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
     for c in list(columns) + [c for c in OPTIONAL if c in df.columns]:
         try:
             vals = pd.to_numeric(out[c], errors="raise").to_numpy(dtype=float)
-        except (ValueError, TypeError):
+        except (ValueError, TypeError) as err:
             bad = pd.to_numeric(out[c], errors="coerce").isna() & out[c].notna()
             row = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
-            raise DataValidationError(f"{source}: column {c!r}, row {row}: not a number ({out[c].iloc[row]!r})")
+            raise DataValidationError(f"{source}: column {c!r}, row {row}: not a number "
+                                      f"({out[c].iloc[row]!r})") from err
         bad = ~np.isfinite(vals)
         if allow_missing_outputs and c in OUTPUTS:
             bad = np.isinf(vals)

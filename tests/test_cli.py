@@ -90,7 +90,8 @@ def test_convert_errors_are_clear(tmp_path, capsys):
     assert "broken.blf: cannot read CAN log" in capsys.readouterr().err
     m = tmp_path / "m.toml"
     m.write_text('[signals.steer]\nmessage = "NOPE"\nsignal = "S"\nunit = "rad"\n'
-                 '[signals.slip_fl]\nmessage = "NOPE"\nsignal = "A"\n[signals.slip_fr]\nmessage = "NOPE"\nsignal = "B"\n')
+                 '[signals.slip_fl]\nmessage = "NOPE"\nsignal = "A"\n'
+                 '[signals.slip_fr]\nmessage = "NOPE"\nsignal = "B"\n')
     log = tmp_path / "empty.asc"
     log.write_text("")
     assert main(["convert", str(log), "--map", str(m), "-o", str(tmp_path / "x.csv")]) == 2

@@ -17,7 +17,6 @@ from pathlib import Path
 import can
 
 from ..online import OnlineIdentifier
-from ..persistence import dump_json_atomic
 from ..schema import INPUTS, OUTPUTS
 from .adapter import REJECT_REASONS, Tick, TickAdapter
 from .database import MODE_CODES, LMNCodec

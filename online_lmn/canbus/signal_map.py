@@ -239,7 +239,8 @@ def load_signal_map(path) -> SignalMap:
             raise ConfigurationError(f"{where}: missing key(s) {missing}")
         unit = str(t.get("unit", "m/s"))
         if unit not in UNIT_FACTORS["m/s"]:
-            raise ConfigurationError(f"{where}: wheel-speed unit {unit!r} unknown (known: {sorted(UNIT_FACTORS['m/s'])})")
+            raise ConfigurationError(f"{where}: wheel-speed unit {unit!r} unknown "
+                                     f"(known: {sorted(UNIT_FACTORS['m/s'])})")
         lo, hi = _range(where, t) if "range" in t else (-1.0, 1.0)
         slip = SlipSource(str(t["message"]), str(t["fl"]), str(t["fr"]), str(t["rl"]), str(t["rr"]),
                           UNIT_FACTORS["m/s"][unit], float(t.get("v_min", 1.0)), lo, hi)

@@ -65,8 +65,9 @@ def online_section(study, bar):
         report[f"drift_{preset}"] = {"scores": d["scores"], "ratios": d["ratios"], "fit_rows": d["fit_rows"],
                                      "drop_row": d["drop_row"], **DRIFT_SETTINGS}
         r = d["ratios"]
+        worst_after = max(r["after"]["ay"], r["after"]["yaw_rate"])
         checks.append((f"drift, {preset}: after the drop online/offline RMSE ay {r['after']['ay']:.3f}, yaw_rate "
-                       f"{r['after']['yaw_rate']:.3f} (<= 0.75)", max(r["after"]["ay"], r["after"]["yaw_rate"]) <= 0.75))
+                       f"{r['after']['yaw_rate']:.3f} (<= 0.75)", worst_after <= 0.75))
         checks.append((f"drift, {preset}: before the drop online/offline RMSE at most "
                        f"{max(r['before'].values()):.3f} (<= 1.05)", max(r["before"].values()) <= 1.05))
     lam = OnlineIdentifier(study["models"]["paper"]["LMN"]).forgetting
