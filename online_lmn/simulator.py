@@ -24,7 +24,7 @@ Everything is deterministic given ``seed``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 
 import numpy as np
@@ -80,7 +80,6 @@ class Scenario:
     mu_end: float = 1.0
     drop_at: float = 1.0  # fraction of the run at which mu ramps from mu_start to mu_end
     description: str = ""
-    extra: dict = field(default_factory=dict)
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -100,16 +99,14 @@ SCENARIOS: dict[str, Scenario] = {
 def _smooth_noise(rng: np.random.Generator, n: int, dt: float, tau: float, std: float) -> np.ndarray:
     """Second-order low-pass filtered white noise with time constant ``tau`` and stationary std ``std``."""
     a = np.exp(-dt / tau)
-    w = rng.standard_normal(n)
-    x1 = np.empty(n)
+    w = rng.standard_normal(n).tolist()
     x2 = np.empty(n)
     s1 = s2 = 0.0
     for k in range(n):
         s1 = a * s1 + (1 - a) * w[k]
         s2 = a * s2 + (1 - a) * s1
-        x1[k] = s1
         x2[k] = s2
-    # stationary std of the cascade, computed empirically on a long burn-in would cost time; normalise instead
+    # scaled by the realisation's own std after the filter has settled: each drive gets exactly the asked amplitude
     burn = min(n, int(5 * tau / dt))
     sd = x2[burn:].std() if n - burn > 10 else x2.std()
     return x2 / (sd if sd > 0 else 1.0) * std
