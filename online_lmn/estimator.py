@@ -37,13 +37,7 @@ except ImportError:  # pragma: no cover
 
 
 def _check_array(x, name="X", n_features=None):
-    if hasattr(x, "dtype") and getattr(x.dtype, "kind", "f") in "OUS" or isinstance(x, str):
-        x = np.asarray(x)
-        if x.dtype.kind in "OUS":
-            try:
-                x = x.astype(float)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"{name}: could not convert data to float: {err}") from err
+    """The fallback of scikit-learn's ``validate_data`` when it is not installed: a finite 2-D float array."""
     if np.iscomplexobj(x):
         raise ValueError(f"{name}: complex data not supported")
     try:
