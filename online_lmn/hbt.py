@@ -38,7 +38,7 @@ import numpy as np
 
 from .exceptions import ConfigurationError
 from .network import LocalModelNetwork, Split, sigmoid
-from .wls import DEFAULT_RIDGE, weighted_least_squares
+from .wls import DEFAULT_RIDGE, information_matrix, weighted_least_squares
 
 __all__ = ["fit_hbt", "HBTHistory"]
 
@@ -86,9 +86,7 @@ def _effective_parameters(r: np.ndarray, phi: np.ndarray, ridge: float) -> float
     total = 0.0
     for i in range(phi.shape[1]):
         w = phi[:, i]
-        a = (r * w[:, None]).T @ r
-        q = a.shape[0]
-        a[np.arange(1, q), np.arange(1, q)] += ridge * max(np.trace(a) / q, 1e-300)
+        a = information_matrix(r, w, ridge)  # the same regularised A_i the leaf's WLS solved with
         b = (r * (w * w)[:, None]).T @ r
         total += float(np.trace(np.linalg.solve(a, b)))
     return total

@@ -9,15 +9,15 @@ import pytest
 import online_lmn
 from online_lmn import ConfigurationError
 from online_lmn.canbus.adapter import TickAdapter
+from online_lmn.canbus.demo import bus_round_trip
 from online_lmn.canbus.database import LMNCodec, load_dbc
 from online_lmn.canbus.e2e import crc8_j1850, e2e_crc
-from online_lmn.canbus.encode import drive_frames, quantised_drive
+from online_lmn.canbus.encode import drive_frames
+from online_lmn.canbus.service import EST_SIGNALS as EST
 from online_lmn.canbus.service import IdentifierService
 from online_lmn.canbus.signal_map import load_signal_map
 from online_lmn.simulator import NOISE_STD
-from replay import ReplayDaemon
 
-EST = {"vx": "VX_EST", "ay": "AY_EST", "yaw_rate": "YAW_RATE_EST"}
 
 
 @pytest.fixture(scope="module")
@@ -169,58 +169,33 @@ def test_wall_clock_deadline_flushes_a_silent_bus(default_df, codec):
 
 
 # ---------------------------------------------------------------- in-process integration on a virtual bus
-def _serve_replay(ident, frames, rate, channel):
-    """Replay ``frames`` onto a virtual bus; the service listens on another end; a third end records what the
-    service publishes. Returns (decoded estimate frames, status frames, service)."""
-    codec = LMNCodec()
-    kw = {"interface": "virtual", "channel": channel, "preserve_timestamps": True}
-    with can.Bus(**kw) as tx, can.Bus(**kw) as rx, can.Bus(**kw) as mon:
-        service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db,
-                                    codec, bus=rx)
-        n_ticks = len({f.timestamp for f in frames if f.arbitration_id == 0x6A0})
-        th = threading.Thread(target=service.serve, args=(rx,), kwargs={"max_ticks": n_ticks})
-        th.start()
-        ReplayDaemon(frames, tx, rate=rate).run()
-        th.join(timeout=60)
-        assert not th.is_alive()
-        est, status = [], []
-        while (m := mon.recv(0.05)) is not None:
-            if m.arbitration_id == codec.frame_id["LMN_ESTIMATE"]:
-                assert codec.crc_ok("LMN_ESTIMATE", m.data)
-                est.append(codec.decode("LMN_ESTIMATE", m.data))
-            elif m.arbitration_id == codec.frame_id["LMN_STATUS"]:
-                status.append(codec.decode("LMN_STATUS", m.data))
-    return est, status, service
-
-
 def test_replayed_default_test_data_equals_online_identifier(train_test, ident, codec):
     """Issue 4: published estimates equal OnlineIdentifier on the same data within the DBC's quantisation, no tick
-    lost."""
+    lost (replay -> virtual bus -> service -> estimate frames, as online-lmn demo runs it)."""
     test = train_test[1]
-    frames = list(drive_frames(test, LMNCodec()))
-    est, status, service = _serve_replay(ident, frames, rate=20.0, channel="it-default")
-    assert len(est) == len(test) == len(status)  # no tick lost
+    trip = bus_round_trip(ident, test, rate=20.0)
+    est, status = trip["estimates"], trip["status"]
+    assert trip["ticks_lost"] == 0 and len(est) == len(test) == len(status) and trip["bad_crc"] == 0
     assert [e["COUNTER"] for e in est] == [k % 16 for k in range(len(test))]
-    ref = online_lmn.OnlineIdentifier(ident).run(quantised_drive(test, codec))
     unquantised = online_lmn.OnlineIdentifier(ident).run(test)
     for o, sig in EST.items():
         got = np.array([e[sig] if e[f"{sig}_VALID"] else np.nan for e in est])
-        want = ref[o].to_numpy()
+        want = trip["reference"][o].to_numpy()
         assert np.array_equal(np.isnan(got), np.isnan(want))
         half = codec.resolution("LMN_ESTIMATE", sig) / 2
         assert np.nanmax(np.abs(got - want)) <= half * (1 + 1e-9)
         # and against the run on the unquantised data: within the inputs' quantisation as it propagates
         assert np.nanmax(np.abs(got - unquantised[o].to_numpy())) < 0.5 * NOISE_STD[o]
-    st = service.stats()
-    assert st["frames"]["decoded"] == len(frames) and st["frames"]["rejected_total"] == 0
+    st = trip["stats"]
+    assert st["frames"]["decoded"] == trip["frames_sent"] == 3 * len(test) and st["frames"]["rejected_total"] == 0
     assert st["ticks"]["incomplete_cycles"] == 0
     assert all(s["MODE_AY"] == 0 for s in status[2:]) and status[0]["MODE_AY"] == 3  # one-step after warm-up
 
 
 def test_replay_speed_does_not_change_estimates(train_test, ident):
-    frames = list(drive_frames(train_test[1].iloc[:200], LMNCodec()))
-    fast, _, _ = _serve_replay(ident, frames, rate=0.0, channel="it-fast")
-    paced, _, _ = _serve_replay(ident, frames, rate=50.0, channel="it-paced")
+    part = train_test[1].iloc[:200]
+    fast = bus_round_trip(ident, part, rate=0.0)["estimates"]
+    paced = bus_round_trip(ident, part, rate=50.0)["estimates"]
     assert fast == paced and len(fast) == 200
 
 

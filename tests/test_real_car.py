@@ -1,7 +1,6 @@
 """The real Toyota RAV4 log of ../shared/real (comma2k19, MIT): conversion, sign conventions, identification,
 replay through the service. Skipped with a reason when ../shared/real is absent; nothing of it is copied here."""
 
-import collections
 import json
 import math
 import threading
@@ -109,5 +108,4 @@ def test_real_log_replays_through_the_service(frames, rav4, tmp_path):
     assert st["frames"]["decoded"] == sum(1 for f in frames if f.arbitration_id in RELEVANT)
     assert st["frames"]["rejected_total"] == 0
     assert st["ticks_processed"] >= stats["ticks"] - 1
-    kinds = collections.Counter(service.online.counters_)
-    assert kinds["estimates"] > 500
+    assert service.online.counters_["estimates"] > 500

@@ -210,7 +210,7 @@ class TickAdapter(can.Listener):
         if len(data) != h.length:
             return self._reject("length", f"{h.name} (0x{fid:X}): {len(data)} bytes, the DBC says {h.length}")
         # integrity first (a corrupt frame's counter and values mean nothing), then sequence, then content
-        if h.e2e and data[7] != e2e_crc(h.data_id, bytes(data)):
+        if h.e2e and data[7] != e2e_crc(h.data_id, data):
             return self._reject("crc", f"{h.name} (0x{fid:X}): CRC 0x{data[7]:02X} wrong")
         try:
             decoded = h.decode(data, decode_choices=False)

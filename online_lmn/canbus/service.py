@@ -21,11 +21,11 @@ from ..schema import INPUTS, OUTPUTS
 from .adapter import REJECT_REASONS, Tick, TickAdapter
 from .database import MODE_CODES, LMNCodec
 
-__all__ = ["IdentifierService"]
+__all__ = ["IdentifierService", "EST_SIGNALS"]
 
 logger = logging.getLogger(__name__)
 
-_EST = {"vx": "VX_EST", "ay": "AY_EST", "yaw_rate": "YAW_RATE_EST"}
+EST_SIGNALS = {"vx": "VX_EST", "ay": "AY_EST", "yaw_rate": "YAW_RATE_EST"}  # our output -> LMN_ESTIMATE
 _MODE = {"vx": "MODE_VX", "ay": "MODE_AY", "yaw_rate": "MODE_YAW_RATE"}
 
 
@@ -97,7 +97,7 @@ class IdentifierService:
 
     def _publish(self, tick: Tick, est: dict) -> None:
         values = {}
-        for o, sig in _EST.items():
+        for o, sig in EST_SIGNALS.items():
             v = est[o].value if o in est else math.nan
             ok = math.isfinite(v)
             values[sig] = v if ok else 0.0

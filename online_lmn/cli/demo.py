@@ -92,8 +92,8 @@ def bus_section(study, bar):
     for o, d in trip["diff"].items():
         print(f"  {o:<9} max |published - OnlineIdentifier| = {d['max_abs_diff']:.3g} "
               f"(half the DBC resolution: {d['half_resolution']:.3g})")
-    ok = trip["ticks_lost"] == 0 and all(d["max_abs_diff"] <= d["half_resolution"] * (1 + 1e-9)
-                                         for d in trip["diff"].values())
+    ok = trip["ticks_lost"] == 0 and trip["bad_crc"] == 0 and all(
+        d["same_validity"] and d["max_abs_diff"] <= d["half_resolution"] * (1 + 1e-9) for d in trip["diff"].values())
     return trip, [(f"bus: {trip['ticks_lost']} ticks lost, published estimates within half the DBC resolution "
                    "of the API's online run", ok)]
 
@@ -124,7 +124,9 @@ def run(args) -> int:
     report = {"data": {"rows": len(df), "noise_std": df.attrs["noise_std"], "generator": df.attrs.get("generator")},
               "protocol": {"train_fraction": 0.7, "train_rows": len(study["train"]), "test_rows": len(study["test"])},
               "offline": jsonable_results(study["results"]), "online": jsonable_results(online_report),
-              "bus": jsonable_results(trip), "checks": [{"check": t, "ok": bool(ok)} for t, ok in checks],
+              "bus": jsonable_results({k: v for k, v in trip.items()
+                                       if k not in ("estimates", "status", "reference")}),
+              "checks": [{"check": t, "ok": bool(ok)} for t, ok in checks],
               "figures": figures}
     for preset, models in study["models"].items():
         models["LMN"].save(out / f"model_{preset}.json")
