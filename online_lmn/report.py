@@ -14,6 +14,7 @@ import pandas as pd
 
 from .baselines import MLPIdentifier, linear_arx
 from .identifier import MODES, VehicleIdentifier
+from .metrics import score_outputs
 from .schema import INPUTS, OUTPUTS, UNITS
 
 __all__ = ["PAPER_RESULTS", "split_train_test", "offline_study", "format_offline_table", "plot_paper_figures"]
@@ -65,7 +66,7 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
             for mode in MODES:
                 pred = model.predict(test, mode)
                 preds[mode] = pred
-                scores[mode] = {c: v for c, v in _score(test, pred).items()}
+                scores[mode] = _score(test, pred)
             results[preset][name] = {"fit_time_s": fit_time,
                                      "leaves": {c: int(model.networks_[c].n_leaves) for c in OUTPUTS},
                                      "scores": scores}
@@ -76,9 +77,9 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
     return {"results": results, "models": fitted, "predictions": predictions, "train": train, "test": test}
 
 
-def _score(test: pd.DataFrame, pred: pd.DataFrame) -> dict:
-    from .metrics import score_outputs
-    return score_outputs({c: test[c].to_numpy() for c in OUTPUTS}, {c: pred[c].to_numpy() for c in OUTPUTS})
+def _score(test: pd.DataFrame, pred: pd.DataFrame, rows: slice = slice(None)) -> dict:
+    """RMSE, NMSE, n of every output over ``rows``."""
+    return score_outputs({c: test[c].to_numpy()[rows] for c in OUTPUTS}, {c: pred[c].to_numpy()[rows] for c in OUTPUTS})
 
 
 def format_offline_table(results: dict, noise_std: dict | None = None) -> str:
@@ -183,7 +184,6 @@ def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: di
     ``segments`` maps a name to a slice of rows (default: the whole drive). Returns ``(scores, offline, online)``
     with ``scores[segment][model][output] = {rmse, nmse, n}``.
     """
-    from .metrics import score_outputs
     from .online import OnlineIdentifier
 
     offline = ident.predict(test, "one-step")
@@ -191,9 +191,7 @@ def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: di
     segments = segments or {"all": slice(0, len(test))}
     scores = {}
     for seg, sl in segments.items():
-        meas = {c: test[c].to_numpy()[sl] for c in OUTPUTS}
-        scores[seg] = {"offline": score_outputs(meas, {c: offline[c].to_numpy()[sl] for c in OUTPUTS}),
-                       "online": score_outputs(meas, {c: online[c].to_numpy()[sl] for c in OUTPUTS})}
+        scores[seg] = {"offline": _score(test, offline, sl), "online": _score(test, online, sl)}
     return scores, offline, online
 
 
