@@ -26,7 +26,7 @@ from online_lmn.canbus.database import LMNCodec, load_dbc
 from online_lmn.canbus.encode import drive_frames
 from online_lmn.canbus.service import IdentifierService
 from online_lmn.canbus.signal_map import load_signal_map
-from online_lmn.report import split_train_test
+from online_lmn.studies import split_train_test
 
 DEFAULT_LOG = Path(__file__).resolve().parents[1].parent / "shared" / "real" / "comma2k19_rav4_seg40.log"
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from online_lmn.report import DRIFT_SETTINGS, drift_study
+from online_lmn.studies import DRIFT_SETTINGS, drift_study
 
 
 def main(argv=None):

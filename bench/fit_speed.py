@@ -21,7 +21,7 @@ import pandas as pd
 
 import online_lmn
 from online_lmn.baselines import MLPIdentifier
-from online_lmn.report import split_train_test
+from online_lmn.studies import split_train_test
 from online_lmn.simulator import NOISE_STD
 
 

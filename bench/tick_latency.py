@@ -22,7 +22,8 @@ import numpy as np
 
 import online_lmn
 from online_lmn import OnlineIdentifier
-from online_lmn.report import split_train_test
+from online_lmn.studies import split_train_test
+from online_lmn.narx import term_value
 from online_lmn.rls import leaf_forgetting
 
 
@@ -59,7 +60,7 @@ class FilterpyBaseline:
             return out
         for o, net in self.ident.networks_.items():
             terms = self.ident.specs_[o].terms
-            u = np.array([self.hist[-1 - t.lag][t.signal] for t in terms])
+            u = np.array([term_value(t, lambda s, lag: self.hist[-1 - lag][s]) for t in terms])
             z = net.transform(u)
             x = np.concatenate([[1.0], z])
             phi = net.validity_one_scaled(z)

@@ -2,25 +2,34 @@
 
 I.   One global linear model, Phi_1 = 1, fitted by weighted least squares (eq. 4).
 II.  The worst leaf: the largest local loss ``sum_n Phi_i(u_n) e_n^2``, with e the error of the whole network.
-III. Every division of that leaf: halve its hyper-rectangle on each allowed axis; for each candidate build psi and
+III. Every division of that leaf: on each allowed axis, at each candidate position; for each candidate build psi and
      1 - psi (III a), the children's validities Phi_i psi and Phi_i (1 - psi) (III b), fit only the two new local
      models by WLS and compute the loss of the whole network (III c). The other leaves stay as they are.
 IV.  Keep the best division (M -> M + 1) and go to II until the termination criterion holds.
 
-A division is admissible when both new leaves carry a validity sum of at least ``min_samples_leaf`` (default
-2 (p + 1)): a local model needs data. When the worst leaf has no admissible division, the next worst is divided
-(the paper does not say what to do then; stopping would waste the rest of the model).
+Candidate positions (``divisions``): ``"half"`` is the paper's, the centre of the leaf's hyper-rectangle on the
+axis; ``"quantiles"`` adds the validity-weighted quartiles of the leaf's data on the axis, so that a split can
+follow where the data and the nonlinearity are (a tyre saturates at the edge of the data, not half-way through
+an empty range). A division is admissible when both new leaves carry a validity sum of at least
+``min_samples_leaf`` (default 2 (p + 1)): a local model needs data. When the worst leaf has no admissible
+division, the next worst is divided (the paper does not say what to do then; stopping would waste the rest of the
+model).
 
-Steepness (eq. 13): the sigmoid's transition width is ``smoothness`` times the new hyper-rectangles' length on the
-split axis (half the parent's), ``s = 1 / (smoothness * length)``: wide regions get soft splits, small ones sharp.
-With the default 0.25 the validity of a child at its own centre is sigmoid(2) = 0.88.
+Steepness (eq. 13): the sigmoid's transition width is ``smoothness`` times the smaller new hyper-rectangle's length
+on the split axis (half the parent's when halving), ``s = 1 / (smoothness * length)``: wide regions get soft
+splits, small ones sharp. With the default 0.25 the validity of a child at its own centre is sigmoid(2) = 0.88.
+
+Local models: plain WLS (eq. 4), or, with ``ar_part``, WLS whose autoregressive coefficients are kept inside the
+disc ``rho_max`` (:func:`online_lmn.stability.stable_wls`), so every leaf the tree ever holds is stable.
 
 Termination (``criterion``):
 
 - ``"validation"`` (default): the last ``validation_fraction`` of the training rows is held out (time order is
   kept: for dynamic data a random hold-out would leak); the tree grows on the rest until ``max_leaves`` or
-  ``patience`` divisions without a new best validation RMSE; the best network is kept, where a larger network
-  counts as better only if it lowers the validation RMSE by ``min_improvement`` (relative, 0.5 %) or more;
+  ``patience`` divisions without a new best validation score; the best network is kept, where a larger network
+  counts as better only if it lowers the score by ``min_improvement`` (relative, 0.5 %) or more. The score is the
+  one-step RMSE on the hold-out, or ``validation_score(network)`` if given (the identifier passes the hold-out's
+  free-run error there, so that the tree's size is chosen for what a virtual sensor does);
 - ``"aicc"``: all rows train; the corrected Akaike criterion
   ``AICc = N ln(SSE / N) + 2 n_eff + 2 n_eff (n_eff + 1) / (N - n_eff - 1)``, with the effective number of
   parameters ``n_eff = sum_i trace((R' Q_i R)^-1 R' Q_i^2 R)`` (the trace of the LMN's smoother matrix, Nelles
@@ -37,13 +46,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .exceptions import ConfigurationError
-from .network import LocalModelNetwork, Split, sigmoid
+from .network import LocalModelNetwork, Split, splitting_function
+from .stability import stable_wls
 from .wls import DEFAULT_RIDGE, information_matrix, weighted_least_squares
 
-__all__ = ["fit_hbt", "HBTHistory"]
+__all__ = ["fit_hbt", "HBTHistory", "validation_rows", "DIVISIONS"]
 
 # rows whose validity for the leaf being divided is below this do not change the loss: skip them (speed only)
 ACTIVE_EPS = 1e-12
+DIVISIONS = ("half", "quantiles")
+QUANTILES = (0.25, 0.5, 0.75)
+CRITERIA = ("validation", "aicc", "max_leaves")
 
 
 @dataclass
@@ -52,11 +65,12 @@ class HBTHistory:
 
     n_leaves: list[int] = field(default_factory=list)
     train_rmse: list[float] = field(default_factory=list)
-    validation_rmse: list[float] = field(default_factory=list)  # nan without a validation part
+    validation_rmse: list[float] = field(default_factory=list)  # the validation score; nan without a hold-out
     aicc: list[float] = field(default_factory=list)
     effective_parameters: list[float] = field(default_factory=list)
     split_feature: list[int] = field(default_factory=list)  # axis of the division that made this size (-1 for M=1)
     selected: int = 1  # number of leaves of the network returned
+    networks: list = field(default_factory=list, repr=False)  # every size's network (not saved with the model)
 
     def as_dict(self) -> dict:
         """Plain data for JSON; NaN (a measure the criterion did not need) becomes None."""
@@ -75,6 +89,11 @@ class HBTHistory:
                   for k in ("train_rmse", "validation_rmse", "aicc", "effective_parameters")}
         return cls(n_leaves=list(d.get("n_leaves", [])), split_feature=list(d.get("split_feature", [])),
                    selected=int(d.get("selected", 1)), **fields)
+
+
+def validation_rows(n: int, criterion: str, validation_fraction: float) -> int:
+    """How many of ``n`` rows, counted from the end, :func:`fit_hbt` holds out for validation."""
+    return max(1, int(round(validation_fraction * n))) if criterion == "validation" else 0
 
 
 def _design(z: np.ndarray) -> np.ndarray:
@@ -98,16 +117,52 @@ def _aicc(sse: float, n: int, n_eff: float) -> float:
     return n * np.log(sse / n) + 2 * n_eff + 2 * n_eff * (n_eff + 1) / (n - n_eff - 1)
 
 
+@dataclass
+class _Division:
+    feature: int
+    center: float
+    steepness: float
+    theta_lower: np.ndarray
+    theta_upper: np.ndarray
+
+
 class _Tree:
     """Mutable tree under construction, in scaled coordinates."""
 
-    def __init__(self, p: int):
-        self.p = p
-        self.theta: list[np.ndarray] = []
-        self.lower: list[np.ndarray] = []
-        self.upper: list[np.ndarray] = []
+    def __init__(self, p: int, theta0: np.ndarray):
+        self.theta = [theta0]
+        self.lower = [np.zeros(p)]
+        self.upper = [np.ones(p)]
         self.splits: list[Split] = []
-        self.parent_ref: list[tuple[int, str] | None] = []  # where each leaf hangs: (split id, side)
+        self.parent: list[tuple[int, bool] | None] = [None]  # where each leaf hangs: (split id, is upper child)
+
+    @property
+    def n_leaves(self) -> int:
+        return len(self.theta)
+
+    def divide(self, leaf: int, d: _Division) -> int:
+        """Step IV: the leaf keeps its index as the lower child; the upper child is appended (its index returned)."""
+        j, new = len(self.splits), len(self.theta)
+        self.splits.append(Split(d.feature, d.center, d.steepness, lower=~leaf, upper=~new))
+        ref = self.parent[leaf]
+        if ref is not None:  # the split that pointed at the leaf now points at the new split
+            sid, is_upper = ref
+            if is_upper:
+                self.splits[sid].upper = j
+            else:
+                self.splits[sid].lower = j
+        self.parent[leaf] = (j, False)
+        self.parent.append((j, True))
+        upper_lower = self.lower[leaf].copy()
+        upper_lower[d.feature] = d.center
+        lower_upper = self.upper[leaf].copy()
+        lower_upper[d.feature] = d.center
+        self.lower.append(upper_lower)
+        self.upper.append(self.upper[leaf].copy())
+        self.upper[leaf] = lower_upper
+        self.theta[leaf] = d.theta_lower
+        self.theta.append(d.theta_upper)
+        return new
 
     def to_network(self, offset, scale, names) -> LocalModelNetwork:
         return LocalModelNetwork(offset=offset.copy(), scale=scale.copy(), theta=np.array(self.theta),
@@ -117,11 +172,55 @@ class _Tree:
                                  feature_names=list(names) if names is not None else None)
 
 
+class _Rows:
+    """A set of rows (the fit part or the hold-out) with the validities and local outputs of the current tree."""
+
+    def __init__(self, z: np.ndarray, y: np.ndarray, theta0: np.ndarray):
+        self.z, self.y = z, y
+        self.r = _design(z)
+        self.phi = np.ones((len(y), 1))
+        self.local = (self.r @ theta0)[:, None]  # f_i on the rows, (n, M)
+        self.yhat = self.local[:, 0].copy()
+
+    def divide(self, leaf: int, d: _Division) -> None:
+        psi = splitting_function(self.z[:, d.feature], d.center, d.steepness)  # eq. 13
+        parent = self.phi[:, leaf].copy()
+        self.phi[:, leaf] = parent * (1.0 - psi)  # eqs. 7-11: the children's validities
+        self.phi = np.column_stack([self.phi, parent * psi])
+        self.local[:, leaf] = self.r @ d.theta_lower
+        self.local = np.column_stack([self.local, self.r @ d.theta_upper])
+        self.yhat = (self.phi * self.local).sum(axis=1)
+
+    def rmse(self) -> float:
+        return float(np.sqrt(np.mean((self.y - self.yhat) ** 2))) if len(self.y) else float("nan")
+
+
+def _check(u, y, max_leaves, smoothness, criterion, validation_fraction, split_features, divisions):
+    if u.ndim != 2 or u.shape[0] != y.shape[0]:
+        raise ConfigurationError(f"u must be (n, p) and y (n,), got {u.shape} and {y.shape}")
+    if criterion not in CRITERIA:
+        raise ConfigurationError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
+    if int(max_leaves) < 1:
+        raise ConfigurationError(f"max_leaves must be at least 1, got {max_leaves}")
+    if not smoothness > 0:
+        raise ConfigurationError(f"smoothness must be positive, got {smoothness}")
+    if criterion == "validation" and not 0 < validation_fraction < 1:
+        raise ConfigurationError(f"validation_fraction must be in (0, 1), got {validation_fraction}")
+    if divisions not in DIVISIONS:
+        raise ConfigurationError(f"divisions must be one of {DIVISIONS}, got {divisions!r}")
+    p = u.shape[1]
+    axes = list(range(p)) if split_features is None else [int(a) for a in split_features]
+    if any(not 0 <= a < p for a in axes):
+        raise ConfigurationError(f"split_features {axes} out of range for {p} inputs")
+    return axes
+
+
 def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: float = 0.25,
             criterion: str = "validation", validation_fraction: float = 0.2, patience: int = 3,
             min_improvement: float = 0.005, split_features=None, min_samples_leaf: float | None = None,
-            ridge: float = DEFAULT_RIDGE, feature_names=None,
-            allow_underdetermined: bool = False) -> tuple[LocalModelNetwork, HBTHistory]:
+            ridge: float = DEFAULT_RIDGE, feature_names=None, allow_underdetermined: bool = False,
+            divisions: str = "half", ar_part=None, rho_max: float = 1.0, shrinkage: float = 0.0,
+            validation_score=None) -> tuple[LocalModelNetwork, HBTHistory]:
     """Grow a local model network by the HBT algorithm (steps I-IV, see the module docstring).
 
     Parameters
@@ -133,15 +232,15 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     max_leaves : int
         Largest number of local models.
     smoothness : float
-        Transition width of a split relative to the new regions' length on the split axis.
+        Transition width of a split relative to the smaller new region's length on the split axis.
     criterion : {"validation", "aicc", "max_leaves"}
     validation_fraction : float
         Share of the rows, taken from the end, held out with ``criterion="validation"``.
     patience : int
         Divisions without improvement of the criterion before growing stops.
     min_improvement : float
-        With ``criterion="validation"``, a larger network is preferred only if it lowers the validation RMSE by at
-        least this share (default 0.5 %) below the best smaller one: parsimony, since on noisy data many
+        With ``criterion="validation"``, a larger network is preferred only if it lowers the validation score by
+        at least this share (default 0.5 %) below the best smaller one: parsimony, since on noisy data many
         divisions improve the hold-out by less than its own sampling noise.
     split_features : sequence of int, optional
         Axes that may be divided (the partition space); all by default. Local models always use every input.
@@ -151,35 +250,31 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
         Relative ridge of the local WLS (see :mod:`online_lmn.wls`).
     allow_underdetermined : bool
         Fit fewer rows than parameters (the ridge makes the solution unique) instead of raising.
+    divisions : {"half", "quantiles"}
+        Candidate split positions (see the module docstring).
+    ar_part : online_lmn.stability.ARPart, optional
+        Inputs that are past values of y itself; every local model keeps their coefficients' spectral radius at
+        most ``rho_max``.
+    shrinkage : float
+        Relative ridge that pulls each new leaf's slopes towards the parameters of the leaf it divides (instead of
+        the tiny ridge ``ridge`` towards zero): directions the new leaf's data hardly excite inherit the parent's
+        values rather than noise (0: plain WLS, the paper's).
+    validation_score : callable(LocalModelNetwork) -> float, optional
+        Replaces the hold-out's one-step RMSE as the validation score (``criterion="validation"``).
 
     Returns
     -------
     network : LocalModelNetwork
     history : HBTHistory
+        Including every size's network (``history.networks``).
     """
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float).ravel()
-    if u.ndim != 2 or u.shape[0] != y.shape[0]:
-        raise ConfigurationError(f"u must be (n, p) and y (n,), got {u.shape} and {y.shape}")
+    axes = _check(u, y, max_leaves, smoothness, criterion, validation_fraction, split_features, divisions)
     n, p = u.shape
-    if criterion not in ("validation", "aicc", "max_leaves"):
-        raise ConfigurationError(f"criterion must be 'validation', 'aicc' or 'max_leaves', got {criterion!r}")
-    if int(max_leaves) < 1:
-        raise ConfigurationError(f"max_leaves must be at least 1, got {max_leaves}")
-    if not smoothness > 0:
-        raise ConfigurationError(f"smoothness must be positive, got {smoothness}")
-    if criterion == "validation" and not 0 < validation_fraction < 1:
-        raise ConfigurationError(f"validation_fraction must be in (0, 1), got {validation_fraction}")
-    axes = list(range(p)) if split_features is None else [int(a) for a in split_features]
-    if any(not 0 <= a < p for a in axes):
-        raise ConfigurationError(f"split_features {axes} out of range for {p} inputs")
     min_w = 2.0 * (p + 1) if min_samples_leaf is None else float(min_samples_leaf)
-
-    if criterion == "validation":
-        n_val = max(1, int(round(validation_fraction * n)))
-        n_fit = n - n_val
-    else:
-        n_val, n_fit = 0, n
+    n_val = validation_rows(n, criterion, validation_fraction)
+    n_fit = n - n_val
     if n_fit < p + 2 and not allow_underdetermined:
         raise ConfigurationError(f"{n_fit} training rows are too few for {p} inputs")
 
@@ -188,142 +283,116 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     span = u[:n_fit].max(axis=0) - offset
     scale = np.where(span > 0, span, 1.0)
     z = (u - offset) / scale
-    r_all = _design(z)
-    r, yf = r_all[:n_fit], y[:n_fit]
-    rv, yv, zv = r_all[n_fit:], y[n_fit:], z[n_fit:]
 
-    # step I
-    tree = _Tree(p)
-    theta0, _ = weighted_least_squares(r, yf, np.ones(n_fit), ridge)
-    tree.theta.append(theta0)
-    tree.lower.append(np.zeros(p))
-    tree.upper.append(np.ones(p))
-    tree.parent_ref.append(None)
-    phi = np.ones((n_fit, 1))
-    phi_v = np.ones((n_val, 1))
-    local = r @ np.array(tree.theta).T  # f_i on the training rows, (n_fit, M)
-    local_v = rv @ np.array(tree.theta).T
-    yhat = (phi * local).sum(axis=1)
-    yhat_v = (phi_v * local_v).sum(axis=1)
+    def local_fit(r, yy, w, parent=None):
+        rg, prior = (shrinkage, parent) if shrinkage > 0 and parent is not None else (ridge, None)
+        if ar_part is None or ar_part.order == 0:
+            return weighted_least_squares(r, yy, w, rg, prior)[0]
+        return stable_wls(r, yy, w, ar_part, scale, rho_max, rg, prior)[0]
 
+    fit = _Rows(z[:n_fit], y[:n_fit], np.zeros(p + 1))
+    theta0 = local_fit(fit.r, fit.y, np.ones(n_fit))  # step I
+    fit = _Rows(z[:n_fit], y[:n_fit], theta0)
+    hold = _Rows(z[n_fit:], y[n_fit:], theta0)
+    tree = _Tree(p, theta0)
     hist = HBTHistory()
-    snapshots: list[LocalModelNetwork] = []
 
     def record(feature: int) -> None:
-        sse = float(np.sum((yf - yhat) ** 2))
-        n_eff = _effective_parameters(r, phi, ridge) if criterion == "aicc" else float("nan")
-        hist.n_leaves.append(len(tree.theta))
+        net = tree.to_network(offset, scale, feature_names)
+        sse = float(np.sum((fit.y - fit.yhat) ** 2))
+        n_eff = _effective_parameters(fit.r, fit.phi, ridge) if criterion == "aicc" else float("nan")
+        score = (float(validation_score(net)) if validation_score is not None else hold.rmse()) if n_val else \
+            float("nan")
+        hist.n_leaves.append(tree.n_leaves)
         hist.train_rmse.append(float(np.sqrt(sse / n_fit)))
-        hist.validation_rmse.append(float(np.sqrt(np.mean((yv - yhat_v) ** 2))) if n_val else float("nan"))
+        hist.validation_rmse.append(score)
         hist.effective_parameters.append(n_eff)
         hist.aicc.append(_aicc(sse, n_fit, n_eff) if criterion == "aicc" else float("nan"))
         hist.split_feature.append(feature)
-        snapshots.append(tree.to_network(offset, scale, feature_names))
-
-    def chosen() -> int:
-        """Index of the selected size: the smallest network whose criterion no larger one beats by the margin."""
-        if criterion == "max_leaves":
-            return len(hist.n_leaves) - 1
-        best = 0
-        if criterion == "validation":
-            v = hist.validation_rmse
-            for i in range(1, len(v)):
-                if v[i] < v[best] * (1.0 - min_improvement):
-                    best = i
-        else:
-            a = hist.aicc
-            for i in range(1, len(a)):
-                if a[i] < a[best]:
-                    best = i
-        return best
+        hist.networks.append(net)
 
     record(-1)
-    unsplittable: set[int] = set()
-    while len(tree.theta) < max_leaves:
-        # step II: worst leaf by local loss
-        e2 = (yf - yhat) ** 2
-        loss = phi.T @ e2
-        order = [int(i) for i in np.argsort(-loss, kind="stable") if int(i) not in unsplittable]
-        best, leaf = None, -1
-        for leaf in order:
-            best = _best_division(leaf, tree, z[:n_fit], r, yf, yhat, phi, local, axes, smoothness, min_w, ridge)
-            if best is not None:
-                break
-            unsplittable.add(leaf)
-        if best is None:
+    while tree.n_leaves < max_leaves:
+        found = _divide_worst(tree, fit, axes, smoothness, min_w, divisions, local_fit)  # steps II, III
+        if found is None:
             break
-        # step IV: apply the division of `leaf`
-        feature, center, steep, theta_lo, theta_up = best
-        j = len(tree.splits)
-        new = len(tree.theta)
-        ref = tree.parent_ref[leaf]
-        lo_b, up_b = tree.lower[leaf], tree.upper[leaf]
-        upper_lo = lo_b.copy()
-        upper_lo[feature] = center
-        lower_up = up_b.copy()
-        lower_up[feature] = center
-        # the divided leaf keeps its index as the lower child; the upper child is appended
-        tree.splits.append(Split(feature, center, steep, lower=~leaf, upper=~new))
-        if ref is not None:
-            sid, side = ref
-            setattr(tree.splits[sid], side, j)
-        tree.parent_ref[leaf] = (j, "lower")
-        tree.parent_ref.append((j, "upper"))
-        tree.theta[leaf] = theta_lo
-        tree.theta.append(theta_up)
-        tree.upper[leaf] = lower_up
-        tree.lower.append(upper_lo)
-        tree.upper.append(up_b.copy())
-        psi = sigmoid(steep * (z[:n_fit, feature] - center))
-        psi_v = sigmoid(steep * (zv[:, feature] - center))
-        parent, parent_v = phi[:, leaf].copy(), phi_v[:, leaf].copy()
-        phi[:, leaf] = parent * (1.0 - psi)
-        phi = np.column_stack([phi, parent * psi])
-        phi_v[:, leaf] = parent_v * (1.0 - psi_v)
-        phi_v = np.column_stack([phi_v, parent_v * psi_v])
-        local[:, leaf] = r @ theta_lo
-        local = np.column_stack([local, r @ theta_up])
-        local_v[:, leaf] = rv @ theta_lo
-        local_v = np.column_stack([local_v, rv @ theta_up])
-        yhat = (phi * local).sum(axis=1)
-        yhat_v = (phi_v * local_v).sum(axis=1)
-        unsplittable.clear()
-        record(feature)
-        if criterion != "max_leaves" and len(hist.n_leaves) - 1 - chosen() >= patience:
+        leaf, division = found
+        tree.divide(leaf, division)  # step IV
+        fit.divide(leaf, division)
+        hold.divide(leaf, division)
+        record(division.feature)
+        if criterion != "max_leaves" and len(hist.n_leaves) - 1 - _selected(hist, criterion, min_improvement) \
+                >= patience:
             break
-
-    sel = chosen()
+    sel = _selected(hist, criterion, min_improvement)
     hist.selected = hist.n_leaves[sel]
-    return snapshots[sel], hist
+    return hist.networks[sel], hist
 
 
-def _best_division(leaf, tree, z, r, y, yhat, phi, local, axes, smoothness, min_w, ridge):
+def _selected(hist: HBTHistory, criterion: str, min_improvement: float) -> int:
+    """Index of the selected size: the smallest network whose criterion no larger one beats (by the margin)."""
+    if criterion == "max_leaves":
+        return len(hist.n_leaves) - 1
+    values, margin = (hist.validation_rmse, min_improvement) if criterion == "validation" else (hist.aicc, 0.0)
+    best = 0
+    for i in range(1, len(values)):
+        if values[i] < values[best] * (1.0 - margin):
+            best = i
+    return best
+
+
+def _divide_worst(tree, fit, axes, smoothness, min_w, divisions, local_fit):
+    """Step II (the worst leaf by local loss, else the next worst with an admissible division) and step III."""
+    loss = fit.phi.T @ ((fit.y - fit.yhat) ** 2)
+    for leaf in np.argsort(-loss, kind="stable"):
+        best = _best_division(int(leaf), tree, fit, axes, smoothness, min_w, divisions, local_fit)
+        if best is not None:
+            return int(leaf), best
+    return None
+
+
+def _candidates(lo: float, hi: float, za: np.ndarray, w: np.ndarray, divisions: str) -> list[float]:
+    """Split positions on one axis of a leaf's box [lo, hi]: its centre, and for ``quantiles`` the weighted
+    quartiles of the leaf's data, each leaving both children at least a tenth of the box."""
+    centre = 0.5 * (lo + hi)
+    out = [centre]
+    if divisions == "quantiles" and za.size:
+        order = np.argsort(za, kind="stable")
+        cw = np.cumsum(w[order])
+        for q in QUANTILES:
+            c = float(za[order[min(np.searchsorted(cw, q * cw[-1]), za.size - 1)]])
+            if lo + 0.1 * (hi - lo) <= c <= hi - 0.1 * (hi - lo) and all(abs(c - o) > 1e-3 * (hi - lo) for o in out):
+                out.append(c)
+    return out
+
+
+def _best_division(leaf, tree, fit, axes, smoothness, min_w, divisions, local_fit):
     """Step III for one leaf: the division of least global loss, or None if no division is admissible."""
-    parent = phi[:, leaf]
+    parent = fit.phi[:, leaf]
     act = np.flatnonzero(parent > ACTIVE_EPS)
-    if act.size < 2 * (r.shape[1] + 1):
+    if act.size < 2 * (fit.r.shape[1] + 1):
         return None
-    pa, ra, ya, za = parent[act], r[act], y[act], z[act]
-    rest = yhat[act] - pa * local[act, leaf]  # the network without the leaf being divided
+    pa, ra, ya, za = parent[act], fit.r[act], fit.y[act], fit.z[act]
+    rest = fit.yhat[act] - pa * fit.local[act, leaf]  # the network without the leaf being divided
     lo_b, up_b = tree.lower[leaf], tree.upper[leaf]
-    best = None
-    best_loss = np.inf
+    best, best_loss = None, np.inf
     for a in axes:
-        length = 0.5 * (up_b[a] - lo_b[a])
-        if length <= 1e-9:
+        if up_b[a] - lo_b[a] <= 2e-9:
             continue
-        center = lo_b[a] + length
-        steep = 1.0 / (smoothness * length)
-        psi = sigmoid(steep * (za[:, a] - center))  # III a
-        w_up = pa * psi  # III b
-        w_lo = pa - w_up
-        if w_up.sum() < min_w or w_lo.sum() < min_w:
-            continue
-        th_lo, _ = weighted_least_squares(ra, ya, w_lo, ridge)  # III c: only the two new local models
-        th_up, _ = weighted_least_squares(ra, ya, w_up, ridge)
-        pred = rest + w_lo * (ra @ th_lo) + w_up * (ra @ th_up)
-        loss = float(np.sum((ya - pred) ** 2))  # rows outside `act` are unchanged: same ranking
-        if loss < best_loss:
-            best_loss = loss
-            best = (a, float(center), float(steep), th_lo, th_up)
+        for center in _candidates(lo_b[a], up_b[a], za[:, a], pa, divisions):
+            length = min(center - lo_b[a], up_b[a] - center)
+            steep = 1.0 / (smoothness * length)
+            psi = splitting_function(za[:, a], center, steep)  # III a
+            w_up = pa * psi  # III b
+            w_lo = pa - w_up
+            if w_up.sum() < min_w or w_lo.sum() < min_w:
+                continue
+            parent_theta = tree.theta[leaf]
+            th_lo = local_fit(ra, ya, w_lo, parent_theta)  # III c: only the two new local models
+            th_up = local_fit(ra, ya, w_up, parent_theta)
+            pred = rest + w_lo * (ra @ th_lo) + w_up * (ra @ th_up)
+            loss = float(np.sum((ya - pred) ** 2))  # rows outside `act` are unchanged: same ranking
+            if loss < best_loss:
+                best_loss = loss
+                best = _Division(a, float(center), float(steep), th_lo, th_up)
     return best

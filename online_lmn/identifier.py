@@ -1,32 +1,63 @@
 """Dynamic identification of vx, ay and yaw_rate: one local model network per output in NARX form (section 3).
 
-``mode="one-step"``: every regressor uses measured past outputs (what the paper reports, the networks'
-one-step-ahead prediction). ``mode="simulation"``: a free run; after the first ``max_lag`` rows (initial conditions,
-measured) each network's past outputs are the networks' own estimates, so errors accumulate as they would in a
-virtual sensor.
+Prediction modes (:data:`PREDICTION_MODES`):
+
+``one-step``
+    Every regressor uses measured past outputs: what the paper reports, the networks' one-step-ahead prediction.
+    Measured output lags make even persistence look good here; judge a model by the next two.
+``virtual-sensor``
+    For each output in turn, its measurement is blanked after the first ``max_lag`` rows (initial conditions) and
+    the network runs on its own past estimates while the other outputs stay measured: the case of one sensor
+    dropping out, which the online identifier's virtual-sensor mode serves. The column of each output is that
+    output's own run.
+``simulation``
+    A free run of all three networks at once: no measured output after the first ``max_lag`` rows.
+
+Training (``training``):
+
+``one-step``
+    The HBT (:mod:`online_lmn.hbt`) alone: equation error, the paper's method; its size chosen by one-step
+    validation error.
+``simulation``
+    Trained for free run: the HBT grows the tree, its size is chosen by the virtual-sensor error on the hold-out,
+    then the local parameters are refined by output error on the whole training drive (:mod:`online_lmn.noe`).
+
+Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
+held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
+published as valid, when it leaves it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 import pandas as pd
 
+from .envelope import RANGE_MARGIN, check_ranges, output_bounds
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
-from .hbt import HBTHistory, fit_hbt
+from .freerun import free_run
+from .hbt import DIVISIONS, HBTHistory, fit_hbt, validation_rows
 from .metrics import score_outputs
+from .narx import narx_design
 from .network import LocalModelNetwork
+from .noe import refine_output_error
 from .params import Hyperparameters
 from .persistence import dump_json_atomic, load_json
-from .regressors import RegressorSpec, max_lag, regressor_matrix, resolve_regressors
-from .schema import INPUTS, OUTPUTS, validate_drive
+from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
+from .schema import OUTPUTS, validate_drive
+from .stability import ARPart, stability_margins
 
-__all__ = ["VehicleIdentifier", "MODES"]
+__all__ = ["VehicleIdentifier", "NARXPredictions", "PREDICTION_MODES", "TRAININGS", "PARTITIONS", "MODES"]
 
 FORMAT = "online_lmn.VehicleIdentifier"
-VERSION = 1
-MODES = ("one-step", "simulation")
+VERSION = 2
+READS = (1, 2)  # version 1 files (no envelope, no training record) load with the physical envelope
+PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
+MODES = PREDICTION_MODES  # the name earlier versions exported
+TRAININGS = ("one-step", "simulation")
+PARTITIONS = ("preset", "auto")
 
 
 def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
@@ -43,123 +74,259 @@ def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tu
     return info, float(np.mean(resid ** 2))
 
 
-class VehicleIdentifier(Hyperparameters):
-    """Three local model networks, grown by HBT, that identify vx, ay and yaw_rate from slips and steering.
-
-    Parameters
-    ----------
-    regressors : "paper" | "extended" | dict
-        A preset of :mod:`online_lmn.regressors` or a mapping ``output -> terms``.
-    max_leaves, smoothness, criterion, validation_fraction, patience, min_improvement
-        HBT settings, see :func:`online_lmn.hbt.fit_hbt`.
-
-    Examples
-    --------
-    >>> import online_lmn
-    >>> df = online_lmn.load_default_dataset()
-    >>> ident = online_lmn.VehicleIdentifier("paper").fit(df.iloc[:1750])
-    >>> sorted(ident.score(df.iloc[1750:]))
-    ['ay', 'vx', 'yaw_rate']
-    """
-
-    def __init__(self, regressors="paper", *, max_leaves: int = 15, smoothness: float = 0.25,
-                 criterion: str = "validation", validation_fraction: float = 0.2, patience: int = 3,
-                 min_improvement: float = 0.005):
-        self.regressors = regressors
-        self.max_leaves = max_leaves
-        self.smoothness = smoothness
-        self.criterion = criterion
-        self.validation_fraction = validation_fraction
-        self.patience = patience
-        self.min_improvement = min_improvement
-
-    # ------------------------------------------------------------------ fitting
-    def fit(self, df: pd.DataFrame, progress=None) -> "VehicleIdentifier":
-        """Fit the three networks on a drive (the whole table is training data)."""
-        specs = resolve_regressors(self.regressors)
-        lag = max_lag(specs)
-        df = validate_drive(df, min_rows=lag + 20, source="training data")
-        signals = {c: df[c].to_numpy(dtype=float) for c in INPUTS + OUTPUTS}
-        self.specs_ = specs
-        self.max_lag_ = lag
-        self.networks_: dict[str, LocalModelNetwork] = {}
-        self.history_ = {}
-        self.fit_time_ = {}
-        self.leaf_information_: dict[str, np.ndarray] = {}
-        self.noise_var_: dict[str, float] = {}
-        for name, spec in specs.items():
-            t0 = time.perf_counter()
-            u = regressor_matrix(signals, spec, lag)
-            y = signals[name][lag:]
-            net, hist = fit_hbt(u, y, max_leaves=self.max_leaves, smoothness=self.smoothness,
-                                criterion=self.criterion, validation_fraction=self.validation_fraction,
-                                patience=self.patience, min_improvement=self.min_improvement,
-                                split_features=spec.split_terms, feature_names=spec.names)
-            self.networks_[name] = net
-            self.history_[name] = hist
-            self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)
-            self.fit_time_[name] = time.perf_counter() - t0
-            if progress is not None:
-                progress(name)
-        self.n_train_ = len(df)
-        return self
+class NARXPredictions:
+    """Prediction and scoring in the three modes, for any identifier with ``networks_`` (models with
+    ``predict`` / ``predict_one`` on physical regressors), ``specs_``, ``max_lag_`` and ``bounds_``."""
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "networks_"):
-            raise NotFittedError("this VehicleIdentifier is not fitted yet: call fit(df) or load(path) first")
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet: call fit(df) or load(path) first")
 
     @property
     def outputs(self) -> list[str]:
         self._check_fitted()
         return list(self.networks_)
 
-    # ------------------------------------------------------------------ prediction
-    def predict(self, df: pd.DataFrame, mode: str = "one-step") -> pd.DataFrame:
-        """Estimates for every row of ``df``: columns ``t`` and one per output, NaN where none exists (the first
-        ``max_lag_`` rows, whose regressors reach before the table)."""
+    def _signals(self, df: pd.DataFrame, min_rows: int, source: str = "data"):
+        columns = ("t",) + signals_used(self.specs_)
+        df = validate_drive(df, min_rows=min_rows, source=source, columns=columns)
+        return df, {c: df[c].to_numpy(dtype=float) for c in columns[1:]}
+
+    def _estimates(self, df: pd.DataFrame, mode: str):
+        """Estimates and saturation marks per output (NaN / False before the first estimated row)."""
         self._check_fitted()
-        if mode not in MODES:
-            raise ConfigurationError(f"mode must be one of {MODES}, got {mode!r}")
-        df = validate_drive(df, min_rows=self.max_lag_ + 1, source="data")
-        signals = {c: df[c].to_numpy(dtype=float) for c in INPUTS + OUTPUTS}
-        n, lag = len(df), self.max_lag_
-        est = {name: np.full(n, np.nan) for name in self.networks_}
+        if mode not in PREDICTION_MODES:
+            raise ConfigurationError(f"mode must be one of {PREDICTION_MODES}, got {mode!r}")
+        df, signals = self._signals(df, self.max_lag_ + 1)
+        lag, bounds = self.max_lag_, self.bounds_
+        est, sat = {}, {}
         if mode == "one-step":
             for name, net in self.networks_.items():
-                est[name][lag:] = net.predict(regressor_matrix(signals, self.specs_[name], lag))
+                lo, hi = bounds.get(name, (-np.inf, np.inf))
+                raw = net.predict(narx_design(signals, self.specs_[name], lag))
+                est[name] = np.concatenate((np.full(lag, np.nan), np.clip(raw, lo, hi)))
+                sat[name] = np.concatenate((np.zeros(lag, bool), (raw < lo) | (raw > hi) | np.isnan(raw)))
+        elif mode == "simulation":
+            run = free_run(self.networks_, self.specs_, signals, self.networks_, lag, bounds)
+            est, sat = run.estimate, run.saturated
         else:
-            est = self._simulate(signals, n)
+            for name in self.networks_:
+                run = free_run(self.networks_, self.specs_, signals, (name,), lag, bounds)
+                est[name], sat[name] = run.estimate[name], run.saturated[name]
+        return df, {o: est[o] for o in self.networks_}, {o: sat[o] for o in self.networks_}
+
+    def predict(self, df: pd.DataFrame, mode: str = "one-step") -> pd.DataFrame:
+        """Estimates for every row of ``df``: columns ``t`` and one per output, NaN where none exists (the first
+        ``max_lag_`` rows, whose regressors reach before the table). Estimates outside the envelope
+        (:attr:`bounds_`) are saturated to it."""
+        df, est, _ = self._estimates(df, mode)
         out = pd.DataFrame({"t": df["t"].to_numpy()})
-        for name in self.networks_:
-            out[name] = est[name]
+        for name, v in est.items():
+            out[name] = v
         return out
 
-    def _simulate(self, signals: dict, n: int) -> dict:
-        lag = self.max_lag_
-        sim = {c: signals[c].copy() for c in INPUTS + OUTPUTS}  # outputs overwritten from row `lag` on
-        est = {name: np.full(n, np.nan) for name in self.networks_}
-        plan = {name: [(sim[t.signal], t.lag) for t in self.specs_[name].terms] for name in self.networks_}
-        for k in range(lag, n):
-            vals = {}
-            for name, net in self.networks_.items():
-                x = np.array([arr[k - lg] for arr, lg in plan[name]])
-                vals[name] = net.predict_one(x)
-            for name, v in vals.items():
-                est[name][k] = v
-                sim[name][k] = v  # the model's own output stands in for the measurement from now on
-        return est
-
     def score(self, df: pd.DataFrame, mode: str = "one-step") -> dict:
-        """RMSE and NMSE (eqs. 15-17) per output, over the rows that have an estimate."""
-        pred = self.predict(df, mode)
-        return score_outputs({c: df[c].to_numpy(dtype=float) for c in self.networks_},
-                             {c: pred[c].to_numpy() for c in self.networks_})
+        """Per output over the rows that have an estimate: RMSE and NMSE (eqs. 15-17), ``n``, the largest
+        ``|estimate|`` (``max_abs``) and how many estimates were saturated to the envelope (``saturated``)."""
+        df, est, sat = self._estimates(df, mode)
+        scores = score_outputs({c: df[c].to_numpy(dtype=float) for c in est}, est)
+        for name, s in scores.items():
+            s["saturated"] = int(sat[name].sum())
+        return scores
+
+    @property
+    def bounds_(self) -> dict:
+        """The plausibility envelope ``output -> (low, high)`` (:func:`online_lmn.envelope.output_bounds`)."""
+        if not hasattr(self, "output_range_"):
+            self._check_fitted()
+        return output_bounds(getattr(self, "output_range_", None), getattr(self, "plausible_range", None),
+                             getattr(self, "range_margin", RANGE_MARGIN))
+
+
+class VehicleIdentifier(NARXPredictions, Hyperparameters):
+    """Three local model networks, grown by HBT, that identify vx, ay and yaw_rate from slips and steering.
+
+    Parameters
+    ----------
+    regressors : "paper" | "extended" | dict
+        A preset of :mod:`online_lmn.regressors` or a mapping ``output -> terms``.
+    drive : {"fwd", "rwd", "awd"}
+        Driven axle: which wheels' slips the presets use (default the paper's front-wheel drive).
+    training : {"one-step", "simulation"}
+        Equation error (HBT alone) or trained for free run (see the module docstring).
+    partition : {"preset", "auto"}
+        ``preset``: the partition (scheduling) inputs the regressors name. ``auto``: also try a wider set (the
+        other outputs' first lags and the current steering besides the preset's; never the output's own lag) and
+        keep the one with the better validation score (virtual-sensor error with ``training="simulation"``).
+    divisions : {"half", "quantiles"}
+        Candidate split positions (:func:`online_lmn.hbt.fit_hbt`).
+    max_leaves, smoothness, criterion, validation_fraction, patience, min_improvement, shrinkage
+        HBT settings, see :func:`online_lmn.hbt.fit_hbt`.
+    stability_margin : float or dict, optional
+        Every leaf's autoregressive part keeps a spectral radius <= 1 - margin (per output; default
+        :data:`online_lmn.stability.STABILITY_MARGIN`).
+    plausible_range : dict, optional
+        Physical range per output (default :data:`online_lmn.envelope.PLAUSIBLE_RANGE`).
+    range_margin : float
+        Widening of the training range (share of its span per side) in the plausibility envelope.
+
+    Examples
+    --------
+    >>> import online_lmn
+    >>> df = online_lmn.load_default_dataset()
+    >>> ident = online_lmn.VehicleIdentifier("paper", training="one-step").fit(df.iloc[:1750])
+    >>> sorted(ident.score(df.iloc[1750:]))
+    ['ay', 'vx', 'yaw_rate']
+    """
+
+    def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
+                 partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
+                 smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
+                 patience: int = 3, min_improvement: float = 0.005, shrinkage: float = 0.0, stability_margin=None,
+                 plausible_range=None, range_margin: float = RANGE_MARGIN):
+        self.regressors = regressors
+        self.drive = drive
+        self.training = training
+        self.partition = partition
+        self.divisions = divisions
+        self.max_leaves = max_leaves
+        self.smoothness = smoothness
+        self.criterion = criterion
+        self.validation_fraction = validation_fraction
+        self.patience = patience
+        self.min_improvement = min_improvement
+        self.shrinkage = shrinkage
+        self.stability_margin = stability_margin
+        self.plausible_range = plausible_range
+        self.range_margin = range_margin
+
+    # ------------------------------------------------------------------ fitting
+    def _check_params(self) -> None:
+        for name, value, allowed in (("drive", self.drive, tuple(DRIVES)), ("training", self.training, TRAININGS),
+                                     ("partition", self.partition, PARTITIONS),
+                                     ("divisions", self.divisions, DIVISIONS)):
+            if value not in allowed:
+                raise ConfigurationError(f"{name} must be one of {list(allowed)}, got {value!r}")
+        for o, m in stability_margins(self.stability_margin, OUTPUTS).items():
+            if not 0.0 <= m < 1.0:
+                raise ConfigurationError(f"stability_margin of {o} must be in [0, 1), got {m}")
+        check_ranges(self.plausible_range)
+
+    def fit(self, df: pd.DataFrame, progress=None) -> "VehicleIdentifier":
+        """Fit the three networks on a drive (the whole table is training data)."""
+        self._check_params()
+        specs = resolve_regressors(self.regressors, self.drive)
+        lag = max_lag(specs)
+        columns = ("t",) + signals_used(specs)
+        df = validate_drive(df, min_rows=lag + 20, source="training data", columns=columns)
+        signals = {c: df[c].to_numpy(dtype=float) for c in columns[1:]}
+        self.max_lag_ = lag
+        self.output_range_ = {o: (float(signals[o].min()), float(signals[o].max())) for o in specs}
+        bounds = self.bounds_
+        margins = stability_margins(self.stability_margin, list(specs))
+        self.specs_, self.networks_, self.history_, self.fit_time_ = {}, {}, {}, {}
+        self.leaf_information_, self.noise_var_, self.training_report_ = {}, {}, {}
+        for name, spec in specs.items():
+            t0 = time.perf_counter()
+            rho = 1.0 - margins[name]
+            spec, net, hist = self._grow(spec, signals, lag, bounds, rho)
+            report = {"leaves": net.n_leaves, "partition": [spec.names[i] for i in spec.split_terms]
+                      if spec.split_terms is not None else spec.names}
+            if self.training == "simulation":
+                net, noe = self._refine(spec, net, signals, lag, bounds, rho)
+                report.update(noe)
+            u = narx_design(signals, spec, lag)
+            self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
+            self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, signals[name][lag:])
+            self.fit_time_[name] = time.perf_counter() - t0
+            self.training_report_[name] = report
+            if progress is not None:
+                progress(name)
+        self.n_train_ = len(df)
+        return self
+
+    def _candidate_partitions(self, spec: RegressorSpec) -> list[RegressorSpec]:
+        """The preset's partition and, with ``partition="auto"``, a wider one: the other outputs' first lags and
+        the steering at its smallest lag as well. Never the output's own lag: a network scheduled by its own
+        past estimate feeds them back through its validities too, and a blend of stable leaves can then still
+        be unstable in free run (seen on tyre-saturation drives)."""
+        if self.partition == "preset" or spec.split_terms is None:
+            return [spec]
+        wide = set(spec.split_terms)
+        for j, t in enumerate(spec.terms):
+            if not t.plain or t.signal == spec.output:
+                continue
+            first = min(u.lag for u in spec.terms if u.plain and u.signal == t.signal)
+            if t.lag == first and (t.signal in OUTPUTS or t.signal == "steer"):
+                wide.add(j)
+        if wide == set(spec.split_terms):
+            return [spec]
+        return [spec, dataclasses.replace(spec, split_terms=tuple(sorted(wide)))]
+
+    def _grow(self, spec, signals, lag, bounds, rho):
+        """HBT on one output, for each candidate partition and shrinkage; the best by validation score is kept."""
+        best = None
+        shrinkages = self.shrinkage if isinstance(self.shrinkage, (list, tuple)) else (self.shrinkage,)
+        for cand in self._candidate_partitions(spec):
+            u = narx_design(signals, cand, lag)
+            y = signals[cand.output][lag:]
+            score = None
+            if self.training == "simulation" and self.criterion == "validation":
+                score = self._holdout_free_run(cand, signals, lag, bounds, len(y))
+            for shrink in shrinkages:
+                net, hist = fit_hbt(u, y, max_leaves=self.max_leaves, smoothness=self.smoothness,
+                                    criterion=self.criterion, validation_fraction=self.validation_fraction,
+                                    patience=self.patience, min_improvement=self.min_improvement,
+                                    split_features=cand.split_terms, feature_names=cand.names,
+                                    divisions=self.divisions, ar_part=ARPart.from_spec(cand), rho_max=rho,
+                                    shrinkage=float(shrink), validation_score=score)
+                value = hist.validation_rmse[hist.n_leaves.index(hist.selected)]
+                if best is None or (np.isfinite(value) and value < best[0]):
+                    best = (value, cand, net, hist)
+        return best[1], best[2], best[3]
+
+    def _refine(self, spec, net, signals, lag, bounds, rho):
+        """Output-error refinement, accepted only where it pays on data it did not see: refined on the HBT's fit
+        rows, it must lower the hold-out's virtual-sensor error; then it is refined again on every training row.
+        Otherwise the one-step network stays (e.g. vx, whose free run integrates the slips and drifts: fitting
+        the training drive's drift does not carry over)."""
+        n_rows = len(signals[spec.output]) - lag
+        n_val = validation_rows(n_rows, self.criterion, self.validation_fraction)
+        report = {}
+        if n_val:
+            fit_part = {c: v[:lag + n_rows - n_val] for c, v in signals.items()}
+            trial = refine_output_error(net, spec, fit_part, lag, bounds, rho)
+            score = self._holdout_free_run(spec, signals, lag, bounds, n_rows)
+            before, after = score(net), score(net.with_theta(trial.theta))
+            report.update(holdout_free_run_rmse_one_step=before, holdout_free_run_rmse_refined=after)
+            if not after < before:
+                report["refined"] = False
+                return net, report
+            net = net.with_theta(trial.theta)
+        res = refine_output_error(net, spec, signals, lag, bounds, rho)
+        report.update(refined=True, free_run_mse_start=res.cost_start, free_run_mse_end=res.cost_end, nfev=res.nfev,
+                      projected_leaves=res.projected_leaves)
+        return net.with_theta(res.theta), report
+
+    def _holdout_free_run(self, spec, signals, lag, bounds, n_rows):
+        """The virtual-sensor RMSE of a candidate network on the HBT's hold-out rows (their own first ``lag``
+        rows as measured initial conditions)."""
+        first = lag + n_rows - validation_rows(n_rows, self.criterion, self.validation_fraction)
+        part = {c: v[first - lag:] for c, v in signals.items()}
+        y = part[spec.output][lag:]
+        out = spec.output
+
+        def score(net) -> float:
+            e = free_run({out: net}, {out: spec}, part, (out,), lag, bounds).estimate[out][lag:]
+            return float(np.sqrt(np.mean((e - y) ** 2)))
+        return score
 
     # ------------------------------------------------------------------ introspection
     def summary(self) -> dict:
         self._check_fitted()
         return {name: {"leaves": net.n_leaves, "regressors": self.specs_[name].names,
-                       "splits": net.describe_splits(), "fit_time_s": self.fit_time_.get(name)}
+                       "splits": net.describe_splits(), "fit_time_s": self.fit_time_.get(name),
+                       "training": self.training_report_.get(name)}
                 for name, net in self.networks_.items()}
 
     # ------------------------------------------------------------------ persistence
@@ -167,11 +334,13 @@ class VehicleIdentifier(Hyperparameters):
         self._check_fitted()
         params = self.get_params()
         if not isinstance(params["regressors"], str):
-            params["regressors"] = {k: s.to_dict() for k, s in self.specs_.items()}
+            params["regressors"] = {k: s.to_dict() for k, s in resolve_regressors(self.regressors).items()}
         return {"format": FORMAT, "version": VERSION, "params": params, "max_lag": self.max_lag_,
                 "n_train": self.n_train_,
+                "output_range": {o: list(r) for o, r in getattr(self, "output_range_", {}).items()},
                 "outputs": {name: {"regressors": self.specs_[name].to_dict(), "network": net.to_dict(),
                                    "history": self.history_[name].as_dict() if name in self.history_ else None,
+                                   "training": self.training_report_.get(name),
                                    "noise_var": self.noise_var_.get(name),
                                    "leaf_information": self.leaf_information_[name].tolist()
                                    if name in self.leaf_information_ else None}
@@ -188,6 +357,8 @@ class VehicleIdentifier(Hyperparameters):
             obj.networks_ = {name: LocalModelNetwork.from_dict(o["network"], source=f"{source} [{name}]")
                              for name, o in d["outputs"].items()}
             obj.max_lag_ = int(d["max_lag"])
+            if d.get("output_range"):
+                obj.output_range_ = {o: (float(r[0]), float(r[1])) for o, r in d["output_range"].items()}
             obj.noise_var_ = {name: float(o["noise_var"]) for name, o in d["outputs"].items()
                               if o.get("noise_var") is not None}
             obj.leaf_information_ = {}
@@ -197,6 +368,7 @@ class VehicleIdentifier(Hyperparameters):
                     q = net.n_features + 1
                     obj.leaf_information_[name] = np.asarray(o["leaf_information"], dtype=float).reshape(
                         net.n_leaves, q, q)
+            obj.training_report_ = {name: o["training"] for name, o in d["outputs"].items() if o.get("training")}
             obj.n_train_ = int(d.get("n_train", 0))
         except ModelFileError:
             raise
@@ -218,4 +390,4 @@ class VehicleIdentifier(Hyperparameters):
     @classmethod
     def load(cls, path) -> "VehicleIdentifier":
         """Read a file written by :meth:`save`; errors name the file and the problem."""
-        return cls.from_dict(load_json(path, FORMAT, (VERSION,)), source=str(path))
+        return cls.from_dict(load_json(path, FORMAT, READS), source=str(path))

@@ -32,11 +32,13 @@ def nmse(y, y_hat) -> float:
 
 
 def score_outputs(measured: dict, estimated: dict) -> dict:
-    """RMSE, NMSE and the number of scored rows for each output name present in both mappings."""
+    """RMSE, NMSE, the number of scored rows and the largest |estimate| among them, for each output name present in
+    both mappings."""
     out = {}
     for name, y in measured.items():
         if name not in estimated:
             continue
         yy, yh = _pair(y, estimated[name])
-        out[name] = {"rmse": rmse(yy, yh), "nmse": nmse(yy, yh), "n": int(yy.size)}
+        out[name] = {"rmse": rmse(yy, yh), "nmse": nmse(yy, yh), "n": int(yy.size),
+                     "max_abs": float(np.abs(yh).max()) if yh.size else float("nan")}
     return out

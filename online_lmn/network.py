@@ -27,15 +27,24 @@ import numpy as np
 
 from .exceptions import ModelFileError
 
-__all__ = ["LocalModelNetwork", "Split", "sigmoid"]
+__all__ = ["LocalModelNetwork", "Split", "Tree", "sigmoid", "splitting_function", "validities",
+           "validity_gradient", "stack_trees"]
 
 FORMAT = "online_lmn.LocalModelNetwork"
 VERSION = 1
+
+# rows per block in the batch validity product: keeps the gathered (rows, M, depth) block near 2 MiB
+_BLOCK_ELEMENTS = 1 << 18
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
     """Logistic function, overflow-free: ``1 / (1 + exp(-x)) = (1 + tanh(x / 2)) / 2``."""
     return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def splitting_function(z_axis: np.ndarray, center, steepness) -> np.ndarray:
+    """Eq. 13 for an axis-orthogonal split: ``psi = 1 / (1 + exp(-s (z_a - c)))``, the upper child's factor."""
+    return sigmoid(steepness * (z_axis - center))
 
 
 @dataclass
@@ -47,6 +56,135 @@ class Split:
     steepness: float  # s_j, 1 / scaled length
     lower: int  # child on the side z < c: node id; leaves are encoded as ~leaf_index (negative)
     upper: int  # child on the side z > c
+
+
+@dataclass(frozen=True)
+class Tree:
+    """A tree of splits as flat arrays: what the validity kernel needs, public so that callers may stack trees.
+
+    ``paths[i]`` lists, for leaf i, the columns of ``[psi_0 .. psi_J-1, 1 - psi_0 .. 1 - psi_J-1, 1]`` whose
+    product is the leaf's validity (eqs. 7-11); rows shorter than the deepest leaf are padded with the constant 1.
+    """
+
+    feature: np.ndarray  # (J,) axis of each split
+    center: np.ndarray  # (J,)
+    steepness: np.ndarray  # (J,)
+    paths: np.ndarray  # (M, depth) column indices
+
+    @property
+    def n_splits(self) -> int:
+        return int(self.feature.shape[0])
+
+    @property
+    def n_leaves(self) -> int:
+        return int(self.paths.shape[0])
+
+    @classmethod
+    def from_splits(cls, splits: list[Split], n_leaves: int) -> "Tree":
+        """Walk the tree from the root and record every leaf's path; errors name what is inconsistent."""
+        j = len(splits)
+        paths: list[list[int] | None] = [None] * n_leaves
+
+        def walk(node: int, path: list[int]) -> None:
+            if node < 0:
+                leaf = ~node
+                if not 0 <= leaf < n_leaves or paths[leaf] is not None:
+                    raise ValueError(f"tree refers to leaf {leaf} twice or out of range")
+                paths[leaf] = path
+                return
+            if node >= j:
+                raise ValueError(f"tree refers to missing split {node}")
+            s = splits[node]
+            walk(s.lower, path + [j + node])
+            walk(s.upper, path + [node])
+
+        walk(0 if j else ~0, [])
+        missing = [i for i, pth in enumerate(paths) if pth is None]
+        if missing:
+            raise ValueError(f"leaves {missing} are not reachable from the root")
+        depth = max(1, max(len(pth) for pth in paths))
+        arr = np.full((n_leaves, depth), 2 * j, dtype=np.intp)
+        for i, pth in enumerate(paths):
+            arr[i, :len(pth)] = pth
+        return cls(np.array([s.feature for s in splits], dtype=np.intp),
+                   np.array([s.center for s in splits], dtype=float),
+                   np.array([s.steepness for s in splits], dtype=float), arr)
+
+
+def _columns(tree: Tree, z: np.ndarray) -> np.ndarray:
+    """``[psi, 1 - psi, 1]`` of every split (eq. 13) for one sample (p,) or a batch (n, p)."""
+    psi = splitting_function(z[..., tree.feature], tree.center, tree.steepness)
+    return np.concatenate((psi, 1.0 - psi, np.ones(psi.shape[:-1] + (1,))), axis=-1)
+
+
+def validities(z: np.ndarray, tree: Tree) -> np.ndarray:
+    """Validity of every leaf (eqs. 7-11, 13): the product of the splitting functions on its path.
+
+    The one implementation of the validity functions; every caller (the network's batch and single-sample
+    paths, the online learner's stack of networks, the free run) uses it.
+
+    Parameters
+    ----------
+    z : ndarray, shape (p,) or (n, p)
+        Scaled inputs.
+    tree : Tree
+
+    Returns
+    -------
+    ndarray, shape (M,) or (n, M)
+        Rows sum to one (eq. 12). Batches are processed in blocks of rows, so memory is O(n (M + J)) plus one
+        block, not O(n M depth).
+    """
+    if tree.n_splits == 0:
+        return np.ones(z.shape[:-1] + (tree.n_leaves,))
+    cols = _columns(tree, z)
+    if z.ndim == 1:
+        return cols[tree.paths].prod(axis=1)
+    n = cols.shape[0]
+    rows = max(1, _BLOCK_ELEMENTS // tree.paths.size)
+    if n <= rows:
+        return cols[:, tree.paths].prod(axis=2)
+    out = np.empty((n, tree.n_leaves))
+    for s in range(0, n, rows):
+        out[s:s + rows] = cols[s:s + rows][:, tree.paths].prod(axis=2)
+    return out
+
+
+def validity_gradient(z: np.ndarray, tree: Tree, axis: int, phi: np.ndarray | None = None) -> np.ndarray:
+    """``d Phi_i / d z_axis`` of one sample (p,), shape (M,).
+
+    From eqs. 7-11 and 13: ``d ln psi / dz = s (1 - psi)`` and ``d ln (1 - psi) / dz = -s psi``, summed over the
+    splits on the leaf's path that divide ``axis``, times Phi_i. Used by output-error training when an output's
+    own lag schedules its network.
+    """
+    if phi is None:
+        phi = validities(z, tree)
+    if tree.n_splits == 0:
+        return np.zeros(tree.n_leaves)
+    psi = splitting_function(z[tree.feature], tree.center, tree.steepness)
+    on_axis = tree.feature == axis
+    dlog = np.concatenate((np.where(on_axis, tree.steepness * (1.0 - psi), 0.0),
+                           np.where(on_axis, -tree.steepness * psi, 0.0), [0.0]))
+    return phi * dlog[tree.paths].sum(axis=1)
+
+
+def stack_trees(trees: list[Tree], feature_offsets: list[int]) -> Tree:
+    """Several networks' trees as one: features shifted by each network's offset into a concatenated input
+    vector, paths renumbered into the concatenated columns ``[psi_all, 1 - psi_all, 1]``. The validities of the
+    stacked tree, evaluated on the concatenated scaled inputs, are the networks' validities side by side."""
+    j_all = sum(t.n_splits for t in trees)
+    depth = max(t.paths.shape[1] for t in trees)
+    blocks, base = [], 0
+    for t in trees:
+        j = t.n_splits
+        p = t.paths
+        g = np.where(p == 2 * j, 2 * j_all, np.where(p >= j, j_all + base + (p - j), base + p))
+        pad = np.full((p.shape[0], depth - p.shape[1]), 2 * j_all, dtype=np.intp)
+        blocks.append(np.hstack([g, pad]).astype(np.intp))
+        base += j
+    return Tree(np.concatenate([t.feature + off for t, off in zip(trees, feature_offsets)]).astype(np.intp),
+                np.concatenate([t.center for t in trees]), np.concatenate([t.steepness for t in trees]),
+                np.vstack(blocks))
 
 
 @dataclass
@@ -64,6 +202,11 @@ class LocalModelNetwork:
     splits : list of Split
         Inner nodes; ``splits[0]`` is the root (empty for a single global linear model).
     feature_names : list of str, optional
+
+    Attributes
+    ----------
+    tree : Tree
+        The splits as flat arrays (rebuilt by :meth:`compile`).
     """
 
     offset: np.ndarray
@@ -92,40 +235,22 @@ class LocalModelNetwork:
         return self.theta.shape[0]
 
     def compile(self) -> None:
-        """Precompute the arrays of the vectorised forward pass; call after changing the tree."""
-        p, m, j = self.n_features, self.n_leaves, len(self.splits)
+        """Check the shapes and rebuild :attr:`tree`; call after changing the splits."""
+        p, m = self.n_features, self.n_leaves
         if self.theta.shape != (m, p + 1) or self.lower.shape != (m, p) or self.upper.shape != (m, p):
             raise ValueError(f"inconsistent shapes: theta {self.theta.shape}, lower {self.lower.shape}, "
                              f"upper {self.upper.shape} for {p} features")
-        self._feat = np.array([s.feature for s in self.splits], dtype=np.intp)
-        self._center = np.array([s.center for s in self.splits], dtype=float)
-        self._steep = np.array([s.steepness for s in self.splits], dtype=float)
-        # paths: for leaf i, indices into the columns [psi_0..psi_J-1, 1-psi_0..1-psi_J-1, 1]
-        paths: list[list[int]] = [[] for _ in range(m)]
-        seen = np.zeros(m, dtype=bool)
+        if any(not 0 <= s.feature < p for s in self.splits):
+            raise ValueError(f"a split divides an axis outside the {p} inputs")
+        self.tree = Tree.from_splits(self.splits, m)
 
-        def walk(node: int, path: list[int]) -> None:
-            if node < 0:
-                leaf = ~node
-                if not 0 <= leaf < m or seen[leaf]:
-                    raise ValueError(f"tree refers to leaf {leaf} twice or out of range")
-                seen[leaf] = True
-                paths[leaf] = path
-                return
-            if node >= j:
-                raise ValueError(f"tree refers to missing split {node}")
-            s = self.splits[node]
-            walk(s.lower, path + [j + node])
-            walk(s.upper, path + [node])
-
-        walk(0 if j else ~0, [])
-        if not seen.all():
-            raise ValueError(f"leaves {np.flatnonzero(~seen).tolist()} are not reachable from the root")
-        depth = max((len(pth) for pth in paths), default=0)
-        self._paths = np.full((m, max(depth, 1)), 2 * j, dtype=np.intp)
-        for i, pth in enumerate(paths):
-            self._paths[i, :len(pth)] = pth
-        self._depth = depth
+    def with_theta(self, theta: np.ndarray) -> "LocalModelNetwork":
+        """The same structure with other local model parameters (scaled coordinates)."""
+        return LocalModelNetwork(offset=self.offset.copy(), scale=self.scale.copy(),
+                                 theta=np.array(theta, dtype=float), lower=self.lower.copy(), upper=self.upper.copy(),
+                                 splits=[Split(s.feature, s.center, s.steepness, s.lower, s.upper)
+                                         for s in self.splits],
+                                 feature_names=list(self.feature_names) if self.feature_names else None)
 
     # ------------------------------------------------------------------ forward pass
     def transform(self, u: np.ndarray) -> np.ndarray:
@@ -133,26 +258,8 @@ class LocalModelNetwork:
         return (np.asarray(u, dtype=float) - self.offset) / self.scale
 
     def validity_scaled(self, z: np.ndarray) -> np.ndarray:
-        """Validities (n, M) of scaled inputs ``z`` (n, p).
-
-        Walks the tree from the root, multiplying each node's validity by psi_j or 1 - psi_j (eqs. 7-11, 13):
-        memory O(n (M + depth)), where gathering every path's factors at once would need O(n M depth).
-        """
-        n = z.shape[0]
-        if not self.splits:
-            return np.ones((n, 1))
-        phi = np.empty((n, self.n_leaves))
-        stack = [(0, None)]  # (node, its validity; None for the root's 1)
-        while stack:
-            node, v = stack.pop()
-            if node < 0:
-                phi[:, ~node] = 1.0 if v is None else v
-                continue
-            s = self.splits[node]
-            psi = sigmoid(s.steepness * (z[:, s.feature] - s.center))  # eq. 13
-            stack.append((s.lower, 1.0 - psi if v is None else v * (1.0 - psi)))
-            stack.append((s.upper, psi if v is None else v * psi))
-        return phi
+        """Validities (n, M) of scaled inputs ``z`` (n, p) (:func:`validities`)."""
+        return validities(np.atleast_2d(z), self.tree)
 
     def validity(self, u: np.ndarray) -> np.ndarray:
         """Validity functions Phi_i(u) of every leaf, shape (n, M); rows sum to one (eq. 12)."""
@@ -167,23 +274,19 @@ class LocalModelNetwork:
     def predict(self, u: np.ndarray) -> np.ndarray:
         """Network output for a batch (eq. 1), shape (n,)."""
         z = self.transform(np.atleast_2d(u))
-        phi = self.validity_scaled(z)
+        phi = validities(z, self.tree)
         f = self.theta[:, 0] + z @ self.theta[:, 1:].T
         return np.einsum("ij,ij->i", phi, f)
 
     def predict_one(self, u: np.ndarray) -> float:
         """Network output for one sample (eq. 1) without batch overhead."""
         z = (np.asarray(u, dtype=float) - self.offset) / self.scale
-        phi = self.validity_one_scaled(z)
+        phi = validities(z, self.tree)
         return float(phi @ (self.theta[:, 0] + self.theta[:, 1:] @ z))
 
     def validity_one_scaled(self, z: np.ndarray) -> np.ndarray:
         """Validities (M,) of one scaled sample ``z`` (p,)."""
-        if not self.splits:
-            return np.ones(1)
-        psi = sigmoid(self._steep * (z[self._feat] - self._center))
-        cols = np.concatenate([psi, 1.0 - psi, [1.0]])
-        return cols[self._paths].prod(axis=1)
+        return validities(np.asarray(z, dtype=float), self.tree)
 
     # ------------------------------------------------------------------ introspection
     def leaf_parameters(self, physical: bool = True) -> np.ndarray:

@@ -6,15 +6,17 @@ in every error.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import tempfile
 from pathlib import Path
 
-from .exceptions import ModelFileError
+from .exceptions import LMNError, ModelFileError
 
-__all__ = ["dump_json_atomic", "load_json"]
+__all__ = ["dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict", "online_state_from_dict",
+           "dump_online_state", "load_online_state"]
 
 
 def _finite_only(obj):
@@ -80,4 +82,107 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
     if obj.get("version") not in supported_versions:
         raise ModelFileError(f"{path}: {expected_format} version {obj.get('version')!r} is not supported "
                              f"(this online_lmn reads version(s) {list(supported_versions)})")
+    return obj
+
+
+# ---------------------------------------------------------------------------------------------- online state
+ONLINE_FORMAT = "online_lmn.OnlineIdentifier"
+ONLINE_VERSION = 2
+ONLINE_READS = (1, 2)
+_STATE_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_", "validity_", "last_valid_",
+                 "last_estimate_")
+
+
+def model_fingerprint(identifier) -> str:
+    """sha256 of the model's canonical JSON: what an online state file names as the model it belongs to."""
+    text = json.dumps(identifier.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _plain(a) -> list:
+    import numpy as np
+    return [None if isinstance(v, float) and not math.isfinite(v) else v for v in np.asarray(a).ravel().tolist()]
+
+
+def online_state_to_dict(online) -> dict:
+    """The learned state of an :class:`~online_lmn.online.OnlineIdentifier` as plain data.
+
+    It names its model by :func:`model_fingerprint` instead of embedding it; its hyperparameters are kept
+    (without the model) so a resumed learner continues exactly.
+    """
+    params = {k: v for k, v in online.get_params().items() if k != "identifier"}
+    state = {k.rstrip("_"): _plain(getattr(online, k)) for k in _STATE_ARRAYS}
+    lags, exc = online.lags_, online.excitation_
+    state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
+                 input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
+                 counters=dict(online.counters_))
+    return {"format": ONLINE_FORMAT, "version": ONLINE_VERSION, "params": params,
+            "model_sha256": model_fingerprint(online.identifier), "state": state}
+
+
+def dump_online_state(online, path) -> Path:
+    """:func:`online_state_to_dict` as versioned JSON, written atomically."""
+    return dump_json_atomic(online_state_to_dict(online), path)
+
+
+def load_online_state(cls, path, identifier=None):
+    """Resume an online learner from :func:`dump_online_state`'s file; errors name the file and the problem."""
+    return online_state_from_dict(cls, load_json(path, ONLINE_FORMAT, ONLINE_READS), identifier, str(path))
+
+
+def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"):
+    """Inverse of :func:`online_state_to_dict`.
+
+    ``identifier`` must be the model the state was learned on: a state of another model is refused. A version-1
+    state embeds its model and needs none (given one, it must be the same model).
+    """
+    import numpy as np
+
+    from .identifier import VehicleIdentifier
+    try:
+        params = dict(d["params"])
+        if d["version"] == 1:
+            embedded = VehicleIdentifier.from_dict(d["identifier"], source=source)
+            if identifier is not None and model_fingerprint(identifier) != model_fingerprint(embedded):
+                raise ModelFileError(f"{source}: this online state belongs to another model than the one given")
+            identifier, want = embedded, None
+        else:
+            want = d["model_sha256"]
+        if identifier is None:
+            raise ModelFileError(f"{source}: an online state needs its model: OnlineIdentifier.load(path, model)")
+        if want is not None and model_fingerprint(identifier) != want:
+            raise ModelFileError(f"{source}: this online state was learned on another model (sha256 {want[:12]}..., "
+                                 f"the given model is {model_fingerprint(identifier)[:12]}...)")
+        obj = cls(identifier, **params)
+        st = d["state"]
+
+        def arr(key, like, dtype=float):
+            vals = [math.nan if v is None else v for v in st[key]]
+            a = np.asarray(vals, dtype=dtype)
+            if a.size != np.size(like):
+                raise ValueError(f"state {key!r} has {a.size} values, expected {np.size(like)}")
+            return a.reshape(np.shape(like))
+        v1 = {"seed_trace": "trace_max", "history_measured": "history_ok"}  # version-1 names
+        for k in _STATE_ARRAYS:
+            key = k.rstrip("_")
+            if key == "seed_trace" and "seed_trace" not in st:  # version 1 kept the bound itself
+                setattr(obj, k, arr("trace_max", obj.seed_trace_) / obj.trace_factor)
+                continue
+            setattr(obj, k, arr(key, getattr(obj, k), np.int64 if k == "n_updates_" else float))
+        obj.lags_.values = arr("history", obj.lags_.values)
+        obj.lags_.measured = arr("history_measured" if "history_measured" in st else v1["history_measured"],
+                                 obj.lags_.measured, bool)
+        obj.lags_.filled = int(st["filled"])
+        obj.excitation_.mean_ = arr("input_mean", obj.excitation_.mean_)
+        obj.excitation_.var_ = arr("input_var", obj.excitation_.var_)
+        obj.excitation_.seen_ = bool(st["input_seen"])
+        obj.counters_ = dict(obj.counters_, **{k: int(v) for k, v in st["counters"].items()})
+    except ModelFileError:
+        raise
+    except (KeyError, TypeError, ValueError, LMNError) as err:
+        raise ModelFileError(f"{source}: corrupt online state: {type(err).__name__}: {err}") from err
+    bad = [k for k, a in (("theta", obj.theta_), ("P", obj.P_), ("history", obj.lags_.values),
+                          ("input_var", obj.excitation_.var_)) if not np.all(np.isfinite(a))]
+    if bad:
+        raise ModelFileError(f"{source}: corrupt online state: non-finite values in {bad}")
     return obj

@@ -9,16 +9,23 @@ Presets
     Exactly the seed paper's Table 1: for y in (vx, ay, r):
     y(k-1), SFRT(k-1), SFRT(k-2), SFLT(k-1), SFLT(k-2), delta(k-1). All regressors span the partition.
 ``extended``
-    Ours, designed to come as close as we can to the sensor-noise floor:
+    Ours, designed to come as close as we can to the sensor-noise floor, one step ahead and as a virtual sensor:
 
     - inputs of the current sample (lag 0): at tick k the slips and steering of tick k are on the bus before the
       outputs are estimated, and ay is an *algebraic* function of the current steering (tyre forces act at once);
     - two lags of the own output, and the other outputs' first lags as states (ay depends on vy and r, which the
       past ay and r carry; yaw dynamics couple to ay), so the network sees the vehicle's state rather than having
       to infer it;
+    - the kinematic terms ``vx(k-1)*yaw_rate(k-1)`` (for ay) and ``ay(k-1)/vx(k-1)`` (for the yaw rate): in a
+      quasi-steady turn ``ay = vx r``, a relation no local linear model in vx and r can carry across speeds. They
+      let the model generalise to speeds and steering its training drive never combined, and make either output a
+      good virtual sensor of the other;
     - vx(k-1) as the only partition (scheduling) input of ay and yaw_rate: the bicycle model's coefficients scale
       with 1 / vx, which a local linear model per speed band captures; the other regressors act linearly in each
       band. vx's own network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
+
+Both presets take the driven wheels' slips (:data:`DRIVES`: front for ``fwd``, the paper's car; rear for ``rwd``;
+all four for ``awd``).
 """
 
 from __future__ import annotations
@@ -26,21 +33,53 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-import numpy as np
 
 from .exceptions import ConfigurationError
-from .schema import INPUTS, OUTPUTS
+from .schema import INPUTS, OPTIONAL, OUTPUTS
 
-__all__ = ["Term", "RegressorSpec", "PRESETS", "resolve_regressors", "max_lag", "regressor_matrix"]
+__all__ = ["Term", "V_MIN", "RegressorSpec", "PRESETS", "PRESET_NAMES", "DRIVES", "preset", "resolve_regressors",
+           "max_lag", "signals_used"]
+
+SIGNALS = INPUTS + OPTIONAL + OUTPUTS
+
+
+V_MIN = 1.0
+"""m/s: a divisor ``vx`` is floored here (the kinematic terms' 1 / vx is meaningless when the car stands)."""
+
+
+def _lagged(signal: str, lag: int) -> str:
+    return f"{signal}(k)" if lag == 0 else f"{signal}(k-{lag})"
 
 
 @dataclass(frozen=True)
 class Term:
+    """A regressor: ``signal(k - lag)``, optionally times or divided by further lagged signals.
+
+    ``factors`` holds ``(signal, lag, power)`` with power +1 (times) or -1 (divided by; only ``vx``, floored at
+    :data:`V_MIN`), e.g. ``vx(k-1)*yaw_rate(k-1)`` or ``ay(k-1)/vx(k-1)``: the kinematic relations
+    ``ay = dvy/dt + vx r`` and ``r = (ay - dvy/dt) / vx`` as regressors of a local linear model.
+    """
+
     signal: str
     lag: int
+    factors: tuple = ()
+
+    @property
+    def parts(self) -> tuple:
+        """Every factor as ``(signal, lag, power)``, this term's own first."""
+        return ((self.signal, self.lag, 1),) + tuple(self.factors)
+
+    @property
+    def plain(self) -> bool:
+        return not self.factors
+
+    @property
+    def max_lag(self) -> int:
+        return max(lag for _, lag, _ in self.parts)
 
     def __str__(self) -> str:
-        return f"{self.signal}(k)" if self.lag == 0 else f"{self.signal}(k-{self.lag})"
+        return _lagged(self.signal, self.lag) + "".join(("*" if p > 0 else "/") + _lagged(s, lag)
+                                                        for s, lag, p in self.factors)
 
 
 @dataclass(frozen=True)
@@ -57,54 +96,90 @@ class RegressorSpec:
 
     @property
     def max_lag(self) -> int:
-        return max(t.lag for t in self.terms)
+        return max(t.max_lag for t in self.terms)
 
     def to_dict(self) -> dict:
-        return {"output": self.output, "terms": [[t.signal, t.lag] for t in self.terms],
+        return {"output": self.output,
+                "terms": [[t.signal, t.lag] + ([[list(f) for f in t.factors]] if t.factors else [])
+                          for t in self.terms],
                 "split_terms": list(self.split_terms) if self.split_terms is not None else None}
 
     @classmethod
     def from_dict(cls, d: dict) -> "RegressorSpec":
-        return _validated(cls(d["output"], tuple(Term(str(s), int(lag)) for s, lag in d["terms"]),
-                              tuple(int(i) for i in d["split_terms"]) if d.get("split_terms") is not None
-                              else None))
+        terms = tuple(Term(str(t[0]), int(t[1]), tuple((str(f[0]), int(f[1]), int(f[2])) for f in t[2])
+                           if len(t) > 2 else ()) for t in d["terms"])
+        return _validated(cls(d["output"], terms, tuple(int(i) for i in d["split_terms"])
+                              if d.get("split_terms") is not None else None))
 
 
 def _t(*pairs) -> tuple[Term, ...]:
     return tuple(Term(s, lag) for s, lag in pairs)
 
 
-def _paper(y: str) -> RegressorSpec:
-    # Table 1: y(k-1), SFRT(k-1), SFRT(k-2), SFLT(k-1), SFLT(k-2), delta(k-1)
-    return RegressorSpec(y, _t((y, 1), ("slip_fr", 1), ("slip_fr", 2), ("slip_fl", 1), ("slip_fl", 2),
-                               ("steer", 1)))
+DRIVES = {"fwd": ("slip_fl", "slip_fr"), "rwd": ("slip_rl", "slip_rr"),
+          "awd": ("slip_fl", "slip_fr", "slip_rl", "slip_rr")}
+"""The driven wheels' slips by drive layout: the presets' slip regressors (the undriven wheels roll freely, so
+their slips carry little; in the paper's data set they were zero by construction)."""
 
 
-PRESETS: dict[str, dict[str, RegressorSpec]] = {
-    "paper": {y: _paper(y) for y in OUTPUTS},
-    "extended": {
-        "vx": RegressorSpec("vx", _t(("vx", 1), ("vx", 2), ("slip_fl", 0), ("slip_fl", 1), ("slip_fr", 0),
-                                     ("slip_fr", 1), ("yaw_rate", 1), ("ay", 1)), split_terms=(0, 2, 4)),
+def _paper(y: str, slips) -> RegressorSpec:
+    # Table 1: y(k-1), SFRT(k-1), SFRT(k-2), SFLT(k-1), SFLT(k-2), delta(k-1); right before left on each axle
+    right_first = [s for pair in zip(slips[1::2], slips[0::2]) for s in pair]
+    slip_terms = [(s, lag) for s in right_first for lag in (1, 2)]
+    return RegressorSpec(y, _t((y, 1), *slip_terms, ("steer", 1)))
+
+
+def _extended(slips) -> dict[str, RegressorSpec]:
+    ns = len(slips)
+    vx_slips = [(s, lag) for s in slips for lag in (0, 1)]
+    return {
+        "vx": RegressorSpec("vx", _t(("vx", 1), ("vx", 2), *vx_slips, ("yaw_rate", 1), ("ay", 1)),
+                            split_terms=(0,) + tuple(2 + 2 * i for i in range(ns))),
         "ay": RegressorSpec("ay", _t(("vx", 1), ("ay", 1), ("ay", 2), ("yaw_rate", 1), ("yaw_rate", 2),
-                                     ("steer", 0), ("steer", 1), ("steer", 2)), split_terms=(0,)),
+                                     ("steer", 0), ("steer", 1), ("steer", 2))
+                            + (Term("vx", 1, (("yaw_rate", 1, 1),)),), split_terms=(0,)),
         "yaw_rate": RegressorSpec("yaw_rate", _t(("vx", 1), ("yaw_rate", 1), ("yaw_rate", 2), ("ay", 1),
-                                                 ("steer", 0), ("steer", 1), ("steer", 2), ("slip_fl", 0),
-                                                 ("slip_fr", 0)), split_terms=(0,)),
-    },
-}
+                                                 ("steer", 0), ("steer", 1), ("steer", 2),
+                                                 *((s, 0) for s in slips))
+                                  + (Term("ay", 1, (("vx", 1, -1),)),), split_terms=(0,)),
+    }
+
+
+def preset(name: str, drive: str = "fwd") -> dict[str, RegressorSpec]:
+    """The regressors of preset ``name`` for a car with ``drive`` (``fwd``, ``rwd``, ``awd``): the driven wheels'
+    slips take the place of the front slips of the paper's front-wheel-drive car."""
+    if drive not in DRIVES:
+        raise ConfigurationError(f"unknown drive {drive!r}; drives are {sorted(DRIVES)} (front, rear, all wheels)")
+    if name not in PRESET_NAMES:
+        raise ConfigurationError(f"unknown regressor preset {name!r}; presets are {list(PRESET_NAMES)}")
+    slips = DRIVES[drive]
+    if name == "paper":
+        return {y: _paper(y, slips) for y in OUTPUTS}
+    return _extended(slips)
+
+
+PRESET_NAMES = ("paper", "extended")
+PRESETS: dict[str, dict[str, RegressorSpec]] = {name: preset(name, "fwd") for name in PRESET_NAMES}
+"""The front-wheel-drive presets (the paper's car): ``paper`` is Table 1, ``extended`` ours."""
 
 _TERM_RE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*\(\s*k\s*(?:-\s*(\d+))?\s*\)\s*$")
 
 
 def parse_term(term) -> Term:
-    """``"vx(k-1)"``, ``"steer(k)"``, ``("vx", 1)`` or a :class:`Term`."""
+    """``"vx(k-1)"``, ``"steer(k)"``, ``"vx(k-1)*yaw_rate(k-1)"``, ``"ay(k-1)/vx(k-1)"``, ``("vx", 1)`` or a
+    :class:`Term`."""
     if isinstance(term, Term):
         return term
     if isinstance(term, str):
-        m = _TERM_RE.match(term)
-        if not m:
-            raise ConfigurationError(f"cannot read regressor {term!r}: write it as 'signal(k-LAG)' or 'signal(k)'")
-        return Term(m.group(1), int(m.group(2) or 0))
+        pieces = re.split(r"([*/])", term)
+        parts = []
+        for i in range(0, len(pieces), 2):
+            m = _TERM_RE.match(pieces[i])
+            if not m:
+                raise ConfigurationError(f"cannot read regressor {term!r}: write it as 'signal(k-LAG)' or "
+                                         "'signal(k)', optionally times ('*') or divided by ('/') more of them")
+            parts.append((m.group(1), int(m.group(2) or 0), -1 if i and pieces[i - 1] == "/" else 1))
+        return Term(parts[0][0], parts[0][1], tuple(parts[1:]))
     try:
         s, lag = term
         return Term(str(s), int(lag))
@@ -118,12 +193,19 @@ def _validated(spec: RegressorSpec) -> RegressorSpec:
     if not spec.terms:
         raise ConfigurationError(f"{spec.output}: no regressors")
     for t in spec.terms:
-        if t.signal not in INPUTS + OUTPUTS:
-            raise ConfigurationError(f"{spec.output}: unknown signal {t.signal!r} in regressor {t}; "
-                                     f"signals are {list(INPUTS + OUTPUTS)}")
-        if t.lag < 0 or (t.signal in OUTPUTS and t.lag < 1):
-            raise ConfigurationError(f"{spec.output}: regressor {t} is not known at estimation time "
-                                     f"(outputs need lag >= 1, inputs lag >= 0)")
+        for sig, lag, power in t.parts:
+            if sig not in SIGNALS:
+                raise ConfigurationError(f"{spec.output}: unknown signal {sig!r} in regressor {t}; "
+                                         f"signals are {list(SIGNALS)}")
+            if lag < 0 or (sig in OUTPUTS and lag < 1):
+                raise ConfigurationError(f"{spec.output}: regressor {t} is not known at estimation time "
+                                         f"(outputs need lag >= 1, inputs lag >= 0)")
+            if power not in (1, -1) or (power < 0 and sig != "vx"):
+                raise ConfigurationError(f"{spec.output}: regressor {t}: only vx may divide (and powers are "
+                                         "+1 or -1)")
+        if t.factors and spec.output in {sig for sig, _, _ in t.parts}:
+            raise ConfigurationError(f"{spec.output}: regressor {t}: a product term may not contain the output "
+                                     "itself (its own lags stay plain, so that its dynamics stay checkable)")
     if len(set(spec.terms)) != len(spec.terms):
         raise ConfigurationError(f"{spec.output}: a regressor is listed twice")
     if spec.split_terms is not None and any(not 0 <= i < len(spec.terms) for i in spec.split_terms):
@@ -131,12 +213,11 @@ def _validated(spec: RegressorSpec) -> RegressorSpec:
     return spec
 
 
-def resolve_regressors(regressors="paper") -> dict[str, RegressorSpec]:
-    """A preset name, or a mapping ``output -> list of terms`` (or ``{"terms": [...], "split": [...]}``)."""
+def resolve_regressors(regressors="paper", drive: str = "fwd") -> dict[str, RegressorSpec]:
+    """A preset name (its slips those of the ``drive``), or a mapping ``output -> list of terms`` (or
+    ``{"terms": [...], "split": [...]}``), which names its slips itself."""
     if isinstance(regressors, str):
-        if regressors not in PRESETS:
-            raise ConfigurationError(f"unknown regressor preset {regressors!r}; presets are {sorted(PRESETS)}")
-        return dict(PRESETS[regressors])
+        return preset(regressors, drive)
     if not isinstance(regressors, dict) or not regressors:
         raise ConfigurationError("regressors must be a preset name or a mapping output -> terms")
     out = {}
@@ -163,8 +244,7 @@ def max_lag(specs: dict[str, RegressorSpec]) -> int:
     return max(s.max_lag for s in specs.values())
 
 
-def regressor_matrix(signals: dict[str, np.ndarray], spec: RegressorSpec, start: int) -> np.ndarray:
-    """Rows k = start..n-1 of the regressors: column j is ``signals[term_j.signal][k - term_j.lag]``."""
-    n = len(signals[spec.terms[0].signal])
-    cols = [np.asarray(signals[t.signal], dtype=float)[start - t.lag:n - t.lag] for t in spec.terms]
-    return np.column_stack(cols) if cols else np.empty((max(n - start, 0), 0))
+def signals_used(specs: dict[str, RegressorSpec]) -> tuple[str, ...]:
+    """Every signal the specs read or estimate, in schema order: the columns a drive must have."""
+    used = {sig for s in specs.values() for t in s.terms for sig, _, _ in t.parts} | set(specs)
+    return tuple(c for c in SIGNALS if c in used)

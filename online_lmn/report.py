@@ -1,23 +1,17 @@
-"""The seed paper's study on a drive: LMN vs linear ARX vs MLP, tables and figures (an edge: plots, files).
-
-Protocol (section 4): the first 70 % of the rows train, the last 30 % test; RMSE and NMSE (eqs. 15-17) on the test
-part, in one-step (NARX, as the paper reports) and simulation (free-run) mode, for both regressor presets.
+"""Tables and figures of the studies (:mod:`online_lmn.studies`): an edge, plots and text only.
 """
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .baselines import MLPIdentifier, linear_arx
-from .identifier import MODES, VehicleIdentifier
-from .metrics import score_outputs
 from .schema import INPUTS, OUTPUTS, UNITS
 
-__all__ = ["PAPER_RESULTS", "split_train_test", "offline_study", "format_offline_table", "plot_paper_figures"]
+__all__ = ["PAPER_RESULTS", "format_offline_table", "format_virtual_sensor_table", "format_online_table",
+           "plot_paper_figures", "plot_virtual_sensor", "plot_drift", "jsonable_results"]
 
 # Table 2-4 of the paper (test data): RMSE, NMSE and size of the LMN; RMSE, NMSE of the MLP
 PAPER_RESULTS = {
@@ -26,85 +20,62 @@ PAPER_RESULTS = {
     "yaw_rate": {"lmn_rmse": 0.0012, "lmn_nmse": 0.0090, "mlp_rmse": 0.0041, "mlp_nmse": 0.1097, "leaves": 4},
 }
 
-MODEL_NAMES = ("LMN", "ARX", "MLP")
 
+def format_offline_table(study: dict, noise_std: dict | None = None) -> str:
+    """A text table like the paper's Tables 2-4, every mode side by side, the paper's own figures beside ours.
 
-def split_train_test(df: pd.DataFrame, train_fraction: float = 0.7) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """First ``train_fraction`` of the rows, and the rest (time order kept)."""
-    k = int(round(train_fraction * len(df)))
-    return df.iloc[:k].reset_index(drop=True), df.iloc[k:].reset_index(drop=True)
-
-
-def _models(preset: str, with_mlp: bool) -> dict:
-    models = {"LMN": VehicleIdentifier(preset), "ARX": linear_arx(preset)}
-    if with_mlp:
-        models["MLP"] = MLPIdentifier(preset)
-    return models
-
-
-def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: bool = True, progress=None) -> dict:
-    """Fit every model on the first 70 %, score it on the last 30 %; returns results and the fitted models.
-
-    Returns
-    -------
-    dict
-        ``results[preset][model]`` = ``{"fit_time_s", "leaves": {output: M}, "scores": {mode: {output: {rmse,
-        nmse, n}}}}``; ``models[preset][model]`` the fitted identifiers; ``predictions[preset][model][mode]`` the
-        test predictions.
+    ``fit s`` is the time to fit all three networks of the model (the same figure on each output's row).
     """
-    train, test = split_train_test(df)
-    results, fitted, predictions = {}, {}, {}
-    for preset in presets:
-        results[preset], fitted[preset], predictions[preset] = {}, {}, {}
-        for name, model in _models(preset, with_mlp).items():
-            if progress:
-                progress(f"{preset}: fitting {name}")
-            t0 = time.perf_counter()
-            model.fit(train)
-            fit_time = time.perf_counter() - t0
-            scores, preds = {}, {}
-            for mode in MODES:
-                pred = model.predict(test, mode)
-                preds[mode] = pred
-                scores[mode] = _score(test, pred)
-            results[preset][name] = {"fit_time_s": fit_time,
-                                     "leaves": {c: int(model.networks_[c].n_leaves) for c in OUTPUTS},
-                                     "scores": scores}
-            if name == "MLP":
-                results[preset][name]["description"] = model.describe()
-            fitted[preset][name] = model
-            predictions[preset][name] = preds
-    return {"results": results, "models": fitted, "predictions": predictions, "train": train, "test": test}
-
-
-def _score(test: pd.DataFrame, pred: pd.DataFrame, rows: slice = slice(None)) -> dict:
-    """RMSE, NMSE, n of every output over ``rows``."""
-    return score_outputs({c: test[c].to_numpy()[rows] for c in OUTPUTS}, {c: pred[c].to_numpy()[rows] for c in OUTPUTS})
-
-
-def format_offline_table(results: dict, noise_std: dict | None = None) -> str:
-    """A text table like the paper's Tables 2-4, the paper's own figures beside ours."""
+    results = study["results"]
     lines = []
-    head = (f"{'output':<9} {'preset':<9} {'model':<5} {'leaves':>6} {'fit s':>7} | {'1-step RMSE':>11} "
-            f"{'NMSE':>8} | {'sim. RMSE':>10} {'NMSE':>8} | {'paper RMSE':>10} {'NMSE':>7}")
+    head = (f"{'output':<9} {'preset':<9} {'model':<7} {'leaves':>6} {'fit s':>6} | {'1-step RMSE':>11} "
+            f"{'NMSE':>8} | {'virt.sensor':>11} {'NMSE':>8} {'max|est|':>8} | {'sim. RMSE':>10} | "
+            f"{'paper RMSE':>10} {'NMSE':>7}")
     lines.append(head)
     lines.append("-" * len(head))
+    st = study.get("single_track")
     for out in OUTPUTS:
         for preset, per_model in results.items():
             for name, r in per_model.items():
-                one, sim = r["scores"]["one-step"][out], r["scores"]["simulation"][out]
+                one, vs, sim = (r["scores"][m][out] for m in ("one-step", "virtual-sensor", "simulation"))
                 paper = ""
                 if preset == "paper" and name in ("LMN", "MLP"):
                     key = name.lower()
                     paper = f"{PAPER_RESULTS[out][key + '_rmse']:>10.4f} {PAPER_RESULTS[out][key + '_nmse']:>7.4f}"
                 leaves = r["leaves"][out] if name != "MLP" else "-"
-                lines.append(f"{out:<9} {preset:<9} {name:<5} {leaves!s:>6} {r['fit_time_s']:>7.3f} | "
-                             f"{one['rmse']:>11.5f} {one['nmse']:>8.2e} | {sim['rmse']:>10.5f} {sim['nmse']:>8.2e}"
-                             f" | {paper}")
+                lines.append(f"{out:<9} {preset:<9} {name:<7} {leaves!s:>6} {r['fit_time_s']:>6.2f} | "
+                             f"{one['rmse']:>11.5f} {one['nmse']:>8.2e} | {vs['rmse']:>11.5f} {vs['nmse']:>8.2e} "
+                             f"{vs['max_abs']:>8.4g} | {sim['rmse']:>10.5f} | {paper}")
+        if st and out in st["scores"]["virtual-sensor"]:
+            vs = st["scores"]["virtual-sensor"][out]
+            lines.append(f"{out:<9} {'-':<9} {'1-track':<7} {'-':>6} {st['fit_time_s']:>6.2f} | {'-':>11} {'':>8} | "
+                         f"{vs['rmse']:>11.5f} {vs['nmse']:>8.2e} {vs['max_abs']:>8.4g} | {vs['rmse']:>10.5f} |")
         if noise_std and out in noise_std:
             lines.append(f"{'':<9} noise std of {out}: {noise_std[out]:g} {UNITS[out]} "
-                         f"(2x = {2 * noise_std[out]:g})")
+                         f"(2x = {2 * noise_std[out]:g}, 3x = {3 * noise_std[out]:g})")
         lines.append("")
+    lines.append("LMN: trained one-step (the paper's equation error); LMN-sim: trained for free run; 1-track: the "
+                 "linear single-track model (output error), whose ay and yaw rate are always free-running; "
+                 "fit s: all three networks")
+    return "\n".join(lines)
+
+
+def format_virtual_sensor_table(study: dict, preset: str = "extended", noise_std: dict | None = None) -> str:
+    """The virtual sensors of one preset against the single-track model: RMSE, RMSE / noise std, RMSE / the
+    single-track model's, one-step RMSE beside them."""
+    st = study.get("single_track", {}).get("scores", {}).get("virtual-sensor", {})
+    head = (f"{'output':<9} {'model':<8} | {'virt.sensor':>11} {'/ sigma':>8} {'/ 1-track':>9} | {'1-step RMSE':>11}")
+    lines = [head, "-" * len(head)]
+    for out in ("ay", "yaw_rate", "vx"):
+        sd = (noise_std or {}).get(out)
+        for name, r in study["results"][preset].items():
+            vs, one = r["scores"]["virtual-sensor"][out], r["scores"]["one-step"][out]
+            ratio = f"{vs['rmse'] / st[out]['rmse']:>9.3f}" if out in st else f"{'-':>9}"
+            sig = f"{vs['rmse'] / sd:>8.2f}" if sd else f"{'-':>8}"
+            lines.append(f"{out:<9} {name:<8} | {vs['rmse']:>11.5f} {sig} {ratio} | {one['rmse']:>11.5f}")
+        if out in st:
+            sig = f"{st[out]['rmse'] / sd:>8.2f}" if sd else f"{'-':>8}"
+            lines.append(f"{out:<9} {'1-track':<8} | {st[out]['rmse']:>11.5f} {sig} {1.0:>9.3f} | {'-':>11}")
     return "\n".join(lines)
 
 
@@ -163,6 +134,45 @@ def plot_paper_figures(study: dict, out_dir, preset: str = "paper", mode: str = 
     return paths
 
 
+def plot_virtual_sensor(study: dict, out_dir, preset: str = "extended") -> Path:
+    """Fig. 13: the virtual sensors of ay and yaw rate on the test data (each output's measurement blanked, the
+    other outputs measured), the LMN trained for free run and trained one-step against the single-track model;
+    estimates above, errors below."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    test, preds = study["test"], study["predictions"][preset]
+    st = study.get("single_track", {}).get("prediction")
+    series = [("LMN-sim", "tab:blue", preds.get("LMN-sim", {}).get("virtual-sensor")),
+              ("LMN", "tab:green", preds.get("LMN", {}).get("virtual-sensor")),
+              ("single-track", "tab:red", st)]
+    fig, axes = plt.subplots(4, 1, figsize=(10, 11), sharex=True)
+    for i, out in enumerate(("ay", "yaw_rate")):
+        top, bottom = axes[2 * i], axes[2 * i + 1]
+        top.plot(test["t"], test[out], color="k", lw=0.9, label="measured")
+        for name, color, pred in series:
+            if pred is None:
+                continue
+            top.plot(test["t"], pred[out], color=color, lw=0.7, alpha=0.85, label=name)
+            bottom.plot(test["t"], test[out] - pred[out], color=color, lw=0.7, alpha=0.75, label=name)
+        top.set_ylabel(f"{out} [{UNITS[out]}]")
+        bottom.set_ylabel(f"{out} error [{UNITS[out]}]")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"Fig. 13: virtual sensors on the test data ({preset} regressors): each output's measurement "
+                      "blanked, the others measured", fontsize=10)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p = out_dir / "fig13_virtual_sensor.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
 def jsonable_results(results: dict) -> dict:
     """The results without numpy scalars (for the JSON report)."""
     def conv(o):
@@ -176,51 +186,6 @@ def jsonable_results(results: dict) -> dict:
             return None
         return o
     return conv(results)
-
-
-def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: dict | None = None, **online_kw):
-    """Offline (one-step) against online (prequential RLS) estimates on ``test``, scored per segment.
-
-    ``segments`` maps a name to a slice of rows (default: the whole drive). Returns ``(scores, offline, online)``
-    with ``scores[segment][model][output] = {rmse, nmse, n}``.
-    """
-    from .online import OnlineIdentifier
-
-    offline = ident.predict(test, "one-step")
-    online = OnlineIdentifier(ident, **online_kw).run(test)
-    segments = segments or {"all": slice(0, len(test))}
-    scores = {}
-    for seg, sl in segments.items():
-        scores[seg] = {"offline": _score(test, offline, sl), "online": _score(test, online, sl)}
-    return scores, offline, online
-
-
-DRIFT_SETTINGS = {"n_samples": 4000, "seed": 0, "fit_fraction": 0.7, "settle_s": 2.0}
-
-
-def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_samples"],
-                seed: int = DRIFT_SETTINGS["seed"], **online_kw) -> dict:
-    """The ``drift`` scenario: fit offline on the first 70 % of the rows before the friction drop, then run the
-    offline and the online identifier over the rest of the drive, across the drop.
-
-    Scored separately before the drop (rows after the fit, before the ramp starts) and after it (from the end
-    of the 2 s ramp on).
-    """
-    from .simulator import simulate
-
-    df = simulate(n_samples, seed=seed, scenario="drift")
-    k_drop = df.attrs["drop_index"]
-    n_fit = int(DRIFT_SETTINGS["fit_fraction"] * k_drop)
-    fit, run = df.iloc[:n_fit], df.iloc[n_fit:].reset_index(drop=True)
-    ident = VehicleIdentifier(preset).fit(fit)
-    k = k_drop - n_fit
-    settle = int(round(DRIFT_SETTINGS["settle_s"] / 0.1))
-    segments = {"before": slice(0, k), "after": slice(k + settle, len(run))}
-    scores, offline, online = online_vs_offline(ident, run, segments, **online_kw)
-    ratios = {seg: {c: scores[seg]["online"][c]["rmse"] / scores[seg]["offline"][c]["rmse"] for c in OUTPUTS}
-              for seg in segments}
-    return {"preset": preset, "scores": scores, "ratios": ratios, "run": run, "offline": offline,
-            "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples, "seed": seed}
 
 
 def format_online_table(rows: dict) -> str:

@@ -25,13 +25,15 @@ Anti-windup:
   Rayleigh quotient, then a scaling).
 
 Every function works on a batch of leaves (leading axis) and returns new arrays; nothing here does I/O.
+:func:`rls_step` is the whole step the online learner takes (error, update, trace bound, the finite check);
+:func:`rls_update` is its core recursion.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rls_update", "leaf_forgetting", "bound_trace", "seed_covariance"]
+__all__ = ["rls_step", "rls_update", "leaf_forgetting", "bound_trace", "seed_covariance"]
 
 
 def leaf_forgetting(phi: np.ndarray, lam: float) -> np.ndarray:
@@ -71,6 +73,47 @@ def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, p
     p = (p - gamma[:, :, None] * px[:, None, :]) / lam_i[:, None, None]
     p = 0.5 * (p + p.transpose(0, 2, 1))
     return theta, p, gamma
+
+
+def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, y: np.ndarray, phi: np.ndarray, lam_i: np.ndarray,
+             r: np.ndarray, trace_max: np.ndarray, prediction: np.ndarray | None = None):
+    """One whole step of local weighted RLS for a batch of leaves.
+
+    Parameters
+    ----------
+    theta, p, x, phi, lam_i, r
+        As :func:`rls_update` (``r`` per leaf).
+    y : ndarray, shape (m,)
+        The measured output each leaf learns from. NaN (or inf) means *no measurement*: that leaf is not updated,
+        its theta and P stay as they are (the defined path, as filterpy's ``update(z=None)``).
+    trace_max : ndarray, shape (m,)
+        Trace bound of each P (:func:`bound_trace`).
+    prediction : ndarray, shape (m,), optional
+        What the error is measured against: by default each leaf's own output ``x' theta_i`` (local error); the
+        network's blended output for the global error.
+
+    Returns
+    -------
+    theta, p : new arrays
+    e : ndarray, shape (m,)
+        The error that drove each leaf (NaN where there was no measurement).
+    accepted : ndarray of bool, shape (m,)
+        Leaves updated: a measurement was present and the result is finite (a non-finite result is discarded, so
+        no NaN can ever enter the model).
+    """
+    pred = np.einsum("mq,mq->m", x, theta) if prediction is None else prediction
+    e = y - pred
+    has = np.isfinite(e)
+    theta_out, p_out = theta.copy(), p.copy()
+    accepted = np.zeros(theta.shape[0], dtype=bool)
+    if has.any():
+        t_new, p_new, _ = rls_update(theta[has], p[has], x[has], e[has], phi[has], lam_i[has], r[has])
+        p_new = bound_trace(p_new, trace_max[has])
+        finite = np.isfinite(t_new).all(axis=1) & np.isfinite(p_new).all(axis=(1, 2))
+        idx = np.flatnonzero(has)[finite]
+        theta_out[idx], p_out[idx] = t_new[finite], p_new[finite]
+        accepted[idx] = True
+    return theta_out, p_out, np.where(has, e, np.nan), accepted
 
 
 def bound_trace(p: np.ndarray, trace_max: np.ndarray) -> np.ndarray:

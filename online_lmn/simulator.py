@@ -10,8 +10,10 @@ axes (x forward, y left, z up; positive r and ay in a left turn)::
 with body forces of the front wheels rotated by the road-wheel angle delta. Tyres are Pacejka "magic formula"
 curves scaled by the friction coefficient mu (longitudinal force from slip ratio, lateral force from slip angle),
 combined by a friction ellipse (the lateral force shrinks as the longitudinal force uses up the friction budget).
-Front-wheel drive: the inputs are the two front slips and the steering angle; rear slips are zero, as the paper's
-data set was built (rear wheels taken as slip-free).
+Front-wheel drive (the default car): the inputs are the two front slips and the steering angle; rear slips are
+zero, as the paper's data set was built (rear wheels taken as slip-free). The second car (:data:`VEHICLES`
+``"rwd"``) is a different vehicle on purpose, for checks the default data cannot make: lighter, shorter, with
+other tyres, rear-wheel drive, braking on both axles.
 
 A "driver" makes smooth inputs: a speed controller with an actuator lag produces the front slips from a random
 smooth target speed, plus independent left/right slip fluctuations (road, differential); the steering angle is
@@ -32,7 +34,7 @@ import pandas as pd
 
 from .exceptions import ConfigurationError
 
-__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "simulate", "TS"]
+__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "TS"]
 
 TS = 0.1
 """Sample period of the produced data, s (10 Hz)."""
@@ -48,7 +50,7 @@ NOISE_STD = {"vx": 0.01, "ay": 0.05, "yaw_rate": 0.002}
 
 @dataclass(frozen=True)
 class VehicleParameters:
-    """Volvo-V70-like front-wheel-drive estate car (SI units)."""
+    """A vehicle (SI units); the defaults are a Volvo-V70-like front-wheel-drive estate car."""
 
     mass: float = 1700.0  # kg
     yaw_inertia: float = 2900.0  # kg m^2
@@ -62,10 +64,27 @@ class VehicleParameters:
     cx: float = 1.65
     by: float = 10.0
     cy: float = 1.30
+    drive: str = "fwd"  # driven axle: "fwd" or "rwd"
+    brake_front: float = 1.0  # share of the braking force on the front axle (1: the driven front axle alone)
+    slip_noise: float = 0.0015  # std of the independent left/right slip fluctuation (road, differential)
+    slip_limit: float = 0.08  # largest commanded slip (a traction control's limit)
+    rear_grip: float = 1.0  # rear tyres' lateral peak (D) relative to the front's (wider rear tyres)
 
     @property
     def wheelbase(self) -> float:
         return self.a + self.b
+
+
+VEHICLES = {
+    "v70": VehicleParameters(),
+    "rwd": VehicleParameters(mass=1450.0, yaw_inertia=2050.0, a=1.25, b=1.35, track=1.52, drag=0.36, rolling=0.010,
+                             bx=14.0, cx=1.55, by=12.5, cy=1.20, drive="rwd", brake_front=0.65, slip_noise=0.0008,
+                             slip_limit=0.03, rear_grip=1.15),
+}
+"""The simulated cars: ``v70`` (the default, front-wheel drive, 1700 kg, wheelbase 2.76 m) and ``rwd`` (a
+rear-wheel-drive sports saloon: 1450 kg, wheelbase 2.60 m, stiffer tyres with a lower peak, 15 % more lateral grip
+at the rear (wider rear tyres: it understeers at the limit, as a road car is set up), traction control limiting the
+drive slip to 3 %, brakes 65/35, a limited-slip differential's smaller left/right slip difference)."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +112,12 @@ SCENARIOS: dict[str, Scenario] = {
         speed_range=(12.0, 28.0), steer_std=0.004, steer_events=0.025, event_rate=0.06,
         mu_start=1.0, mu_end=0.45, drop_at=0.5,
         description="moderate driving; the friction coefficient drops from 1.0 to 0.45 half-way (wet road)"),
+    "highway": Scenario(
+        speed_range=(24.0, 36.0), steer_std=0.0015, steer_events=0.012, event_rate=0.04,
+        description="motorway: high speed, gentle lane changes and long curves"),
+    "city": Scenario(
+        speed_range=(4.0, 14.0), steer_std=0.012, steer_events=0.15, event_rate=0.10,
+        description="town: low speed, large steering angles at junctions and roundabouts, frequent speed changes"),
 }
 
 
@@ -155,7 +180,7 @@ def _derivatives(p: VehicleParameters, mu: float, fz, pos_x, pos_y, state, slip,
         fmax = mu * fz[w]
         # magic formula, pure slip; then the friction ellipse: lateral force shrinks as Fx uses the budget
         fx = fmax * math.sin(p.cx * math.atan(p.bx * slip[w]))
-        fy0 = fmax * math.sin(p.cy * math.atan(p.by * alpha))
+        fy0 = fmax * (1.0 if w < 2 else p.rear_grip) * math.sin(p.cy * math.atan(p.by * alpha))
         use = min(max(fx / fmax, -0.99), 0.99)
         fy = fy0 * math.sqrt(1.0 - use * use)
         if w < 2:  # front wheels: rotate by the road-wheel angle into body axes
@@ -171,7 +196,7 @@ def _derivatives(p: VehicleParameters, mu: float, fz, pos_x, pos_y, state, slip,
 
 
 def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
-             params: VehicleParameters | None = None, noise: bool = True) -> pd.DataFrame:
+             params: VehicleParameters | str | None = None, noise: bool = True) -> pd.DataFrame:
     """Simulate a drive sampled at 10 Hz.
 
     Parameters
@@ -180,19 +205,19 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
         Number of 10 Hz samples.
     seed : int
         Seed of every random choice (driver, noise): the same seed gives the same data.
-    scenario : {"default", "limit", "drift"}
+    scenario : {"default", "limit", "drift", "highway", "city"}
         See :data:`SCENARIOS`.
-    params : VehicleParameters, optional
-        The vehicle; Volvo-V70-like by default.
+    params : VehicleParameters or str, optional
+        The vehicle, or the name of one of :data:`VEHICLES`; Volvo-V70-like by default.
     noise : bool
         Add sensor noise (:data:`NOISE_STD`) to the measured outputs.
 
     Returns
     -------
     pandas.DataFrame
-        Columns ``t, slip_fl, slip_fr, steer, vx, ay, yaw_rate`` (the schema) and ``mu`` (ground truth friction).
-        ``df.attrs`` holds ``noise_std``, ``scenario``, ``seed`` and, for ``drift``, ``drop_index`` (first sample of
-        the friction ramp).
+        Columns ``t, slip_fl, slip_fr, steer, vx, ay, yaw_rate`` (the schema), ``slip_rl, slip_rr`` and ``mu``
+        (ground truth friction). ``df.attrs`` holds ``noise_std``, ``scenario``, ``seed``, ``vehicle`` (its drive)
+        and, for ``drift``, ``drop_index`` (first sample of the friction ramp).
 
     Examples
     --------
@@ -206,7 +231,13 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
         raise ConfigurationError(f"n_samples must be at least 1, got {n_samples}")
     n_samples = int(n_samples)
     sc = SCENARIOS[scenario]
+    if isinstance(params, str):
+        if params not in VEHICLES:
+            raise ConfigurationError(f"unknown vehicle {params!r}; choose one of {sorted(VEHICLES)}")
+        params = VEHICLES[params]
     p = params or VehicleParameters()
+    if p.drive not in ("fwd", "rwd"):
+        raise ConfigurationError(f"drive must be 'fwd' or 'rwd', got {p.drive!r}")
     rng = np.random.default_rng(seed)
     dt = TS / SUBSTEPS
     n_fine = n_samples * SUBSTEPS
@@ -216,7 +247,7 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     v_target = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.tanh(_smooth_noise(rng, n_fine, dt, 6.0, 1.0))
     delta = _smooth_noise(rng, n_fine, dt, 0.6, sc.steer_std) + _events(rng, n_fine, dt, sc.event_rate,
                                                                            sc.steer_events)
-    slip_diff = _smooth_noise(rng, n_fine, dt, 0.4, 0.0015)
+    slip_diff = _smooth_noise(rng, n_fine, dt, 0.4, p.slip_noise)
     slip_common = _smooth_noise(rng, n_fine, dt, 0.8, 0.002)
     t_fine = np.arange(n_fine) * dt
     drop_k = int(sc.drop_at * n_fine)
@@ -232,24 +263,34 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
 
     state = (v_target[0], 0.0, 0.0)
     slip_cmd = 0.0
-    out = np.empty((n_samples, 7))
+    rear = p.drive == "rwd"
+    fz_drive = fz[2] if rear else fz[0]
+    out = np.empty((n_samples, 9))
     mu_out = np.empty(n_samples)
     ay = 0.0
     for k in range(n_fine):
         vx = state[0]
         # speed controller: feed-forward for drag and rolling, proportional feedback, actuator lag 0.3 s
         f_need = p.drag * vx * vx + p.rolling * p.mass * G + 0.35 * p.mass * (v_target[k] - vx)
-        s_des = f_need / (2 * fz[0] * p.bx * p.cx * mu_fine[k])
-        s_des = min(max(s_des, -0.08), 0.08)
+        s_des = f_need / (2 * fz_drive * p.bx * p.cx * mu_fine[k])
+        s_des = min(max(s_des, -0.08), p.slip_limit)
         slip_cmd += dt / 0.3 * (s_des - slip_cmd)
-        s_fl = slip_cmd + slip_common[k] * 0.25 + slip_diff[k]
-        s_fr = slip_cmd + slip_common[k] * 0.25 - slip_diff[k]
-        slip = (s_fl, s_fr, 0.0, 0.0)
+        d_l = slip_common[k] * 0.25 + slip_diff[k]
+        d_r = slip_common[k] * 0.25 - slip_diff[k]
+        if not rear:  # the paper's car: traction and braking on the front wheels, rear wheels free
+            slip = (slip_cmd + d_l, slip_cmd + d_r, 0.0, 0.0)
+        elif slip_cmd >= 0.0 or p.brake_front <= 0.0:  # rear-wheel drive, traction
+            slip = (0.0, 0.0, slip_cmd + d_l, slip_cmd + d_r)
+        else:  # braking on both axles: the lagged command is a force on the rear axle's scale, split by the balance
+            force = slip_cmd * fz[2]
+            s_f = p.brake_front * force / fz[0]
+            s_r = (1.0 - p.brake_front) * force / fz[2]
+            slip = (s_f + d_l, s_f + d_r, s_r + d_l, s_r + d_r)
         if k % SUBSTEPS == 0:
             i = k // SUBSTEPS
             # the sample of tick i: inputs as applied now, outputs measured now
             _, ay = _derivatives(p, mu_fine[k], fz, pos_x, pos_y, state, slip, delta[k])
-            out[i] = (t_fine[k], s_fl, s_fr, delta[k], state[0], ay, state[2])
+            out[i] = (t_fine[k], slip[0], slip[1], delta[k], state[0], ay, state[2], slip[2], slip[3])
             mu_out[i] = mu_fine[k]
         # RK4 with inputs held over the 10 ms step
         args = (p, mu_fine[k], fz, pos_x, pos_y)
@@ -260,7 +301,7 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
         k4, _ = _derivatives(*args, tuple(s + dt * g for s, g in zip(state, k3)), slip, d)
         state = tuple(s + dt / 6.0 * (a + 2 * b + 2 * c + e) for s, a, b, c, e in zip(state, k1, k2, k3, k4))
 
-    df = pd.DataFrame(out, columns=["t", "slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate"])
+    df = pd.DataFrame(out, columns=["t", "slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate", "slip_rl", "slip_rr"])
     df["t"] = np.round(np.arange(n_samples) * TS, 10)
     if noise:
         nrng = np.random.default_rng([seed, 7919])
@@ -270,6 +311,7 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     df.attrs["noise_std"] = dict(NOISE_STD) if noise else {k: 0.0 for k in NOISE_STD}
     df.attrs["scenario"] = scenario
     df.attrs["seed"] = int(seed)
+    df.attrs["vehicle"] = p.drive
     if sc.mu_end != sc.mu_start:
         df.attrs["drop_index"] = int(np.ceil(drop_k / SUBSTEPS))
     return df

@@ -19,18 +19,22 @@ __all__ = ["weighted_least_squares", "information_matrix"]
 DEFAULT_RIDGE = 1e-8
 
 
-def information_matrix(r: np.ndarray, w: np.ndarray, ridge: float = DEFAULT_RIDGE) -> np.ndarray:
-    """Regularised weighted information matrix ``R' D R + ridge`` (shape (q, q)); R has the intercept first."""
+def _regularised(r: np.ndarray, w: np.ndarray, ridge: float) -> tuple[np.ndarray, float]:
     a = (r * w[:, None]).T @ r
     q = a.shape[0]
     reg = ridge * max(np.trace(a) / q, 1e-300)
     idx = np.arange(1, q)
     a[idx, idx] += reg
-    return a
+    return a, reg
 
 
-def weighted_least_squares(r: np.ndarray, y: np.ndarray, w: np.ndarray,
-                           ridge: float = DEFAULT_RIDGE) -> tuple[np.ndarray, np.ndarray]:
+def information_matrix(r: np.ndarray, w: np.ndarray, ridge: float = DEFAULT_RIDGE) -> np.ndarray:
+    """Regularised weighted information matrix ``R' D R + ridge`` (shape (q, q)); R has the intercept first."""
+    return _regularised(r, w, ridge)[0]
+
+
+def weighted_least_squares(r: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = DEFAULT_RIDGE,
+                           prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Solve eq. 4 for one leaf.
 
     Parameters
@@ -42,6 +46,10 @@ def weighted_least_squares(r: np.ndarray, y: np.ndarray, w: np.ndarray,
         Validities of the leaf, the diagonal of D_i (eq. 6).
     ridge : float
         Relative ridge on the slopes (see the module docstring).
+    prior : ndarray, shape (q,), optional
+        What the ridge pulls the slopes towards (default zero): the parent's parameters when the HBT shrinks a
+        new leaf towards the leaf it divides, so directions the leaf's data hardly excite keep the parent's values
+        (a Gaussian prior centred on the parent).
 
     Returns
     -------
@@ -49,8 +57,10 @@ def weighted_least_squares(r: np.ndarray, y: np.ndarray, w: np.ndarray,
     info : ndarray, shape (q, q)
         The regularised information matrix ``R' D R``, kept for confidence (RLS seeding, effective parameters).
     """
-    a = information_matrix(r, w, ridge)
+    a, reg = _regularised(r, w, ridge)
     b = r.T @ (w * y)
+    if prior is not None:
+        b[1:] += reg * prior[1:]
     try:
         c = np.linalg.cholesky(a)
         theta = np.linalg.solve(c.T, np.linalg.solve(c, b))

@@ -11,7 +11,7 @@ def default_df():
 
 @pytest.fixture(scope="session")
 def train_test(default_df):
-    from online_lmn.report import split_train_test
+    from online_lmn.studies import split_train_test
     return split_train_test(default_df)
 
 

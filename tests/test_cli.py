@@ -46,8 +46,8 @@ def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
     p = pd.read_csv(pred)
     assert list(p.columns) == ["t", "vx", "ay", "yaw_rate"] and len(p) == 600
     assert p["ay"].iloc[100:121].notna().all()  # estimates exist through the outage
-    from online_lmn import OnlineIdentifier
-    assert OnlineIdentifier.load(state).counters_["ticks"] == 600
+    from online_lmn import OnlineIdentifier, VehicleIdentifier
+    assert OnlineIdentifier.load(state, VehicleIdentifier.load(files / "model.json")).counters_["ticks"] == 600
 
 
 def test_evaluate_simulation_mode_text(files, capsys):

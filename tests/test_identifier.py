@@ -46,8 +46,8 @@ def test_corrupt_model_file(fitted_paper, tmp_path):
     p.write_text("{")
     with pytest.raises(ModelFileError, match=r"model\.json: corrupt JSON"):
         VehicleIdentifier.load(p)
-    p.write_text(json.dumps({"format": "online_lmn.VehicleIdentifier", "version": 2}))
-    with pytest.raises(ModelFileError, match="version 2 is not supported"):
+    p.write_text(json.dumps({"format": "online_lmn.VehicleIdentifier", "version": 99}))
+    with pytest.raises(ModelFileError, match="version 99 is not supported"):
         VehicleIdentifier.load(p)
 
 
@@ -62,14 +62,14 @@ def test_not_fitted_and_bad_mode(train_test):
     with pytest.raises(NotFittedError):
         VehicleIdentifier().predict(train_test[1])
     with pytest.raises(ConfigurationError):
-        VehicleIdentifier().fit(train_test[0]).predict(train_test[1], mode="free")
+        VehicleIdentifier(training="one-step").fit(train_test[0]).predict(train_test[1], mode="free")
 
 
 def test_paper_protocol_lmn_beats_arx_and_mlp(default_df):
     """Issue 2: with the paper preset, LMN test RMSE <= linear ARX and < MLP for every output."""
     pytest.importorskip("sklearn")
-    from online_lmn.report import offline_study
-    study = offline_study(default_df, presets=("paper",))
+    from online_lmn.studies import offline_study
+    study = offline_study(default_df, presets=("paper",), models=("LMN", "ARX", "MLP"), with_single_track=False)
     r = study["results"]["paper"]
     for out in ("vx", "ay", "yaw_rate"):
         lmn = r["LMN"]["scores"]["one-step"][out]["rmse"]

@@ -105,7 +105,7 @@ def test_serve_saves_state_on_sigterm_and_resumes(tmp_path, model_and_data):
     assert "fresh state" in "".join(res[0]["serve_stderr_head"])
     assert "resumed from" in "".join(res[1]["serve_stderr_head"])
     assert json.loads((tmp_path / "stats_a.json").read_text())["identifier"]["ticks"] == 300
-    resumed = online_lmn.OnlineIdentifier.load(state)
+    resumed = online_lmn.OnlineIdentifier.load(state, online_lmn.VehicleIdentifier.load(d / "model.json"))
     assert resumed.counters_["ticks"] == 500  # the second run continued the first one's state
     # and the resumed run equals one uninterrupted run over both parts (the drive's alive counters restart at
     # the second file, which the adapter accepts as a new first frame after the restart)

@@ -6,6 +6,7 @@ import pytest
 
 import online_lmn
 from online_lmn import Flags, ModelFileError, OnlineIdentifier
+from online_lmn.narx import term_value
 from online_lmn.rls import bound_trace, leaf_forgetting, rls_update, seed_covariance
 from online_lmn.wls import weighted_least_squares
 
@@ -84,7 +85,9 @@ def test_bound_trace_and_seed_covariance(rng):
 @pytest.fixture(scope="module")
 def ident():
     df = online_lmn.load_default_dataset()
-    return online_lmn.VehicleIdentifier("extended").fit(df.iloc[:1750])
+    # the learner's machinery on the paper's equation-error fit (fast); the free-run-trained default is exercised
+    # by the virtual-sensor tests
+    return online_lmn.VehicleIdentifier("extended", training="one-step").fit(df.iloc[:1750])
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +128,8 @@ def _consistent_operating_point(ident, vx0=20.0):
     slip that keeps vx0 (bisection) and ay, yaw_rate at the model's fixed point. Measurements of the model's own
     steady state carry no error to learn from: whatever the parameters do there is drift."""
     def f(o, vals):
-        return ident.networks_[o].predict_one(np.array([vals[t.signal] for t in ident.specs_[o].terms]))
+        return ident.networks_[o].predict_one(np.array([term_value(t, lambda s, lag: vals[s])
+                                                        for t in ident.specs_[o].terms]))
     vals = {"slip_fl": 0.0, "slip_fr": 0.0, "steer": 0.0, "vx": vx0, "ay": 0.0, "yaw_rate": 0.0}
     for _ in range(30):
         for _ in range(100):
@@ -136,7 +140,8 @@ def _consistent_operating_point(ident, vx0=20.0):
             lo, hi = (lo, vals["slip_fl"]) if f("vx", vals) > vx0 else (vals["slip_fl"], hi)
     for o in ("vx", "ay", "yaw_rate"):
         assert f(o, vals) == pytest.approx(vals[o], abs=1e-9)
-        z = ident.networks_[o].transform(np.array([vals[t.signal] for t in ident.specs_[o].terms]))
+        z = ident.networks_[o].transform(np.array([term_value(t, lambda s, lag: vals[s])
+                                                   for t in ident.specs_[o].terms]))
         assert np.all((z > 0) & (z < 1))  # inside the training range
     return vals
 
@@ -201,7 +206,7 @@ def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
         assert est[o].value == last[o]
     assert est["vx"].mode == "one-step"  # vx's regressors do not include the steering
     k_vx = online.outputs.index("vx")
-    sl = online._leaf_slices
+    sl = online.stack_.leaf_slices
     assert not np.array_equal(online.theta_[sl[k_vx]], theta[sl[k_vx]])  # vx still learned
     for k in (1, 2):
         assert np.array_equal(online.theta_[sl[k]], theta[sl[k]])
@@ -217,7 +222,7 @@ def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
         r = dict(rows[25])
         r["slip_fl"] = bad_value
         online.step(r)
-    assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all() and np.isfinite(online.history_).all()
+    assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all() and np.isfinite(online.lags_.values).all()
 
 
 def test_missing_measurement_is_a_virtual_sensor(ident, test_rows):
@@ -280,7 +285,7 @@ def test_save_resume_is_bit_identical(ident, test_rows, tmp_path):
     got = [first.step(r) for r in rows[:333]]
     path = tmp_path / "state.json"
     first.save(path)
-    resumed = OnlineIdentifier.load(path)
+    resumed = OnlineIdentifier.load(path, ident)
     got += [resumed.step(r) for r in rows[333:]]
     assert got == ref  # NamedTuples: value, mode, flags and innovation, bit for bit (NaN innovations aside)
     assert np.array_equal(resumed.theta_, whole.theta_) and np.array_equal(resumed.P_, whole.P_)
@@ -296,20 +301,20 @@ def test_corrupt_state_file_gives_clear_error(ident, test_rows, tmp_path):
     text = path.read_text()
     path.write_text(text[: len(text) // 2])
     with pytest.raises(ModelFileError, match=r"state\.json: corrupt JSON"):
-        OnlineIdentifier.load(path)
+        OnlineIdentifier.load(path, ident)
     d = json.loads(text)
     d["state"]["P"] = d["state"]["P"][:-3]
     path.write_text(json.dumps(d))
     with pytest.raises(ModelFileError, match=r"state\.json: corrupt online state.*'P' has"):
-        OnlineIdentifier.load(path)
+        OnlineIdentifier.load(path, ident)
     d = json.loads(text)
     d["state"]["theta"][0] = None
     path.write_text(json.dumps(d))
     with pytest.raises(ModelFileError, match="non-finite values in \\['theta'\\]"):
-        OnlineIdentifier.load(path)
+        OnlineIdentifier.load(path, ident)
     ident.save(path)
     with pytest.raises(ModelFileError, match="not a online_lmn.OnlineIdentifier file"):
-        OnlineIdentifier.load(path)
+        OnlineIdentifier.load(path, ident)
 
 
 def test_atomic_save_leaves_no_partial_file(ident, tmp_path, monkeypatch):
@@ -342,7 +347,7 @@ def test_diagnostics(ident, test_rows):
 
 def test_drift_online_tracks_the_friction_drop():
     """Issue 3: after the drop online RMSE <= 0.75 x offline for ay and yaw_rate; before, at most 5 % worse."""
-    from online_lmn.report import drift_study
+    from online_lmn.studies import drift_study
     study = drift_study("paper")
     r = study["ratios"]
     assert r["after"]["ay"] <= 0.75 and r["after"]["yaw_rate"] <= 0.75

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from online_lmn import ConfigurationError
-from online_lmn.regressors import PRESETS, regressor_matrix, resolve_regressors
+from online_lmn.narx import narx_design
+from online_lmn.regressors import PRESETS, resolve_regressors
 
 
 def test_paper_preset_is_exactly_table_1():
@@ -16,12 +17,12 @@ def test_paper_preset_is_exactly_table_1():
     assert all(s.split_terms is None for s in specs.values())
 
 
-def test_regressor_matrix_picks_lagged_values():
+def test_narx_design_picks_lagged_values():
     n = 10
     sig = {c: np.arange(n) * (i + 1.0) for i, c in enumerate(["slip_fl", "slip_fr", "steer", "vx", "ay",
                                                                 "yaw_rate"])}
     spec = PRESETS["paper"]["vx"]
-    u = regressor_matrix(sig, spec, start=2)
+    u = narx_design(sig, spec, start=2)
     assert u.shape == (8, 6)
     k = 5  # row of sample k = 5 is row index 3
     assert list(u[k - 2]) == [sig["vx"][4], sig["slip_fr"][4], sig["slip_fr"][3], sig["slip_fl"][4],

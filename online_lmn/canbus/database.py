@@ -17,12 +17,11 @@ import cantools
 from ..exceptions import BusError, ConfigurationError
 from .e2e import COUNTER_MODULO, e2e_crc
 
-__all__ = ["load_dbc", "default_dbc_path", "LMNCodec", "INPUT_MESSAGES", "OUTPUT_MESSAGES", "MODE_CODES",
+__all__ = ["load_dbc", "default_dbc_path", "LMNCodec", "INPUT_MESSAGES", "OUTPUT_MESSAGES",
            "signal_timeout", "message_cycle_time"]
 
 INPUT_MESSAGES = ("LMN_WHEEL_SLIP", "LMN_STEERING", "LMN_MOTION")
 OUTPUT_MESSAGES = ("LMN_ESTIMATE", "LMN_STATUS")
-MODE_CODES = {"one-step": 0, "virtual-sensor": 1, "held": 2, "warmup": 3}  # DBC: one-step, virtual, frozen, n/a
 
 
 def default_dbc_path() -> Path:
@@ -146,6 +145,11 @@ class LMNCodec:
 
     def crc_ok(self, name: str, data: bytes) -> bool:
         return len(data) == 8 and data[7] == e2e_crc(self.data_id[name], bytes(data))
+
+    def in_range(self, name: str, signal: str, value: float) -> bool:
+        """True when ``value`` fits the signal's DBC range (it would be sent as it is, not clamped)."""
+        lo, hi = self._ranges[name][signal]
+        return (lo is None or value >= lo) and (hi is None or value <= hi)
 
     def quantise(self, name: str, signal: str, value: float) -> float:
         """The value as it arrives after encoding and decoding (for comparisons within the DBC's resolution)."""

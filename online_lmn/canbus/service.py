@@ -19,7 +19,8 @@ import can
 from ..online import OnlineIdentifier
 from ..schema import INPUTS, OUTPUTS
 from .adapter import REJECT_REASONS, Tick, TickAdapter
-from .database import MODE_CODES, LMNCodec
+from ..flags import MODE_CODES
+from .database import LMNCodec
 
 __all__ = ["IdentifierService", "EST_SIGNALS"]
 
@@ -101,7 +102,8 @@ class IdentifierService:
             v = est[o].value if o in est else math.nan
             ok = math.isfinite(v)
             values[sig] = v if ok else 0.0
-            values[f"{sig}_VALID"] = 1 if ok and est[o].valid else 0
+            # valid only if the estimate is (plausible, from a full history) and the frame can carry it unclamped
+            values[f"{sig}_VALID"] = 1 if ok and est[o].valid and self.codec.in_range("LMN_ESTIMATE", sig, v) else 0
         st = self.adapter.stats
         leaf_updates = self.online.counters_["leaf_updates"]
         innov = [abs(e.innovation) / self._sigma[o] for o, e in est.items()

@@ -10,15 +10,18 @@ from pathlib import Path
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("demo", help="reproduce the paper's study on the embedded default data",
                               description="LMN (HBT) vs linear ARX vs MLP on the default drive: first 70 %% train, "
-                                          "last 30 %% test, both regressor presets, one-step and simulation.")
+                                          "last 30 %% test, both regressor presets, one-step, virtual-sensor and "
+                                          "simulation mode; the virtual sensors against the single-track model.")
     p.add_argument("--out", default="lmn-demo", help="output folder for figures and report.json (default ./lmn-demo)")
     p.add_argument("--no-mlp", action="store_true", help="skip the MLP baseline (no scikit-learn needed)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (no matplotlib needed)")
     p.set_defaults(func=run)
 
 
-def offline_checks(results: dict, noise_std: dict) -> list[tuple[str, bool]]:
-    """The acceptance statements of the offline study, evaluated."""
+def offline_checks(study: dict, noise_std: dict) -> list[tuple[str, bool]]:
+    """The acceptance statements of the offline study, evaluated (thresholds: :data:`online_lmn.studies.ACCEPTANCE`)."""
+    from ..studies import ACCEPTANCE
+    results = study["results"]
     checks = []
     paper = results.get("paper", {})
     for out, s in paper.get("LMN", {}).get("scores", {}).get("one-step", {}).items():
@@ -28,30 +31,61 @@ def offline_checks(results: dict, noise_std: dict) -> list[tuple[str, bool]]:
             mlp = paper["MLP"]["scores"]["one-step"][out]["rmse"]
             checks.append((f"paper preset, {out}: LMN RMSE {s['rmse']:.5f} < MLP {mlp:.5f}", s["rmse"] < mlp))
     ext = results.get("extended", {})
+    bar = ACCEPTANCE["extended_one_step_noise"]
     for out, s in ext.get("LMN", {}).get("scores", {}).get("one-step", {}).items():
         ratio = s["rmse"] / noise_std[out]
         checks.append((f"extended preset, {out}: one-step RMSE {s['rmse']:.5f} = {ratio:.2f} x noise std "
-                       f"{noise_std[out]:g} (<= 2)", ratio <= 2.0))
+                       f"{noise_std[out]:g} (<= {bar:g})", ratio <= bar))
+    st = study.get("single_track", {}).get("scores", {}).get("virtual-sensor", {})
+    sim = ext.get("LMN-sim", {}).get("scores", {}).get("virtual-sensor", {})
+    test = study["test"]
+    for out in ("ay", "yaw_rate"):
+        if out not in sim:
+            continue
+        s = sim[out]
+        ratio = s["rmse"] / noise_std[out]
+        bar = ACCEPTANCE["virtual_sensor_noise"]
+        checks.append((f"extended preset trained for free run, {out}: virtual-sensor RMSE {s['rmse']:.5f} = "
+                       f"{ratio:.2f} x noise std (<= {bar:g})", ratio <= bar))
+        if out in st:
+            r = s["rmse"] / st[out]["rmse"]
+            bar = ACCEPTANCE["virtual_sensor_vs_single_track"]
+            checks.append((f"extended preset trained for free run, {out}: virtual-sensor RMSE {r:.3f} x the "
+                           f"single-track model's {st[out]['rmse']:.5f} (<= {bar:g})", r <= bar))
+        bound = 1.5 * float(test[out].abs().max()) + 3 * noise_std[out]
+        checks.append((f"extended preset trained for free run, {out}: max |virtual sensor| {s['max_abs']:.4g} <= "
+                       f"1.5 x max |measured| + 3 sigma = {bound:.4g}", s["max_abs"] <= bound))
     return checks
 
 
 def offline_section(df, with_mlp, bar):
-    """The paper's study: LMN vs ARX vs MLP, both presets, both modes."""
-    from ..report import format_offline_table, offline_study
+    """The paper's study (LMN vs ARX vs MLP, both presets) in every mode, and the virtual sensors against the
+    single-track model."""
+    from ..report import format_offline_table, format_virtual_sensor_table
+    from ..studies import offline_study
     noise = df.attrs["noise_std"]
     study = offline_study(df, with_mlp=with_mlp, progress=bar.step)
     print()
-    print("Offline identification, default data: first 70 % train, last 30 % test (Tables 2-4 of the paper)")
-    print(format_offline_table(study["results"], noise))
+    print("Offline identification, default data: first 70 % train, last 30 % test (Tables 2-4 of the paper, and the "
+          "free-running modes)")
+    print(format_offline_table(study, noise))
     if "MLP" in study["results"]["paper"]:
-        print(f"MLP: {study['results']['paper']['MLP']['description']}")
-    return study, offline_checks(study["results"], noise)
+        print(f"MLP, paper preset: {study['results']['paper']['MLP']['description']}; extended preset: "
+              f"{study['results']['extended']['MLP']['description']}")
+    print("\nVirtual sensors (each output's measurement blanked after 2 rows, the others measured), extended preset, "
+          "test data")
+    print(format_virtual_sensor_table(study, "extended", noise))
+    p = study["single_track"]["parameters"]
+    print("single-track model: " + ", ".join(f"{k} {v:.4g}" for k, v in p.items()) + " (cf, cr: C/m in 1/s^2; a, b: "
+          "m; kappa: m/J in 1/m^2; g: steering gain)")
+    return study, offline_checks(study, noise)
 
 
 def online_section(study, bar):
     """Offline vs online on the default test data, and across the friction drop of the drift scenario."""
     from ..online import OnlineIdentifier
-    from ..report import DRIFT_SETTINGS, drift_study, format_online_table, online_vs_offline
+    from ..report import format_online_table
+    from ..studies import ACCEPTANCE, DRIFT_SETTINGS, drift_study, online_vs_offline
     bar.step("online identifier on the default test data")
     rows, report, drifts, checks = {}, {}, {}, []
     for preset, models in study["models"].items():
@@ -67,9 +101,11 @@ def online_section(study, bar):
         r = d["ratios"]
         worst_after = max(r["after"]["ay"], r["after"]["yaw_rate"])
         checks.append((f"drift, {preset}: after the drop online/offline RMSE ay {r['after']['ay']:.3f}, yaw_rate "
-                       f"{r['after']['yaw_rate']:.3f} (<= 0.75)", worst_after <= 0.75))
+                       f"{r['after']['yaw_rate']:.3f} (<= {ACCEPTANCE['drift_after']:g})",
+                       worst_after <= ACCEPTANCE["drift_after"]))
         checks.append((f"drift, {preset}: before the drop online/offline RMSE at most "
-                       f"{max(r['before'].values()):.3f} (<= 1.05)", max(r["before"].values()) <= 1.05))
+                       f"{max(r['before'].values()):.3f} (<= {ACCEPTANCE['drift_before']:g})",
+                       max(r["before"].values()) <= ACCEPTANCE["drift_before"]))
     lam = OnlineIdentifier(study["models"]["paper"]["LMN"]).forgetting
     d = drifts["paper"]
     print(f"\nOnline identifier (validity-weighted RLS, lambda {lam}) vs the offline network, one-step, prequential")
@@ -84,8 +120,9 @@ def bus_section(study, bar):
     """Replay -> virtual bus -> serve -> estimate frames, against the Python API's online run."""
     from ..canbus.demo import bus_round_trip
     bar.step("replaying the default test data through the CAN stack")
-    trip = bus_round_trip(study["models"]["extended"]["LMN"], study["test"])
-    print("\nOn the bus (in-process): lmn-replay -> virtual CAN bus -> serve -> LMN_ESTIMATE frames, extended model")
+    trip = bus_round_trip(study["models"]["extended"]["LMN-sim"], study["test"])
+    print("\nOn the bus (in-process): lmn-replay -> virtual CAN bus -> serve -> LMN_ESTIMATE frames, extended model "
+          "trained for free run")
     print(f"{trip['cycles_sent']} cycles ({trip['frames_sent']} frames) replayed, {trip['estimates_received']} "
           f"estimate frames received, {trip['ticks_lost']} ticks lost, "
           f"{trip['stats']['frames']['rejected_total']} frames rejected")
@@ -100,7 +137,7 @@ def bus_section(study, bar):
 
 def run(args) -> int:
     from ..datasets import load_default_dataset
-    from ..report import jsonable_results, plot_drift, plot_paper_figures
+    from ..report import jsonable_results, plot_drift, plot_paper_figures, plot_virtual_sensor
     from .progress import Progress
 
     t_start = time.perf_counter()
@@ -121,15 +158,21 @@ def run(args) -> int:
         bar.step("writing figures")
         figures = [str(p) for p in plot_paper_figures(study, out)]
         figures += [str(plot_drift(d, out)) for d in drifts.values()]
+        figures.append(str(plot_virtual_sensor(study, out)))
     report = {"data": {"rows": len(df), "noise_std": df.attrs["noise_std"], "generator": df.attrs.get("generator")},
               "protocol": {"train_fraction": 0.7, "train_rows": len(study["train"]), "test_rows": len(study["test"])},
-              "offline": jsonable_results(study["results"]), "online": jsonable_results(online_report),
+              "offline": jsonable_results(study["results"]),
+              "single_track": jsonable_results({k: v for k, v in study["single_track"].items()
+                                                if k in ("parameters", "scores", "fit_time_s")}),
+              "online": jsonable_results(online_report),
               "bus": jsonable_results({k: v for k, v in trip.items()
                                        if k not in ("estimates", "status", "reference")}),
               "checks": [{"check": t, "ok": bool(ok)} for t, ok in checks],
               "figures": figures}
     for preset, models in study["models"].items():
-        models["LMN"].save(out / f"model_{preset}.json")
+        models["LMN-sim"].save(out / f"model_{preset}.json")
+        models["LMN"].save(out / f"model_{preset}_one_step.json")
+    study["single_track"]["model"].save(out / "model_single_track.json")
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     print(f"\nwrote {len(figures)} figures, models and report.json to {out}/ in {time.perf_counter() - t_start:.1f} s")
     return 0

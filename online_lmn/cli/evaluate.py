@@ -8,18 +8,26 @@ import sys
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("evaluate", help="score a model on a drive CSV",
-                              description="RMSE and NMSE (eqs. 15-17) of each output on a drive.")
-    p.add_argument("model", help="model JSON written by 'online-lmn fit'")
+                              description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
+                                          "|estimate| and how many estimates were saturated to the plausibility "
+                                          "envelope.")
+    p.add_argument("model", help="model JSON written by 'online-lmn fit' (an LMN or the single-track model)")
     p.add_argument("data", help="drive CSV in the data schema")
-    p.add_argument("--mode", choices=["one-step", "simulation"], default="one-step",
-                   help="one-step (measured past outputs) or simulation (free run)")
+    p.add_argument("--mode", choices=["one-step", "virtual-sensor", "simulation"], default=None,
+                   help="one-step (measured past outputs; the default for an LMN), virtual-sensor (each output's "
+                        "measurement blanked after the first rows, the others measured; the single-track model's "
+                        "only mode) or simulation (no measured output at all)")
+    p.add_argument("--compare", metavar="OTHER.json",
+                   help="also score this model (e.g. 'online-lmn fit --model single-track') on the same data and "
+                        "mode, and print the RMSE ratio model / other")
     p.add_argument("--online", action="store_true",
                    help="run the online identifier prequentially (estimate, then learn, tick by tick)")
-    p.add_argument("--forgetting", type=float, default=0.995, help="with --online: forgetting factor lambda")
+    p.add_argument("--forgetting", type=float, default=None, help="with --online: forgetting factor (default 0.995)")
     p.add_argument("--state", metavar="STATE.json", help="with --online: save the final online state here")
     p.add_argument("--json", action="store_true", help="print the scores as JSON on stdout")
     p.add_argument("--predictions", metavar="PRED.csv",
-                   help="write t, vx, ay, yaw_rate estimates, one row per input row (empty: no estimate)")
+                   help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
+                        "mode each output's column holds its own run")
     p.set_defaults(func=run)
 
 
@@ -27,39 +35,84 @@ def write_predictions(pred, path) -> None:
     pred.to_csv(path, index=False, float_format="%.10g", na_rep="")
 
 
-def run(args) -> int:
+def load_model(path):
+    """A VehicleIdentifier or a SingleTrack, by the file's format."""
     from ..identifier import VehicleIdentifier
+    from ..persistence import load_json
+    from ..singletrack import FORMAT as ST_FORMAT
+    from ..singletrack import SingleTrack
+    try:
+        fmt = json.loads(open(path, encoding="utf-8").read()).get("format")
+    except (OSError, ValueError, AttributeError):
+        fmt = None  # let the identifier's loader name the problem
+    if fmt == ST_FORMAT:
+        return SingleTrack.from_dict(load_json(path, ST_FORMAT), source=str(path))
+    return VehicleIdentifier.load(path)
+
+
+def _check(args, model):
+    from ..exceptions import ConfigurationError
+    from ..singletrack import SingleTrack
+    if args.online:
+        if isinstance(model, SingleTrack):
+            raise ConfigurationError("--online needs an LMN model; the single-track model has no online learner")
+        if args.mode is not None or args.compare:
+            raise ConfigurationError("--online runs the prequential one-step learner: drop --mode / --compare")
+    else:
+        for flag, value in (("--state", args.state), ("--forgetting", args.forgetting)):
+            if value is not None:
+                raise ConfigurationError(f"{flag} only applies with --online")
+    mode = args.mode or ("virtual-sensor" if isinstance(model, SingleTrack) else "one-step")
+    if isinstance(model, SingleTrack) and mode == "one-step":
+        raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
+    return mode
+
+
+def run(args) -> int:
     from ..metrics import score_outputs
     from ..schema import read_drive_csv
-    model = VehicleIdentifier.load(args.model)
+    model = load_model(args.model)
+    mode = _check(args, model)
     extra = {}
     if args.online:
         from ..online import OnlineIdentifier
-        df = read_drive_csv(args.data, allow_missing_outputs=True)
+        from ..studies import prequential
         from .progress import Progress
-        online = OnlineIdentifier(model, forgetting=args.forgetting)
+        df = read_drive_csv(args.data, allow_missing_outputs=True)
+        online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting)
         with Progress(len(df), "online") as bar:
-            pred = online.run(df, progress=bar.update)
+            pred = prequential(online, df, progress=bar.update)
             bar.update(len(df))
         mode = "online"
+        scores = score_outputs({c: df[c].to_numpy() for c in model.outputs},
+                               {c: pred[c].to_numpy() for c in model.outputs})
         extra = {"counters": online.counters_,
                  "modes": {c: pred[f"{c}_mode"].value_counts().to_dict() for c in model.outputs}}
         if args.state:
             online.save(args.state)
     else:
         df = read_drive_csv(args.data)
-        pred = model.predict(df, args.mode)
-        mode = args.mode
-    scores = score_outputs({c: df[c].to_numpy() for c in model.outputs}, {c: pred[c].to_numpy() for c in model.outputs})
+        pred = model.predict(df, mode)
+        scores = model.score(df, mode)
+    if args.compare:
+        other = load_model(args.compare)
+        theirs = other.score(df, mode)
+        extra["compare"] = {"model": str(args.compare), "outputs": theirs,
+                            "rmse_ratio": {o: scores[o]["rmse"] / theirs[o]["rmse"] for o in scores
+                                           if o in theirs and theirs[o]["rmse"] > 0}}
     if args.predictions:
-        write_predictions(pred[["t"] + model.outputs], args.predictions)
+        write_predictions(pred[["t"] + list(model.outputs)], args.predictions)
     report = {"model": str(args.model), "data": str(args.data), "mode": mode, "rows": len(df),
               "outputs": scores, **extra}
     if args.json:
         json.dump(report, sys.stdout)
         sys.stdout.write("\n")
-    else:
-        print(f"{'output':<9} {'RMSE':>10} {'NMSE':>9} {'n':>6}   ({mode}, {len(df)} rows)")
-        for c, s in scores.items():
-            print(f"{c:<9} {s['rmse']:>10.5f} {s['nmse']:>9.5f} {s['n']:>6}")
+        return 0
+    print(f"{'output':<9} {'RMSE':>10} {'NMSE':>9} {'max|est|':>9} {'n':>6}   ({mode}, {len(df)} rows)")
+    for c, s in scores.items():
+        print(f"{c:<9} {s['rmse']:>10.5f} {s['nmse']:>9.5f} {s.get('max_abs', float('nan')):>9.4g} {s['n']:>6}")
+    if "compare" in extra:
+        print(f"\nagainst {args.compare} ({mode}):")
+        for o, r in extra["compare"]["rmse_ratio"].items():
+            print(f"{o:<9} {extra['compare']['outputs'][o]['rmse']:>10.5f}   RMSE ratio {r:.3f}")
     return 0

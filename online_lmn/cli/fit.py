@@ -1,4 +1,5 @@
-"""``online-lmn fit DATA.csv -o MODEL.json``: grow the three networks by HBT on a recorded drive."""
+"""``online-lmn fit DATA.csv -o MODEL.json``: grow the three networks by HBT on a recorded drive (or fit the
+single-track baseline)."""
 
 from __future__ import annotations
 
@@ -7,15 +8,32 @@ import json
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("fit", help="fit a model on a drive CSV",
-                              description="Fit one LMN per output (HBT) on a 10 Hz drive CSV; the whole file trains.")
+                              description="Fit one LMN per output (HBT) on a 10 Hz drive CSV; the whole file trains. "
+                                          "With --model single-track, the linear bicycle model instead.")
     p.add_argument("data", help="drive CSV in the data schema")
     p.add_argument("-o", "--output", required=True, help="model JSON to write")
+    p.add_argument("--model", choices=["lmn", "single-track"], default="lmn",
+                   help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
+                        "output error, the baseline for ay and yaw rate")
     p.add_argument("--regressors", default="paper",
-                   help="preset 'paper' (Table 1) or 'extended', or a JSON file mapping output -> terms")
-    p.add_argument("--max-leaves", type=int, default=15)
-    p.add_argument("--criterion", choices=["validation", "aicc", "max_leaves"], default="validation")
-    p.add_argument("--smoothness", type=float, default=0.25)
-    p.add_argument("--validation-fraction", type=float, default=0.2)
+                   help="preset 'paper' (Table 1, default) or 'extended', or a JSON file mapping output -> terms")
+    p.add_argument("--drive", choices=["fwd", "rwd", "awd"], default="fwd",
+                   help="driven axle: whose slips the presets use (default fwd, the paper's car)")
+    p.add_argument("--training", choices=["one-step", "simulation"], default="simulation",
+                   help="simulation (default): size chosen by virtual-sensor error, refined by output error; "
+                        "one-step: the paper's equation error alone")
+    p.add_argument("--partition", choices=["preset", "auto"], default="preset",
+                   help="preset (default): the preset's partition inputs; auto: also try the other outputs' first lags "
+                        "and the steering as partition inputs and keep the better by validation")
+    p.add_argument("--divisions", choices=["half", "quantiles"], default="half",
+                   help="candidate split positions: half (the paper's, default) or also the data's quartiles")
+    p.add_argument("--max-leaves", type=int, default=15, help="largest number of local models per output (default 15)")
+    p.add_argument("--criterion", choices=["validation", "aicc", "max_leaves"], default="validation",
+                   help="how the size is chosen: hold-out validation (default), AICc, or always max-leaves")
+    p.add_argument("--smoothness", type=float, default=0.25,
+                   help="split transition width relative to the new region (default 0.25)")
+    p.add_argument("--validation-fraction", type=float, default=0.2,
+                   help="share of the rows, from the end, held out for validation (default 0.2)")
     p.set_defaults(func=run)
 
 
@@ -23,11 +41,12 @@ def load_regressors(value: str):
     from pathlib import Path
 
     from ..exceptions import ConfigurationError
-    if value in ("paper", "extended"):
+    from ..regressors import PRESET_NAMES
+    if value in PRESET_NAMES:
         return value
     path = Path(value)
     if not path.exists():
-        raise ConfigurationError(f"--regressors {value!r}: neither a preset (paper, extended) nor a file")
+        raise ConfigurationError(f"--regressors {value!r}: neither a preset {list(PRESET_NAMES)} nor a file")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
@@ -35,17 +54,28 @@ def load_regressors(value: str):
 
 
 def run(args) -> int:
-    from ..identifier import VehicleIdentifier
     from ..schema import read_drive_csv
     from .progress import Progress
-    df = read_drive_csv(args.data)
+    if args.model == "single-track":
+        from ..singletrack import COLUMNS, SingleTrack
+        df = read_drive_csv(args.data, columns=COLUMNS)
+        st = SingleTrack().fit(df)
+        st.save(args.output)
+        print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}))
+        return 0
+    from ..identifier import VehicleIdentifier
+    from ..regressors import resolve_regressors, signals_used
+    regressors = load_regressors(args.regressors)
+    columns = ("t",) + signals_used(resolve_regressors(regressors, args.drive))
+    df = read_drive_csv(args.data, columns=columns)
     bar = Progress(label="fit")
-    ident = VehicleIdentifier(load_regressors(args.regressors), max_leaves=args.max_leaves,
-                              criterion=args.criterion, smoothness=args.smoothness,
-                              validation_fraction=args.validation_fraction)
+    ident = VehicleIdentifier(regressors, drive=args.drive, training=args.training, partition=args.partition,
+                              divisions=args.divisions, max_leaves=args.max_leaves, criterion=args.criterion,
+                              smoothness=args.smoothness, validation_fraction=args.validation_fraction)
     ident.fit(df, progress=lambda name: bar.step(f"fitted {name}"))
     ident.save(args.output)
-    summary = {name: {"leaves": s["leaves"], "fit_time_s": round(s["fit_time_s"], 4)}
+    summary = {name: {"leaves": s["leaves"], "fit_time_s": round(s["fit_time_s"], 4),
+                      "refined_by_output_error": (s["training"] or {}).get("refined")}
                for name, s in ident.summary().items()}
-    print(json.dumps({"model": args.output, "rows": len(df), "outputs": summary}))
+    print(json.dumps({"model": args.output, "rows": len(df), "training": args.training, "outputs": summary}))
     return 0

@@ -25,7 +25,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--state-interval", type=float, default=30.0, help="seconds between state saves (default 30)")
     p.add_argument("--record", metavar="EST.csv", help="write every published estimate (t, vx, ay, yaw_rate, flags)")
     p.add_argument("--stats-json", metavar="STATS.json", help="write frame and tick statistics on exit")
-    p.add_argument("--forgetting", type=float, default=0.995, help="forgetting factor lambda of a new state")
+    p.add_argument("--forgetting", type=float, default=None,
+                   help="forgetting factor lambda (default 0.995; given with a resumed --state, it replaces the "
+                        "state's from the first tick)")
     p.add_argument("--max-ticks", type=int, default=None, help="exit after this many ticks")
     p.add_argument("-q", "--quiet", action="store_true",
                    help="do not log rejected frames (they are logged at most once a second per reason, and counted)")
@@ -34,6 +36,7 @@ def add_subparser(subparsers) -> None:
 
 def run(args) -> int:
     from ..canbus.service import IdentifierService
+    from ..exceptions import ModelFileError
     from ..identifier import VehicleIdentifier
     from ..online import OnlineIdentifier
     from ..persistence import dump_json_atomic
@@ -41,11 +44,17 @@ def run(args) -> int:
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     smap, db, codec = load_map_and_dbc(args)
+    model = VehicleIdentifier.load(args.model)  # always: a state is resumed only on the model it was learned on
     if args.state and Path(args.state).exists():
-        online = OnlineIdentifier.load(args.state)
+        try:
+            online = OnlineIdentifier.load(args.state, model)
+        except ModelFileError as err:
+            raise ModelFileError(f"{err} (--model {args.model})") from err
+        if args.forgetting is not None:
+            online.set_params(forgetting=args.forgetting)
         resumed = True
     else:
-        online = OnlineIdentifier(VehicleIdentifier.load(args.model), forgetting=args.forgetting)
+        online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting)
         resumed = False
     bus = open_bus(args)
     service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)

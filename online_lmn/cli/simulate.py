@@ -6,12 +6,16 @@ import json
 
 
 def add_subparser(subparsers) -> None:
-    from ..simulator import SCENARIOS
+    from ..simulator import SCENARIOS, VEHICLES
     p = subparsers.add_parser("simulate", help="simulate a drive (10 Hz CSV in the data schema)",
                               description="Simulate a drive with the two-track vehicle model (eq. 14).")
     p.add_argument("-n", "--samples", type=int, default=2500, help="number of 10 Hz samples (default 2500)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="default")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="default",
+                   help="; ".join(f"{k}: {v.description}" for k, v in SCENARIOS.items()) + " (default: default)")
+    p.add_argument("--vehicle", choices=sorted(VEHICLES), default="v70",
+                   help="v70: front-wheel-drive estate (the default data's car); rwd: a different, rear-wheel-drive "
+                        "saloon (default v70)")
     p.add_argument("--no-noise", action="store_true", help="leave out the sensor noise")
     p.add_argument("-o", "--output", required=True, help="CSV file to write")
     p.set_defaults(func=run)
@@ -20,9 +24,10 @@ def add_subparser(subparsers) -> None:
 def run(args) -> int:
     from ..schema import write_drive_csv
     from ..simulator import SCENARIOS, simulate
-    df = simulate(args.samples, seed=args.seed, scenario=args.scenario, noise=not args.no_noise)
+    df = simulate(args.samples, seed=args.seed, scenario=args.scenario, params=args.vehicle,
+                  noise=not args.no_noise)
     write_drive_csv(df, args.output)
-    meta = {"rows": len(df), "scenario": args.scenario, "description": SCENARIOS[args.scenario].description,
-            **df.attrs}
+    meta = {"rows": len(df), "vehicle_name": args.vehicle, "scenario": args.scenario,
+            "description": SCENARIOS[args.scenario].description, **df.attrs}
     print(json.dumps(meta))
     return 0

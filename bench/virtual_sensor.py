@@ -1,0 +1,246 @@
+"""Virtual sensors on drives nobody tuned on: the LMN trained one-step and for free run, a linear ARX and the linear
+single-track model, over both simulated vehicles, every scenario, 20 seeds, and the real logs.
+
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 15 minutes on 2 cores with
+the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the repository for the real logs
+(skipped with a note otherwise).
+
+Protocol per drive: the first 70 % of the rows fit every method, the last 30 % test it. Virtual sensor: each output
+in turn blanked after the first rows (initial conditions), the others measured, the frozen model run tick by tick
+(``VehicleIdentifier.score(test, mode="virtual-sensor")``); the single-track model never reads a measured ay or yaw
+rate, so its estimates of both are virtual sensors by construction. One-step RMSE is printed beside it.
+
+Drives: ``simulate(2500, seed, scenario, vehicle)`` for seeds 0-19, scenarios default, limit, drift, highway, city,
+vehicles ``v70`` (front-wheel drive, the default data's car) and ``rwd`` (another car, rear-wheel drive); the
+``extended`` preset with the vehicle's driven axle. The development of the free-run training looked only at seeds
+1000 and up; these seeds and the real logs were checked, never tuned on. Real logs: the comma2k19 RAV4 (front-wheel
+drive, highway) converted through the CAN adapter with the shipped Toyota map, and the Indy Autonomous Challenge
+race car's oval (rear-wheel drive), each split 70/30 the same way. Their sensor noise is unknown: sigma is
+estimated from the second differences (white noise: var(d2 y) = 6 sigma^2), marked ``~``.
+
+Targets (issue 7), checked on the ``LMN-sim`` (extended, trained for free run) rows and printed at the end:
+
+- bounded: no virtual-sensor estimate outside the plausible range, and none above 1.5 x the drive's largest
+  measured |value| + 3 sigma;
+- ay and yaw_rate RMSE <= 0.5 x the single-track model's on drives where the tyres saturate (max |ay| >= 0.8 mu g),
+  <= 1.0 x on every other drive, and <= 3 sigma on default-like driving (scenario ``default``).
+"""
+
+from __future__ import annotations
+
+import os
+
+# one BLAS thread per worker process: the workers already use every core
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+import online_lmn  # noqa: E402
+from online_lmn.baselines import SingleTrack, linear_arx  # noqa: E402
+from online_lmn.envelope import PLAUSIBLE_RANGE  # noqa: E402
+from online_lmn.simulator import NOISE_STD, SCENARIOS, VEHICLES  # noqa: E402
+from online_lmn.studies import split_train_test  # noqa: E402
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+METHODS = ("LMN-sim", "LMN-1s", "ARX", "SingleTrack")
+OUTPUTS = ("ay", "yaw_rate", "vx")
+CACHE = Path(tempfile.gettempdir()) / "online_lmn_bench_drives"
+
+
+def _model(method: str, drive: str):
+    if method == "LMN-sim":
+        return online_lmn.VehicleIdentifier("extended", drive=drive, training="simulation")
+    if method == "LMN-1s":
+        return online_lmn.VehicleIdentifier("extended", drive=drive, training="one-step")
+    if method == "ARX":
+        return linear_arx("extended", drive)
+    return SingleTrack()
+
+
+def sigma_estimate(y: np.ndarray) -> float:
+    """Noise std from second differences (robust: the median absolute deviation)."""
+    d2 = np.diff(y, 2)
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
+
+
+def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict) -> list[dict]:
+    """Every method on one drive; one row per output and method."""
+    train, test = split_train_test(df)
+    saturating = float(np.abs(df["ay"]).max()) >= 0.8 * 9.81 * float(df["mu"].min() if "mu" in df else 1.0)
+    rows = []
+    for method in METHODS:
+        model = _model(method, drive)
+        t0 = time.perf_counter()
+        model.fit(train)
+        fit_s = time.perf_counter() - t0
+        if method == "SingleTrack":
+            vs, one, pred = model.score(test), {}, model.predict(test)
+        else:
+            vs, one = model.score(test, "virtual-sensor"), model.score(test, "one-step")
+            pred = model.predict(test, "virtual-sensor")
+        for out in OUTPUTS:
+            if out not in vs:
+                continue
+            y = test[out].to_numpy(float)
+            est = pred[out].to_numpy(float)
+            lo, hi = PLAUSIBLE_RANGE[out]
+            s = vs[out]
+            rows.append({"drive": name, **meta, "output": out, "method": method, "saturating": saturating,
+                         "vs_rmse": s["rmse"], "vs_nmse": s["nmse"], "sigma": sigma[out],
+                         "vs_rmse_sigma": s["rmse"] / sigma[out], "max_abs": s["max_abs"],
+                         "y_max_abs": float(np.abs(y).max()),
+                         "bound": 1.5 * float(np.abs(y).max()) + 3.0 * sigma[out],
+                         "outside_plausible": int(np.sum((est < lo) | (est > hi))),
+                         "saturated": s.get("saturated", 0), "one_step_rmse": one.get(out, {}).get("rmse", np.nan),
+                         "fit_s": fit_s})
+    return rows
+
+
+def _simulated(job):
+    vehicle, scenario, seed, n = job
+    CACHE.mkdir(parents=True, exist_ok=True)
+    path = CACHE / f"{vehicle}_{scenario}_{seed}_{n}.csv"
+    if path.exists():
+        df = pd.read_csv(path)
+    else:
+        df = online_lmn.simulate(n, seed=seed, scenario=scenario, params=vehicle)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        online_lmn.write_drive_csv(df, tmp)
+        os.replace(tmp, path)
+    meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
+    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, NOISE_STD, meta)
+
+
+def real_drives() -> list[tuple]:
+    """(name, drive table, drive layout) of the real logs that are present."""
+    out = []
+    log, dbc = REAL / "comma2k19_rav4_seg40.log", REAL / "toyota_2017.dbc"
+    if log.exists() and dbc.exists():
+        import can
+
+        from online_lmn.canbus.convert import convert_messages
+        from online_lmn.canbus.database import LMNCodec, load_dbc
+        from online_lmn.canbus.signal_map import load_signal_map
+        smap = load_signal_map("toyota_rav4")
+        with can.LogReader(str(log)) as reader:
+            df, _ = convert_messages(list(reader), smap, load_dbc(dbc, strict=smap.strict), LMNCodec())
+        out.append(("real/rav4-highway", df, "fwd"))
+    race = REAL / "iac_lvms_drive.csv"
+    if race.exists():
+        out.append(("real/race-oval", online_lmn.read_drive_csv(race), "rwd"))
+    return out
+
+
+def _real(item):
+    name, df, drive = item
+    sigma = {o: sigma_estimate(df[o].to_numpy(float)) for o in OUTPUTS}
+    return evaluate(name, df, drive, sigma, {"vehicle": name.split("/")[1], "scenario": "real", "seed": -1,
+                                             "real": True})
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def print_tables(res: pd.DataFrame) -> None:
+    pd.set_option("display.width", 200)
+    sim = res[~res["real"]]
+    if len(sim):
+        g = sim.groupby(["vehicle", "scenario", "output", "method"])
+        table = pd.DataFrame({"drives": g.size(), "VS RMSE median": g["vs_rmse"].median(),
+                              "RMSE/sigma median": g["vs_rmse_sigma"].median(),
+                              "RMSE/sigma worst": g["vs_rmse_sigma"].max(), "max|est| worst": g["max_abs"].max(),
+                              "1-step RMSE median": g["one_step_rmse"].median()})
+        print("\nSimulated drives: virtual-sensor RMSE over the seeds (test part), per vehicle, scenario, output, "
+              "method")
+        print(table.to_string(float_format=lambda v: f"{v:.4g}"))
+    real = res[res["real"]]
+    if len(real):
+        print("\nReal logs (sigma estimated from second differences)")
+        cols = ["drive", "output", "method", "vs_rmse", "vs_nmse", "vs_rmse_sigma", "max_abs", "y_max_abs",
+                "one_step_rmse"]
+        print(real[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+def check_targets(res: pd.DataFrame) -> bool:
+    lmn = res[res["method"] == "LMN-sim"].set_index(["drive", "output"])
+    st = res[res["method"] == "SingleTrack"].set_index(["drive", "output"])
+    print("\nTargets (LMN-sim, extended preset trained for free run)")
+    bounded = (lmn["max_abs"] <= lmn["bound"]).all()
+    plausible = int(lmn["outside_plausible"].sum()) == 0
+    worst = (lmn["max_abs"] / lmn["bound"]).max()
+    print(f"  [{'ok' if bounded else 'MISSED'}] no virtual-sensor estimate above 1.5 x max|y| + 3 sigma "
+          f"(worst max|est| / bound = {worst:.3f} over {len(lmn)} drive-outputs)")
+    print(f"  [{'ok' if plausible else 'MISSED'}] no virtual-sensor estimate outside the plausible range")
+    ok = bounded and plausible
+    both = lmn.join(st[["vs_rmse"]].rename(columns={"vs_rmse": "vs_rmse_st"}), how="inner")
+    both = both[both.index.get_level_values("output").isin(["ay", "yaw_rate"])]
+    both["ratio"] = both["vs_rmse"] / both["vs_rmse_st"]
+    for label, sel, bar in (("tyres saturate", both["saturating"], 0.5), ("other drives", ~both["saturating"], 1.0)):
+        part = both[sel]
+        if not len(part):
+            continue
+        met = int((part["ratio"] <= bar).sum())
+        print(f"  [{'ok' if met == len(part) else 'MISSED'}] {label}: RMSE <= {bar} x SingleTrack on {met} of "
+              f"{len(part)} drive-outputs (median ratio {part['ratio'].median():.3f}, worst {part['ratio'].max():.3f})")
+        ok &= met == len(part)
+    default = both[both["scenario"] == "default"]
+    if len(default):
+        met = int((default["vs_rmse_sigma"] <= 3.0).sum())
+        print(f"  [{'ok' if met == len(default) else 'MISSED'}] default-like driving: RMSE <= 3 sigma on {met} of "
+              f"{len(default)} drive-outputs (median {default['vs_rmse_sigma'].median():.2f} sigma, worst "
+              f"{default['vs_rmse_sigma'].max():.2f})")
+        ok &= met == len(default)
+    return bool(ok)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0-19", help="seeds, '0-19' or '0,3,7' (default 0-19)")
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated (default: all)")
+    ap.add_argument("--vehicles", default=",".join(VEHICLES), help="comma-separated (default: all)")
+    ap.add_argument("--samples", type=int, default=2500, help="rows per simulated drive (default 2500)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
+    ap.add_argument("--no-real", action="store_true", help="skip the real logs")
+    ap.add_argument("--out", help="write every row (drive x output x method) to this CSV")
+    args = ap.parse_args(argv)
+    jobs = [(v, s, seed, args.samples) for v in args.vehicles.split(",") for s in args.scenarios.split(",")
+            for seed in _seeds(args.seeds)]
+    t0 = time.perf_counter()
+    rows: list[dict] = []
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for i, part in enumerate(pool.map(_simulated, jobs, chunksize=1)):
+            rows += part
+            print(f"\r{i + 1}/{len(jobs)} simulated drives", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    if not args.no_real:
+        real = real_drives()
+        if not real:
+            print(f"note: no real logs at {REAL}; skipped", file=sys.stderr)
+        for item in real:
+            rows += _real(item)
+    res = pd.DataFrame(rows)
+    if args.out:
+        res.to_csv(args.out, index=False)
+    print_tables(res)
+    ok = check_targets(res)
+    print(f"\n{len(jobs)} simulated drives, {res['drive'].nunique() - len(jobs)} real, in "
+          f"{time.perf_counter() - t0:.0f} s")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

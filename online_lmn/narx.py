@@ -1,0 +1,118 @@
+"""NARX regressor gathering: the one place where a term ``signal(k - lag)`` becomes a number.
+
+- :func:`narx_design`: rows k = start .. n-1 of a whole drive (fit, one-step prediction, free run);
+- :class:`LagBuffer`: the last ``max_lag + 1`` samples of the signals, tick by tick (the online learner), and
+  :meth:`LagBuffer.gather`, the positions a spec's terms are computed from.
+
+Both compute a term the same way: the product of its factors' values ``lag`` samples before the row estimated, a
+divisor ``vx`` floored at :data:`~online_lmn.regressors.V_MIN` (:func:`term_value` for one term from any source of
+lagged values). Nothing here does I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .regressors import V_MIN
+
+__all__ = ["narx_design", "term_value", "LagBuffer"]
+
+
+def _factor(values, power: int):
+    return values if power > 0 else 1.0 / np.maximum(values, V_MIN)
+
+
+def term_value(term, value_of) -> float:
+    """One term from ``value_of(signal, lag)``."""
+    out = 1.0
+    for sig, lag, power in term.parts:
+        v = value_of(sig, lag)
+        out *= v if power > 0 else 1.0 / max(v, V_MIN)
+    return out
+
+
+def narx_design(signals, spec, start: int) -> np.ndarray:
+    """Rows k = start .. n-1 of the regressors of ``spec``: column j is term j at sample k.
+
+    Parameters
+    ----------
+    signals : mapping of signal name to ndarray (n,)
+    spec : RegressorSpec
+    start : int
+        First row with a full history (at least the spec's largest lag).
+
+    Returns
+    -------
+    ndarray, shape (n - start, p)
+    """
+    n = len(next(iter(signals.values())))
+    cols = []
+    for t in spec.terms:
+        col = np.ones(max(n - start, 0))
+        for sig, lag, power in t.parts:
+            col = col * _factor(np.asarray(signals[sig], dtype=float)[start - lag:n - lag], power)
+        cols.append(col)
+    return np.column_stack(cols) if cols else np.empty((max(n - start, 0), 0))
+
+
+class LagBuffer:
+    """The last ``max_lag + 1`` samples of ``signals`` (row l holds lag l, newest first) and, per value, whether it
+    is a real measurement or a stand-in.
+
+    The tick-by-tick counterpart of :func:`narx_design`: :meth:`gather` turns a spec's terms into positions in the
+    flattened buffer, :meth:`advanced` opens row 0 for a new tick *without* storing anything (so an estimate can be
+    computed and thrown away), :meth:`store` keeps an advanced buffer. Memory is fixed: O(max_lag x signals).
+    """
+
+    def __init__(self, signals, max_lag: int):
+        self.signals = tuple(signals)
+        self.max_lag = int(max_lag)
+        shape = (self.max_lag + 1, len(self.signals))
+        self.values = np.zeros(shape)
+        self.measured = np.zeros(shape, dtype=bool)
+        self.filled = 0  #: ticks stored, saturating at max_lag (the history is full when equal)
+
+    def gather(self, spec) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (T, K) of every term's K factors in ``values.ravel()`` (padded with the position one past
+        the end, where :meth:`terms` puts a constant 1) and their powers (T, K; 0 for padding)."""
+        n_sig = len(self.signals)
+        k = max(len(t.parts) for t in spec.terms)
+        pos = np.full((len(spec.terms), k), self.values.size, dtype=np.intp)
+        powers = np.zeros((len(spec.terms), k), dtype=np.int8)
+        for i, t in enumerate(spec.terms):
+            for j, (sig, lag, power) in enumerate(t.parts):
+                pos[i, j] = lag * n_sig + self.signals.index(sig)
+                powers[i, j] = power
+        return pos, powers
+
+    @staticmethod
+    def terms(flat: np.ndarray, measured_flat: np.ndarray, pos: np.ndarray, powers: np.ndarray):
+        """Term values (T,) and whether each is made of measurements only, from a flattened buffer."""
+        vals = np.append(flat, 1.0)[pos]
+        ok = np.append(measured_flat, True)[pos].all(axis=1)
+        if pos.shape[1] == 1:
+            return vals[:, 0], ok
+        vals = np.where(powers < 0, 1.0 / np.maximum(vals, V_MIN), vals)
+        return vals.prod(axis=1), ok
+
+    @property
+    def full(self) -> bool:
+        """True once ``max_lag`` ticks are stored: every lag of the next tick is known."""
+        return self.filled >= self.max_lag
+
+    def advanced(self) -> tuple[np.ndarray, np.ndarray]:
+        """New arrays for the next tick: every row moved one lag older, row 0 a copy of the old row 0 and marked
+        not measured (to be filled by the caller)."""
+        values = np.empty_like(self.values)
+        measured = np.empty_like(self.measured)
+        values[1:] = self.values[:-1]
+        measured[1:] = self.measured[:-1]
+        values[0] = self.values[0]
+        measured[0] = False
+        return values, measured
+
+    def store(self, values: np.ndarray, measured: np.ndarray) -> None:
+        """Keep the arrays of an advanced tick (row 0 filled in)."""
+        self.values, self.measured = values, measured
+        if self.filled < self.max_lag:
+            self.filled += 1

@@ -1,0 +1,197 @@
+"""The linear single-track (bicycle) model: the physical baseline a vehicle-dynamics engineer would pick.
+
+States lateral velocity vy and yaw rate r (ISO 8855, body axes); inputs the road-wheel steering angle delta and
+the measured longitudinal velocity vx (a scheduling input, not a state); linear tyres with cornering stiffnesses::
+
+    alpha_f = g delta - (vy + a r) / vx,        alpha_r = -(vy - b r) / vx       (slip angles)
+    dvy/dt  = cf alpha_f + cr alpha_r - vx r                                        (lateral, per unit mass)
+    dr/dt   = kappa (a cf alpha_f - b cr alpha_r)                                   (yaw)
+    ay      = dvy/dt + vx r = cf alpha_f + cr alpha_r                               (what an accelerometer reads)
+
+Six parameters, all positive: ``cf = C_f / m``, ``cr = C_r / m`` (cornering stiffness per unit mass, 1/s^2),
+``a``, ``b`` (CG to front and rear axle, m), ``kappa = m / J_z`` (1/m^2) and the steering gain ``g`` (a steering
+ratio or angle-sensor scale error). They are fitted by output error: the model runs free (vy(0) = 0, r(0) measured)
+over the training drive and ``scipy.optimize.least_squares`` minimises the ay and yaw-rate errors, each divided by
+its signal's standard deviation, over log-parameters (positivity without bounds).
+
+Discretisation: between samples vx and delta are held (zero-order hold) and the 2-state system is integrated
+exactly: ``exp(A(vx_k) Ts)`` of the input-augmented 3x3 matrix, batched over samples by scaling and squaring of a
+degree-10 Taylor series (the matrices' norms are small; accurate to ~1e-12, checked against
+``scipy.linalg.expm`` in the tests). vx is floored at 1 m/s, where the model's 1/vx terms are meaningless.
+
+The model uses no measured ay or yaw rate after the first row: its estimates of both are virtual sensors by
+construction, which is how it is scored against the LMN's virtual sensors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from .exceptions import ConfigurationError, ModelFileError, NotFittedError
+from .metrics import score_outputs
+from .params import Hyperparameters
+from .persistence import dump_json_atomic, load_json
+from .schema import SAMPLE_PERIOD, validate_drive
+
+__all__ = ["SingleTrack", "PARAMETERS", "expm_batch"]
+
+FORMAT = "online_lmn.SingleTrack"
+VERSION = 1
+PARAMETERS = ("cf", "cr", "a", "b", "kappa", "g")
+OUTPUTS = ("ay", "yaw_rate")
+COLUMNS = ("t", "steer", "vx", "ay", "yaw_rate")
+# a compact car: 1500 kg, C_f = C_r = 90 kN/rad, a = 1.2 m, b = 1.5 m, J_z = 2500 kg m^2
+INITIAL = {"cf": 60.0, "cr": 60.0, "a": 1.2, "b": 1.5, "kappa": 0.6, "g": 1.0}
+V_MIN = 1.0
+
+
+def expm_batch(m: np.ndarray) -> np.ndarray:
+    """Matrix exponentials of a batch (n, d, d): scaling and squaring with a degree-10 Taylor series."""
+    norm = float(np.abs(m).sum(axis=-1).max()) if m.size else 0.0
+    s = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
+    x = m / 2.0 ** s
+    eye = np.broadcast_to(np.eye(m.shape[-1]), m.shape)
+    term, out = eye.copy(), eye.copy()
+    for j in range(1, 11):
+        term = term @ x / j
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return out
+
+
+def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: float):
+    """ay and r of a free run; ``p`` = (cf, cr, a, b, kappa, g)."""
+    cf, cr, a, b, kappa, g = (float(v) for v in p)
+    v = np.maximum(vx, V_MIN)
+    n = len(v)
+    big = np.zeros((n, 3, 3))  # d[vy, r, delta]/dt, delta held
+    big[:, 0, 0] = -(cf + cr) / v
+    big[:, 0, 1] = -(a * cf - b * cr) / v - v
+    big[:, 0, 2] = cf * g
+    big[:, 1, 0] = -kappa * (a * cf - b * cr) / v
+    big[:, 1, 1] = -kappa * (a * a * cf + b * b * cr) / v
+    big[:, 1, 2] = kappa * a * cf * g
+    e = expm_batch(big * ts)
+    a11, a12, a21, a22 = (e[:, i, j].tolist() for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
+    b1, b2 = e[:, 0, 2].tolist(), e[:, 1, 2].tolist()
+    d = steer.tolist()
+    vy_k, r_k = 0.0, float(r0)
+    vy, r = np.empty(n), np.empty(n)
+    for k in range(n):
+        vy[k], r[k] = vy_k, r_k
+        vy_k, r_k = (a11[k] * vy_k + a12[k] * r_k + b1[k] * d[k], a21[k] * vy_k + a22[k] * r_k + b2[k] * d[k])
+    ay = cf * (g * steer - (vy + a * r) / v) - cr * (vy - b * r) / v
+    return ay, r
+
+
+class SingleTrack(Hyperparameters):
+    """Linear single-track model fitted by output error (see the module docstring).
+
+    Parameters
+    ----------
+    initial : dict, optional
+        Starting values of the parameters (default: a compact car).
+    warmup : int
+        Rows at the start of a drive left out of scores (2: the same rows the NARX presets cannot estimate).
+    max_nfev : int
+        Budget of ``least_squares``.
+
+    Examples
+    --------
+    >>> import online_lmn
+    >>> from online_lmn.baselines import SingleTrack
+    >>> df = online_lmn.load_default_dataset()
+    >>> st = SingleTrack().fit(df.iloc[:1750])
+    >>> sorted(st.score(df.iloc[1750:]))
+    ['ay', 'yaw_rate']
+    """
+
+    outputs = list(OUTPUTS)
+
+    def __init__(self, *, initial: dict | None = None, warmup: int = 2, max_nfev: int = 200):
+        self.initial = initial
+        self.warmup = warmup
+        self.max_nfev = max_nfev
+
+    def _drive(self, df, source):
+        df = validate_drive(df, min_rows=self.warmup + 2, source=source, columns=COLUMNS)
+        return (df, df["vx"].to_numpy(float), df["steer"].to_numpy(float), df["ay"].to_numpy(float),
+                df["yaw_rate"].to_numpy(float))
+
+    def fit(self, df: pd.DataFrame) -> "SingleTrack":
+        """Fit the six parameters on a drive (columns ``t, steer, vx, ay, yaw_rate``)."""
+        from scipy.optimize import least_squares
+
+        start = dict(INITIAL, **(self.initial or {}))
+        if set(start) != set(PARAMETERS) or not all(float(v) > 0 for v in start.values()):
+            raise ConfigurationError(f"initial must give positive values of {list(PARAMETERS)}, got {start}")
+        df, vx, steer, ay, r = self._drive(df, "training data")
+        sa, sr = float(np.std(ay)) or 1.0, float(np.std(r)) or 1.0
+
+        def residuals(eta):
+            ay_hat, r_hat = _simulate(np.exp(eta), vx, steer, r[0], SAMPLE_PERIOD)
+            res = np.concatenate(((ay_hat - ay) / sa, (r_hat - r) / sr))
+            return np.where(np.isfinite(res), res, 1e6)  # a diverging trial step: a huge cost, not a NaN
+
+        sol = least_squares(residuals, np.log([float(start[k]) for k in PARAMETERS]), method="trf",
+                            max_nfev=self.max_nfev)
+        self.params_ = {k: float(v) for k, v in zip(PARAMETERS, np.exp(sol.x))}
+        self.fit_report_ = {"nfev": int(sol.nfev), "cost": float(sol.cost), "status": str(sol.message)}
+        return self
+
+    def _check_fitted(self):
+        if not hasattr(self, "params_"):
+            raise NotFittedError("this SingleTrack is not fitted yet: call fit(df) or load(path) first")
+
+    def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> pd.DataFrame:
+        """``t, ay, yaw_rate`` of the model's free run over ``df`` (which needs ``steer`` and ``vx``; ``yaw_rate``
+        only for the initial condition, taken as 0 when absent). ``virtual-sensor`` and ``simulation`` are the same
+        run: the model never reads a measured ay or yaw rate. It has no one-step mode."""
+        self._check_fitted()
+        if mode not in ("virtual-sensor", "simulation"):
+            raise ConfigurationError(f"SingleTrack runs free only: mode must be 'virtual-sensor' or 'simulation', "
+                                     f"got {mode!r}")
+        cols = ("t", "steer", "vx") + (("yaw_rate",) if "yaw_rate" in df.columns else ())
+        df = validate_drive(df, min_rows=1, source="data", columns=cols)
+        r0 = float(df["yaw_rate"].iloc[0]) if "yaw_rate" in df.columns else 0.0
+        ay, r = _simulate(np.array([self.params_[k] for k in PARAMETERS]), df["vx"].to_numpy(float),
+                          df["steer"].to_numpy(float), r0, SAMPLE_PERIOD)
+        return pd.DataFrame({"t": df["t"].to_numpy(), "ay": ay, "yaw_rate": r})
+
+    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> dict:
+        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later."""
+        pred = self.predict(df, mode)
+        df = validate_drive(df, min_rows=1, source="data", columns=COLUMNS)
+        rows = slice(self.warmup, None)
+        return score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
+                             {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
+
+    # ------------------------------------------------------------------ persistence
+    def to_dict(self) -> dict:
+        self._check_fitted()
+        return {"format": FORMAT, "version": VERSION, "params": self.get_params(), "parameters": self.params_,
+                "fit": getattr(self, "fit_report_", None)}
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<dict>") -> "SingleTrack":
+        try:
+            obj = cls(**d["params"])
+            obj.params_ = {k: float(d["parameters"][k]) for k in PARAMETERS}
+        except (KeyError, TypeError, ValueError) as err:
+            raise ModelFileError(f"{source}: corrupt single-track model: {type(err).__name__}: {err}") from err
+        if not all(math.isfinite(v) and v > 0 for v in obj.params_.values()):
+            raise ModelFileError(f"{source}: corrupt single-track model: parameters must be positive and finite")
+        if d.get("fit"):
+            obj.fit_report_ = d["fit"]
+        return obj
+
+    def save(self, path) -> None:
+        dump_json_atomic(self.to_dict(), path)
+
+    @classmethod
+    def load(cls, path) -> "SingleTrack":
+        return cls.from_dict(load_json(path, FORMAT, (VERSION,)), source=str(path))

@@ -1,0 +1,173 @@
+"""Study protocols: the seed paper's offline study, the online identifier against the offline network, the
+friction-drop (drift) study, and the acceptance thresholds the demo checks. Numbers only: tables and figures are
+:mod:`online_lmn.report`'s.
+
+Protocol (section 4 of the paper): the first 70 % of the rows train, the last 30 % test; RMSE and NMSE
+(eqs. 15-17) on the test part, in one-step (NARX, as the paper reports), virtual-sensor and simulation (free-run)
+mode. One-step scores are reported beside the free-run ones, never instead of them: the measured output lags
+make even persistence look good one step ahead.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pandas as pd
+
+from .baselines import MLPIdentifier, SingleTrack, linear_arx
+from .identifier import PREDICTION_MODES, VehicleIdentifier
+from .metrics import score_outputs
+from .schema import INPUTS, OPTIONAL, OUTPUTS, validate_drive
+
+__all__ = ["ACCEPTANCE", "split_train_test", "prequential", "offline_study", "online_vs_offline",
+           "drift_study", "DRIFT_SETTINGS", "MODEL_NAMES"]
+
+ACCEPTANCE = {
+    "extended_one_step_noise": 2.0,  # extended preset, one-step RMSE at most this many sensor-noise std
+    "virtual_sensor_noise": 3.0,  # extended preset trained for free run, ay and yaw_rate virtual sensors
+    "virtual_sensor_vs_single_track": 1.0,  # ... RMSE at most this share of the single-track model's
+    "drift_after": 0.75,  # online / offline RMSE after the friction drop (ay, yaw_rate)
+    "drift_before": 1.05,  # ... before it (every output)
+}
+"""The demo's acceptance thresholds (one place; the demo, the tests and the benchmarks read them here)."""
+
+MODEL_NAMES = ("LMN", "LMN-sim", "ARX", "MLP")
+"""``LMN``: trained by the paper's method (one-step, equation error); ``LMN-sim``: trained for free run."""
+
+DRIFT_SETTINGS = {"n_samples": 4000, "seed": 0, "fit_fraction": 0.7, "settle_s": 2.0}
+
+
+def split_train_test(df: pd.DataFrame, train_fraction: float = 0.7) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """First ``train_fraction`` of the rows, and the rest (time order kept)."""
+    k = int(round(train_fraction * len(df)))
+    return df.iloc[:k].reset_index(drop=True), df.iloc[k:].reset_index(drop=True)
+
+
+def prequential(online, df: pd.DataFrame, progress=None) -> pd.DataFrame:
+    """Prequential run of an :class:`~online_lmn.online.OnlineIdentifier` over a drive: each row is estimated,
+    then learned. A NaN output in the table is a missing measurement (virtual sensor). Returns ``t``, the
+    estimates, and ``<output>_mode`` / ``<output>_flags`` per output."""
+    inputs = tuple(s for s in online.signals if s not in online.outputs)
+    present = tuple(c for c in OUTPUTS if c in df.columns)
+    df = validate_drive(df, min_rows=1, source="data", allow_missing_outputs=True, columns=("t",) + inputs + present)
+    cols = [c for c in INPUTS + OPTIONAL + OUTPUTS if c in df.columns]
+    arr = df[cols].to_numpy(dtype=float)
+    n, names = len(df), online.outputs
+    est = np.full((n, len(names)), np.nan)
+    modes = np.empty((n, len(names)), dtype=object)
+    flags = np.zeros((n, len(names)), dtype=np.int64)
+    for i in range(n):
+        res = online.step(dict(zip(cols, arr[i])))
+        for k, name in enumerate(names):
+            r = res[name]
+            est[i, k], modes[i, k], flags[i, k] = r.value, r.mode, int(r.flags)
+        if progress is not None and i % 500 == 0:
+            progress(i)
+    out = pd.DataFrame({"t": df["t"].to_numpy()})
+    for k, name in enumerate(names):
+        out[name] = est[:, k]
+    for k, name in enumerate(names):
+        out[f"{name}_mode"] = modes[:, k]
+        out[f"{name}_flags"] = flags[:, k]
+    return out
+
+
+def _models(preset: str, with_mlp: bool, names) -> dict:
+    makers = {"LMN": lambda: VehicleIdentifier(preset, training="one-step"),
+              "LMN-sim": lambda: VehicleIdentifier(preset, training="simulation"),
+              "ARX": lambda: linear_arx(preset),
+              "MLP": lambda: MLPIdentifier(preset, target="delta" if preset == "extended" else "level")}
+    return {n: makers[n]() for n in names if n in makers and (with_mlp or n != "MLP")}
+
+
+def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: bool = True, progress=None,
+                  with_single_track: bool = True, models=MODEL_NAMES) -> dict:
+    """Fit every model on the first 70 %, score it on the last 30 % in every mode; returns results and models.
+
+    Returns
+    -------
+    dict
+        ``results[preset][model]`` = ``{"fit_time_s", "leaves": {output: M}, "scores": {mode: {output: {rmse,
+        nmse, n, max_abs, saturated}}}}``; ``models[preset][model]`` the fitted identifiers;
+        ``predictions[preset][model][mode]`` the test predictions; ``single_track`` the fitted single-track model
+        with its scores and predictions (virtual-sensor mode only: it never reads a measured ay or yaw rate).
+    """
+    train, test = split_train_test(df)
+    results, fitted, predictions = {}, {}, {}
+    for preset in presets:
+        results[preset], fitted[preset], predictions[preset] = {}, {}, {}
+        for name, model in _models(preset, with_mlp, models).items():
+            if progress:
+                progress(f"{preset}: fitting {name}")
+            t0 = time.perf_counter()
+            model.fit(train)
+            fit_time = time.perf_counter() - t0
+            scores, preds = {}, {}
+            for mode in PREDICTION_MODES:
+                preds[mode] = model.predict(test, mode)
+                scores[mode] = model.score(test, mode)
+            results[preset][name] = {"fit_time_s": fit_time,
+                                     "leaves": {c: int(model.networks_[c].n_leaves) for c in OUTPUTS},
+                                     "scores": scores}
+            if name == "MLP":
+                results[preset][name]["description"] = model.describe()
+            fitted[preset][name] = model
+            predictions[preset][name] = preds
+    study = {"results": results, "models": fitted, "predictions": predictions, "train": train, "test": test}
+    if with_single_track:
+        if progress:
+            progress("fitting the single-track model")
+        t0 = time.perf_counter()
+        st = SingleTrack().fit(train)
+        study["single_track"] = {"model": st, "fit_time_s": time.perf_counter() - t0, "parameters": st.params_,
+                                 "scores": {"virtual-sensor": st.score(test)}, "prediction": st.predict(test)}
+    return study
+
+
+def _score(test: pd.DataFrame, pred: pd.DataFrame, rows: slice = slice(None)) -> dict:
+    """RMSE, NMSE, n of every output over ``rows``."""
+    return score_outputs({c: test[c].to_numpy()[rows] for c in OUTPUTS}, {c: pred[c].to_numpy()[rows] for c in OUTPUTS})
+
+
+def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: dict | None = None, **online_kw):
+    """Offline (one-step) against online (prequential RLS) estimates on ``test``, scored per segment.
+
+    ``segments`` maps a name to a slice of rows (default: the whole drive). Returns ``(scores, offline, online)``
+    with ``scores[segment][model][output] = {rmse, nmse, n}``.
+    """
+    from .online import OnlineIdentifier
+
+    offline = ident.predict(test, "one-step")
+    online = prequential(OnlineIdentifier(ident, **online_kw), test)
+    segments = segments or {"all": slice(0, len(test))}
+    scores = {}
+    for seg, sl in segments.items():
+        scores[seg] = {"offline": _score(test, offline, sl), "online": _score(test, online, sl)}
+    return scores, offline, online
+
+
+def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_samples"],
+                seed: int = DRIFT_SETTINGS["seed"], training: str = "one-step", **online_kw) -> dict:
+    """The ``drift`` scenario: fit offline on the first 70 % of the rows before the friction drop, then run the
+    offline and the online identifier over the rest of the drive, across the drop.
+
+    Scored separately before the drop (rows after the fit, before the ramp starts) and after it (from the end
+    of the 2 s ramp on).
+    """
+    from .simulator import simulate
+
+    df = simulate(n_samples, seed=seed, scenario="drift")
+    k_drop = df.attrs["drop_index"]
+    n_fit = int(DRIFT_SETTINGS["fit_fraction"] * k_drop)
+    fit, run = df.iloc[:n_fit], df.iloc[n_fit:].reset_index(drop=True)
+    ident = VehicleIdentifier(preset, training=training).fit(fit)
+    k = k_drop - n_fit
+    settle = int(round(DRIFT_SETTINGS["settle_s"] / 0.1))
+    segments = {"before": slice(0, k), "after": slice(k + settle, len(run))}
+    scores, offline, online = online_vs_offline(ident, run, segments, **online_kw)
+    ratios = {seg: {c: scores[seg]["online"][c]["rmse"] / scores[seg]["offline"][c]["rmse"] for c in OUTPUTS}
+              for seg in segments}
+    return {"preset": preset, "training": training, "scores": scores, "ratios": ratios, "run": run,
+            "offline": offline, "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples,
+            "seed": seed}

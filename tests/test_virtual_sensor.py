@@ -1,0 +1,239 @@
+"""Issue 7: a virtual sensor that holds. Free-run training, stable local models, bounded estimates, the equality of
+the offline virtual-sensor mode with the online identifier, and the bus never calling nonsense valid."""
+
+import math
+
+import numpy as np
+import pytest
+
+import online_lmn
+from online_lmn import Flags, OnlineIdentifier, VehicleIdentifier
+from online_lmn.envelope import PLAUSIBLE_RANGE, output_bounds
+from online_lmn.freerun import free_run
+from online_lmn.hbt import fit_hbt
+from online_lmn.narx import narx_design
+from online_lmn.noe import _Parameterisation, refine_output_error, sensitivities
+from online_lmn.regressors import PRESETS
+from online_lmn.simulator import NOISE_STD
+from online_lmn.stability import ARPart, spectral_radius
+from online_lmn.studies import split_train_test
+
+OUTPUTS = ("vx", "ay", "yaw_rate")
+
+
+@pytest.fixture(scope="module")
+def limit_drive():
+    """A tyre-saturation drive on which the unconstrained one-step fit of the yaw rate diverges in free run."""
+    return split_train_test(online_lmn.simulate(2500, seed=1, scenario="limit"))
+
+
+@pytest.fixture(scope="module")
+def trained(limit_drive):
+    return VehicleIdentifier("extended").fit(limit_drive[0])  # the defaults: trained for free run, stable
+
+
+def _signals(df):
+    return {c: df[c].to_numpy(float) for c in ("slip_fl", "slip_fr", "steer") + OUTPUTS}
+
+
+def test_an_unconstrained_fit_diverges_where_the_new_training_stays_bounded(limit_drive, trained):
+    train, test = limit_drive
+    spec = PRESETS["extended"]["yaw_rate"]
+    sig = _signals(train)
+    net, _ = fit_hbt(narx_design(sig, spec, 2), sig["yaw_rate"][2:], max_leaves=15, split_features=spec.split_terms)
+    assert spectral_radius(ARPart.from_spec(spec).coefficients(net.theta, net.scale)).max() > 1.0
+    old = free_run({"yaw_rate": net}, {"yaw_rate": spec}, _signals(test), ("yaw_rate",), 2).estimate["yaw_rate"]
+    y_max = float(test["yaw_rate"].abs().max())
+    assert np.nanmax(np.abs(old)) > 10 * y_max  # the old way diverges
+    for o in OUTPUTS:
+        s = trained.score(test, "virtual-sensor")[o]
+        assert s["max_abs"] <= 1.5 * float(test[o].abs().max()) + 3 * NOISE_STD[o], (o, s)
+        net, spec = trained.networks_[o], trained.specs_[o]
+        radius = spectral_radius(ARPart.from_spec(spec).coefficients(net.theta, net.scale))
+        assert radius.max() <= 1 - {"vx": 0.001, "ay": 0.02, "yaw_rate": 0.02}[o] + 1e-9
+    assert trained.score(test, "virtual-sensor")["yaw_rate"]["nmse"] < 0.1
+
+
+def test_the_whole_network_stays_in_range_on_random_inputs(trained, limit_drive, rng):
+    """Stable leaves do not make a stable blend by themselves (the validities and the cross-coupling of ay and yaw
+    rate feed back too). 20,000 ticks of random, driver-like steering and slips and a random speed profile inside
+    the training range, ay and yaw rate both free-running on each other and with no envelope at all: neither may
+    leave its training range by more than a quarter of its span."""
+    import pandas as pd
+    train = limit_drive[0]
+    n = 20_000
+
+    def smooth(lo, hi, width):
+        return np.convolve(rng.uniform(lo, hi, n + width), np.ones(width) / width, mode="valid")[:n]
+    cols = {c: smooth(train[c].min(), train[c].max(), 20) for c in ("slip_fl", "slip_fr", "steer")}
+    cols["vx"] = smooth(train["vx"].min(), train["vx"].max(), 200)
+    df = pd.DataFrame({"t": np.arange(n) * 0.1, **cols, "ay": train["ay"].iloc[0], "yaw_rate": 0.0})
+    run = free_run(trained.networks_, trained.specs_, {c: df[c].to_numpy() for c in df if c != "t"},
+                   ("ay", "yaw_rate"), trained.max_lag_, bounds=None)
+    for o in ("ay", "yaw_rate"):
+        lo, hi = float(train[o].min()), float(train[o].max())
+        est = run.estimate[o][2:]
+        assert np.isfinite(est).all()
+        assert est.min() >= lo - 0.25 * (hi - lo) and est.max() <= hi + 0.25 * (hi - lo), (o, est.min(), est.max())
+
+
+def test_virtual_sensor_mode_equals_the_online_identifier_with_that_column_blanked(trained, limit_drive):
+    test = limit_drive[1].iloc[:400].reset_index(drop=True)
+    offline = trained.predict(test, "virtual-sensor")
+    lag = trained.max_lag_
+    for o in OUTPUTS:
+        online = OnlineIdentifier(trained, learn=False)
+        got = []
+        for i, row in enumerate(test.to_dict("records")):
+            if i >= lag:
+                row[o] = float("nan")
+            got.append(online.step(row)[o])
+        values = np.array([e.value for e in got])
+        np.testing.assert_allclose(values[lag:], offline[o].to_numpy()[lag:], rtol=0, atol=1e-9)
+        assert all(e.mode == "virtual-sensor" for e in got[lag:])
+
+
+def test_sensitivities_are_the_jacobian_of_the_free_run(limit_drive, rng):
+    """The analytic Jacobian of output-error training (the sensitivity recursion, through the reflection
+    parameterisation) against central differences, for a network scheduled by its own lag (vx) and one that is
+    not (ay)."""
+    train = limit_drive[0].iloc[:500].reset_index(drop=True)
+    sig = _signals(train)
+    ident = VehicleIdentifier("extended", training="one-step", max_leaves=4, criterion="max_leaves").fit(train)
+    for o in ("vx", "ay"):
+        net, spec = ident.networks_[o], ident.specs_[o]
+        par = _Parameterisation(net.theta, ARPart.from_spec(spec), net.scale, 0.98, np.ones(net.theta.shape, bool))
+        v = par.to_vector(net.theta)
+
+        def run(v, net=net, spec=spec, o=o, par=par):
+            theta, _ = par.theta(v)
+            return free_run({o: net.with_theta(theta)}, {o: spec}, sig, (o,), 2, None, linearise=o)
+        fr = run(v)
+        jac = par.chain(sensitivities(fr.linearisation), par.theta(v)[1])
+        for i in rng.choice(v.size, 8, replace=False):
+            e = np.zeros_like(v)
+            e[i] = 1e-6
+            fd = (run(v + e).estimate[o][2:] - run(v - e).estimate[o][2:]) / 2e-6
+            np.testing.assert_allclose(jac[:, i], fd, rtol=1e-5, atol=1e-7 * max(1.0, np.abs(fd).max()))
+
+
+def test_output_error_training_improves_the_free_run_and_is_never_worse(limit_drive):
+    train = limit_drive[0]
+    sig = _signals(train)
+    ident = VehicleIdentifier("extended", training="one-step").fit(train)
+    bounds = ident.bounds_
+    for o in ("ay", "yaw_rate"):
+        res = refine_output_error(ident.networks_[o], ident.specs_[o], sig, 2, bounds, 0.98)
+        assert res.cost_end <= res.cost_start
+        a = ARPart.from_spec(ident.specs_[o]).coefficients(res.theta, ident.networks_[o].scale)
+        assert spectral_radius(a).max() <= 0.98 + 1e-9
+    assert res.cost_end < 0.8 * res.cost_start  # on this drive it helps the yaw rate substantially
+
+
+def test_estimates_stay_in_the_envelope_and_are_flagged(limit_drive):
+    train, test = limit_drive
+    ident = VehicleIdentifier("extended", training="one-step", plausible_range={"ay": (-3.0, 3.0)}).fit(train)
+    assert ident.bounds_["ay"] == (-3.0, 3.0) and ident.bounds_["vx"][0] >= 0.0
+    s = ident.score(test, "one-step")["ay"]
+    assert s["max_abs"] <= 3.0 and s["saturated"] > 0
+    online = OnlineIdentifier(ident, learn=False)
+    flagged = 0
+    for row in test.to_dict("records")[:300]:
+        e = online.step(row)["ay"]
+        if e.mode == "warmup":
+            continue
+        assert -3.0 <= e.value <= 3.0
+        if e.flags & Flags.IMPLAUSIBLE:
+            flagged += 1
+            assert not e.valid
+        else:
+            assert e.valid
+    assert flagged > 0 and online.counters_["implausible"] == flagged
+
+
+def test_envelope_of_the_training_range():
+    b = output_bounds({"ay": (-2.0, 4.0), "vx": (10.0, 20.0)})
+    assert b["ay"] == (-3.5, 5.5) and b["vx"] == (7.5, 22.5) and b["yaw_rate"] == PLAUSIBLE_RANGE["yaw_rate"]
+    assert output_bounds({"vx": (1.0, 80.0)})["vx"] == (0.0, 90.0)  # the physical range caps the widened one
+    with pytest.raises(online_lmn.ConfigurationError, match="plausible_range"):
+        output_bounds(None, {"ay": (3, -3)})
+
+
+def _unstable_model(ident):
+    """A copy whose ay leaves got the AR part ay(k) = 1.06 ay(k-1) (as a corrupt or hand-edited model might): one
+    step ahead it is a few per cent off, but its virtual sensor runs away exponentially."""
+    bad = VehicleIdentifier.from_dict(ident.to_dict())
+    net, spec = bad.networks_["ay"], bad.specs_["ay"]
+    part = ARPart.from_spec(spec)
+    a = part.coefficients(net.theta, net.scale)
+    a[:, 0], a[:, 1] = 1.06, 0.0
+    bad.networks_["ay"] = net.with_theta(part.with_coefficients(net.theta, net.scale, a))
+    return bad
+
+
+def test_an_implausible_virtual_sensor_recovers_when_its_measurement_returns(limit_drive):
+    """The runaway virtual sensor is saturated and invalid while its sensor is out; once the measurement returns,
+    its lags are measured again and within ``max_lag`` ticks the estimates are exactly the model's plain one-step
+    estimates: nothing of the runaway remains."""
+    train, test = limit_drive
+    bad = _unstable_model(VehicleIdentifier("extended", training="one-step").fit(train))
+    online = OnlineIdentifier(bad, learn=False)
+    rows = test.iloc[:300].to_dict("records")
+    lo, hi = bad.bounds_["ay"]
+    history = []
+    for i, row in enumerate(rows):
+        if 50 <= i < 150:
+            row = dict(row, ay=float("nan"))
+        history.append(online.step(row)["ay"])
+    gone = [e for e in history[50:150] if e.flags & Flags.IMPLAUSIBLE]
+    assert len(gone) > 20 and all(not e.valid and lo <= e.value <= hi for e in gone)
+    first = 150 + bad.max_lag_
+    one_step = bad.predict(test.iloc[:300], "one-step")["ay"].to_numpy()
+    np.testing.assert_allclose([e.value for e in history[first:]], one_step[first:], rtol=0, atol=1e-9)
+    assert all(e.mode == "one-step" for e in history[first:])
+    assert all(e.valid == bool(lo < e.value < hi) for e in history[first:])
+    assert any(e.valid for e in history[first:])
+
+
+def test_an_implausible_estimate_is_never_marked_valid_on_the_bus(limit_drive):
+    """Virtual bus, our DBC: replay a drive whose ay measurement is missing for 100 cycles, serve it with the
+    runaway model, decode the published LMN_ESTIMATE frames."""
+    from online_lmn.canbus.demo import bus_round_trip
+    train, test = limit_drive
+    bad = _unstable_model(VehicleIdentifier("extended", training="one-step").fit(train))
+    drive = test.iloc[:300].reset_index(drop=True).copy()
+    drive.loc[50:149, "ay"] = float("nan")
+    trip = bus_round_trip(bad, drive, learn=False)
+    assert trip["ticks_lost"] == 0
+    ref = trip["reference"]
+    implausible = (ref["ay_flags"].to_numpy() & int(Flags.IMPLAUSIBLE)) != 0
+    published_valid = np.array([e["AY_EST_VALID"] for e in trip["estimates"]]) == 1
+    assert implausible.sum() > 10
+    assert not (published_valid & implausible[:len(published_valid)]).any()
+    values = np.array([e["AY_EST"] for e in trip["estimates"]])
+    assert np.all(np.abs(values[published_valid]) <= PLAUSIBLE_RANGE["ay"][1])
+    assert (ref["ay_mode"].to_numpy()[152:] == "one-step").all()  # measured again: one-step again
+
+
+def test_adversarial_updates_are_projected_back_to_stability(limit_drive):
+    """Measurements that only an unstable leaf explains (an exploding ay) pull the RLS towards AR coefficients
+    beyond 1; every update is projected back, flagged and counted, and the model stays stable."""
+    train, test = limit_drive
+    ident = VehicleIdentifier("extended", training="one-step").fit(train)
+    online = OnlineIdentifier(ident, forgetting=0.95, min_excitation=0.0)
+    st = online.stack_
+    k_ay = online.outputs.index("ay")
+    leaves = np.arange(st.leaf_slices[k_ay].start, st.leaf_slices[k_ay].stop)
+    rows = test.to_dict("records")
+    ay = 0.5
+    projected = 0
+    for i in range(600):
+        row = dict(rows[i % len(rows)])
+        ay = ay * 1.08 if abs(ay) < 12 else 0.5  # grows by 8 % a tick: a pole at 1.08
+        row["ay"] = ay
+        e = online.step(row)["ay"]
+        projected += bool(e.flags & Flags.PROJECTED)
+        a = st.ar_coefficients(online.theta_[leaves], leaves)
+        assert spectral_radius(a).max() <= 0.98 + 1e-9
+    assert projected > 0 and online.counters_["projected_updates"] >= projected
+    assert np.isfinite(online.theta_).all() and math.isfinite(online.P_.sum())
