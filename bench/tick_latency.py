@@ -25,11 +25,13 @@ from online_lmn import OnlineIdentifier
 from online_lmn.studies import split_train_test
 from online_lmn.narx import term_value
 from online_lmn.rls import leaf_forgetting
+from online_lmn.stability import ARPart, spectral_radius, stability_margins
 
 
 class FilterpyBaseline:
     """Per-leaf loop over filterpy KalmanFilter objects; estimates and learns like OnlineIdentifier (local error,
-    same activity threshold, same forgetting, no excitation gate)."""
+    same activity threshold, same forgetting, no excitation gate, the same stability projection after an update:
+    the AR part's poles scaled onto the disc, the other parameters to their conditional mean)."""
 
     def __init__(self, ident, forgetting=0.995, threshold=0.01):
         from filterpy.kalman import KalmanFilter
@@ -49,7 +51,24 @@ class FilterpyBaseline:
                 kfs.append(kf)
             self.filters[o] = kfs
         self.r = {o: ident.noise_var_[o] for o in ident.networks_}
+        margins = stability_margins(ident.stability_margin, list(ident.networks_))
+        self.ar = {o: (ARPart.from_spec(ident.specs_[o]), 1.0 - margins[o]) for o in ident.networks_}
         self.hist = []
+
+    def _stable(self, kf, net, part, rho):
+        theta = kf.x[:, 0]
+        a = part.coefficients(theta[None, :], net.scale)[0]
+        radius = spectral_radius(a[None, :])[0]
+        if part.order == 0 or radius <= rho:
+            return
+        cols = np.array([1 + j for j in part.columns if j >= 0])
+        present = np.array([j >= 0 for j in part.columns])
+        target = (a * (rho * (1 - 1e-6) / radius) ** np.arange(1, a.size + 1))[present] * net.scale[cols - 1]
+        rest = np.array([i for i in range(theta.size) if i not in set(cols.tolist())])
+        new = theta.copy()
+        new[cols] = target
+        new[rest] += kf.P[np.ix_(rest, cols)] @ np.linalg.solve(kf.P[np.ix_(cols, cols)], target - theta[cols])
+        kf.x = new[:, None]
 
     def step(self, sample):
         lag = self.ident.max_lag_
@@ -77,6 +96,7 @@ class FilterpyBaseline:
                 kf.alpha = 1.0 / math.sqrt(lam)
                 kf.update(np.array([[y]]))
                 kf.predict()
+                self._stable(kf, net, *self.ar[o])
         return out
 
 

@@ -121,10 +121,10 @@ def _simulated(job):
     return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, NOISE_STD, meta)
 
 
-def real_drives() -> list[tuple]:
+def real_drives(real: Path = REAL) -> list[tuple]:
     """(name, drive table, drive layout) of the real logs that are present."""
     out = []
-    log, dbc = REAL / "comma2k19_rav4_seg40.log", REAL / "toyota_2017.dbc"
+    log, dbc = real / "comma2k19_rav4_seg40.log", real / "toyota_2017.dbc"
     if log.exists() and dbc.exists():
         import can
 
@@ -135,7 +135,7 @@ def real_drives() -> list[tuple]:
         with can.LogReader(str(log)) as reader:
             df, _ = convert_messages(list(reader), smap, load_dbc(dbc, strict=smap.strict), LMNCodec())
         out.append(("real/rav4-highway", df, "fwd"))
-    race = REAL / "iac_lvms_drive.csv"
+    race = real / "iac_lvms_drive.csv"
     if race.exists():
         out.append(("real/race-oval", online_lmn.read_drive_csv(race), "rwd"))
     return out
@@ -215,6 +215,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=2500, help="rows per simulated drive (default 2500)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
     ap.add_argument("--no-real", action="store_true", help="skip the real logs")
+    ap.add_argument("--real", type=Path, default=REAL, help=f"folder of the real logs (default {REAL})")
     ap.add_argument("--out", help="write every row (drive x output x method) to this CSV")
     args = ap.parse_args(argv)
     jobs = [(v, s, seed, args.samples) for v in args.vehicles.split(",") for s in args.scenarios.split(",")
@@ -227,9 +228,9 @@ def main(argv=None) -> int:
             print(f"\r{i + 1}/{len(jobs)} simulated drives", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
     if not args.no_real:
-        real = real_drives()
+        real = real_drives(args.real)
         if not real:
-            print(f"note: no real logs at {REAL}; skipped", file=sys.stderr)
+            print(f"note: no real logs at {args.real}; skipped", file=sys.stderr)
         for item in real:
             rows += _real(item)
     res = pd.DataFrame(rows)

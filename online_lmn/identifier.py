@@ -49,13 +49,12 @@ from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, sign
 from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
 
-__all__ = ["VehicleIdentifier", "NARXPredictions", "PREDICTION_MODES", "TRAININGS", "PARTITIONS", "MODES"]
+__all__ = ["VehicleIdentifier", "NARXPredictions", "PREDICTION_MODES", "TRAININGS", "PARTITIONS"]
 
 FORMAT = "online_lmn.VehicleIdentifier"
 VERSION = 2
 READS = (1, 2)  # version 1 files (no envelope, no training record) load with the physical envelope
 PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
-MODES = PREDICTION_MODES  # the name earlier versions exported
 TRAININGS = ("one-step", "simulation")
 PARTITIONS = ("preset", "auto")
 
@@ -210,6 +209,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
         for o, m in stability_margins(self.stability_margin, OUTPUTS).items():
             if not 0.0 <= m < 1.0:
                 raise ConfigurationError(f"stability_margin of {o} must be in [0, 1), got {m}")
+        if not float(self.shrinkage) >= 0.0:
+            raise ConfigurationError(f"shrinkage must be >= 0, got {self.shrinkage}")
         check_ranges(self.plausible_range)
 
     def fit(self, df: pd.DataFrame, progress=None) -> "VehicleIdentifier":
@@ -266,23 +267,21 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
     def _grow(self, spec, signals, lag, bounds, rho):
         """HBT on one output, for each candidate partition and shrinkage; the best by validation score is kept."""
         best = None
-        shrinkages = self.shrinkage if isinstance(self.shrinkage, (list, tuple)) else (self.shrinkage,)
         for cand in self._candidate_partitions(spec):
             u = narx_design(signals, cand, lag)
             y = signals[cand.output][lag:]
             score = None
             if self.training == "simulation" and self.criterion == "validation":
                 score = self._holdout_free_run(cand, signals, lag, bounds, len(y))
-            for shrink in shrinkages:
-                net, hist = fit_hbt(u, y, max_leaves=self.max_leaves, smoothness=self.smoothness,
-                                    criterion=self.criterion, validation_fraction=self.validation_fraction,
-                                    patience=self.patience, min_improvement=self.min_improvement,
-                                    split_features=cand.split_terms, feature_names=cand.names,
-                                    divisions=self.divisions, ar_part=ARPart.from_spec(cand), rho_max=rho,
-                                    shrinkage=float(shrink), validation_score=score)
-                value = hist.validation_rmse[hist.n_leaves.index(hist.selected)]
-                if best is None or (np.isfinite(value) and value < best[0]):
-                    best = (value, cand, net, hist)
+            net, hist = fit_hbt(u, y, max_leaves=self.max_leaves, smoothness=self.smoothness,
+                                criterion=self.criterion, validation_fraction=self.validation_fraction,
+                                patience=self.patience, min_improvement=self.min_improvement,
+                                split_features=cand.split_terms, feature_names=cand.names, divisions=self.divisions,
+                                ar_part=ARPart.from_spec(cand), rho_max=rho, shrinkage=self.shrinkage,
+                                validation_score=score)
+            value = hist.validation_rmse[hist.n_leaves.index(hist.selected)]
+            if best is None or (np.isfinite(value) and value < best[0]):
+                best = (value, cand, net, hist)
         return best[1], best[2], best[3]
 
     def _refine(self, spec, net, signals, lag, bounds, rho):

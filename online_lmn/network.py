@@ -35,6 +35,7 @@ VERSION = 1
 
 # rows per block in the batch validity product: keeps the gathered (rows, M, depth) block near 2 MiB
 _BLOCK_ELEMENTS = 1 << 18
+_ONE = np.ones(1)
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -137,9 +138,10 @@ def validities(z: np.ndarray, tree: Tree) -> np.ndarray:
     """
     if tree.n_splits == 0:
         return np.ones(z.shape[:-1] + (tree.n_leaves,))
+    if z.ndim == 1:  # one sample (the 10 Hz tick): the same arithmetic as _columns, with fewer calls
+        psi = 0.5 * (1.0 + np.tanh(0.5 * (tree.steepness * (z[tree.feature] - tree.center))))
+        return np.concatenate((psi, 1.0 - psi, _ONE))[tree.paths].prod(axis=1)
     cols = _columns(tree, z)
-    if z.ndim == 1:
-        return cols[tree.paths].prod(axis=1)
     n = cols.shape[0]
     rows = max(1, _BLOCK_ELEMENTS // tree.paths.size)
     if n <= rows:

@@ -119,8 +119,19 @@ class _Parameterisation:
         return s[:, self.free.ravel()]
 
 
+def _segments(n: int, start: int, max_rows: int, segment_rows: int) -> list[tuple[int, int]]:
+    """Row ranges [a, b) of the free runs: the whole drive, or, beyond ``max_rows`` estimated rows, evenly spaced
+    segments of ``segment_rows`` (each with its own ``start`` rows of measured initial conditions before it)."""
+    if n - start <= max_rows:
+        return [(0, n)]
+    k = max(1, max_rows // segment_rows)
+    firsts = np.linspace(0, n - segment_rows - start, k).astype(int)
+    return [(int(a), int(a) + segment_rows + start) for a in firsts]
+
+
 def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | None, rho_max: float, *,
-                        prior_weight: float = 1e-3, max_nfev: int = 60) -> RefineResult:
+                        prior_weight: float = 1e-3, max_nfev: int = 60, max_rows: int = 20_000,
+                        segment_rows: int = 2_000) -> RefineResult:
     """Minimise the free-run error of ``spec.output``'s network over ``signals`` (see the module docstring).
 
     Parameters
@@ -137,11 +148,19 @@ def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | Non
         Largest allowed spectral radius of every leaf's AR part.
     prior_weight : float
         Weight of the prior ``(theta - theta_start) / std(y)`` against the residuals ``(y - y_hat) / std(y)``.
+    max_rows, segment_rows : int
+        Longer drives are trained on evenly spaced free runs of ``segment_rows`` rows, ``max_rows`` in all (each
+        started from measured initial conditions): the cost and memory of a Jacobian stay bounded (a 250k-row
+        drive would otherwise need a 250k x M (p + 1) matrix), and 200 s free runs are what a virtual sensor must
+        hold after a dropout anyway.
     """
     from scipy.optimize import least_squares
 
     out = spec.output
-    y = np.asarray(signals[out], dtype=float)[start:]
+    n = len(signals[out])
+    parts = [{c: np.asarray(v)[a:b] for c, v in signals.items()} for a, b in _segments(n, start, max_rows,
+                                                                                        segment_rows)]
+    y = np.concatenate([np.asarray(p[out], dtype=float)[start:] for p in parts])
     sy = float(np.std(y)) or 1.0
     part = ARPart.from_spec(spec)
     theta0 = net.theta.copy()
@@ -152,11 +171,17 @@ def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | Non
     cache: dict = {}
 
     def run(theta):
+        """Estimates and d estimates / d theta over every segment's free run."""
         key = theta.tobytes()
         if key not in cache:
             cache.clear()
-            fr = free_run({out: net.with_theta(theta)}, {out: spec}, signals, (out,), start, bounds, linearise=out)
-            cache[key] = (fr.estimate[out][start:], fr.linearisation)
+            model = net.with_theta(theta)
+            est, sens = [], []
+            for part in parts:
+                fr = free_run({out: model}, {out: spec}, part, (out,), start, bounds, linearise=out)
+                est.append(fr.estimate[out][start:])
+                sens.append(fr.linearisation)
+            cache[key] = (np.concatenate(est), sens)
         return cache[key]
 
     def cost(theta) -> float:
@@ -169,7 +194,7 @@ def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | Non
 
         def jac(v):
             theta, dj = par.theta(v)
-            s = par.chain(sensitivities(run(theta)[1]), dj) / sy
+            s = par.chain(np.vstack([sensitivities(lin) for lin in run(theta)[1]]), dj) / sy
             prior = np.eye(int(par.free.sum())) * w
             if dj is not None:  # the prior acts on theta; its AR entries move with the reflection coefficients
                 prior = par.chain(np.diag(np.full(theta.size, w)), dj)[par.free.ravel()]

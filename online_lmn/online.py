@@ -33,7 +33,7 @@ from .flags import Flags, OutputEstimate
 from .identifier import VehicleIdentifier
 from .narx import LagBuffer
 from .params import Hyperparameters
-from .rls import leaf_forgetting, rls_step, seed_covariance
+from .rls import rls_step, seed_covariance
 from .regressors import signals_used
 from .stability import is_stable, spectral_radius, stability_margins
 from .stack import NetworkStack
@@ -187,7 +187,7 @@ class OnlineIdentifier(Hyperparameters):
         m = st.n_leaves
         self.theta_ = np.zeros((m, st.q))
         for k, o in enumerate(self.outputs):
-            self.theta_[st.leaf_slices[k], :ident.networks_[o].n_features + 1] = ident.networks_[o].theta
+            self.theta_[st.leaf_slices[k]] = st.to_stacked(k, ident.networks_[o].theta)
         self.lambda_ = np.ones(m)  # last forgetting factor applied per leaf
         self.innovation_ = np.full(m, np.nan)  # last error used per leaf
         self.n_updates_ = np.zeros(m, dtype=np.int64)
@@ -202,11 +202,12 @@ class OnlineIdentifier(Hyperparameters):
         ident, st = self.identifier, self.stack_
         self.P_ = np.zeros((st.n_leaves, st.q, st.q))
         for k, o in enumerate(self.outputs):
-            qn = ident.networks_[o].n_features + 1
+            net = ident.networks_[o]
+            qn = net.n_features + 1
             info = getattr(ident, "leaf_information_", {}).get(o)
-            for i, leaf in enumerate(range(st.leaf_slices[k].start, st.leaf_slices[k].stop)):
-                self.P_[leaf, :qn, :qn] = (seed_covariance(info[i], self._noise_var[k], self.seed_ridge)
-                                           if info is not None else np.eye(qn) * self._noise_var[k] * 1e3)
+            seed = np.stack([seed_covariance(info[i], self._noise_var[k], self.seed_ridge) if info is not None
+                             else np.eye(qn) * self._noise_var[k] * 1e3 for i in range(net.n_leaves)])
+            self.P_[st.leaf_slices[k]] = st.covariance_to_stacked(k, seed)
         self.seed_trace_ = np.einsum("mii->m", self.P_)
 
     @property
@@ -230,7 +231,7 @@ class OnlineIdentifier(Hyperparameters):
             return _Tick(values, measured, bad)
         st = self.stack_
         if bad == 0 and measured[1:].all():  # the common case: every regressor a measurement
-            z = (LagBuffer.terms(values.ravel(), measured.ravel(), st.positions, st.powers)[0] - st.offset) / st.scale
+            z = st.regressors(values.ravel())
             stand_in = None
         else:
             z, stand_in = st.scaled(values.ravel(), measured.ravel())
@@ -315,35 +316,48 @@ class OnlineIdentifier(Hyperparameters):
 
     def _learn(self, tick: _Tick, measured: list, update: list):
         """RLS on the active leaves of the networks in ``update``; returns per network whether its update was
-        rejected (non-finite) and whether a leaf had to be projected back to stability."""
+        rejected (non-finite) and whether a leaf had to be projected back to stability.
+
+        Every leaf goes through :func:`~online_lmn.rls.rls_step` (a fixed handful of vector operations, whatever
+        is active) and the inactive ones keep their parameters and covariances: cheaper than gathering and
+        scattering the active ones, and the same arithmetic for each leaf."""
         st = self.stack_
         n = st.n_nets
-        sel = np.flatnonzero(np.asarray(update)[st.leaf_net] & (tick.phi >= self.activity_threshold))
-        if sel.size == 0:
+        active = tick.phi >= self.activity_threshold
+        if not all(update):
+            active &= np.asarray(update)[st.leaf_net]
+        if not active.any():
             return (False,) * n, (False,) * n
-        nets = st.leaf_net[sel]
-        y = np.asarray(measured)[nets]
-        lam = leaf_forgetting(tick.phi[sel], self.forgetting)
-        prediction = None if self.error == "local" else tick.y_hat[nets]
-        theta, p, e, ok = rls_step(self.theta_[sel], self.P_[sel], tick.x[sel], y, tick.phi[sel], lam,
-                                   self._r_leaf[sel], self.trace_max_[sel], prediction)
+        f = tick.f
+        y = np.where(active, np.asarray(measured)[st.leaf_net], f)  # inactive leaves: no error
+        lam = 1.0 - (1.0 - self.forgetting) * (tick.phi * active)  # leaf_forgetting; 1 for inactive leaves
+        phi = np.where(active, tick.phi, 1.0)
+        prediction = f if self.error == "local" else tick.y_hat[st.leaf_net]
+        theta, p, e, ok = rls_step(self.theta_, self.P_, tick.x, y, phi, lam, self._r_leaf,
+                                   self.seed_trace_ * self.trace_factor, prediction)
         rejected = np.zeros(n, dtype=bool)
-        rejected[np.unique(nets[~ok])] = True  # one bad leaf discards its network's whole update
-        keep = ~rejected[nets]
+        keep = active
+        if not ok.all():  # (inactive leaves have no error, so they are always ok)
+            bad = active & ~ok
+            rejected[np.unique(st.leaf_net[bad])] = True  # one bad leaf discards its network's whole update
+            self.counters_["rejected_updates"] += int(bad.sum())
+            keep = active & ~rejected[st.leaf_net]
         projected = np.zeros(n, dtype=bool)
-        if st.ar_columns.shape[1]:
-            a = st.ar_coefficients(theta, sel)
-            unstable = keep & ~is_stable(a, self.rho_max_[sel])
-            for i in np.flatnonzero(unstable):  # rare: project that leaf's AR part back into the disc
-                theta[i] = self._project(theta[i], p[i], sel[i], a[i])
-                projected[nets[i]] = True
-            self.counters_["projected_updates"] += int(unstable.sum())
-        self.counters_["rejected_updates"] += int((~ok).sum())
-        sel, theta, p, e, lam = sel[keep], theta[keep], p[keep], e[keep], lam[keep]
-        self.theta_[sel], self.P_[sel], self.lambda_[sel], self.innovation_[sel] = theta, p, lam, e
-        self.n_updates_[sel] += 1
-        self.counters_["updates"] += int(np.count_nonzero(np.asarray(update) & ~rejected))
-        self.counters_["leaf_updates"] += int(sel.size)
+        if st.order:  # the updated leaves' AR parts: rarely unstable, then projected back
+            a = st.ar_coefficients(theta)
+            unstable = keep & ~is_stable(a, self.rho_max_)
+            if unstable.any():
+                for leaf in np.flatnonzero(unstable):
+                    theta[leaf] = self._project(theta[leaf], p[leaf], leaf, a[leaf])
+                    projected[st.leaf_net[leaf]] = True
+                self.counters_["projected_updates"] += int(unstable.sum())
+        np.copyto(self.theta_, theta, where=keep[:, None])
+        np.copyto(self.P_, p, where=keep[:, None, None])
+        np.copyto(self.lambda_, lam, where=keep)
+        np.copyto(self.innovation_, e, where=keep)
+        self.n_updates_ += keep
+        self.counters_["updates"] += sum(u and not r for u, r in zip(update, rejected.tolist()))
+        self.counters_["leaf_updates"] += int(np.count_nonzero(keep))
         return tuple(rejected.tolist()), tuple(projected.tolist())
 
     def _project(self, theta: np.ndarray, p: np.ndarray, leaf: int, a: np.ndarray) -> np.ndarray:
@@ -352,15 +366,20 @@ class OnlineIdentifier(Hyperparameters):
         mean given the new AR part under the RLS posterior N(theta, P): correlated parameters compensate (as
         :func:`online_lmn.stability.stable_wls` re-estimates them offline) instead of keeping values that only
         fitted the unstable AR part. P is kept: the data may still move the AR part inside the disc."""
-        st = self.stack_
-        present = st.ar_columns[leaf] >= 0
-        cols, scale = st.ar_columns[leaf][present], st.ar_scale[leaf][present]
+        cols, rest, present = self.stack_.ar_split[leaf]
         c = float(self.rho_max_[leaf]) * (1.0 - 1e-6) / float(spectral_radius(a[None, :])[0])
-        target = (a * c ** np.arange(1, a.size + 1))[present] * scale
-        rest = np.setdiff1d(np.arange(theta.size), cols)
+        target = (a * c ** np.arange(1, a.size + 1))[present] * self.stack_.ar_scale[leaf][present]
+        shift = target - theta[cols]
+        p_aa = p[cols][:, cols]
+        if len(cols) == 2:  # the presets: a 2 x 2 solve in closed form
+            det = p_aa[0, 0] * p_aa[1, 1] - p_aa[0, 1] * p_aa[1, 0]
+            w = np.array([p_aa[1, 1] * shift[0] - p_aa[0, 1] * shift[1],
+                          p_aa[0, 0] * shift[1] - p_aa[1, 0] * shift[0]]) / det
+        else:
+            w = np.linalg.solve(p_aa, shift)
         out = theta.copy()
+        out[rest] += p[rest][:, cols] @ w
         out[cols] = target
-        out[rest] += p[np.ix_(rest, cols)] @ np.linalg.solve(p[np.ix_(cols, cols)], target - theta[cols])
         return out
 
     def _measured(self, sample) -> list:
@@ -396,16 +415,17 @@ class OnlineIdentifier(Hyperparameters):
 
     def _leaves(self, output: str) -> tuple[slice, int]:
         k = self.outputs.index(output)
-        return self.stack_.leaf_slices[k], self.identifier.networks_[output].n_features + 1
+        return self.stack_.leaf_slices[k], k
 
     def network_parameters(self, output: str) -> np.ndarray:
-        """Current local model parameters of one output's network (M, p + 1), scaled coordinates."""
-        sl, q = self._leaves(output)
-        return self.theta_[sl, :q].copy()
+        """Current local model parameters of one output's network (M, p + 1), scaled coordinates, natural order."""
+        sl, k = self._leaves(output)
+        return self.stack_.from_stacked(k, self.theta_[sl])
 
     def covariances(self, output: str) -> np.ndarray:
-        sl, q = self._leaves(output)
-        return self.P_[sl, :q, :q].copy()
+        """Current covariances of one output's leaves (M, p + 1, p + 1), natural order."""
+        sl, k = self._leaves(output)
+        return self.stack_.covariance_from_stacked(k, self.P_[sl])
 
     def diagnostics(self) -> dict:
         """Per output and leaf: effective memory 1 / (1 - lambda_i) in ticks, trace(P_i), lambda_i, last

@@ -130,6 +130,20 @@ def load_online_state(cls, path, identifier=None):
     return online_state_from_dict(cls, load_json(path, ONLINE_FORMAT, ONLINE_READS), identifier, str(path))
 
 
+def _version_1_parameters(obj, arr) -> None:
+    """theta, P and the trace bound of a version-1 state (natural order, padded) in the stacked layout."""
+    import numpy as np
+    stack = obj.stack_
+    q1 = max(obj.identifier.networks_[o].n_features for o in obj.outputs) + 1
+    theta = arr("theta", np.empty((stack.n_leaves, q1)))
+    p = arr("P", np.empty((stack.n_leaves, q1, q1)))
+    for k, o in enumerate(obj.outputs):
+        qn, sl = obj.identifier.networks_[o].n_features + 1, stack.leaf_slices[k]
+        obj.theta_[sl] = stack.to_stacked(k, theta[sl, :qn])
+        obj.P_[sl] = stack.covariance_to_stacked(k, p[sl, :qn, :qn])
+    obj.seed_trace_ = arr("trace_max", obj.seed_trace_) / obj.trace_factor
+
+
 def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"):
     """Inverse of :func:`online_state_to_dict`.
 
@@ -162,16 +176,15 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
             if a.size != np.size(like):
                 raise ValueError(f"state {key!r} has {a.size} values, expected {np.size(like)}")
             return a.reshape(np.shape(like))
-        v1 = {"seed_trace": "trace_max", "history_measured": "history_ok"}  # version-1 names
         for k in _STATE_ARRAYS:
             key = k.rstrip("_")
-            if key == "seed_trace" and "seed_trace" not in st:  # version 1 kept the bound itself
-                setattr(obj, k, arr("trace_max", obj.seed_trace_) / obj.trace_factor)
+            if d["version"] == 1 and key in ("theta", "P", "seed_trace"):
                 continue
             setattr(obj, k, arr(key, getattr(obj, k), np.int64 if k == "n_updates_" else float))
+        if d["version"] == 1:  # natural parameter order padded to the widest network, the bound itself kept
+            _version_1_parameters(obj, arr)
         obj.lags_.values = arr("history", obj.lags_.values)
-        obj.lags_.measured = arr("history_measured" if "history_measured" in st else v1["history_measured"],
-                                 obj.lags_.measured, bool)
+        obj.lags_.measured = arr("history_measured" if d["version"] > 1 else "history_ok", obj.lags_.measured, bool)
         obj.lags_.filled = int(st["filled"])
         obj.excitation_.mean_ = arr("input_mean", obj.excitation_.mean_)
         obj.excitation_.var_ = arr("input_var", obj.excitation_.var_)

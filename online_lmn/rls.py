@@ -19,10 +19,11 @@ Anti-windup:
 - leaves whose validity is below an activity threshold are not touched at all (the caller masks them);
 - a trace bound (:func:`bound_trace`): when trace(P_i) exceeds its bound, P_i is scaled down to it, so directions
   that are not excited cannot grow without limit;
-- P is symmetrised after every update, ``P <- (P + P') / 2``: the update ``P - gamma (P x)'`` is symmetric in exact
-  arithmetic only, and rounding would otherwise accumulate an antisymmetric part. With Phi_i > 0, lambda_i in (0, 1]
-  and the trace bound, P stays symmetric positive definite (the update is a rank-one downdate by less than P's own
-  Rayleigh quotient, then a scaling).
+- P stays exactly symmetric: the update is written ``P - (P x)(P x)' / (x' P x + r lambda_i / Phi_i)``, whose
+  outer product is symmetric entry by entry in floating point (``gamma (P x)'`` would be symmetric in exact
+  arithmetic only, and rounding would accumulate an antisymmetric part). With Phi_i > 0, lambda_i in (0, 1] and the
+  trace bound, P stays symmetric positive definite (a rank-one downdate by less than P's own Rayleigh quotient,
+  then a scaling).
 
 Every function works on a batch of leaves (leading axis) and returns new arrays; nothing here does I/O.
 :func:`rls_step` is the whole step the online learner takes (error, update, trace bound, the finite check);
@@ -30,6 +31,8 @@ Every function works on a batch of leaves (leading axis) and returns new arrays;
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -65,14 +68,28 @@ def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, p
     -------
     theta, p, gamma : new arrays (the inputs are not modified)
     """
-    px = np.einsum("mij,mj->mi", p, x)  # P x, (m, q)
-    denom = np.einsum("mi,mi->m", x, px) + r * lam_i / phi  # x' P x + r lambda / Phi
+    px = (p @ x[:, :, None])[:, :, 0]  # P x, (m, q)
+    denom = (x * px).sum(axis=1) + r * lam_i / phi  # x' P x + r lambda / Phi
     gamma = px / denom[:, None]
     theta = theta + gamma * e[:, None]
-    # (I - gamma x') P = P - gamma (P x)'  since P is symmetric; then the forgetting
-    p = (p - gamma[:, :, None] * px[:, None, :]) / lam_i[:, None, None]
-    p = 0.5 * (p + p.transpose(0, 2, 1))
-    return theta, p, gamma
+    # (I - gamma x') P = P - (P x)(P x)' / denom since P is symmetric: each entry of the outer product is the
+    # product of the same two numbers, so the result is exactly symmetric in floating point; then the forgetting
+    p_new = px[:, :, None] * px[:, None, :]
+    p_new *= (-1.0 / denom)[:, None, None]
+    p_new += p
+    p_new *= (1.0 / lam_i)[:, None, None]
+    return theta, p_new, gamma
+
+
+_TRUE: dict[int, np.ndarray] = {}
+
+
+def _all_true(m: int) -> np.ndarray:
+    """A read-only all-True mask of length m (made once per length: the common case of every tick)."""
+    if m not in _TRUE:
+        _TRUE[m] = np.ones(m, dtype=bool)
+        _TRUE[m].flags.writeable = False
+    return _TRUE[m]
 
 
 def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, y: np.ndarray, phi: np.ndarray, lam_i: np.ndarray,
@@ -89,8 +106,8 @@ def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, y: np.ndarray, phi
     trace_max : ndarray, shape (m,)
         Trace bound of each P (:func:`bound_trace`).
     prediction : ndarray, shape (m,), optional
-        What the error is measured against: by default each leaf's own output ``x' theta_i`` (local error); the
-        network's blended output for the global error.
+        What the error is measured against: by default each leaf's own output ``x' theta_i`` (local error; a
+        caller that has it already may pass it); the network's blended output for the global error.
 
     Returns
     -------
@@ -101,8 +118,13 @@ def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, y: np.ndarray, phi
         Leaves updated: a measurement was present and the result is finite (a non-finite result is discarded, so
         no NaN can ever enter the model).
     """
-    pred = np.einsum("mq,mq->m", x, theta) if prediction is None else prediction
+    pred = (x * theta).sum(axis=1) if prediction is None else prediction
     e = y - pred
+    if math.isfinite(e.sum()):  # the common case: no copies, one cheap finite check of the result
+        t_new, p_new, _ = rls_update(theta, p, x, e, phi, lam_i, r)
+        p_new = bound_trace(p_new, trace_max)
+        if math.isfinite(t_new.sum() + p_new.sum()):
+            return t_new, p_new, e, _all_true(theta.shape[0])
     has = np.isfinite(e)
     theta_out, p_out = theta.copy(), p.copy()
     accepted = np.zeros(theta.shape[0], dtype=bool)
@@ -118,7 +140,7 @@ def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, y: np.ndarray, phi
 
 def bound_trace(p: np.ndarray, trace_max: np.ndarray) -> np.ndarray:
     """Scale each P_i whose trace exceeds ``trace_max[i]`` down to it (returns a new array only if needed)."""
-    tr = np.einsum("mii->m", p)
+    tr = np.trace(p, axis1=1, axis2=2)
     over = tr > trace_max
     if not over.any():
         return p

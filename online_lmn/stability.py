@@ -119,10 +119,13 @@ def is_stable(a: np.ndarray, rho_max) -> np.ndarray:
     """
     a = np.atleast_2d(np.asarray(a, dtype=float))
     rho = np.asarray(rho_max, dtype=float)
-    if a.shape[1] <= 2:
-        a2 = a[:, 1] if a.shape[1] == 2 else 0.0
-        return (np.abs(a2) <= rho * rho + _TOL) & (np.abs(a[:, 0]) <= rho - a2 / rho + _TOL) if a.shape[1] else \
-            np.ones(a.shape[0], dtype=bool)
+    if a.shape[1] == 2:
+        a2 = a[:, 1]
+        return (np.abs(a2) <= rho * rho + _TOL) & (np.abs(a[:, 0]) <= rho - a2 / rho + _TOL)
+    if a.shape[1] == 1:
+        return np.abs(a[:, 0]) <= rho + _TOL
+    if a.shape[1] == 0:
+        return np.ones(a.shape[0], dtype=bool)
     return spectral_radius(a) <= rho + _TOL
 
 

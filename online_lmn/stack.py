@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .narx import LagBuffer
+from .regressors import V_MIN
 from .network import stack_trees, validities
 from .stability import ARPart
 
@@ -31,16 +32,17 @@ class NetworkStack:
     leaf_net : ndarray (m,)
         Network index of each stacked leaf; ``leaf_slices[k]`` the leaves of network k.
     q : int
-        Padded parameter count (widest network's p + 1).
-    ar_columns, ar_scale : ndarray (m, L)
-        Columns of each leaf's own-lag coefficients in the padded parameter vector (-1: none) and the scales that
-        make them physical (:mod:`online_lmn.stability`).
+        Stacked parameter count. Every leaf's parameters sit in one layout, ``[intercept, y(k-1) .. y(k-L), the
+        other regressors, padding]`` (:meth:`to_stacked` / :meth:`from_stacked` convert), so every leaf's
+        autoregressive coefficients are the columns ``1 .. L``: the stability check after an update is a slice.
+    ar_scale : ndarray (m, L)
+        The scales that make those coefficients physical (:mod:`online_lmn.stability`); absent lags have a
+        zero column (their regressor is the constant 0).
     """
 
     def __init__(self, networks: dict, specs: dict, buffer):
         self.outputs = list(networks)
         nets = [networks[o] for o in self.outputs]
-        self.q = max(n.n_features for n in nets) + 1
         gathered = [buffer.gather(specs[o]) for o in self.outputs]
         k = max(g[0].shape[1] for g in gathered)
         pad = buffer.values.size  # the constant 1 appended after the buffer
@@ -60,25 +62,84 @@ class NetworkStack:
         self.leaf_net = np.concatenate([np.full(n.n_leaves, k) for k, n in enumerate(nets)]).astype(np.intp)
         starts = np.cumsum([0] + [n.n_leaves for n in nets])
         self.leaf_slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
+        self.n_nets = len(nets)
+        self.n_leaves = len(self.leaf_net)
+        # the layout: slots[k][s] is the natural parameter index (0 intercept, 1 + j term j) in slot s, -1 empty
+        parts = [ARPart.from_spec(specs[o]) for o in self.outputs]
+        self.order = max((p.order for p in parts), default=0)
+        layouts = []
+        for part, n in zip(parts, nets):
+            ar = [1 + j if j >= 0 else -1 for j in part.columns] + [-1] * (self.order - part.order)
+            rest = [1 + j for j in range(n.n_features) if j not in set(part.columns)]
+            layouts.append([0] + ar + rest)
+        self.q = max(len(lay) for lay in layouts)
+        self.slots = [np.array(lay + [-1] * (self.q - len(lay)), dtype=np.intp) for lay in layouts]
         zero = int(bases[-1] + nets[-1].n_features) + 1  # index of the trailing 0 in [1, z_all, 0]
         rows = []
         for k, n in enumerate(nets):
-            row = [0] + [1 + int(bases[k]) + j for j in range(n.n_features)] + [zero] * (self.q - 1 - n.n_features)
+            row = [0 if s == 0 else 1 + int(bases[k]) + s - 1 if s > 0 else zero for s in self.slots[k]]
             rows += [row] * n.n_leaves
         self.leaf_x = np.array(rows, dtype=np.intp)
         self._xfull = np.zeros(zero + 1)
         self._xfull[0] = 1.0
-        parts = [ARPart.from_spec(specs[o]) for o in self.outputs]
-        order = max((p.order for p in parts), default=0)
-        self.ar_columns = np.full((len(self.leaf_net), order), -1, dtype=np.intp)
-        self.ar_scale = np.ones((len(self.leaf_net), order))
-        for k, (part, n) in enumerate(zip(parts, nets)):
-            for i, j in enumerate(part.columns):
-                if j >= 0:
-                    self.ar_columns[self.leaf_slices[k], i] = 1 + j
-                    self.ar_scale[self.leaf_slices[k], i] = n.scale[j]
-        self.n_nets = len(nets)
-        self.n_leaves = len(self.leaf_net)
+        self.ar_scale = np.ones((self.n_leaves, self.order))
+        self._ar_inv_scale = np.zeros((self.n_leaves, self.order))
+        self.ar_split = []  # per network: AR slots present, the other used slots, which lags are present
+        for k, n in enumerate(nets):
+            ar_slots = self.slots[k][1:1 + self.order]
+            present = ar_slots > 0
+            self.ar_scale[self.leaf_slices[k]][:, present] = n.scale[ar_slots[present] - 1]
+            self._ar_inv_scale[self.leaf_slices[k], :] = np.where(present, 1.0 / self.ar_scale[self.leaf_slices[k]],
+                                                                  0.0)
+            cols = np.flatnonzero(present) + 1
+            rest = np.array([s for s in range(self.q) if s not in set(cols.tolist()) and self.slots[k][s] >= 0])
+            self.ar_split.append((cols, rest, present))
+        self.ar_split = [self.ar_split[k] for k in self.leaf_net]  # per leaf
+
+        # the common case of the gather: first factors for every term, then the few product / quotient terms
+        self._first = self.positions[:, 0]
+        extra = np.flatnonzero((self.powers[:, 1:] != 0).any(axis=1)) if self.positions.shape[1] > 1 else []
+        self._products = [(int(i), [(int(q), int(pw)) for q, pw in zip(self.positions[i, 1:], self.powers[i, 1:])
+                                    if pw != 0]) for i in extra]
+
+    def to_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
+        """Network k's parameters (M, p + 1), natural order, in the stacked layout (M, q)."""
+        out = np.zeros((theta.shape[0], self.q))
+        used = self.slots[k] >= 0
+        out[:, used] = theta[:, self.slots[k][used]]
+        return out
+
+    def from_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_stacked`."""
+        used = self.slots[k] >= 0
+        out = np.zeros((theta.shape[0], int(used.sum())))
+        out[:, self.slots[k][used]] = theta[:, used]
+        return out
+
+    def covariance_to_stacked(self, k: int, p: np.ndarray) -> np.ndarray:
+        """Network k's leaf covariances (M, p + 1, p + 1) in the stacked layout (M, q, q)."""
+        used = np.flatnonzero(self.slots[k] >= 0)
+        nat = self.slots[k][used]
+        out = np.zeros((p.shape[0], self.q, self.q))
+        out[:, used[:, None], used[None, :]] = p[:, nat[:, None], nat[None, :]]
+        return out
+
+    def covariance_from_stacked(self, k: int, p: np.ndarray) -> np.ndarray:
+        used = np.flatnonzero(self.slots[k] >= 0)
+        nat = self.slots[k][used]
+        out = np.zeros((p.shape[0], used.size, used.size))
+        out[:, nat[:, None], nat[None, :]] = p[:, used[:, None], used[None, :]]
+        return out
+
+    def regressors(self, flat_values: np.ndarray) -> np.ndarray:
+        """Every network's scaled regressors ``z_all`` (the same values as :meth:`scaled`, without the check of
+        which are measurements: the tick's common case)."""
+        u = flat_values[self._first]
+        for i, factors in self._products:
+            for q, pw in factors:
+                v = float(flat_values[q])
+                u[i] *= v if pw > 0 else 1.0 / max(v, V_MIN)
+        return (u - self.offset) / self.scale
 
     def scaled(self, flat_values: np.ndarray, flat_measured: np.ndarray):
         """Every network's scaled regressors ``z_all`` from the flattened lag buffer (:meth:`LagBuffer.terms
@@ -94,13 +155,12 @@ class NetworkStack:
         xfull[1:-1] = z
         x = xfull[self.leaf_x]
         phi = validities(z, self.tree)
-        f = np.einsum("mq,mq->m", x, theta)
+        f = (x * theta).sum(axis=1)
         y_hat = np.bincount(self.leaf_net, weights=phi * f, minlength=self.n_nets)
         return phi, x, f, y_hat
 
-    def ar_coefficients(self, theta_rows: np.ndarray, leaves: np.ndarray) -> np.ndarray:
-        """Physical own-lag coefficients (len(leaves), L) of the parameter rows ``theta_rows`` of stacked leaves
-        ``leaves``."""
-        cols = self.ar_columns[leaves]
-        a = np.take_along_axis(theta_rows, np.maximum(cols, 0), axis=1) / self.ar_scale[leaves]
-        return np.where(cols >= 0, a, 0.0)
+    def ar_coefficients(self, theta: np.ndarray, leaves: np.ndarray | None = None) -> np.ndarray:
+        """Physical own-lag coefficients (M, L) of stacked parameters ``theta`` (M, q) of every leaf or, with
+        ``leaves``, of the rows ``theta`` holds for those leaves (0 for an absent lag)."""
+        inv = self._ar_inv_scale if leaves is None else self._ar_inv_scale[leaves]
+        return theta[:, 1:1 + self.order] * inv

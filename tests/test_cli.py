@@ -96,3 +96,45 @@ def test_convert_errors_are_clear(tmp_path, capsys):
     log.write_text("")
     assert main(["convert", str(log), "--map", str(m), "-o", str(tmp_path / "x.csv")]) == 2
     assert "message 'NOPE' is not in the DBC" in capsys.readouterr().err
+
+
+def test_evaluate_virtual_sensor_json_predictions_and_compare(files, capsys, tmp_path):
+    st = tmp_path / "st.json"
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track", "-o", str(st)]) == 0
+    capsys.readouterr()
+    pred = tmp_path / "vs.csv"
+    rc = main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--mode", "virtual-sensor", "--json",
+               "--predictions", str(pred), "--compare", str(st)])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"] == "virtual-sensor"
+    for s in report["outputs"].values():
+        assert set(s) >= {"rmse", "nmse", "n", "max_abs", "saturated"} and s["n"] == 598
+    assert set(report["compare"]["rmse_ratio"]) == {"ay", "yaw_rate"}
+    p = pd.read_csv(pred)
+    assert list(p.columns) == ["t", "vx", "ay", "yaw_rate"] and len(p) == 600
+    from online_lmn import VehicleIdentifier
+    want = VehicleIdentifier.load(files / "model.json").predict(pd.read_csv(files / "drive.csv"), "virtual-sensor")
+    assert abs(p["ay"] - want["ay"]).max() < 1e-8  # each column is that output's own virtual-sensor run
+    assert main(["evaluate", str(st), str(files / "drive.csv")]) == 0  # the single-track model: virtual sensor
+    assert "virtual-sensor" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),
+                                            (["--state", "s.json"], "--state only applies with --online"),
+                                            (["--forgetting", "0.99"], "--forgetting only applies")])
+def test_contradictory_evaluate_options_are_errors(files, capsys, extra, message):
+    capsys.readouterr()
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_simulate_another_vehicle_and_fit_its_driven_axle(tmp_path, capsys):
+    drive = tmp_path / "rwd.csv"
+    assert main(["simulate", "-n", "400", "--vehicle", "rwd", "--scenario", "city", "-o", str(drive)]) == 0
+    assert json.loads(capsys.readouterr().out)["vehicle"] == "rwd"
+    assert {"slip_rl", "slip_rr"} <= set(pd.read_csv(drive).columns)
+    model = tmp_path / "m.json"
+    assert main(["fit", str(drive), "-o", str(model), "--regressors", "extended", "--drive", "rwd",
+                 "--training", "one-step"]) == 0
+    assert json.loads(model.read_text())["params"]["drive"] == "rwd"

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import online_lmn
+import online_lmn.envelope
 from online_lmn import ConfigurationError, ModelFileError, NotFittedError, VehicleIdentifier
 from online_lmn.simulator import NOISE_STD
 
@@ -82,3 +83,45 @@ def test_extended_preset_reaches_twice_the_noise_floor(fitted_extended, train_te
     for out, sd in NOISE_STD.items():
         assert scores[out]["rmse"] <= 2 * sd, (out, scores[out]["rmse"])
     assert scores["ay"]["n"] == len(train_test[1]) - fitted_extended.max_lag_
+
+
+def test_rear_wheel_drive_uses_the_rear_slips(tmp_path):
+    df = online_lmn.simulate(600, seed=2, scenario="default", params="rwd")
+    assert (df["slip_rl"].abs() > 0).mean() > 0.9 and df.attrs["vehicle"] == "rwd"
+    ident = VehicleIdentifier("extended", drive="rwd", training="one-step").fit(df)
+    assert all("slip_fl" not in n for s in ident.specs_.values() for n in s.names)
+    p = tmp_path / "rwd.json"
+    ident.save(p)
+    back = VehicleIdentifier.load(p)
+    assert back.drive == "rwd" and back.predict(df).equals(ident.predict(df))
+    from online_lmn import DataValidationError
+    with pytest.raises(DataValidationError, match="slip_rl"):
+        ident.predict(df.drop(columns=["slip_rl"]))
+
+
+def test_version_1_model_files_still_load(fitted_paper, train_test, tmp_path):
+    d = fitted_paper.to_dict()
+    d["version"] = 1
+    for key in ("drive", "training", "partition", "divisions", "shrinkage", "stability_margin",
+                "plausible_range", "range_margin"):
+        d["params"].pop(key)
+    d.pop("output_range")
+    for o in d["outputs"].values():
+        o.pop("training")
+    p = tmp_path / "v1.json"
+    p.write_text(json.dumps(d))
+    old = VehicleIdentifier.load(p)
+    assert old.bounds_ == online_lmn.envelope.output_bounds(None)  # no training range known: the physical one
+    a, b = old.predict(train_test[1]), fitted_paper.predict(train_test[1])
+    for c in ("vx", "ay", "yaw_rate"):
+        np.testing.assert_array_equal(a[c], b[c])
+
+
+def test_scores_carry_max_abs_and_saturation(fitted_extended, train_test):
+    for mode in ("one-step", "virtual-sensor", "simulation"):
+        s = fitted_extended.score(train_test[1], mode)
+        for o, v in s.items():
+            assert set(v) == {"rmse", "nmse", "n", "max_abs", "saturated"}
+            assert v["max_abs"] <= max(abs(b) for b in fitted_extended.bounds_[o])
+    report = fitted_extended.training_report_
+    assert set(report) == {"vx", "ay", "yaw_rate"} and all("refined" in r for r in report.values())

@@ -364,3 +364,50 @@ def test_global_error_option(ident, test_rows):
         assert r_glob < 1.5 * r_local
     with pytest.raises(online_lmn.ConfigurationError):
         OnlineIdentifier(ident, error="both")
+
+
+def test_a_state_resumes_only_on_its_own_model(ident, test_rows, tmp_path):
+    online = OnlineIdentifier(ident)
+    for r in test_rows.to_dict("records")[:20]:
+        online.step(r)
+    path = tmp_path / "state.json"
+    online.save(path)
+    d = json.loads(path.read_text())
+    assert "identifier" not in d and len(d["model_sha256"]) == 64  # the model's fingerprint, not the model
+    other = online_lmn.VehicleIdentifier("paper", training="one-step").fit(
+        online_lmn.load_default_dataset().iloc[:1750])
+    with pytest.raises(ModelFileError, match=r"state\.json: this online state was learned on another model"):
+        OnlineIdentifier.load(path, other)
+    with pytest.raises(ModelFileError, match="needs its model"):
+        OnlineIdentifier.load(path)
+    # a version-1 state (it embedded its model; parameters in natural order, padded) still loads
+    v1 = dict(d, version=1, identifier=ident.to_dict())
+    st = dict(v1["state"])
+    q1 = max(n.n_features for n in ident.networks_.values()) + 1
+    theta = np.zeros((online.stack_.n_leaves, q1))
+    p = np.zeros((online.stack_.n_leaves, q1, q1))
+    for k, o in enumerate(online.outputs):
+        sl, qn = online.stack_.leaf_slices[k], ident.networks_[o].n_features + 1
+        theta[sl, :qn], p[sl, :qn, :qn] = online.network_parameters(o), online.covariances(o)
+    st.update(theta=theta.ravel().tolist(), P=p.ravel().tolist(),
+              trace_max=[v * online.trace_factor for v in st.pop("seed_trace")], history_ok=st.pop("history_measured"))
+    v1["state"] = st
+    path.write_text(json.dumps(v1))
+    for resumed in (OnlineIdentifier.load(path), OnlineIdentifier.load(path, ident)):
+        np.testing.assert_array_equal(resumed.theta_, online.theta_)
+        assert resumed.counters_ == online.counters_
+
+
+def test_set_params_acts_at_once_or_refuses(ident, test_rows):
+    online = OnlineIdentifier(ident)
+    online.set_params(trace_factor=10.0, forgetting=0.99)
+    np.testing.assert_allclose(online.trace_max_, 10.0 * online.seed_trace_)
+    online.set_params(seed_ridge=1e-2)  # before any update: re-seeds
+    for r in test_rows.to_dict("records")[:30]:
+        online.step(r)
+    assert online.n_updates_.any()
+    with pytest.raises(online_lmn.ConfigurationError, match="seed_ridge"):
+        online.set_params(seed_ridge=1e-3)
+    with pytest.raises(online_lmn.ConfigurationError, match="forgetting"):
+        online.set_params(forgetting=1.5)
+    assert online.forgetting == 0.99  # a refused change leaves the learner as it was

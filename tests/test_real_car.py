@@ -78,6 +78,23 @@ def test_fit_and_evaluate_on_the_real_drive(rav4):
         assert online[["vx", "ay", "yaw_rate"]].iloc[2:].notna().all().all()
 
 
+def test_virtual_sensors_on_the_real_drives_are_bounded(rav4):
+    """On both real logs (the RAV4 highway drive and the rear-wheel-drive race car's oval), fitted on the first
+    70 % and run as virtual sensors on the rest: every estimate stays within 1.5 x the largest measured value
+    plus a margin, and the yaw-rate virtual sensor (ay measured) beats the mean. Figures: bench/virtual_sensor.py."""
+    race = REAL / "iac_lvms_drive.csv"
+    drives = [("rav4", rav4[0], "fwd")] + ([("race", online_lmn.read_drive_csv(race), "rwd")] if race.exists() else [])
+    for name, df, drive in drives:
+        n = int(0.7 * len(df))
+        ident = online_lmn.VehicleIdentifier("extended", drive=drive).fit(df.iloc[:n])
+        test = df.iloc[n:]
+        scores = ident.score(test, "virtual-sensor")
+        for out, s in scores.items():
+            y = test[out].abs().max()
+            assert s["max_abs"] <= 1.5 * y + 3 * test[out].diff().std(), (name, out, s)
+        assert scores["yaw_rate"]["nmse"] < 0.8, (name, scores["yaw_rate"])
+
+
 def test_out_of_range_frame_is_rejected(rav4):
     _, _, smap, db = rav4
     ticks = []

@@ -40,3 +40,51 @@ def test_custom_regressors_from_strings():
 def test_bad_regressors_raise(bad):
     with pytest.raises(ConfigurationError):
         resolve_regressors(bad)
+
+
+def test_product_and_quotient_terms():
+    specs = resolve_regressors({"yaw_rate": ["yaw_rate(k-1)", "ay(k-1)/vx(k-1)", "vx(k-1)*steer(k)"]})
+    t = specs["yaw_rate"].terms
+    assert [str(x) for x in t] == ["yaw_rate(k-1)", "ay(k-1)/vx(k-1)", "vx(k-1)*steer(k)"]
+    assert t[1].parts == (("ay", 1, 1), ("vx", 1, -1)) and not t[1].plain and t[0].plain
+    from online_lmn.regressors import RegressorSpec
+    assert RegressorSpec.from_dict(specs["yaw_rate"].to_dict()) == specs["yaw_rate"]
+    for bad in (["ay(k-1)/yaw_rate(k-1)"], ["yaw_rate(k-1)*vx(k-1)"], ["ay(k-1)/vx(k)"], ["ay(k-1)**vx(k-1)"]):
+        with pytest.raises(ConfigurationError):
+            resolve_regressors({"yaw_rate": bad})
+
+
+def test_kinematic_terms_batch_and_tick_by_tick_agree(rng):
+    """narx_design (whole drive) and LagBuffer (tick by tick, the online learner) compute every term, products
+    and the floored quotient included, identically."""
+    from online_lmn.narx import LagBuffer
+    spec = PRESETS["extended"]["yaw_rate"]
+    n = 50
+    sig = {c: rng.normal(size=n) for c in ("slip_fl", "slip_fr", "steer", "ay", "yaw_rate")}
+    sig["vx"] = rng.uniform(-0.5, 30.0, n)  # also below the 1 m/s floor of the divisor
+    batch = narx_design(sig, spec, start=2)
+    names = ("slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate")
+    buf = LagBuffer(names, 2)
+    pos, powers = buf.gather(spec)
+    for k in range(n):
+        values, measured = buf.advanced()
+        values[0] = [sig[c][k] for c in names]
+        measured[0] = True
+        if k >= 2:
+            u, ok = LagBuffer.terms(values.ravel(), measured.ravel(), pos, powers)
+            np.testing.assert_array_equal(u, batch[k - 2])
+            assert ok.all()
+        buf.store(values, measured)
+    assert np.all(np.isfinite(batch))
+
+
+def test_presets_follow_the_driven_axle():
+    from online_lmn.regressors import preset, signals_used
+    assert PRESETS["paper"]["ay"].names == preset("paper", "fwd")["ay"].names
+    rwd = preset("paper", "rwd")["vx"].names
+    assert rwd == ["vx(k-1)", "slip_rr(k-1)", "slip_rr(k-2)", "slip_rl(k-1)", "slip_rl(k-2)", "steer(k-1)"]
+    awd = preset("extended", "awd")
+    assert {"slip_fl", "slip_fr", "slip_rl", "slip_rr"} <= set(signals_used(awd))
+    assert "slip_fl" not in signals_used(preset("extended", "rwd"))
+    with pytest.raises(ConfigurationError, match="drive"):
+        preset("extended", "4wd")

@@ -128,6 +128,13 @@ def test_output_error_training_improves_the_free_run_and_is_never_worse(limit_dr
         a = ARPart.from_spec(ident.specs_[o]).coefficients(res.theta, ident.networks_[o].scale)
         assert spectral_radius(a).max() <= 0.98 + 1e-9
     assert res.cost_end < 0.8 * res.cost_start  # on this drive it helps the yaw rate substantially
+    # a long drive is trained on evenly spaced segments (each its own free run): still never worse, still stable
+    seg = refine_output_error(ident.networks_["yaw_rate"], ident.specs_["yaw_rate"], sig, 2, bounds, 0.98,
+                              max_rows=600, segment_rows=200)
+    assert seg.cost_end <= seg.cost_start
+    from online_lmn.noe import _segments
+    assert _segments(1750, 2, 600, 200) == [(0, 202), (774, 976), (1548, 1750)]  # 3 x 200 estimated rows
+    assert _segments(500, 2, 600, 200) == [(0, 500)]
 
 
 def test_estimates_stay_in_the_envelope_and_are_flagged(limit_drive):
