@@ -10,7 +10,7 @@ Run: ``python bench/fit_speed.py`` (needs the ``report`` extra for the MLP).
 2. Scaling: fit time and peak traced memory (tracemalloc; numpy reports its buffers to it) of the three networks at
    2.5k, 25k and 250k rows, both trainings. The rows are copies of the default drive's noise-free signals, each copy
    with its own sensor noise (a 250k-row simulation would take minutes; the fit does not care where the rows come
-   from). Output-error training works on at most 20k rows (evenly spaced 200 s free runs), so its cost levels off.
+   from). Output-error training works on at most 6k rows (evenly spaced 150 s free runs), so its cost levels off.
 """
 
 from __future__ import annotations

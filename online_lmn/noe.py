@@ -130,8 +130,8 @@ def _segments(n: int, start: int, max_rows: int, segment_rows: int) -> list[tupl
 
 
 def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | None, rho_max: float, *,
-                        prior_weight: float = 1e-3, max_nfev: int = 60, max_rows: int = 20_000,
-                        segment_rows: int = 2_000) -> RefineResult:
+                        prior_weight: float = 1e-3, max_nfev: int = 60, max_rows: int = 6_000,
+                        segment_rows: int = 1_500) -> RefineResult:
     """Minimise the free-run error of ``spec.output``'s network over ``signals`` (see the module docstring).
 
     Parameters
@@ -151,8 +151,8 @@ def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | Non
     max_rows, segment_rows : int
         Longer drives are trained on evenly spaced free runs of ``segment_rows`` rows, ``max_rows`` in all (each
         started from measured initial conditions): the cost and memory of a Jacobian stay bounded (a 250k-row
-        drive would otherwise need a 250k x M (p + 1) matrix), and 200 s free runs are what a virtual sensor must
-        hold after a dropout anyway.
+        drive would otherwise need a 250k x M (p + 1) matrix and its SVD at every iteration), and 150 s free runs
+        are what a virtual sensor must hold after a dropout anyway.
     """
     from scipy.optimize import least_squares
 

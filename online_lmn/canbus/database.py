@@ -26,7 +26,7 @@ OUTPUT_MESSAGES = ("LMN_ESTIMATE", "LMN_STATUS")
 
 def default_dbc_path() -> Path:
     """``vehicle_dynamics.dbc`` as installed with the package."""
-    return Path(str(resources.files("online_lmn") / "dbc" / "vehicle_dynamics.dbc"))
+    return Path(str(resources.files("online_lmn.dbc") / "vehicle_dynamics.dbc"))
 
 
 def load_dbc(path=None, strict: bool = True):

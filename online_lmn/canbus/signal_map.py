@@ -152,7 +152,7 @@ class SignalMap:
 
 
 def shipped_map_path(name: str) -> Path:
-    return Path(str(resources.files("online_lmn") / "dbc" / "maps" / f"{name}.toml"))
+    return Path(str(resources.files("online_lmn.dbc.maps") / f"{name}.toml"))
 
 
 def _factor(where: str, ours: str, table: dict) -> float:
