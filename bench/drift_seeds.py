@@ -2,14 +2,15 @@
 simulated drives, both regressor presets.
 
 Run: ``python bench/drift_seeds.py [--seeds 0,1,2,3,4]``. Prints online / offline RMSE before and after the drop
-per seed and output; the issue's bar is <= 0.75 after the drop for ay and yaw_rate, <= 1.05 before for all.
+per seed and output; the bar (online_lmn.studies.ACCEPTANCE) is <= 0.75 after the drop for ay and yaw_rate, <= 1.05
+before for all.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from online_lmn.studies import DRIFT_SETTINGS, drift_study
+from online_lmn.studies import ACCEPTANCE, DRIFT_SETTINGS, drift_study
 
 
 def main(argv=None):
@@ -29,7 +30,8 @@ def main(argv=None):
             r, sc = study["ratios"], study["scores"]
             b, a = r["before"], r["after"]
             hurt = sc["after"]["offline"]["ay"]["rmse"] / sc["before"]["offline"]["ay"]["rmse"]
-            ok = a["ay"] <= 0.75 and a["yaw_rate"] <= 0.75 and max(b.values()) <= 1.05
+            ok = (max(a["ay"], a["yaw_rate"]) <= ACCEPTANCE["drift_after"]
+                  and max(b.values()) <= ACCEPTANCE["drift_before"])
             passed += ok
             print(f"{preset:<9} {seed:>4} | {b['vx']:>9.3f} {b['ay']:>6.3f} {b['yaw_rate']:>6.3f} | "
                   f"{a['vx']:>8.3f} {a['ay']:>6.3f} {a['yaw_rate']:>6.3f} | {hurt:>23.2f} | "

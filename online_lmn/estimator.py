@@ -19,12 +19,16 @@ __all__ = ["LMNRegressor"]
 try:  # pragma: no cover - depends on the environment
     from sklearn.base import BaseEstimator as _Base
     from sklearn.base import RegressorMixin as _Mixin
-    from sklearn.utils.validation import check_is_fitted as _check_is_fitted
+    from sklearn.exceptions import NotFittedError as _SklearnNotFitted
     from sklearn.utils.validation import validate_data as _validate_data
     _HAVE_SKLEARN = True
+
+    class _NotFitted(NotFittedError, _SklearnNotFitted):
+        """online_lmn's NotFittedError that scikit-learn's tools recognise as theirs too."""
 except ImportError:  # pragma: no cover
     _HAVE_SKLEARN = False
-    _validate_data = _check_is_fitted = None
+    _validate_data = None
+    _NotFitted = NotFittedError
 
     from .params import Hyperparameters as _Base  # the same get_params / set_params / clone contract
 
@@ -127,12 +131,11 @@ class LMNRegressor(_Mixin, _Base):
         return self
 
     def predict(self, X):
+        if not hasattr(self, "network_"):  # online_lmn.NotFittedError, with or without scikit-learn (also its)
+            raise _NotFitted(f"This {type(self).__name__} instance is not fitted yet. Call 'fit' with "
+                             "appropriate arguments before using this estimator.")
         if _HAVE_SKLEARN:
-            _check_is_fitted(self, "network_")
             X = _validate_data(self, X, reset=False, dtype=float)
         else:
-            if not hasattr(self, "network_"):
-                raise NotFittedError(f"This {type(self).__name__} instance is not fitted yet. Call 'fit' with "
-                                     "appropriate arguments before using this estimator.")
             X = _check_array(X, n_features=self.n_features_in_)
         return self.network_.predict(X)

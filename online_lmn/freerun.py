@@ -7,7 +7,9 @@ Two of :class:`~online_lmn.identifier.VehicleIdentifier`'s modes are free runs:
   output in turn.
 
 The first ``start`` rows are initial conditions: measured. From row ``start`` on, a free output's estimate enters
-the history in place of its measurement. An estimate outside its output's bounds (the plausibility envelope, see
+the history in place of its measurement; within a row the outputs are estimated in their evaluation order
+(:func:`online_lmn.regressors.evaluation_order`), so an output that reads another's same-tick value reads its
+estimate. An estimate outside its output's bounds (the plausibility envelope, see
 :mod:`online_lmn.envelope`) is saturated to them before it is fed back and reported as saturated: a runaway
 estimate can then neither grow without limit nor poison the estimates that follow.
 
@@ -33,6 +35,7 @@ import numpy as np
 
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
+from .regressors import evaluation_order
 
 __all__ = ["free_run", "FreeRun", "Linearisation"]
 
@@ -88,7 +91,7 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     vectorise : bool
         Use the precomputed-validity path where it applies (False forces the general step loop).
     """
-    free = tuple(o for o in networks if o in set(free))
+    free = tuple(o for o in evaluation_order({o: specs[o] for o in networks}) if o in set(free))
     if linearise is not None and free != (linearise,):
         raise ValueError("linearise needs exactly that one output free")
     n = len(next(iter(signals.values())))

@@ -48,6 +48,7 @@ from .persistence import dump_json_atomic, load_json
 from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
 from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
+from .wls import information_matrix
 
 __all__ = ["VehicleIdentifier", "NARXPredictions", "PREDICTION_MODES", "TRAININGS", "PARTITIONS"]
 
@@ -68,7 +69,7 @@ def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tu
     z = net.transform(u)
     r = np.column_stack([np.ones(len(z)), z])
     phi = net.validity_scaled(z)
-    info = np.stack([(r * phi[:, i, None]).T @ r for i in range(net.n_leaves)])  # one BLAS product per leaf
+    info = np.stack([information_matrix(r, phi[:, i], ridge=0.0) for i in range(net.n_leaves)])  # eqs. 5-6
     resid = y - np.einsum("nm,nm->n", phi, r @ net.theta.T)
     return info, float(np.mean(resid ** 2))
 

@@ -6,9 +6,11 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
 1. the tick's inputs enter the lag history (:class:`~online_lmn.narx.LagBuffer`); a NaN, inf or missing input is
    replaced there by the signal's last valid value and marked, and every network that needs it holds its last
    estimate (``held``);
-2. the three estimates are computed from the history *before* the tick's measured outputs are used
-   (:class:`~online_lmn.stack.NetworkStack`: eqs. 1, 2, 7-13 of all networks at once) and held inside their
-   plausibility envelope (:mod:`online_lmn.envelope`: saturated, flagged ``IMPLAUSIBLE``, not valid);
+2. the three estimates are computed from the history *before* each output's own measurement of the tick is used
+   (:class:`~online_lmn.stack.NetworkStack`: eqs. 1, 2, 7-13 of all networks at once; an output that another
+   network reads at the same tick, ay for the yaw rate in the extended preset, enters as measured, or, when its
+   sensor is out, as its estimate in a second pass) and held inside their plausibility envelope
+   (:mod:`online_lmn.envelope`: saturated, flagged ``IMPLAUSIBLE``, not valid);
 3. each network whose measured output is present and whose regressors are all real measurements learns, if its
    inputs are excited (:class:`~online_lmn.excitation.ExcitationMonitor`), by :func:`~online_lmn.rls.rls_step` on
    its leaves with validity >= ``activity_threshold``; an update that would make a leaf's autoregressive part
@@ -27,14 +29,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .exceptions import ConfigurationError
+from .exceptions import ConfigurationError, NotFittedError
 from .excitation import ExcitationMonitor
 from .flags import Flags, OutputEstimate
 from .identifier import VehicleIdentifier
 from .narx import LagBuffer
 from .params import Hyperparameters
 from .rls import rls_step, seed_covariance
-from .regressors import signals_used
+from .regressors import evaluation_order, same_tick_outputs, signals_used
 from .stability import is_stable, spectral_radius, stability_margins
 from .stack import NetworkStack
 
@@ -131,8 +133,11 @@ class OnlineIdentifier(Hyperparameters):
 
     # ------------------------------------------------------------------ hyperparameters and state
     def _check_params(self) -> None:
+        if not isinstance(self.identifier, VehicleIdentifier):
+            raise ConfigurationError(f"OnlineIdentifier learns the local models of a VehicleIdentifier (an LMN), "
+                                     f"not of a {type(self.identifier).__name__}")
         if not hasattr(self.identifier, "networks_"):
-            raise ConfigurationError("OnlineIdentifier needs a fitted VehicleIdentifier")
+            raise NotFittedError("OnlineIdentifier needs a fitted VehicleIdentifier: call fit(df) or load(path)")
         if not 0.0 < self.forgetting <= 1.0:
             raise ConfigurationError(f"forgetting must be in (0, 1], got {self.forgetting}")
         if self.error not in ("local", "global"):
@@ -176,6 +181,15 @@ class OnlineIdentifier(Hyperparameters):
         st = self.stack_
         self.n_inputs_ = len(self.signals) - len(self.outputs)
         self.output_columns_ = [self.signals.index(o) for o in self.outputs]
+        # outputs another network reads at the same tick (lag 0): measured before the estimates, or estimated
+        # first (evaluation_order) when their sensor is out
+        read_now = set().union(*(same_tick_outputs(ident.specs_[o]) for o in self.outputs)) & set(self.outputs)
+        self._same_tick = [k for k, o in enumerate(self.outputs) if o in read_now]
+        self._same_tick_cols = np.array([self.output_columns_[k] for k in self._same_tick], dtype=np.intp)
+        depth, order = {}, evaluation_order(ident.specs_)
+        for o in order:
+            depth[o] = 1 + max((depth[d] for d in same_tick_outputs(ident.specs_[o]) if d in depth), default=-1)
+        self._same_tick_passes = max(depth.values(), default=0)
         bounds = ident.bounds_
         self.bounds_ = [bounds.get(o, (-math.inf, math.inf)) for o in self.outputs]
         margins = stability_margins(getattr(ident, "stability_margin", None), self.outputs)
@@ -216,9 +230,16 @@ class OnlineIdentifier(Hyperparameters):
         return self.trace_factor * self.seed_trace_
 
     # ------------------------------------------------------------------ the tick
-    def _prepare(self, sample) -> _Tick:
-        """Compute the tick's history and estimates without changing any state."""
+    def _prepare(self, sample, outputs=None) -> _Tick:
+        """Compute the tick's history and estimates without changing any state (``outputs``: where the tick's
+        measured outputs are, for the ones other networks read at the same tick; default ``sample``)."""
         values, measured = self.lags_.advanced()
+        if self._same_tick:
+            got = outputs if outputs is not None else sample
+            for k, col in zip(self._same_tick, self._same_tick_cols):
+                v = _as_float(got.get(self.outputs[k]))
+                if math.isfinite(v):
+                    values[0, col], measured[0, col] = v, True
         bad = 0
         for j in range(self.n_inputs_):
             v = _as_float(sample.get(self.signals[j]))
@@ -230,12 +251,22 @@ class OnlineIdentifier(Hyperparameters):
         if not self.lags_.full:
             return _Tick(values, measured, bad)
         st = self.stack_
-        if bad == 0 and measured[1:].all():  # the common case: every regressor a measurement
+        if bad == 0 and measured[1:].all() and measured[0, self._same_tick_cols].all():  # the common case
             z = st.regressors(values.ravel())
             stand_in = None
         else:
             z, stand_in = st.scaled(values.ravel(), measured.ravel())
         phi, x, f, y_hat = st.forward(z, self.theta_)
+        if stand_in is not None and not measured[0, self._same_tick_cols].all():
+            # a same-tick output is missing: its estimate stands in, network by network in evaluation order
+            for _ in range(self._same_tick_passes):
+                for k, col in zip(self._same_tick, self._same_tick_cols):
+                    if not measured[0, col]:
+                        lo, hi = self.bounds_[k]
+                        v = float(y_hat[k])
+                        values[0, col] = min(max(v, lo), hi) if v == v else values[0, col]
+                z, stand_in = st.scaled(values.ravel(), measured.ravel())
+                phi, x, f, y_hat = st.forward(z, self.theta_)
         m = self.extrapolation_margin
         if stand_in is None and z.min() >= -m and z.max() <= 1 + m:
             none = (False,) * st.n_nets
@@ -386,12 +417,14 @@ class OnlineIdentifier(Hyperparameters):
         return [_as_float(sample.get(o)) for o in self.outputs]
 
     def step(self, sample) -> dict[str, OutputEstimate]:
-        """One 10 Hz tick: estimate the outputs from the history and the tick's inputs, then learn from the tick's
-        measured outputs (any of ``vx``, ``ay``, ``yaw_rate`` in ``sample``; missing or NaN: virtual sensor)."""
+        """One 10 Hz tick: estimate the outputs from the history and the tick's inputs (an output another network
+        reads at the same tick: its measurement, else its estimate), then learn from the tick's measured outputs
+        (any of ``vx``, ``ay``, ``yaw_rate`` in ``sample``; missing or NaN: virtual sensor)."""
         return self._commit(self._prepare(sample), self._measured(sample))
 
     def predict_one(self, x) -> dict[str, float]:
-        """Estimates for a tick with inputs ``x`` (mapping of the input signals); no state changes."""
+        """Estimates for a tick with inputs ``x`` (mapping of the input signals; any measured output in it is
+        used where another network reads it at the same tick); no state changes."""
         tick = self._prepare(x)
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
@@ -400,7 +433,7 @@ class OnlineIdentifier(Hyperparameters):
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""
-        self._commit(self._prepare(x), self._measured(y))
+        self._commit(self._prepare(x, y), self._measured(y))
 
     def run(self, df, progress=None):
         """Prequential run over a drive (:func:`online_lmn.studies.prequential`)."""

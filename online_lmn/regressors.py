@@ -1,7 +1,10 @@
 """NARX regressors: which lagged signals feed each output's network.
 
 A term is a signal and a lag: ``("vx", 1)`` is vx(k-1). Inputs (slips, steering) may have lag 0, since at tick k
-they are measured before the outputs are estimated; an output needs lag >= 1 (its value at k is what we estimate).
+they are measured before the outputs are estimated; an output's own value needs lag >= 1 (its value at k is what
+we estimate), another output's may have lag 0: its measurement of the same tick, or, when that sensor is out, its
+estimate, computed first (:func:`evaluation_order`; the outputs may not read each other's same-tick value in a
+cycle).
 
 Presets
 -------
@@ -20,6 +23,9 @@ Presets
       quasi-steady turn ``ay = vx r``, a relation no local linear model in vx and r can carry across speeds. They
       let the model generalise to speeds and steering its training drive never combined, and make either output a
       good virtual sensor of the other;
+    - for the yaw rate also the same tick's ``ay(k)`` and ``ay(k)/vx(k)``: the yaw rate is estimated after ay, so
+      a yaw-rate virtual sensor reads the accelerometer of the same tick (``r = (ay - dvy/dt) / vx``) rather than
+      the one 0.1 s old, which on transients is a sizeable error;
     - vx(k-1) as the only partition (scheduling) input of ay and yaw_rate: the bicycle model's coefficients scale
       with 1 / vx, which a local linear model per speed band captures; the other regressors act linearly in each
       band. vx's own network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
@@ -38,7 +44,7 @@ from .exceptions import ConfigurationError
 from .schema import INPUTS, OPTIONAL, OUTPUTS
 
 __all__ = ["Term", "V_MIN", "RegressorSpec", "PRESETS", "PRESET_NAMES", "DRIVES", "preset", "resolve_regressors",
-           "max_lag", "signals_used"]
+           "max_lag", "signals_used", "evaluation_order", "same_tick_outputs"]
 
 SIGNALS = INPUTS + OPTIONAL + OUTPUTS
 
@@ -141,7 +147,8 @@ def _extended(slips) -> dict[str, RegressorSpec]:
         "yaw_rate": RegressorSpec("yaw_rate", _t(("vx", 1), ("yaw_rate", 1), ("yaw_rate", 2), ("ay", 1),
                                                  ("steer", 0), ("steer", 1), ("steer", 2),
                                                  *((s, 0) for s in slips))
-                                  + (Term("ay", 1, (("vx", 1, -1),)),), split_terms=(0,)),
+                                  + (Term("ay", 1, (("vx", 1, -1),)), Term("ay", 0), Term("ay", 0, (("vx", 0, -1),))),
+                                  split_terms=(0,)),
     }
 
 
@@ -197,9 +204,9 @@ def _validated(spec: RegressorSpec) -> RegressorSpec:
             if sig not in SIGNALS:
                 raise ConfigurationError(f"{spec.output}: unknown signal {sig!r} in regressor {t}; "
                                          f"signals are {list(SIGNALS)}")
-            if lag < 0 or (sig in OUTPUTS and lag < 1):
+            if lag < 0 or (sig == spec.output and lag < 1):
                 raise ConfigurationError(f"{spec.output}: regressor {t} is not known at estimation time "
-                                         f"(outputs need lag >= 1, inputs lag >= 0)")
+                                         f"(the output itself needs lag >= 1; inputs and other outputs lag >= 0)")
             if power not in (1, -1) or (power < 0 and sig != "vx"):
                 raise ConfigurationError(f"{spec.output}: regressor {t}: only vx may divide (and powers are "
                                          "+1 or -1)")
@@ -213,9 +220,43 @@ def _validated(spec: RegressorSpec) -> RegressorSpec:
     return spec
 
 
+def same_tick_outputs(spec: RegressorSpec) -> set[str]:
+    """The other outputs whose value of the same tick (lag 0) the spec reads."""
+    return {sig for t in spec.terms for sig, lag, _ in t.parts if lag == 0 and sig in OUTPUTS}
+
+
+def evaluation_order(specs: dict[str, RegressorSpec]) -> list[str]:
+    """The outputs in an order in which every output comes after those whose same-tick value it reads
+    (``ay(k)`` in the yaw rate's regressors: the yaw rate is estimated after ay); a cycle is an error."""
+    order, done, visiting = [], set(), []
+
+    def visit(o: str) -> None:
+        if o in done:
+            return
+        if o in visiting:
+            cycle = visiting[visiting.index(o):] + [o]
+            raise ConfigurationError(f"outputs read each other's value of the same tick: {' -> '.join(cycle)}; "
+                                     "one of them must use a lag of at least 1")
+        visiting.append(o)
+        for dep in sorted(same_tick_outputs(specs[o]) & set(specs)):
+            visit(dep)
+        visiting.pop()
+        done.add(o)
+        order.append(o)
+    for o in specs:
+        visit(o)
+    return order
+
+
 def resolve_regressors(regressors="paper", drive: str = "fwd") -> dict[str, RegressorSpec]:
     """A preset name (its slips those of the ``drive``), or a mapping ``output -> list of terms`` (or
     ``{"terms": [...], "split": [...]}``), which names its slips itself."""
+    out = _resolve(regressors, drive)
+    evaluation_order(out)  # no cycle of same-tick outputs
+    return out
+
+
+def _resolve(regressors, drive):
     if isinstance(regressors, str):
         return preset(regressors, drive)
     if not isinstance(regressors, dict) or not regressors:

@@ -33,11 +33,12 @@ import numpy as np
 import pandas as pd
 
 from .exceptions import ConfigurationError
+from .schema import SAMPLE_PERIOD
 
 __all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "TS"]
 
-TS = 0.1
-"""Sample period of the produced data, s (10 Hz)."""
+TS = SAMPLE_PERIOD
+"""Sample period of the produced data, s (10 Hz): the schema's."""
 
 SUBSTEPS = 10
 """RK4 steps per sample: 100 Hz integration."""

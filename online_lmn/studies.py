@@ -18,7 +18,7 @@ import pandas as pd
 from .baselines import MLPIdentifier, SingleTrack, linear_arx
 from .identifier import PREDICTION_MODES, VehicleIdentifier
 from .metrics import score_outputs
-from .schema import INPUTS, OPTIONAL, OUTPUTS, validate_drive
+from .schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD, validate_drive
 
 __all__ = ["ACCEPTANCE", "split_train_test", "prequential", "offline_study", "online_vs_offline",
            "drift_study", "DRIFT_SETTINGS", "MODEL_NAMES"]
@@ -163,7 +163,7 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     fit, run = df.iloc[:n_fit], df.iloc[n_fit:].reset_index(drop=True)
     ident = VehicleIdentifier(preset, training=training).fit(fit)
     k = k_drop - n_fit
-    settle = int(round(DRIFT_SETTINGS["settle_s"] / 0.1))
+    settle = int(round(DRIFT_SETTINGS["settle_s"] / SAMPLE_PERIOD))
     segments = {"before": slice(0, k), "after": slice(k + settle, len(run))}
     scores, offline, online = online_vs_offline(ident, run, segments, **online_kw)
     ratios = {seg: {c: scores[seg]["online"][c]["rmse"] / scores[seg]["offline"][c]["rmse"] for c in OUTPUTS}

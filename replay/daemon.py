@@ -11,13 +11,14 @@ as the bus takes them. ``--loop`` repeats the source, shifting timestamps so tim
 
 from __future__ import annotations
 
-import collections
 import math
 import threading
 import time
 from pathlib import Path
 
 import can
+
+from online_lmn.canbus.pacing import paced
 
 __all__ = ["ReplayDaemon", "load_source", "is_drive_csv"]
 
@@ -114,20 +115,7 @@ class ReplayDaemon:
         start = time.perf_counter()
         last_progress = start
         total = len(self.frames)
-        if self.rate == 0:
-            stream = ((ts, f) for ts, f in self._timeline())
-        else:
-            # MessageSync paces copies stamped with the scaled time; the bus gets the original frame, so receivers
-            # that keep the sender's timestamps see the recorded times whatever the rate
-            originals = collections.deque()
-
-            def scaled():
-                for ts, f in self._timeline():
-                    originals.append(f)
-                    yield can.Message(timestamp=ts / self.rate, arbitration_id=f.arbitration_id)
-            stream = ((m.timestamp, originals.popleft())
-                      for m in can.MessageSync(scaled(), timestamps=True, skip=3600.0))
-        for target, msg in stream:
+        for target, msg in paced(self._timeline(), self.rate):  # MessageSync, the original frames on the bus
             if self._stop.is_set():
                 break
             now = time.perf_counter()

@@ -69,5 +69,7 @@ def test_online_learner_checks(drive):
     out_b = [b.step(r) for r in rows]
     assert out_a == out_b  # clone starts afresh, and the same ticks give the same estimates
     assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
-    with pytest.raises(online_lmn.ConfigurationError, match="fitted"):
+    with pytest.raises(NotFittedError, match="fitted"):  # the one not-fitted error, as every learner raises
         OnlineIdentifier(VehicleIdentifier())
+    with pytest.raises(online_lmn.ConfigurationError, match="not of a MLPIdentifier"):
+        OnlineIdentifier(MLPIdentifier("paper", max_iter=20, n_seeds=1).fit(online_lmn.simulate(200, seed=1)))

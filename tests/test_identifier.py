@@ -15,8 +15,10 @@ def test_one_step_and_simulation_agree_on_the_first_step(fitted_extended, train_
     b = fitted_extended.predict(test, "simulation")
     lag = fitted_extended.max_lag_
     assert a.iloc[:lag].isna().all().drop("t").all()
+    from online_lmn.regressors import same_tick_outputs
     for c in ("vx", "ay", "yaw_rate"):
-        assert a[c].iloc[lag] == pytest.approx(b[c].iloc[lag], abs=1e-12)
+        if not same_tick_outputs(fitted_extended.specs_[c]):  # (the yaw rate reads ay(k): measured, or estimated)
+            assert a[c].iloc[lag] == pytest.approx(b[c].iloc[lag], abs=1e-12)
         assert not np.allclose(a[c].iloc[lag + 5:], b[c].iloc[lag + 5:])  # free run departs afterwards
 
 

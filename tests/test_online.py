@@ -266,7 +266,8 @@ def test_predict_one_does_not_change_state_and_learn_one_equals_step(ident, test
     a, b = OnlineIdentifier(ident), OnlineIdentifier(ident)
     for r in rows[:50]:
         before = json.dumps(a.to_dict())
-        pred = a.predict_one({k: r[k] for k in ("slip_fl", "slip_fr", "steer")})
+        # the whole row: the yaw rate reads the tick's measured ay (a same-tick regressor of the extended preset)
+        pred = a.predict_one(r)
         assert json.dumps(a.to_dict()) == before
         est = a.step(r)
         if not math.isnan(pred["ay"]):
@@ -347,11 +348,11 @@ def test_diagnostics(ident, test_rows):
 
 def test_drift_online_tracks_the_friction_drop():
     """Issue 3: after the drop online RMSE <= 0.75 x offline for ay and yaw_rate; before, at most 5 % worse."""
-    from online_lmn.studies import drift_study
+    from online_lmn.studies import ACCEPTANCE, drift_study
     study = drift_study("paper")
     r = study["ratios"]
-    assert r["after"]["ay"] <= 0.75 and r["after"]["yaw_rate"] <= 0.75
-    assert all(v <= 1.05 for v in r["before"].values()), r["before"]
+    assert r["after"]["ay"] <= ACCEPTANCE["drift_after"] and r["after"]["yaw_rate"] <= ACCEPTANCE["drift_after"]
+    assert all(v <= ACCEPTANCE["drift_before"] for v in r["before"].values()), r["before"]
 
 
 def test_global_error_option(ident, test_rows):

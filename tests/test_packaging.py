@@ -23,8 +23,14 @@ def test_dbc_folder_holds_real_files():
 
 def test_a_non_editable_wheel_install_ships_the_dbc_and_maps(tmp_path):
     pytest.importorskip("setuptools")
+    import shutil
+    src = tmp_path / "src"  # a copy: building in place would leave build/ in the repository
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name) if src.exists() else (src.mkdir(), shutil.copy(ROOT / name, src / name))
+    for name in ("online_lmn", "replay", "dbc"):
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
     wheels = tmp_path / "wheels"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation",
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation",
                             "-q", "-w", str(wheels)], capture_output=True, text=True, timeout=600)
     assert build.returncode == 0, build.stderr[-2000:]
     (wheel,) = wheels.glob("online_lmn-*.whl")

@@ -49,9 +49,19 @@ def test_product_and_quotient_terms():
     assert t[1].parts == (("ay", 1, 1), ("vx", 1, -1)) and not t[1].plain and t[0].plain
     from online_lmn.regressors import RegressorSpec
     assert RegressorSpec.from_dict(specs["yaw_rate"].to_dict()) == specs["yaw_rate"]
-    for bad in (["ay(k-1)/yaw_rate(k-1)"], ["yaw_rate(k-1)*vx(k-1)"], ["ay(k-1)/vx(k)"], ["ay(k-1)**vx(k-1)"]):
+    for bad in (["ay(k-1)/yaw_rate(k-1)"], ["yaw_rate(k-1)*vx(k-1)"], ["yaw_rate(k)"], ["ay(k-1)**vx(k-1)"]):
         with pytest.raises(ConfigurationError):
             resolve_regressors({"yaw_rate": bad})
+
+
+def test_same_tick_outputs_are_evaluated_in_order_and_may_not_cycle():
+    from online_lmn.regressors import evaluation_order
+    ext = PRESETS["extended"]
+    order = evaluation_order(ext)
+    assert order.index("ay") < order.index("yaw_rate")  # the yaw rate reads ay(k)
+    assert "ay(k)/vx(k)" in ext["yaw_rate"].names
+    with pytest.raises(ConfigurationError, match="ay -> yaw_rate -> ay|yaw_rate -> ay -> yaw_rate"):
+        resolve_regressors({"ay": ["ay(k-1)", "yaw_rate(k)"], "yaw_rate": ["yaw_rate(k-1)", "ay(k)"]})
 
 
 def test_kinematic_terms_batch_and_tick_by_tick_agree(rng):

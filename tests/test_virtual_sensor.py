@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import online_lmn
+import online_lmn.regressors
 from online_lmn import Flags, OnlineIdentifier, VehicleIdentifier
 from online_lmn.envelope import PLAUSIBLE_RANGE, output_bounds
 from online_lmn.freerun import free_run
@@ -36,22 +37,31 @@ def _signals(df):
     return {c: df[c].to_numpy(float) for c in ("slip_fl", "slip_fr", "steer") + OUTPUTS}
 
 
+# the yaw-rate regressors of the previous release's extended preset (no kinematic or same-tick terms)
+OLD_YAW = {"terms": ["vx(k-1)", "yaw_rate(k-1)", "yaw_rate(k-2)", "ay(k-1)", "steer(k)", "steer(k-1)", "steer(k-2)",
+                     "slip_fl(k)", "slip_fr(k)"], "split": ["vx(k-1)"]}
+
+
 def test_an_unconstrained_fit_diverges_where_the_new_training_stays_bounded(limit_drive, trained):
     train, test = limit_drive
-    spec = PRESETS["extended"]["yaw_rate"]
+    spec = online_lmn.regressors.resolve_regressors({"yaw_rate": OLD_YAW})["yaw_rate"]
     sig = _signals(train)
     net, _ = fit_hbt(narx_design(sig, spec, 2), sig["yaw_rate"][2:], max_leaves=15, split_features=spec.split_terms)
     assert spectral_radius(ARPart.from_spec(spec).coefficients(net.theta, net.scale)).max() > 1.0
     old = free_run({"yaw_rate": net}, {"yaw_rate": spec}, _signals(test), ("yaw_rate",), 2).estimate["yaw_rate"]
     y_max = float(test["yaw_rate"].abs().max())
     assert np.nanmax(np.abs(old)) > 10 * y_max  # the old way diverges
-    for o in OUTPUTS:
-        s = trained.score(test, "virtual-sensor")[o]
-        assert s["max_abs"] <= 1.5 * float(test[o].abs().max()) + 3 * NOISE_STD[o], (o, s)
-        net, spec = trained.networks_[o], trained.specs_[o]
-        radius = spectral_radius(ARPart.from_spec(spec).coefficients(net.theta, net.scale))
-        assert radius.max() <= 1 - {"vx": 0.001, "ay": 0.02, "yaw_rate": 0.02}[o] + 1e-9
-    assert trained.score(test, "virtual-sensor")["yaw_rate"]["nmse"] < 0.1
+    same = VehicleIdentifier({**{o: {"terms": s.names, "split": [s.names[i] for i in s.split_terms]}
+                                 for o, s in PRESETS["extended"].items() if o != "yaw_rate"},
+                              "yaw_rate": OLD_YAW}).fit(train)  # the new training, the same regressors
+    for model in (same, trained):
+        for o in OUTPUTS:
+            s = model.score(test, "virtual-sensor")[o]
+            assert s["max_abs"] <= 1.5 * float(test[o].abs().max()) + 3 * NOISE_STD[o], (o, s)
+            net, spec = model.networks_[o], model.specs_[o]
+            radius = spectral_radius(ARPart.from_spec(spec).coefficients(net.theta, net.scale))
+            assert radius.max() <= 1 - {"vx": 0.001, "ay": 0.02, "yaw_rate": 0.02}[o] + 1e-9
+        assert model.score(test, "virtual-sensor")["yaw_rate"]["nmse"] < 0.1
 
 
 def test_the_whole_network_stays_in_range_on_random_inputs(trained, limit_drive, rng):

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import can
 
 from ..exceptions import ConfigurationError
+from ..schema import SAMPLE_PERIOD
 from .database import message_cycle_time, signal_timeout
 from .e2e import COUNTER_MODULO, counter_step_ok, e2e_crc
 from .signal_map import SignalMap
@@ -45,7 +46,7 @@ __all__ = ["Tick", "TickAdapter", "REJECT_REASONS"]
 logger = logging.getLogger(__name__)
 
 REJECT_REASONS = ("length", "decode", "range", "counter", "crc")
-TICK_PERIOD = 0.1
+TICK_PERIOD = SAMPLE_PERIOD
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from ..exceptions import DataValidationError
-from ..schema import INPUTS, OUTPUTS
+from ..schema import INPUTS, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
 __all__ = ["ticks_to_frame", "convert_messages"]
@@ -44,5 +44,5 @@ def ticks_to_frame(ticks, signal_map) -> pd.DataFrame:
         raise DataValidationError(f"ticks {bad[:10]}{' ...' if len(bad) > 10 else ''} miss a signal (stale) "
                                   f"inside the drive ({len(bad)} of {last - first})")
     df = pd.DataFrame(data[first:last], columns=cols)
-    df.insert(0, "t", np.round(np.arange(len(df)) * 0.1, 6))
+    df.insert(0, "t", np.round(np.arange(len(df)) * SAMPLE_PERIOD, 6))
     return df

@@ -15,6 +15,7 @@ import can
 import cantools
 
 from ..exceptions import BusError, ConfigurationError
+from ..schema import SAMPLE_PERIOD
 from .e2e import COUNTER_MODULO, e2e_crc
 
 __all__ = ["load_dbc", "default_dbc_path", "LMNCodec", "INPUT_MESSAGES", "OUTPUT_MESSAGES",
@@ -59,7 +60,7 @@ def message_cycle_time(message) -> float | None:
     return float(ct) / 1000.0 if ct else None
 
 
-def signal_timeout(message, signal_name: str, default_cycle: float = 0.1) -> float:
+def signal_timeout(message, signal_name: str, default_cycle: float = SAMPLE_PERIOD) -> float:
     """Staleness timeout of a signal, s: the DBC's ``GenSigTimeoutTime``, else 2.5 cycle times."""
     try:
         sig = message.get_signal_by_name(signal_name)

@@ -1,5 +1,6 @@
-"""The whole stack in one process: replay -> virtual CAN bus -> service -> estimate frames, against the Python
-API's online run on the same data (used by ``online-lmn demo`` and the tests)."""
+"""The whole stack in one process: frames of a drive, paced as ``lmn-replay`` paces them -> virtual CAN bus ->
+service -> estimate frames, against the Python API's online run on the same data (used by ``online-lmn demo`` and
+the tests). online_lmn never imports ``replay``: the pacing both use is :mod:`online_lmn.canbus.pacing`."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 from ..online import OnlineIdentifier
 from .database import LMNCodec
 from .encode import drive_frames, quantised_drive
+from .pacing import paced
 from .service import EST_SIGNALS, IdentifierService
 from .signal_map import load_signal_map
 
@@ -26,8 +28,6 @@ def bus_round_trip(ident, df, rate: float = 0.0, **online_kw) -> dict:
     difference between the published estimate and ``OnlineIdentifier`` run on the same (quantised) data, beside
     half the DBC resolution of the estimate.
     """
-    from replay import ReplayDaemon
-
     codec = LMNCodec()
     frames = list(drive_frames(df, codec))
     est_id, status_id = codec.frame_id["LMN_ESTIMATE"], codec.frame_id["LMN_STATUS"]
@@ -38,7 +38,11 @@ def bus_round_trip(ident, df, rate: float = 0.0, **online_kw) -> dict:
                                     LMNCodec(), bus=rx)
         th = threading.Thread(target=service.serve, args=(rx,), kwargs={"max_ticks": len(df)}, daemon=True)
         th.start()
-        replay = ReplayDaemon(frames, tx, rate=rate).run()
+        t0 = frames[0].timestamp if frames else 0.0
+        sent = 0
+        for _, frame in paced(((f.timestamp - t0, f) for f in frames), rate):  # as lmn-replay would
+            tx.send(frame)
+            sent += 1
         th.join(timeout=120)
         while (m := mon.recv(0.05)) is not None:
             name = "LMN_ESTIMATE" if m.arbitration_id == est_id else "LMN_STATUS" if m.arbitration_id == status_id \
@@ -56,6 +60,6 @@ def bus_round_trip(ident, df, rate: float = 0.0, **online_kw) -> dict:
         diff[o] = {"max_abs_diff": float(np.nanmax(np.abs(got - want))) if len(got) else float("nan"),
                    "half_resolution": codec.resolution("LMN_ESTIMATE", sig) / 2,
                    "same_validity": bool(np.array_equal(np.isnan(got), np.isnan(want)))}
-    return {"cycles_sent": len(df), "frames_sent": replay["frames_sent"], "estimates_received": len(est),
+    return {"cycles_sent": len(df), "frames_sent": sent, "estimates_received": len(est),
             "ticks_lost": len(df) - len(est), "bad_crc": bad_crc, "diff": diff, "stats": service.stats(),
             "estimates": est, "status": status, "reference": ref}
