@@ -220,7 +220,7 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
             min_improvement: float = 0.005, split_features=None, min_samples_leaf: float | None = None,
             ridge: float = DEFAULT_RIDGE, feature_names=None, allow_underdetermined: bool = False,
             divisions: str = "half", ar_part=None, rho_max: float = 1.0, shrinkage: float = 0.0,
-            validation_score=None) -> tuple[LocalModelNetwork, HBTHistory]:
+            validation_score=None, n_validation: int | None = None) -> tuple[LocalModelNetwork, HBTHistory]:
     """Grow a local model network by the HBT algorithm (steps I-IV, see the module docstring).
 
     Parameters
@@ -261,6 +261,9 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
         values rather than noise (0: plain WLS, the paper's).
     validation_score : callable(LocalModelNetwork) -> float, optional
         Replaces the hold-out's one-step RMSE as the validation score (``criterion="validation"``).
+    n_validation : int, optional
+        How many rows, at the end, are the hold-out (default from ``validation_fraction``): for rows stacked from
+        several drives, each drive's own last part (see :class:`~online_lmn.identifier.VehicleIdentifier`).
 
     Returns
     -------
@@ -273,7 +276,8 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     axes = _check(u, y, max_leaves, smoothness, criterion, validation_fraction, split_features, divisions)
     n, p = u.shape
     min_w = 2.0 * (p + 1) if min_samples_leaf is None else float(min_samples_leaf)
-    n_val = validation_rows(n, criterion, validation_fraction)
+    n_val = validation_rows(n, criterion, validation_fraction) if n_validation is None or criterion != "validation" \
+        else int(n_validation)
     n_fit = n - n_val
     if n_fit < p + 2 and not allow_underdetermined:
         raise ConfigurationError(f"{n_fit} training rows are too few for {p} inputs")

@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from .envelope import RANGE_MARGIN, check_ranges, output_bounds
-from .exceptions import ConfigurationError, ModelFileError, NotFittedError
+from .exceptions import ConfigurationError, DataValidationError, ModelFileError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, HBTHistory, fit_hbt, validation_rows
 from .metrics import score_outputs
@@ -50,7 +50,7 @@ from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
 from .wls import information_matrix
 
-__all__ = ["VehicleIdentifier", "NARXPredictions", "PREDICTION_MODES", "TRAININGS", "PARTITIONS"]
+__all__ = ["VehicleIdentifier", "NARXPredictions", "as_drives", "PREDICTION_MODES", "TRAININGS", "PARTITIONS"]
 
 FORMAT = "online_lmn.VehicleIdentifier"
 VERSION = 2
@@ -58,6 +58,30 @@ READS = (1, 2)  # version 1 files (no envelope, no training record) load with th
 PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
 TRAININGS = ("one-step", "simulation")
 PARTITIONS = ("preset", "auto")
+
+
+def as_drives(data) -> list:
+    """One drive (a DataFrame) or several (a list or tuple of them) as a list of drives."""
+    if isinstance(data, (list, tuple)):
+        if not data:
+            raise DataValidationError("no drives given: expected a DataFrame or a non-empty list of them")
+        return list(data)
+    return [data]
+
+
+def _stacked_design(drives: list, spec: RegressorSpec, lag: int, n_val) -> tuple[np.ndarray, np.ndarray, int]:
+    """The NARX rows of several drives, each drive's own (its first ``lag`` rows only initial conditions, so no
+    lag reaches across a boundary): every drive's fit rows in time order, then every drive's last ``n_val(n)``
+    rows (the HBT's hold-out, taken per drive). Returns ``u``, ``y`` and the number of hold-out rows at the end.
+    With one drive this is its design in time order."""
+    fit_u, fit_y, val_u, val_y = [], [], [], []
+    for signals in drives:
+        u = narx_design(signals, spec, lag)
+        y = signals[spec.output][lag:]
+        k = len(y) - n_val(len(y))
+        fit_u.append(u[:k]), fit_y.append(y[:k]), val_u.append(u[k:]), val_y.append(y[k:])
+    n_hold = sum(len(v) for v in val_y)
+    return np.vstack(fit_u + val_u), np.concatenate(fit_y + val_y), n_hold
 
 
 def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
@@ -125,13 +149,23 @@ class NARXPredictions:
             out[name] = v
         return out
 
-    def score(self, df: pd.DataFrame, mode: str = "one-step") -> dict:
+    def score(self, df, mode: str = "one-step") -> dict:
         """Per output over the rows that have an estimate: RMSE and NMSE (eqs. 15-17), ``n``, the largest
-        ``|estimate|`` (``max_abs``) and how many estimates were saturated to the envelope (``saturated``)."""
-        df, est, sat = self._estimates(df, mode)
-        scores = score_outputs({c: df[c].to_numpy(dtype=float) for c in est}, est)
+        ``|estimate|`` (``max_abs``) and how many estimates were saturated to the envelope (``saturated``).
+
+        ``df`` may be a list of drives: each is run on its own (its first ``max_lag_`` rows its initial
+        conditions) and the errors of all their rows are pooled (the RMSE of all rows, not a mean of RMSEs)."""
+        measured, est, sat = {}, {}, {}
+        for d in as_drives(df):
+            d, e, s = self._estimates(d, mode)
+            for o in e:
+                measured.setdefault(o, []).append(d[o].to_numpy(dtype=float))
+                est.setdefault(o, []).append(e[o])
+                sat.setdefault(o, []).append(s[o])
+        scores = score_outputs({o: np.concatenate(v) for o, v in measured.items()},
+                               {o: np.concatenate(v) for o, v in est.items()})
         for name, s in scores.items():
-            s["saturated"] = int(sat[name].sum())
+            s["saturated"] = int(np.concatenate(sat[name]).sum())
         return scores
 
     @property
@@ -214,16 +248,25 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
             raise ConfigurationError(f"shrinkage must be >= 0, got {self.shrinkage}")
         check_ranges(self.plausible_range)
 
-    def fit(self, df: pd.DataFrame, progress=None) -> "VehicleIdentifier":
-        """Fit the three networks on a drive (the whole table is training data)."""
+    def fit(self, df, progress=None) -> "VehicleIdentifier":
+        """Fit the three networks on a drive, or on a list of drives (every row of them trains).
+
+        With several drives no regressor reaches across a boundary (each drive's first ``max_lag`` rows are only
+        initial conditions), the HBT's hold-out is the last ``validation_fraction`` of each drive, and free runs
+        (hold-out scores, output-error training) start afresh on each drive."""
         self._check_params()
         specs = resolve_regressors(self.regressors, self.drive)
         lag = max_lag(specs)
         columns = ("t",) + signals_used(specs)
-        df = validate_drive(df, min_rows=lag + 20, source="training data", columns=columns)
-        signals = {c: df[c].to_numpy(dtype=float) for c in columns[1:]}
+        frames = as_drives(df)
+        drives = []
+        for i, d in enumerate(frames):
+            source = "training data" if len(frames) == 1 else f"training drive {i}"
+            d = validate_drive(d, min_rows=lag + 20, source=d.attrs.get("source", source), columns=columns)
+            drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
         self.max_lag_ = lag
-        self.output_range_ = {o: (float(signals[o].min()), float(signals[o].max())) for o in specs}
+        self.output_range_ = {o: (float(min(d[o].min() for d in drives)), float(max(d[o].max() for d in drives)))
+                              for o in specs}
         bounds = self.bounds_
         margins = stability_margins(self.stability_margin, list(specs))
         self.specs_, self.networks_, self.history_, self.fit_time_ = {}, {}, {}, {}
@@ -231,21 +274,25 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
         for name, spec in specs.items():
             t0 = time.perf_counter()
             rho = 1.0 - margins[name]
-            spec, net, hist = self._grow(spec, signals, lag, bounds, rho)
+            spec, net, hist = self._grow(spec, drives, lag, bounds, rho)
             report = {"leaves": net.n_leaves, "partition": [spec.names[i] for i in spec.split_terms]
                       if spec.split_terms is not None else spec.names}
             if self.training == "simulation":
-                net, noe = self._refine(spec, net, signals, lag, bounds, rho)
+                net, noe = self._refine(spec, net, drives, lag, bounds, rho)
                 report.update(noe)
-            u = narx_design(signals, spec, lag)
+            u, y, _ = _stacked_design(drives, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
-            self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, signals[name][lag:])
+            self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)
             self.fit_time_[name] = time.perf_counter() - t0
             self.training_report_[name] = report
             if progress is not None:
                 progress(name)
-        self.n_train_ = len(df)
+        self.n_train_ = int(sum(len(d[spec.output]) for d in drives))
+        self.n_drives_ = len(drives)
         return self
+
+    def _n_val(self, n: int) -> int:
+        return validation_rows(n, self.criterion, self.validation_fraction)
 
     def _candidate_partitions(self, spec: RegressorSpec) -> list[RegressorSpec]:
         """The preset's partition and, with ``partition="auto"``, a wider one: the other outputs' first lags and
@@ -265,59 +312,63 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
             return [spec]
         return [spec, dataclasses.replace(spec, split_terms=tuple(sorted(wide)))]
 
-    def _grow(self, spec, signals, lag, bounds, rho):
+    def _grow(self, spec, drives, lag, bounds, rho):
         """HBT on one output, for each candidate partition and shrinkage; the best by validation score is kept."""
         best = None
         for cand in self._candidate_partitions(spec):
-            u = narx_design(signals, cand, lag)
-            y = signals[cand.output][lag:]
+            u, y, n_hold = _stacked_design(drives, cand, lag, self._n_val)
             score = None
             if self.training == "simulation" and self.criterion == "validation":
-                score = self._holdout_free_run(cand, signals, lag, bounds, len(y))
+                score = self._holdout_free_run(cand, drives, lag, bounds)
             net, hist = fit_hbt(u, y, max_leaves=self.max_leaves, smoothness=self.smoothness,
                                 criterion=self.criterion, validation_fraction=self.validation_fraction,
                                 patience=self.patience, min_improvement=self.min_improvement,
                                 split_features=cand.split_terms, feature_names=cand.names, divisions=self.divisions,
                                 ar_part=ARPart.from_spec(cand), rho_max=rho, shrinkage=self.shrinkage,
-                                validation_score=score)
+                                validation_score=score, n_validation=n_hold)
             value = hist.validation_rmse[hist.n_leaves.index(hist.selected)]
             if best is None or (np.isfinite(value) and value < best[0]):
                 best = (value, cand, net, hist)
         return best[1], best[2], best[3]
 
-    def _refine(self, spec, net, signals, lag, bounds, rho):
+    def _refine(self, spec, net, drives, lag, bounds, rho):
         """Output-error refinement, accepted only where it pays on data it did not see: refined on the HBT's fit
         rows, it must lower the hold-out's virtual-sensor error; then it is refined again on every training row.
         Otherwise the one-step network stays (e.g. vx, whose free run integrates the slips and drifts: fitting
         the training drive's drift does not carry over)."""
-        n_rows = len(signals[spec.output]) - lag
-        n_val = validation_rows(n_rows, self.criterion, self.validation_fraction)
         report = {}
-        if n_val:
-            fit_part = {c: v[:lag + n_rows - n_val] for c, v in signals.items()}
+        if self.criterion == "validation":
+            fit_part = []
+            for signals in drives:
+                n_rows = len(signals[spec.output]) - lag
+                fit_part.append({c: v[:lag + n_rows - self._n_val(n_rows)] for c, v in signals.items()})
             trial = refine_output_error(net, spec, fit_part, lag, bounds, rho)
-            score = self._holdout_free_run(spec, signals, lag, bounds, n_rows)
+            score = self._holdout_free_run(spec, drives, lag, bounds)
             before, after = score(net), score(net.with_theta(trial.theta))
             report.update(holdout_free_run_rmse_one_step=before, holdout_free_run_rmse_refined=after)
             if not after < before:
                 report["refined"] = False
                 return net, report
             net = net.with_theta(trial.theta)
-        res = refine_output_error(net, spec, signals, lag, bounds, rho)
+        res = refine_output_error(net, spec, drives, lag, bounds, rho)
         report.update(refined=True, free_run_mse_start=res.cost_start, free_run_mse_end=res.cost_end, nfev=res.nfev,
                       projected_leaves=res.projected_leaves)
         return net.with_theta(res.theta), report
 
-    def _holdout_free_run(self, spec, signals, lag, bounds, n_rows):
-        """The virtual-sensor RMSE of a candidate network on the HBT's hold-out rows (their own first ``lag``
-        rows as measured initial conditions)."""
-        first = lag + n_rows - validation_rows(n_rows, self.criterion, self.validation_fraction)
-        part = {c: v[first - lag:] for c, v in signals.items()}
-        y = part[spec.output][lag:]
+    def _holdout_free_run(self, spec, drives, lag, bounds):
+        """The virtual-sensor RMSE of a candidate network on the HBT's hold-out rows, pooled over the drives
+        (each drive's hold-out run from its own first ``lag`` rows as measured initial conditions)."""
         out = spec.output
+        parts = []
+        for signals in drives:
+            n_rows = len(signals[out]) - lag
+            first = lag + n_rows - self._n_val(n_rows)
+            parts.append({c: v[first - lag:] for c, v in signals.items()})
+        y = np.concatenate([p[out][lag:] for p in parts])
 
         def score(net) -> float:
-            e = free_run({out: net}, {out: spec}, part, (out,), lag, bounds).estimate[out][lag:]
+            e = np.concatenate([free_run({out: net}, {out: spec}, p, (out,), lag, bounds).estimate[out][lag:]
+                                for p in parts])
             return float(np.sqrt(np.mean((e - y) ** 2)))
         return score
 
@@ -336,7 +387,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
         if not isinstance(params["regressors"], str):
             params["regressors"] = {k: s.to_dict() for k, s in resolve_regressors(self.regressors).items()}
         return {"format": FORMAT, "version": VERSION, "params": params, "max_lag": self.max_lag_,
-                "n_train": self.n_train_,
+                "n_train": self.n_train_, "n_drives": getattr(self, "n_drives_", 1),
                 "output_range": {o: list(r) for o, r in getattr(self, "output_range_", {}).items()},
                 "outputs": {name: {"regressors": self.specs_[name].to_dict(), "network": net.to_dict(),
                                    "history": self.history_[name].as_dict() if name in self.history_ else None,
@@ -370,6 +421,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
                         net.n_leaves, q, q)
             obj.training_report_ = {name: o["training"] for name, o in d["outputs"].items() if o.get("training")}
             obj.n_train_ = int(d.get("n_train", 0))
+            obj.n_drives_ = int(d.get("n_drives", 1))
         except ModelFileError:
             raise
         except (KeyError, TypeError, ValueError) as err:

@@ -111,6 +111,12 @@ class LagBuffer:
         measured[0] = False
         return values, measured
 
+    def clear(self) -> None:
+        """Forget every stored tick (a new drive: no lag may reach into the last one)."""
+        self.values = np.zeros_like(self.values)
+        self.measured = np.zeros_like(self.measured)
+        self.filled = 0
+
     def store(self, values: np.ndarray, measured: np.ndarray) -> None:
         """Keep the arrays of an advanced tick (row 0 filled in)."""
         self.values, self.measured = values, measured

@@ -124,12 +124,13 @@ def _segments(n: int, start: int, max_rows: int, segment_rows: int) -> list[tupl
     segments of ``segment_rows`` (each with its own ``start`` rows of measured initial conditions before it)."""
     if n - start <= max_rows:
         return [(0, n)]
+    segment_rows = min(segment_rows, n - start)
     k = max(1, max_rows // segment_rows)
     firsts = np.linspace(0, n - segment_rows - start, k).astype(int)
     return [(int(a), int(a) + segment_rows + start) for a in firsts]
 
 
-def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | None, rho_max: float, *,
+def refine_output_error(net, spec, signals, start: int, bounds: dict | None, rho_max: float, *,
                         prior_weight: float = 1e-3, max_nfev: int = 60, max_rows: int = 6_000,
                         segment_rows: int = 1_500) -> RefineResult:
     """Minimise the free-run error of ``spec.output``'s network over ``signals`` (see the module docstring).
@@ -139,9 +140,10 @@ def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | Non
     net : LocalModelNetwork
         The starting point (structure kept; its ``theta`` the one-step solution, every leaf stable).
     spec : RegressorSpec
-    signals : mapping signal -> ndarray
+    signals : mapping signal -> ndarray, or a list of them
+        A drive, or several: each drive is run on its own (no lag reaches across a boundary).
     start : int
-        First free-run row (the rows before are measured initial conditions).
+        First free-run row of each drive (the rows before are measured initial conditions).
     bounds : mapping output -> (low, high), optional
         Saturation of the fed-back estimates (as in prediction).
     rho_max : float
@@ -149,17 +151,23 @@ def refine_output_error(net, spec, signals: dict, start: int, bounds: dict | Non
     prior_weight : float
         Weight of the prior ``(theta - theta_start) / std(y)`` against the residuals ``(y - y_hat) / std(y)``.
     max_rows, segment_rows : int
-        Longer drives are trained on evenly spaced free runs of ``segment_rows`` rows, ``max_rows`` in all (each
-        started from measured initial conditions): the cost and memory of a Jacobian stay bounded (a 250k-row
-        drive would otherwise need a 250k x M (p + 1) matrix and its SVD at every iteration), and 150 s free runs
+        Longer drives are trained on evenly spaced free runs of ``segment_rows`` rows, ``max_rows`` in all (shared by
+        the drives in proportion to their length; each segment starts from measured initial conditions): the cost
+        and memory of a Jacobian stay bounded (a 250k-row drive would otherwise need a 250k x M (p + 1) matrix and
+        its SVD at every iteration), and 150 s free runs
         are what a virtual sensor must hold after a dropout anyway.
     """
     from scipy.optimize import least_squares
 
     out = spec.output
-    n = len(signals[out])
-    parts = [{c: np.asarray(v)[a:b] for c, v in signals.items()} for a, b in _segments(n, start, max_rows,
-                                                                                        segment_rows)]
+    drives = list(signals) if isinstance(signals, (list, tuple)) else [signals]
+    total = sum(len(d[out]) - start for d in drives)
+    parts = []
+    for d in drives:  # the row budget shared by the drives in proportion to their length
+        n = len(d[out])
+        budget = max_rows if len(drives) == 1 else max(1, int(max_rows * (n - start) / total))
+        parts += [{c: np.asarray(v)[a:b] for c, v in d.items()} for a, b in _segments(n, start, budget,
+                                                                                      segment_rows)]
     y = np.concatenate([np.asarray(p[out], dtype=float)[start:] for p in parts])
     sy = float(np.std(y)) or 1.0
     part = ARPart.from_spec(spec)

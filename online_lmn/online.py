@@ -168,6 +168,14 @@ class OnlineIdentifier(Hyperparameters):
             self._seed()
         return self
 
+    def new_drive(self) -> None:
+        """A new drive starts (ignition on, or a gap in the data): the lag history and the held values are
+        forgotten, so no regressor reaches into the last drive; what was learned (parameters, covariances,
+        counters) is kept. Until ``max_lag`` ticks have been seen again the estimates are warm-up ones."""
+        self.lags_.clear()
+        self.last_valid_ = np.zeros(len(self.signals))
+        self.last_estimate_ = np.full(self.stack_.n_nets, np.nan)
+
     def reset(self) -> None:
         """Learned state back to the offline fit (parameters, covariances, history, counters)."""
         self._check_params()

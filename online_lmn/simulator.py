@@ -25,6 +25,7 @@ Everything is deterministic given ``seed``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -35,7 +36,7 @@ import pandas as pd
 from .exceptions import ConfigurationError
 from .schema import SAMPLE_PERIOD
 
-__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "TS"]
+__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "vehicle_variant", "TS"]
 
 TS = SAMPLE_PERIOD
 """Sample period of the produced data, s (10 Hz): the schema's."""
@@ -86,6 +87,29 @@ VEHICLES = {
 rear-wheel-drive sports saloon: 1450 kg, wheelbase 2.60 m, stiffer tyres with a lower peak, 15 % more lateral grip
 at the rear (wider rear tyres: it understeers at the limit, as a road car is set up), traction control limiting the
 drive slip to 3 %, brakes 65/35, a limited-slip differential's smaller left/right slip difference)."""
+
+
+def vehicle_variant(base: VehicleParameters | str = "v70", seed: int = 0, spread: float = 0.1) -> VehicleParameters:
+    """Another car of ``base``'s platform: mass, yaw inertia, weight distribution and tyre stiffness and shape each
+    drawn uniformly within ``spread`` (share) of the base's, reproducibly from ``seed`` (a fleet of one model
+    whose cars differ in load, tyres and build).
+
+    >>> car = vehicle_variant("v70", seed=1)
+    >>> car.mass != VEHICLES["v70"].mass and car.wheelbase == VEHICLES["v70"].wheelbase
+    True
+    """
+    if isinstance(base, str):
+        if base not in VEHICLES:
+            raise ConfigurationError(f"unknown vehicle {base!r}; choose one of {sorted(VEHICLES)}")
+        base = VEHICLES[base]
+    if not 0.0 <= spread < 0.5:
+        raise ConfigurationError(f"spread must be in [0, 0.5), got {spread}")
+    rng = np.random.default_rng([int(seed), 104729])
+    f = (1.0 + spread * rng.uniform(-1.0, 1.0, 6)).tolist()
+    wheelbase = base.wheelbase
+    a = min(max(base.a * f[2], 0.3 * wheelbase), 0.7 * wheelbase)
+    return dataclasses.replace(base, mass=base.mass * f[0], yaw_inertia=base.yaw_inertia * f[1], a=a,
+                               b=wheelbase - a, bx=base.bx * f[3], by=base.by * f[4], cy=base.cy * f[5])
 
 
 @dataclass(frozen=True)

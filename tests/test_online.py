@@ -412,3 +412,24 @@ def test_set_params_acts_at_once_or_refuses(ident, test_rows):
     with pytest.raises(online_lmn.ConfigurationError, match="forgetting"):
         online.set_params(forgetting=1.5)
     assert online.forgetting == 0.99  # a refused change leaves the learner as it was
+
+
+def test_new_drive_forgets_the_lags_and_keeps_what_was_learned(ident, test_rows):
+    """After new_drive() a frozen learner estimates the next drive exactly as the offline network does on that
+    drive alone (warm-up first, no lag from the last drive); a learning one keeps its parameters."""
+    a, b = test_rows.iloc[:300].reset_index(drop=True), test_rows.iloc[300:].reset_index(drop=True)
+    frozen = OnlineIdentifier(ident, learn=False)
+    frozen.run(a)
+    frozen.new_drive()
+    second = frozen.run(b)
+    offline = ident.predict(b, "one-step")
+    lag = ident.max_lag_
+    assert (second["ay_mode"][:lag] == "warmup").all()
+    for c in ("vx", "ay", "yaw_rate"):
+        np.testing.assert_allclose(second[c][lag:], offline[c][lag:], rtol=0, atol=1e-12)
+    learner = OnlineIdentifier(ident)
+    learner.run(a)
+    theta = learner.theta_.copy()
+    learner.new_drive()
+    np.testing.assert_array_equal(learner.theta_, theta)
+    assert learner.lags_.filled == 0

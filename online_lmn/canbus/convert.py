@@ -12,7 +12,38 @@ from ..exceptions import DataValidationError
 from ..schema import INPUTS, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
-__all__ = ["ticks_to_frame", "convert_messages"]
+__all__ = ["ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc"]
+
+
+def load_map_and_dbc(map_name: str = "identity", dbc=None, frame_ids: dict | None = None):
+    """(signal map, the DBC it reads, our codec): a map file or shipped map name, a DBC path (default our own
+    vehicle_dynamics.dbc) and overrides ``message -> frame id`` (ours are the ``LMN_*`` messages)."""
+    from .database import LMNCodec, load_dbc
+    from .signal_map import load_signal_map
+    smap = load_signal_map(map_name)
+    ids = {**smap.frame_ids, **(frame_ids or {})}
+    ours = {n: ids.pop(n) for n in list(ids) if n.startswith("LMN_")}
+    smap.frame_ids = ids
+    codec = LMNCodec(frame_ids=ours)
+    db = load_dbc(dbc, strict=smap.strict) if dbc else codec.db
+    return smap, db, codec
+
+
+def convert_log(path, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
+    """A CAN log file (any format ``can.LogReader`` reads) to a drive table and the adapter's statistics; every
+    failure is a :class:`DataValidationError` that names the file."""
+    import can
+
+    from ..exceptions import LMNError
+    try:
+        with can.LogReader(str(path)) as reader:
+            return convert_messages(reader, signal_map, db, codec)
+    except DataValidationError as err:
+        raise DataValidationError(f"{path}: {err}") from err
+    except LMNError:
+        raise
+    except Exception as err:  # python-can's readers raise what their parsers raise (struct.error, ValueError...)
+        raise DataValidationError(f"{path}: cannot read CAN log: {type(err).__name__}: {err}") from err
 
 
 def convert_messages(messages, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:

@@ -14,8 +14,8 @@ __all__ = ["main"]
 
 
 def _subcommands():
-    from . import convert, demo, evaluate, fit, serve, simulate
-    return [simulate, fit, evaluate, convert, serve, demo]
+    from . import convert, demo, evaluate, fit, fleet, serve, simulate
+    return [simulate, fit, evaluate, convert, serve, fleet, demo]
 
 
 def build_parser() -> argparse.ArgumentParser:

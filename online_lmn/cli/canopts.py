@@ -82,12 +82,5 @@ def open_bus(args):
 
 def load_map_and_dbc(args):
     """(signal map, its DBC, our codec) from ``--map``, ``--dbc`` and ``--frame-id``."""
-    from ..canbus.database import LMNCodec, load_dbc
-    from ..canbus.signal_map import load_signal_map
-    smap = load_signal_map(args.map)
-    frame_ids = {**smap.frame_ids, **parse_frame_ids(args.frame_id)}
-    ours = {n: frame_ids.pop(n) for n in list(frame_ids) if n.startswith("LMN_")}
-    smap.frame_ids = frame_ids
-    codec = LMNCodec(frame_ids=ours)
-    db = load_dbc(args.dbc, strict=smap.strict) if args.dbc else codec.db
-    return smap, db, codec
+    from ..canbus.convert import load_map_and_dbc
+    return load_map_and_dbc(args.map, args.dbc, parse_frame_ids(args.frame_id))

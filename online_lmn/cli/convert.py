@@ -19,21 +19,10 @@ def add_subparser(subparsers) -> None:
 
 
 def run(args) -> int:
-    import can
-
-    from ..canbus.convert import convert_messages
-    from ..exceptions import DataValidationError, LMNError
+    from ..canbus.convert import convert_log
     from ..schema import write_drive_csv
     smap, db, codec = load_map_and_dbc(args)
-    try:
-        with can.LogReader(args.log) as reader:
-            df, stats = convert_messages(reader, smap, db, codec)
-    except DataValidationError as err:
-        raise DataValidationError(f"{args.log}: {err}") from err
-    except LMNError:
-        raise
-    except Exception as err:  # python-can's readers raise what their parsers raise (struct.error, ValueError...)
-        raise DataValidationError(f"{args.log}: cannot read CAN log: {type(err).__name__}: {err}") from err
+    df, stats = convert_log(args.log, smap, db, codec)
     write_drive_csv(df, args.output)
     print(json.dumps({"rows": len(df), "output": args.output, "frames": stats}))
     return 0

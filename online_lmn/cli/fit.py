@@ -7,14 +7,22 @@ import json
 
 
 def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser("fit", help="fit a model on a drive CSV",
-                              description="Fit one LMN per output (HBT) on a 10 Hz drive CSV; the whole file trains. "
-                                          "With --model single-track, the linear bicycle model instead.")
-    p.add_argument("data", help="drive CSV in the data schema")
+    p = subparsers.add_parser("fit", help="fit a model on one or more drive CSVs",
+                              description="Fit one LMN per output (HBT) on 10 Hz drive CSVs; every row trains. With "
+                                          "several drives no lag crosses a drive boundary and each drive's last "
+                                          "part is the hold-out. With --model single-track, the linear bicycle "
+                                          "model instead.")
+    p.add_argument("data", nargs="+", help="drive CSV(s) in the data schema")
     p.add_argument("-o", "--output", required=True, help="model JSON to write")
     p.add_argument("--model", choices=["lmn", "single-track"], default="lmn",
                    help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
                         "output error, the baseline for ay and yaw rate")
+    add_fit_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_fit_arguments(p) -> None:
+    """The LMN's fitting options (``fit`` and ``fleet``)."""
     p.add_argument("--regressors", default="paper",
                    help="preset 'paper' (Table 1, default) or 'extended', or a JSON file mapping output -> terms")
     p.add_argument("--drive", choices=["fwd", "rwd", "awd"], default="fwd",
@@ -33,8 +41,16 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--smoothness", type=float, default=0.25,
                    help="split transition width relative to the new region (default 0.25)")
     p.add_argument("--validation-fraction", type=float, default=0.2,
-                   help="share of the rows, from the end, held out for validation (default 0.2)")
-    p.set_defaults(func=run)
+                   help="share of each drive's rows, from its end, held out for validation (default 0.2)")
+
+
+def fit_options(args) -> dict:
+    """Keyword arguments of :class:`~online_lmn.identifier.VehicleIdentifier` from :func:`add_fit_arguments`'s
+    options (small and JSON-able: a fleet sends them to its workers)."""
+    return {"regressors": load_regressors(args.regressors), "drive": args.drive, "training": args.training,
+            "partition": args.partition, "divisions": args.divisions, "max_leaves": args.max_leaves,
+            "criterion": args.criterion, "smoothness": args.smoothness,
+            "validation_fraction": args.validation_fraction}
 
 
 def load_regressors(value: str):
@@ -54,28 +70,30 @@ def load_regressors(value: str):
 
 
 def run(args) -> int:
+    from ..exceptions import ConfigurationError
     from ..schema import read_drive_csv
     from .progress import Progress
     if args.model == "single-track":
         from ..singletrack import COLUMNS, SingleTrack
-        df = read_drive_csv(args.data, columns=COLUMNS)
+        if len(args.data) != 1:
+            raise ConfigurationError(f"--model single-track fits one drive, got {len(args.data)} files")
+        df = read_drive_csv(args.data[0], columns=COLUMNS)
         st = SingleTrack().fit(df)
         st.save(args.output)
         print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}))
         return 0
     from ..identifier import VehicleIdentifier
     from ..regressors import resolve_regressors, signals_used
-    regressors = load_regressors(args.regressors)
-    columns = ("t",) + signals_used(resolve_regressors(regressors, args.drive))
-    df = read_drive_csv(args.data, columns=columns)
+    options = fit_options(args)
+    columns = ("t",) + signals_used(resolve_regressors(options["regressors"], args.drive))
+    drives = [read_drive_csv(path, columns=columns) for path in args.data]
     bar = Progress(label="fit")
-    ident = VehicleIdentifier(regressors, drive=args.drive, training=args.training, partition=args.partition,
-                              divisions=args.divisions, max_leaves=args.max_leaves, criterion=args.criterion,
-                              smoothness=args.smoothness, validation_fraction=args.validation_fraction)
-    ident.fit(df, progress=lambda name: bar.step(f"fitted {name}"))
+    ident = VehicleIdentifier(**options)
+    ident.fit(drives if len(drives) > 1 else drives[0], progress=lambda name: bar.step(f"fitted {name}"))
     ident.save(args.output)
     summary = {name: {"leaves": s["leaves"], "fit_time_s": round(s["fit_time_s"], 4),
                       "refined_by_output_error": (s["training"] or {}).get("refined")}
                for name, s in ident.summary().items()}
-    print(json.dumps({"model": args.output, "rows": len(df), "training": args.training, "outputs": summary}))
+    print(json.dumps({"model": args.output, "drives": len(drives), "rows": sum(len(d) for d in drives),
+                      "training": args.training, "outputs": summary}))
     return 0

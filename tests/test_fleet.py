@@ -1,0 +1,169 @@
+"""The fleet on a real Dask cluster: equal to a sequential run bit for bit, robust to bad drives, reachable through
+a scheduler started by hand, CAN logs in the manifest."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pandas as pd
+import pytest
+
+from online_lmn import DataValidationError
+from online_lmn.canbus.database import LMNCodec
+from online_lmn.canbus.encode import drive_frames
+from online_lmn.cli import main
+from online_lmn.fleet import SCORE_COLUMNS, read_manifest, run, simulated_fleet
+
+distributed = pytest.importorskip("distributed")
+
+FAST = {"regressors": "paper", "training": "one-step"}
+
+
+@pytest.fixture(scope="module")
+def client():
+    """A real cluster: two worker processes (no dashboard, loopback only)."""
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as cluster, distributed.Client(cluster) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def fleet_data(tmp_path_factory):
+    """Three cars of one platform, three 500-row drives each; car001's test drive is a CAN log (our DBC)."""
+    folder = tmp_path_factory.mktemp("fleet")
+    manifest = simulated_fleet(folder, n_vehicles=3, n_drives=3, n_rows=500, seed=1)
+    csv = folder / "car001_drive2.csv"
+    log = folder / "car001_drive2.log"
+    with can.Logger(str(log)) as logger:
+        for msg in drive_frames(pd.read_csv(csv), LMNCodec()):
+            logger.on_message_received(msg)
+    text = manifest.read_text().replace("car001,car001_drive2.csv", "car001,car001_drive2.log")
+    manifest.write_text(text)
+    return manifest
+
+
+def _files(out: Path) -> dict:
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted((out / "models").glob("*.json"))} | \
+        {"scores.csv": (out / "scores.csv").read_bytes()}
+
+
+def test_fleet_on_a_cluster_equals_a_sequential_run_bit_for_bit(client, fleet_data, tmp_path):
+    options = {"regressors": "extended", "training": "simulation"}  # output-error training: scipy on the workers
+    par = run(fleet_data, tmp_path / "dask", client, options=options)
+    seq = run(fleet_data, tmp_path / "seq", options=options, sequential=True)
+    assert list(par.columns) == SCORE_COLUMNS
+    pd.testing.assert_frame_equal(par, seq, check_exact=True)
+    assert _files(tmp_path / "dask") == _files(tmp_path / "seq")  # models and scores, byte for byte
+    assert len(par) == 3 * 3 * 3  # 3 vehicles x 1 test drive x 3 outputs x 3 modes
+    assert set(par["mode"]) == {"one-step", "virtual-sensor", "online"}
+    assert (par["n"] > 400).all()
+    assert "car001_drive2.log" in set(par["drive"])  # the CAN log was decoded and scored
+    report = json.loads((tmp_path / "dask" / "fleet.json").read_text())
+    assert report["cluster"]["engine"] == "dask" and report["cluster"]["workers"] == 2
+    assert report["n_fitted"] == 3 and report["failures"] == []
+    assert len({v["worker_pid"] for v in report["vehicles"].values()} - {os.getpid()}) >= 1
+    assert all(v > 50 for v in report["peak_rss_mib_per_worker"].values())
+    assert (tmp_path / "dask" / "fleet.png").stat().st_size > 10_000
+    model = json.loads((tmp_path / "dask" / "models" / "car000.json").read_text())
+    assert model["format"] == "online_lmn.VehicleIdentifier" and model["n_drives"] == 2
+
+
+def test_a_corrupt_log_and_a_missing_file_are_reported_and_the_rest_is_scored(client, fleet_data, tmp_path,
+                                                                            capsys):
+    folder = fleet_data.parent
+    (tmp_path / "corrupt.blf").write_bytes(b"garbage")
+    rows = ["vehicle,drive,role"]
+    for car in ("car000", "car001", "car002"):
+        test = "car001_drive2.log" if car == "car001" else f"{car}_drive2.csv"
+        rows += [f"{car},{folder / f'{car}_drive0.csv'},train", f"{car},{folder / f'{car}_drive1.csv'},train",
+                 f"{car},{folder / test},test"]
+    rows.insert(2, f"car000,{tmp_path / 'corrupt.blf'},train")
+    rows.append(f"car002,{tmp_path / 'gone.csv'},train")
+    manifest = tmp_path / "manifest.csv"
+    manifest.write_text("\n".join(rows) + "\n")
+    scores = run(manifest, tmp_path / "out", client, options=FAST)
+    report = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    failed = {Path(f["path"]).name: f for f in report["failures"]}
+    assert set(failed) == {"corrupt.blf", "gone.csv"}
+    assert "cannot read CAN log" in failed["corrupt.blf"]["reason"]
+    assert "no such file" in failed["gone.csv"]["reason"]
+    err = capsys.readouterr().err
+    assert "corrupt.blf" in err and "gone.csv" in err
+    assert report["n_fitted"] == 3  # car000 and car002 fitted on their readable drives
+    assert [Path(d).name for d in report["vehicles"]["car000"]["train"]] == ["car000_drive0.csv",
+                                                                          "car000_drive1.csv"]
+    assert sorted(set(scores["vehicle"])) == ["car000", "car001", "car002"]
+
+
+def test_a_vehicle_without_a_readable_train_drive_fails_alone(tmp_path, fleet_data):
+    folder = fleet_data.parent
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"vehicle,drive\nlost,{tmp_path / 'nothing.csv'}\nlost,{folder / 'car000_drive2.csv'}\n"
+                        f"car000,{folder / 'car000_drive0.csv'}\ncar000,{folder / 'car000_drive2.csv'}\n")
+    scores = run(manifest, tmp_path / "out", options=FAST, sequential=True, figure=False)
+    report = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    assert report["vehicles"]["lost"]["status"] == "failed" and report["vehicles"]["car000"]["status"] == "fitted"
+    assert set(scores["vehicle"]) == {"car000"} and not (tmp_path / "out" / "models" / "lost.json").exists()
+
+
+def test_manifest_roles_and_errors(tmp_path):
+    m = tmp_path / "m.csv"
+    m.write_text("vehicle,drive\na,1.csv\na,2.csv\na,3.csv\nb,4.csv\n")
+    roles = [(e.vehicle, e.drive, e.role) for e in read_manifest(m)]
+    assert roles == [("a", "1.csv", "train"), ("a", "2.csv", "train"), ("a", "3.csv", "test"), ("b", "4.csv", "test")]
+    assert read_manifest(m)[0].path == str(tmp_path / "1.csv")  # relative to the manifest
+    m.write_text("vehicle,drive,role\na,1.csv,test\na,2.csv,\na,3.csv,\n")
+    assert [e.role for e in read_manifest(m)] == ["test", "train", "train"]
+    for text, match in (("car,drive\na,1.csv\n", "misses column"), ("vehicle,drive,role\na,1.csv,tst\n", "line 2"),
+                        ("vehicle,drive\n", "no drives"), ("vehicle,drive,speed\na,1.csv,3\n", "unknown"),
+                        ("vehicle,drive\na,1.csv\na,1.csv\n", "repeats line 2")):
+        m.write_text(text)
+        with pytest.raises(DataValidationError, match=match):
+            read_manifest(m)
+    assert main(["fleet", str(tmp_path / "none.csv"), "-o", str(tmp_path / "o"), "--sequential"]) == 2
+
+
+def test_cli_against_a_scheduler_and_worker_started_as_processes(tmp_path, fleet_data):
+    """``dask scheduler`` and ``dask worker`` started by hand (as the README shows), on 127.0.0.1 only."""
+    sched_file = tmp_path / "scheduler.json"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    sched = subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                     "--scheduler-file", str(sched_file)], env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    worker = None
+    try:
+        for _ in range(200):
+            if sched_file.exists() and sched_file.stat().st_size:
+                break
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
+                                   "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with distributed.Client(address, timeout=30) as c:
+            c.wait_for_workers(1, timeout=60)
+        out = tmp_path / "out"
+        res = subprocess.run([sys.executable, "-m", "online_lmn.cli", "fleet", str(fleet_data), "-o", str(out),
+                              "--scheduler", address, "--regressors", "paper", "--training", "one-step",
+                              "--no-figure"], capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        summary = json.loads(res.stdout)
+        assert summary["vehicles"] == 3 and summary["fitted"] == 3 and summary["failures"] == 0
+        report = json.loads((out / "fleet.json").read_text())
+        assert report["cluster"] == {"engine": "dask", "scheduler": address, "workers": 1}
+        seq = run(fleet_data, tmp_path / "seq", options=FAST, sequential=True, figure=False)
+        assert (out / "scores.csv").read_bytes() == (tmp_path / "seq" / "scores.csv").read_bytes()
+        assert len(seq) == 27
+    finally:
+        for p in (worker, sched):
+            if p is not None:
+                p.terminate()
+                try:
+                    p.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
