@@ -39,7 +39,7 @@ from .envelope import RANGE_MARGIN, check_ranges, output_bounds
 from .exceptions import ConfigurationError, DataValidationError, ModelFileError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, HBTHistory, fit_hbt, validation_rows
-from .metrics import score_outputs
+from .metrics import MIN_SCORED_ROWS, score_outputs
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
@@ -155,8 +155,11 @@ class NARXPredictions:
 
         ``df`` may be a list of drives: each is run on its own (its first ``max_lag_`` rows its initial
         conditions) and the errors of all their rows are pooled (the RMSE of all rows, not a mean of RMSEs)."""
+        self._check_fitted()
         measured, est, sat = {}, {}, {}
         for d in as_drives(df):
+            validate_drive(d, min_rows=self.max_lag_ + MIN_SCORED_ROWS, columns=("t",) + signals_used(self.specs_),
+                           needed_for=f"{self.max_lag_} of initial conditions and {MIN_SCORED_ROWS} to score")
             d, e, s = self._estimates(d, mode)
             for o in e:
                 measured.setdefault(o, []).append(d[o].to_numpy(dtype=float))
@@ -262,7 +265,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
         drives = []
         for i, d in enumerate(frames):
             source = "training data" if len(frames) == 1 else f"training drive {i}"
-            d = validate_drive(d, min_rows=lag + 20, source=d.attrs.get("source", source), columns=columns)
+            d = validate_drive(d, min_rows=lag + 20, source=source, columns=columns,
+                               needed_for=f"{lag} of initial conditions and 20 to fit")
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
         self.max_lag_ = lag
         self.output_range_ = {o: (float(min(d[o].min() for d in drives)), float(max(d[o].max() for d in drives)))

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rmse", "nmse", "score_outputs"]
+__all__ = ["rmse", "nmse", "score_outputs", "MIN_SCORED_ROWS"]
+
+MIN_SCORED_ROWS = 10
+"""A score needs at least this many estimated rows (after a model's initial conditions): fewer give an RMSE of
+noise and an NMSE of a variance of almost nothing (one row: 0, so NMSE inf)."""
 
 
 def _pair(y, y_hat):

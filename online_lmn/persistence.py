@@ -31,6 +31,20 @@ def _finite_only(obj):
             _finite_only(v)
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where the system tells (Linux), else set and restored."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def dump_json_atomic(obj: dict, path, *, allow_nan: bool = False) -> Path:
     """Write ``obj`` as JSON to ``path`` so that a crash leaves either the old or the new file, never half of one."""
     path = Path(path)
@@ -38,9 +52,11 @@ def dump_json_atomic(obj: dict, path, *, allow_nan: bool = False) -> Path:
         _finite_only(obj)
     text = json.dumps(obj, indent=1, allow_nan=allow_nan)
     folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
+    if not folder.is_dir():  # never create folders behind the caller's back (a typo would make a tree)
+        raise FileNotFoundError(f"{path}: folder {folder} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the file gets what open() would give it
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()

@@ -34,9 +34,14 @@ UNITS = {"t": "s", "slip_fl": "1", "slip_fr": "1", "slip_rl": "1", "slip_rr": "1
 SAMPLE_PERIOD = 0.1
 
 
+def _rows(n: int) -> str:
+    return f"{n} row" if n == 1 else f"{n} rows"
+
+
 def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPLE_PERIOD,
                    tolerance: float = 0.01, source: str = "data", columns=REQUIRED,
-                   allow_missing_outputs: bool = False) -> pd.DataFrame:
+                   allow_missing_outputs: bool = False,
+                   needed_for: str = "the regressors' lags and the fit") -> pd.DataFrame:
     """Check a drive table against the schema and return it (columns cast to float).
 
     Raises
@@ -49,12 +54,17 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
     """
     if not isinstance(df, pd.DataFrame):
         raise DataValidationError(f"{source}: expected a pandas DataFrame, got {type(df).__name__}")
+    source = df.attrs.get("source") or source  # a table read from a file names the file
+    in_file = "source" in df.attrs
+
+    def at(row: int) -> str:  # rows count from 0; in a CSV file that is line row + 2 (after the header)
+        return f"row {row} (line {row + 2} of the file)" if in_file else f"row {row}"
     missing = [c for c in columns if c not in df.columns]
     if missing:
-        raise DataValidationError(f"{source}: missing column(s) {missing}; the schema needs {list(columns)}")
+        raise DataValidationError(f"{source}: missing column(s) {missing}; the schema needs {list(columns)}, the "
+                                  f"table has {[str(c) for c in df.columns]}")
     if len(df) < min_rows:
-        raise DataValidationError(f"{source}: {len(df)} rows, but at least {min_rows} are needed "
-                                  f"(the regressors' lags and the fit)")
+        raise DataValidationError(f"{source}: {_rows(len(df))}, but at least {min_rows} are needed ({needed_for})")
     out = df.copy()
     for c in list(columns) + [c for c in OPTIONAL if c in df.columns]:
         try:
@@ -62,14 +72,14 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
         except (ValueError, TypeError) as err:
             bad = pd.to_numeric(out[c], errors="coerce").isna() & out[c].notna()
             row = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
-            raise DataValidationError(f"{source}: column {c!r}, row {row}: not a number "
+            raise DataValidationError(f"{source}: column {c!r}, {at(row)}: not a number "
                                       f"({out[c].iloc[row]!r})") from err
         bad = ~np.isfinite(vals)
         if allow_missing_outputs and c in OUTPUTS:
             bad = np.isinf(vals)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise DataValidationError(f"{source}: column {c!r}, row {row}: {vals[row]} is not finite "
+            raise DataValidationError(f"{source}: column {c!r}, {at(row)}: {float(vals[row])} is not finite "
                                       f"({int(bad.sum())} such value(s) in the column)")
         out[c] = vals
     t = out["t"].to_numpy()
@@ -77,14 +87,14 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
         dt = np.diff(t)
         if np.any(dt <= 0):
             row = int(np.flatnonzero(dt <= 0)[0]) + 1
-            raise DataValidationError(f"{source}: column 't', row {row}: time is not strictly increasing "
-                                      f"({t[row - 1]!r} then {t[row]!r})")
+            raise DataValidationError(f"{source}: column 't', {at(row)}: time is not strictly increasing "
+                                      f"({float(t[row - 1])} then {float(t[row])})")
         measured = float(np.median(dt))
         off = np.abs(dt - period) > tolerance * period
         if off.any():
             row = int(np.flatnonzero(off)[0]) + 1
             raise DataValidationError(
-                f"{source}: column 't', row {row}: the sample period must be uniform {period} s "
+                f"{source}: column 't', {at(row)}: the sample period must be uniform {period} s "
                 f"({1 / period:g} Hz); measured median period {measured:.6g} s, step at row {row} is "
                 f"{dt[row - 1]:.6g} s. Resample the drive to {1 / period:g} Hz first")
     return out
@@ -96,7 +106,8 @@ def read_drive_csv(path, **kwargs) -> pd.DataFrame:
         df = pd.read_csv(path)
     except (OSError, ValueError, pd.errors.ParserError) as err:
         raise DataValidationError(f"{path}: cannot read CSV: {err}") from err
-    return validate_drive(df, source=str(path), **kwargs)
+    df.attrs["source"] = str(path)
+    return validate_drive(df, **kwargs)
 
 
 def write_drive_csv(df: pd.DataFrame, path) -> None:

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
-from .metrics import score_outputs
+from .metrics import MIN_SCORED_ROWS, score_outputs
 from .params import Hyperparameters
 from .persistence import dump_json_atomic, load_json
 from .schema import SAMPLE_PERIOD, validate_drive
@@ -164,8 +164,9 @@ class SingleTrack(Hyperparameters):
 
     def score(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> dict:
         """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later."""
+        df = validate_drive(df, min_rows=self.warmup + MIN_SCORED_ROWS, source="data", columns=COLUMNS,
+                            needed_for=f"{self.warmup} of warm-up and {MIN_SCORED_ROWS} to score")
         pred = self.predict(df, mode)
-        df = validate_drive(df, min_rows=1, source="data", columns=COLUMNS)
         rows = slice(self.warmup, None)
         return score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
                              {o: pred[o].to_numpy()[rows] for o in OUTPUTS})

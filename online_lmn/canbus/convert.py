@@ -18,14 +18,20 @@ __all__ = ["ticks_to_frame", "convert_messages", "convert_log", "load_map_and_db
 def load_map_and_dbc(map_name: str = "identity", dbc=None, frame_ids: dict | None = None):
     """(signal map, the DBC it reads, our codec): a map file or shipped map name, a DBC path (default our own
     vehicle_dynamics.dbc) and overrides ``message -> frame id`` (ours are the ``LMN_*`` messages)."""
+    from ..exceptions import ConfigurationError
     from .database import LMNCodec, load_dbc
     from .signal_map import load_signal_map
     smap = load_signal_map(map_name)
     ids = {**smap.frame_ids, **(frame_ids or {})}
     ours = {n: ids.pop(n) for n in list(ids) if n.startswith("LMN_")}
-    smap.frame_ids = ids
     codec = LMNCodec(frame_ids=ours)
     db = load_dbc(dbc, strict=smap.strict) if dbc else codec.db
+    foreign = sorted(set(ids) - smap.messages)
+    if foreign:  # a frame id for a message nobody reads would silently do nothing
+        raise ConfigurationError(f"frame id given for {foreign}: neither one of our messages "
+                                 f"{sorted(codec.messages)} nor one the map {smap.name!r} reads "
+                                 f"{sorted(smap.messages)}")
+    smap.frame_ids = ids
     return smap, db, codec
 
 

@@ -31,19 +31,24 @@ def default_dbc_path() -> Path:
 
 
 def load_dbc(path=None, strict: bool = True):
-    """Load a DBC file; ``strict=False`` for production DBCs with overlapping or odd signals (opendbc's)."""
+    """Load a DBC file. ``strict`` (the default) refuses overlapping signals and other inconsistencies, with
+    cantools' message naming them; ``strict=False`` (a map's ``[bus] strict = false``) for production DBCs with
+    overlapping or odd signals (opendbc's)."""
     path = Path(path) if path is not None else default_dbc_path()
     try:
         return cantools.database.load_file(str(path), database_format="dbc", strict=strict)
     except FileNotFoundError as err:
         raise BusError(f"{path}: DBC file not found") from err
     except Exception as err:  # cantools raises several unrelated types (ParseError, UnsupportedDatabaseFormat, ...)
+        hint = ""
         if strict:
             try:
-                return cantools.database.load_file(str(path), database_format="dbc", strict=False)
+                cantools.database.load_file(str(path), database_format="dbc", strict=False)
+                hint = " (it loads with strict = false in the map's [bus] section, if that is intended)"
             except Exception:
                 pass
-        raise BusError(f"{path}: cannot load DBC: {type(err).__name__}: {err}") from err
+        raise BusError(f"{path}: cannot load DBC strictly: {err}{hint}" if hint else
+                       f"{path}: cannot load DBC: {type(err).__name__}: {err}") from err
 
 
 def _attr(obj, name):

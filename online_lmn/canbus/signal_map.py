@@ -48,7 +48,8 @@ from pathlib import Path
 from ..exceptions import ConfigurationError
 from ..schema import INPUTS, OUTPUTS, UNITS
 
-__all__ = ["SignalSource", "SlipSource", "SignalMap", "load_signal_map", "shipped_map_path", "UNIT_FACTORS"]
+__all__ = ["SignalSource", "SlipSource", "SignalMap", "load_signal_map", "shipped_map_path", "UNIT_FACTORS",
+           "frame_id"]
 
 # factor from a DBC unit to our SI unit, by our unit
 UNIT_FACTORS = {
@@ -151,27 +152,75 @@ class SignalMap:
                 raise ConfigurationError(f"{where}: message {msg_name!r} has no signal(s) {missing}")
 
 
+MAX_FRAME_ID = 0x1FFFFFFF  # 29-bit extended identifiers
+
+
+def _number(where: str, table: dict, key: str, default: float) -> float:
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigurationError(f"{where}: {key} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _text(where: str, table: dict, key: str) -> str:
+    v = table.get(key)
+    if not isinstance(v, str) or not v.strip():
+        raise ConfigurationError(f"{where}: {key} must be a non-empty string (a DBC name), got {v!r}")
+    return v
+
+
+def _texts(where: str, table: dict, key: str) -> tuple[str, ...]:
+    v = table.get(key)
+    if isinstance(v, str) and v.strip():
+        return (v,)
+    if isinstance(v, list) and v and all(isinstance(x, str) and x.strip() for x in v):
+        return tuple(v)
+    raise ConfigurationError(f"{where}: {key} must be a signal name or a non-empty list of them, got {v!r}")
+
+
+def _flag(where: str, table: dict, key: str, default: bool) -> bool:
+    v = table.get(key, default)
+    if not isinstance(v, bool):
+        raise ConfigurationError(f"{where}: {key} must be true or false, got {v!r}")
+    return v
+
+
+def frame_id(where: str, name: str, value) -> int:
+    """A frame id from a map or an option: an integer (or a string such as ``"0x7B0"``) in 0 .. 0x1FFFFFFF."""
+    if isinstance(value, str):
+        try:
+            value = int(value, 0)
+        except ValueError as err:
+            raise ConfigurationError(f"{where}: {name} = {value!r} is not a frame id (e.g. 0x7B0)") from err
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_FRAME_ID:
+        raise ConfigurationError(f"{where}: {name} = {value!r} is not a frame id in 0 .. 0x1FFFFFFF")
+    return value
+
+
 def shipped_map_path(name: str) -> Path:
     return Path(str(resources.files("online_lmn.dbc.maps") / f"{name}.toml"))
 
 
 def _factor(where: str, ours: str, table: dict) -> float:
-    unit = str(table.get("unit", "")).strip()
+    unit = table.get("unit", "")
+    if not isinstance(unit, str):
+        raise ConfigurationError(f"{where}: unit must be a string, got {unit!r}")
+    unit = unit.strip()
     target = UNITS[ours]
     options = UNIT_FACTORS[target]
     if unit == "" and target != "1":
         unit = target
     if unit not in options:
         raise ConfigurationError(f"{where}: unit {unit!r} cannot be converted to {target} (known: {sorted(options)})")
-    f = options[unit] * float(table.get("scale", 1.0))
-    sign = float(table.get("sign", 1))
-    if sign not in (1.0, -1.0):
-        raise ConfigurationError(f"{where}: sign must be 1 or -1, got {sign}")
+    f = options[unit] * _number(where, table, "scale", 1.0)
+    sign = table.get("sign", 1)
+    if isinstance(sign, bool) or sign not in (1, -1):
+        raise ConfigurationError(f"{where}: sign must be 1 or -1, got {sign!r}")
     f *= sign
     if "steering_ratio" in table:
         if ours != "steer":
             raise ConfigurationError(f"{where}: steering_ratio only applies to steer")
-        ratio = float(table["steering_ratio"])
+        ratio = _number(where, table, "steering_ratio", 1.0)
         if not ratio > 0:
             raise ConfigurationError(f"{where}: steering_ratio must be positive, got {ratio}")
         f /= ratio
@@ -182,10 +231,10 @@ def _range(where: str, table: dict) -> tuple[float, float]:
     r = table.get("range")
     if r is None:
         return -math.inf, math.inf
-    try:
-        lo, hi = float(r[0]), float(r[1])
-    except (TypeError, ValueError, IndexError) as err:
-        raise ConfigurationError(f"{where}: range must be [low, high], got {r!r}") from err
+    if not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                         for x in r)):
+        raise ConfigurationError(f"{where}: range must be [low, high] (two numbers), got {r!r}")
+    lo, hi = float(r[0]), float(r[1])
     if not lo < hi:
         raise ConfigurationError(f"{where}: range {r!r} is empty")
     return lo, hi
@@ -207,7 +256,13 @@ def load_signal_map(path) -> SignalMap:
     extra = set(raw) - known
     if extra:
         raise ConfigurationError(f"{p}: unknown section(s) {sorted(extra)}; known: {sorted(known)}")
+    for section in ("bus", "signals", "slip", "frame_ids"):
+        if section in raw and not isinstance(raw[section], dict):
+            raise ConfigurationError(f"{p}: [{section}] must be a table, got {raw[section]!r}")
     bus = raw.get("bus", {})
+    unknown_bus = set(bus) - {"timing", "reduce", "strict", "check_ranges"}
+    if unknown_bus:
+        raise ConfigurationError(f"{p}: [bus] unknown key(s) {sorted(unknown_bus)}")
     timing = bus.get("timing", "cycle")
     if timing not in ("cycle", "resample"):
         raise ConfigurationError(f"{p}: [bus] timing must be 'cycle' or 'resample', got {timing!r}")
@@ -217,6 +272,8 @@ def load_signal_map(path) -> SignalMap:
     sources = {}
     for ours, table in raw.get("signals", {}).items():
         where = f"{p}: [signals.{ours}]"
+        if not isinstance(table, dict):
+            raise ConfigurationError(f"{where}: must be a table, got {table!r}")
         if ours not in SIGNALS:
             raise ConfigurationError(f"{where}: unknown signal; ours are {list(SIGNALS)}")
         unknown = set(table) - {"message", "signal", "unit", "scale", "sign", "offset", "steering_ratio", "valid",
@@ -225,11 +282,11 @@ def load_signal_map(path) -> SignalMap:
             raise ConfigurationError(f"{where}: unknown key(s) {sorted(unknown)}")
         if "message" not in table or "signal" not in table:
             raise ConfigurationError(f"{where}: needs 'message' and 'signal'")
-        sig = table["signal"]
-        sigs = (sig,) if isinstance(sig, str) else tuple(str(s) for s in sig)
+        sigs = _texts(where, table, "signal")
         lo, hi = _range(where, table)
-        sources[ours] = SignalSource(ours, str(table["message"]), sigs, _factor(where, ours, table),
-                                     float(table.get("offset", 0.0)), table.get("valid"), lo, hi)
+        valid = _text(where, table, "valid") if "valid" in table else None
+        sources[ours] = SignalSource(ours, _text(where, table, "message"), sigs, _factor(where, ours, table),
+                                     _number(where, table, "offset", 0.0), valid, lo, hi)
     slip = None
     if "slip" in raw:
         t = raw["slip"]
@@ -237,19 +294,26 @@ def load_signal_map(path) -> SignalMap:
         missing = [k for k in ("message", "fl", "fr", "rl", "rr") if k not in t]
         if missing:
             raise ConfigurationError(f"{where}: missing key(s) {missing}")
-        unit = str(t.get("unit", "m/s"))
-        if unit not in UNIT_FACTORS["m/s"]:
+        unknown = set(t) - {"message", "fl", "fr", "rl", "rr", "unit", "v_min", "range"}
+        if unknown:
+            raise ConfigurationError(f"{where}: unknown key(s) {sorted(unknown)}")
+        unit = t.get("unit", "m/s")
+        if not isinstance(unit, str) or unit not in UNIT_FACTORS["m/s"]:
             raise ConfigurationError(f"{where}: wheel-speed unit {unit!r} unknown "
                                      f"(known: {sorted(UNIT_FACTORS['m/s'])})")
         lo, hi = _range(where, t) if "range" in t else (-1.0, 1.0)
-        slip = SlipSource(str(t["message"]), str(t["fl"]), str(t["fr"]), str(t["rl"]), str(t["rr"]),
-                          UNIT_FACTORS["m/s"][unit], float(t.get("v_min", 1.0)), lo, hi)
+        v_min = _number(where, t, "v_min", 1.0)
+        if not v_min > 0:
+            raise ConfigurationError(f"{where}: v_min must be positive (m/s), got {v_min}")
+        slip = SlipSource(*(_text(where, t, k) for k in ("message", "fl", "fr", "rl", "rr")),
+                          UNIT_FACTORS["m/s"][unit], v_min, lo, hi)
         if {"slip_fl", "slip_fr"} & set(sources):
             raise ConfigurationError(f"{p}: slip_fl / slip_fr come either from [signals] or from [slip], not both")
+    ids = {str(k): frame_id(f"{p}: [frame_ids]", k, v) for k, v in raw.get("frame_ids", {}).items()}
     m = SignalMap(name=str(raw.get("name", p.stem)), timing=timing, reduce=reduce,
-                  strict=bool(bus.get("strict", True)), check_ranges=bool(bus.get("check_ranges", True)),
-                  sources=sources, slip=slip,
-                  frame_ids={str(k): int(v) for k, v in raw.get("frame_ids", {}).items()}, path=p)
+                  strict=_flag(f"{p}: [bus]", bus, "strict", True),
+                  check_ranges=_flag(f"{p}: [bus]", bus, "check_ranges", True),
+                  sources=sources, slip=slip, frame_ids=ids, path=p)
     missing = [s for s in INPUTS if s not in m.provides]
     if missing:
         raise ConfigurationError(f"{p}: the map does not provide the input(s) {missing}")

@@ -54,13 +54,8 @@ def parse_kwargs(items) -> dict:
 
 
 def parse_frame_ids(items) -> dict:
-    out = {}
-    for k, v in _pairs(items, "--frame-id", "MESSAGE=ID"):
-        try:
-            out[k] = int(v, 0)
-        except ValueError as err:
-            raise ConfigurationError(f"--frame-id: {v!r} is not a frame id") from err
-    return out
+    from ..canbus.signal_map import frame_id
+    return {k: frame_id("--frame-id", k, v) for k, v in _pairs(items, "--frame-id", "MESSAGE=ID")}
 
 
 def open_bus(args):

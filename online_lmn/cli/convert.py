@@ -21,6 +21,8 @@ def add_subparser(subparsers) -> None:
 def run(args) -> int:
     from ..canbus.convert import convert_log
     from ..schema import write_drive_csv
+    from .paths import check_outputs
+    check_outputs({"LOG": args.log, "--dbc": args.dbc, "--map": args.map}, {"-o": args.output})
     smap, db, codec = load_map_and_dbc(args)
     df, stats = convert_log(args.log, smap, db, codec)
     write_drive_csv(df, args.output)

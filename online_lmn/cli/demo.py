@@ -142,8 +142,10 @@ def run(args) -> int:
 
     t_start = time.perf_counter()
     bar = Progress(label="demo")
+    from .paths import check_outputs
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_outputs({}, {}, folders={"--out": out})
+    out.mkdir(exist_ok=True)
     df = load_default_dataset()
     bar.step(f"default data set: {len(df)} rows at 10 Hz ({df.attrs.get('generator', '')})")
     study, checks = offline_section(df, not args.no_mlp, bar)

@@ -69,16 +69,22 @@ def _check(args, model):
 
 
 def run(args) -> int:
-    from ..metrics import score_outputs
+    from ..metrics import MIN_SCORED_ROWS, score_outputs
     from ..schema import read_drive_csv
+    from .paths import check_outputs
+    check_outputs({"MODEL": args.model, "DATA": args.data, "--compare": args.compare},
+                  {"--predictions": args.predictions, "--state": args.state})
     model = load_model(args.model)
     mode = _check(args, model)
+    start = getattr(model, "max_lag_", getattr(model, "warmup", 0))  # initial conditions (LMN) or warm-up (ST)
+    rows = {"min_rows": start + MIN_SCORED_ROWS, "needed_for": f"{start} of initial conditions and "
+                                                                f"{MIN_SCORED_ROWS} to score"}
     extra = {}
     if args.online:
         from ..online import OnlineIdentifier
         from ..studies import prequential
         from .progress import Progress
-        df = read_drive_csv(args.data, allow_missing_outputs=True)
+        df = read_drive_csv(args.data, allow_missing_outputs=True, **rows)
         online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting)
         with Progress(len(df), "online") as bar:
             pred = prequential(online, df, progress=bar.update)
@@ -91,7 +97,7 @@ def run(args) -> int:
         if args.state:
             online.save(args.state)
     else:
-        df = read_drive_csv(args.data)
+        df = read_drive_csv(args.data, **rows)
         pred = model.predict(df, mode)
         scores = model.score(df, mode)
     if args.compare:

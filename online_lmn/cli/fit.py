@@ -72,7 +72,10 @@ def load_regressors(value: str):
 def run(args) -> int:
     from ..exceptions import ConfigurationError
     from ..schema import read_drive_csv
+    from .paths import check_outputs
     from .progress import Progress
+    check_outputs({f"data {i + 1}": d for i, d in enumerate(args.data)} | {"--regressors": args.regressors},
+                  {"-o": args.output})
     if args.model == "single-track":
         from ..singletrack import COLUMNS, SingleTrack
         if len(args.data) != 1:

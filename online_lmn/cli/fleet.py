@@ -39,6 +39,8 @@ def run(args) -> int:
 
     from ..exceptions import ConfigurationError
     from ..fleet import run as run_fleet
+    from .paths import check_outputs
+    check_outputs({"MANIFEST": args.manifest, "--regressors": args.regressors}, {}, folders={"-o": args.output})
     if args.workers is not None and args.workers < 1:
         raise ConfigurationError(f"--workers must be at least 1, got {args.workers}")
     if not args.sequential:

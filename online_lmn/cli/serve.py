@@ -41,6 +41,16 @@ def run(args) -> int:
     from ..online import OnlineIdentifier
     from ..persistence import dump_json_atomic
 
+    from ..exceptions import ConfigurationError
+    from .paths import check_outputs
+    if args.max_ticks is not None and args.max_ticks < 1:
+        raise ConfigurationError(f"--max-ticks must be at least 1, got {args.max_ticks} (leave it out to run until "
+                                 f"stopped)")
+    if not args.state_interval > 0:
+        raise ConfigurationError(f"--state-interval must be positive (seconds), got {args.state_interval}")
+    # --state is read (if it exists) and written: it is an output that must not be the model or another output
+    check_outputs({"--model": args.model, "--dbc": args.dbc, "--map": args.map},
+                  {"--state": args.state, "--record": args.record, "--stats-json": args.stats_json})
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     smap, db, codec = load_map_and_dbc(args)

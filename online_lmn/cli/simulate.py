@@ -24,6 +24,8 @@ def add_subparser(subparsers) -> None:
 def run(args) -> int:
     from ..schema import write_drive_csv
     from ..simulator import SCENARIOS, simulate
+    from .paths import check_outputs
+    check_outputs({}, {"-o": args.output})
     df = simulate(args.samples, seed=args.seed, scenario=args.scenario, params=args.vehicle,
                   noise=not args.no_noise)
     write_drive_csv(df, args.output)

@@ -1,0 +1,176 @@
+"""The traps of issue 8, each shut by a test that fails without its fix: malformed signal maps, outputs that would
+destroy inputs, contradictory or ignored options, too few rows, folders created behind the user's back, file
+permissions, strict DBCs, error wording."""
+
+import json
+import os
+import stat
+
+import pandas as pd
+import pytest
+
+from online_lmn import ConfigurationError, DataValidationError, VehicleIdentifier
+from online_lmn.canbus.database import load_dbc
+from online_lmn.canbus.signal_map import load_signal_map
+from online_lmn.cli import main
+from online_lmn.schema import read_drive_csv, write_drive_csv
+
+GOOD_MAP = ('[signals.slip_fl]\nmessage = "LMN_WHEEL_SLIP"\nsignal = "SLIP_FL"\n'
+            '[signals.slip_fr]\nmessage = "LMN_WHEEL_SLIP"\nsignal = "SLIP_FR"\n'
+            '[signals.steer]\nmessage = "LMN_STEERING"\nsignal = "STEER"\nunit = "rad"\n')
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("traps")
+    assert main(["simulate", "-n", "400", "--seed", "4", "-o", str(d / "drive.csv")]) == 0
+    assert main(["fit", str(d / "drive.csv"), "-o", str(d / "model.json"), "--training", "one-step"]) == 0
+    return d
+
+
+# ---------------------------------------------------------------- 3. malformed signal maps
+@pytest.mark.parametrize("change, match", [
+    (('unit = "rad"', 'unit = "rad"\nsign = "minus"'), "sign must be 1 or -1, got 'minus'"),
+    (('unit = "rad"', 'unit = "rad"\nscale = "x"'), "scale must be a finite number, got 'x'"),
+    (('unit = "rad"', 'unit = "rad"\noffset = []'), "offset must be a finite number, got \\[\\]"),
+    (('signal = "STEER"', "signal = 3"), "signal must be a signal name or a non-empty list"),
+    (('signal = "STEER"', "signal = []"), "signal must be a signal name or a non-empty list"),
+    (('signal = "STEER"', 'signal = ["STEER", 2]'), "signal must be a signal name"),
+    (('message = "LMN_STEERING"', "message = 7"), "message must be a non-empty string"),
+    (('unit = "rad"', "unit = 1"), "unit must be a string"),
+    (('unit = "rad"', 'unit = "rad"\nrange = [1]'), "range must be \\[low, high\\]"),
+    (('unit = "rad"', 'unit = "rad"\nvalid = false'), "valid must be a non-empty string"),
+    (("", '[frame_ids]\nLMN_ESTIMATE = "zz"\n'), "LMN_ESTIMATE = 'zz' is not a frame id"),
+    (("", "[frame_ids]\nLMN_ESTIMATE = 0x40000000\n"), "not a frame id in 0 .. 0x1FFFFFFF"),
+    (("", '[bus]\nstrict = "yes"\n'), "strict must be true or false"),
+    (("", "[bus]\nspeed = 1\n"), "unknown key"),
+    (("", 'slip = 3\n'), "\\[slip\\] must be a table"),
+    (("", '[slip]\nmessage = "M"\nfl = "A"\nfr = "B"\nrl = "C"\nrr = "D"\nv_min = "fast"\n'),
+     "v_min must be a finite number, got 'fast'"),
+])
+def test_every_signal_map_field_is_validated(tmp_path, change, match):
+    old, new = change
+    text = GOOD_MAP.replace(old, new, 1) if old else new + GOOD_MAP
+    if new.startswith("[slip]"):  # slips from wheel speeds instead of the two slip signals
+        text = new + GOOD_MAP[GOOD_MAP.index("[signals.steer]"):]
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigurationError, match=match) as err:
+        load_signal_map(p)
+    assert "bad.toml" in str(err.value)
+
+
+def test_malformed_map_is_exit_2_in_convert_and_serve(tmp_path, files, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text(GOOD_MAP.replace("signal = \"STEER\"", "signal = []"))
+    log = tmp_path / "x.asc"
+    log.write_text("")
+    assert main(["convert", str(log), "--map", str(p), "-o", str(tmp_path / "o.csv")]) == 2
+    assert main(["serve", "--model", str(files / "model.json"), "--map", str(p), "--max-ticks", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("bad.toml") == 2 and "Traceback" not in err
+
+
+# ---------------------------------------------------------------- 4. an output equal to an input
+def test_an_output_never_overwrites_an_input(files, tmp_path, capsys):
+    drive, model = files / "drive.csv", files / "model.json"
+    before = {p: p.read_bytes() for p in (drive, model)}
+    cwd = os.getcwd()
+    os.chdir(files)
+    try:
+        assert main(["fit", "drive.csv", "-o", "./drive.csv"]) == 2
+        assert main(["evaluate", "model.json", "drive.csv", "--predictions", str(model)]) == 2
+        assert main(["evaluate", "model.json", "drive.csv", "--online", "--state", "drive.csv"]) == 2
+        assert main(["evaluate", "model.json", "drive.csv", "--online", "--state", "s.json", "--predictions",
+                     "s.json"]) == 2
+        assert main(["serve", "--model", "model.json", "--record", "model.json", "--max-ticks", "1"]) == 2
+        log = tmp_path / "l.log.gz"
+        log.write_bytes(b"x")
+        assert main(["convert", str(log), "-o", str(log)]) == 2
+        assert log.read_bytes() == b"x"
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err
+    assert "refusing to overwrite" in err and "are the same file" in err
+    assert {p: p.read_bytes() for p in (drive, model)} == before
+
+
+# ---------------------------------------------------------------- 8. ignored or contradictory options
+@pytest.mark.parametrize("extra, message", [
+    (["--max-ticks", "-1"], "--max-ticks must be at least 1"),
+    (["--max-ticks", "0"], "--max-ticks must be at least 1"),
+    (["--state-interval", "0"], "--state-interval must be positive"),
+    (["--frame-id", "NOSUCH=0x100"], "frame id given for \\['NOSUCH'\\]"),
+    (["--frame-id", "LMN_ESTIMATE=0x20000000"], "not a frame id in 0 .. 0x1FFFFFFF"),
+    (["--frame-id", "LMN_ESTIMATE=zz"], "is not a frame id"),
+])
+def test_bad_serve_options_are_errors(files, capsys, extra, message):
+    import re
+    assert main(["serve", "--model", str(files / "model.json"), *extra]) == 2
+    assert re.search(message, capsys.readouterr().err)
+
+
+# ---------------------------------------------------------------- 9. too few rows: one rule, one message
+def test_too_few_rows_one_rule_one_message(files, tmp_path, capsys):
+    df = pd.read_csv(files / "drive.csv")
+    ident = VehicleIdentifier.load(files / "model.json")
+    lag = ident.max_lag_
+    for n in (1, 3, lag + 9):
+        short = tmp_path / f"short{n}.csv"
+        write_drive_csv(df.iloc[:n], short)
+        for extra in ([], ["--online"], ["--mode", "virtual-sensor"]):
+            assert main(["evaluate", str(files / "model.json"), str(short), *extra]) == 2
+            err = capsys.readouterr().err
+            assert f"short{n}.csv: {n} row{'s' if n > 1 else ''}, but at least {lag + 10} are needed" in err
+        assert not (tmp_path / "p.csv").exists()
+    write_drive_csv(df.iloc[:lag + 10], tmp_path / "enough.csv")
+    assert main(["evaluate", str(files / "model.json"), str(tmp_path / "enough.csv"), "--json"]) == 0
+    scores = json.loads(capsys.readouterr().out)["outputs"]
+    assert all(s["n"] == 10 and s["nmse"] < 1e3 for s in scores.values())
+    write_drive_csv(df.iloc[:15], tmp_path / "tiny.csv")
+    assert main(["fit", str(tmp_path / "tiny.csv"), "-o", str(tmp_path / "m.json")]) == 2
+    assert "tiny.csv: 15 rows, but at least" in capsys.readouterr().err  # the file, not "training data"
+
+
+# ---------------------------------------------------------------- 10. folders and permissions
+def test_outputs_need_an_existing_folder_and_follow_the_umask(files, tmp_path, capsys):
+    missing = tmp_path / "no" / "such"
+    assert main(["fit", str(files / "drive.csv"), "-o", str(missing / "m.json"), "--training", "one-step"]) == 2
+    assert main(["simulate", "-n", "30", "-o", str(missing / "d.csv")]) == 2
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--predictions",
+                 str(missing / "p.csv")]) == 2
+    assert main(["demo", "--out", str(missing / "demo")]) == 2
+    err = capsys.readouterr().err
+    assert err.count(f"folder {missing} does not exist") == 4 and err.count("(create it first)") == 4
+    assert not (tmp_path / "no").exists()  # nothing created behind the user's back
+    old = os.umask(0o022)
+    try:
+        assert main(["fit", str(files / "drive.csv"), "-o", str(tmp_path / "m.json"), "--training", "one-step"]) == 0
+        assert stat.S_IMODE((tmp_path / "m.json").stat().st_mode) == 0o644  # as a CSV or PNG would be
+    finally:
+        os.umask(old)
+
+
+# ---------------------------------------------------------------- 13. strict means strict
+def test_a_strict_dbc_load_refuses_overlapping_signals(tmp_path):
+    p = tmp_path / "overlap.dbc"
+    p.write_text('VERSION ""\n\nBU_:\n\nBO_ 100 M: 8 Vector__XXX\n SG_ A : 0|16@1+ (1,0) [0|0] "" Vector__XXX\n'
+                 ' SG_ B : 8|16@1+ (1,0) [0|0] "" Vector__XXX\n')
+    from online_lmn.exceptions import BusError
+    with pytest.raises(BusError, match="overlap.dbc: cannot load DBC strictly.*strict = false"):
+        load_dbc(p)
+    assert load_dbc(p, strict=False).get_message_by_name("M")
+
+
+# ---------------------------------------------------------------- wording
+def test_error_messages_say_what_and_where(tmp_path):
+    df = pd.DataFrame({"t": [0.0, 0.1, 0.2], "slip_fl": [0.0, 0.1, 30.1], "slip_fr": 0.0, "steer": 0.0,
+                       "vx": [1.0, float("nan"), 1.0], "ay": 0.0, "yaw_rate": 0.0})
+    p = tmp_path / "d.csv"
+    df.to_csv(p, index=False)
+    with pytest.raises(DataValidationError) as err:
+        read_drive_csv(p)
+    msg = str(err.value)
+    assert "row 1 (line 3 of the file)" in msg and "np.float64" not in msg
+    with pytest.raises(DataValidationError, match=r"the table has \['t', 'slip_fl'"):
+        read_drive_csv(p, columns=("t", "slip_fl", "nope"))
