@@ -22,13 +22,24 @@ import pandas as pd
 
 from .exceptions import DataValidationError
 
-__all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive",
+__all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
            "read_drive_csv", "write_drive_csv"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
 REQUIRED = ("t",) + INPUTS + OUTPUTS
 OPTIONAL = ("slip_rl", "slip_rr")
+PLAUSIBLE = {
+    "steer": (-1.2, 1.2, "the road-wheel angle in rad is expected: is it degrees, or the steering-wheel angle "
+                         "(divide by the steering ratio)?"),
+    **{c: (-1.0, 1.0, "slip is a ratio: is it in percent?") for c in ("slip_fl", "slip_fr", "slip_rl", "slip_rr")},
+    "vx": (-5.0, 120.0, "m/s is expected: is it km/h (divide by 3.6) or mph?"),
+    "ay": (-30.0, 30.0, "m/s^2 is expected: is it ft/s^2, or raw sensor counts?"),
+    "yaw_rate": (-5.0, 5.0, "rad/s is expected: is it deg/s (multiply by pi/180)?"),
+}
+"""Physical limits per column (low, high, the likely mix-up when a value leaves them). A drive beyond them is
+refused by :func:`validate_drive`: a unit mix-up (degrees, km/h, a steering-wheel angle) would otherwise pass
+silently. ``df.attrs["allow_implausible"] = True`` (the commands' ``--allow-implausible``) accepts it."""
 UNITS = {"t": "s", "slip_fl": "1", "slip_fr": "1", "slip_rl": "1", "slip_rr": "1", "steer": "rad",
          "vx": "m/s", "ay": "m/s^2", "yaw_rate": "rad/s"}
 SAMPLE_PERIOD = 0.1
@@ -82,6 +93,19 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
             raise DataValidationError(f"{source}: column {c!r}, {at(row)}: {float(vals[row])} is not finite "
                                       f"({int(bad.sum())} such value(s) in the column)")
         out[c] = vals
+    if not df.attrs.get("allow_implausible"):
+        for c, (lo, hi, hint) in PLAUSIBLE.items():
+            if c not in out.columns or c not in set(columns) | set(OPTIONAL):
+                continue
+            vals = out[c].to_numpy(dtype=float)
+            bad = (vals < lo) | (vals > hi)
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise DataValidationError(
+                    f"{source}: column {c!r}, {at(row)}: {float(vals[row]):g} is outside the plausible "
+                    f"[{lo:g}, {hi:g}] {UNITS[c]} ({int(bad.sum())} such value(s), largest |value| "
+                    f"{float(np.nanmax(np.abs(vals))):g}); {hint} To use the values as they are: "
+                    f"--allow-implausible (df.attrs['allow_implausible'] = True)")
     t = out["t"].to_numpy()
     if len(t) >= 2:
         dt = np.diff(t)
@@ -100,13 +124,16 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
     return out
 
 
-def read_drive_csv(path, **kwargs) -> pd.DataFrame:
-    """Read and validate a drive CSV; errors name the file."""
+def read_drive_csv(path, allow_implausible: bool = False, **kwargs) -> pd.DataFrame:
+    """Read and validate a drive CSV; errors name the file. ``allow_implausible`` accepts values beyond
+    :data:`PLAUSIBLE` (and marks the table, so later checks accept it too)."""
     try:
         df = pd.read_csv(path)
     except (OSError, ValueError, pd.errors.ParserError) as err:
         raise DataValidationError(f"{path}: cannot read CSV: {err}") from err
     df.attrs["source"] = str(path)
+    if allow_implausible:
+        df.attrs["allow_implausible"] = True
     return validate_drive(df, **kwargs)
 
 

@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dbc", help="DBC to encode a drive CSV (default: online_lmn's vehicle_dynamics.dbc)")
     p.add_argument("--map", help="signal map whose [frame_ids] place our messages (drive CSV only)")
     p.add_argument("--frame-id", nargs="+", default=[], metavar="MESSAGE=ID", help="move one of our messages")
+    p.add_argument("--allow-implausible", action="store_true",
+                   help="encode a drive CSV whose values are beyond the plausible physical limits (refused by "
+                        "default as a likely unit mix-up; values beyond the DBC's ranges are clamped and counted)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     return p
@@ -29,34 +32,53 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        from online_lmn.canbus.database import LMNCodec, load_dbc
-        frame_ids = {}
-        if args.map:
-            from online_lmn.canbus.signal_map import load_signal_map
-            frame_ids.update(load_signal_map(args.map).frame_ids)
-        frame_ids.update(parse_frame_ids(args.frame_id))
-        codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None,
-                         frame_ids={k: v for k, v in frame_ids.items() if k.startswith("LMN_")})
-        frames = load_source(args.source, codec)
-        bus = open_bus(args)
-    except (LMNError, OSError, ValueError) as err:
-        if args.debug:
-            raise
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    # the handlers come first: a SIGTERM while the source loads or the bus opens ends the run cleanly (exit 0,
+    # nothing sent), never with a traceback
+    stop = {"requested": False, "daemon": None}
 
-    def progress(sent, total, elapsed):
-        print(f"\rreplay: {sent}/{total} frames, {elapsed:6.1f} s", end="", file=sys.stderr, flush=True)
-    daemon = ReplayDaemon(frames, bus, rate=args.rate, loop=args.loop, progress=None if args.quiet else progress)
-    old = {s: signal.signal(s, lambda *_: daemon.stop()) for s in (signal.SIGINT, signal.SIGTERM)}
+    def on_signal(signum, frame):
+        stop["requested"] = True
+        if stop["daemon"] is not None:
+            stop["daemon"].stop()
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    bus = None
     try:
+        try:
+            from online_lmn.canbus.database import LMNCodec, load_dbc
+            frame_ids = {}
+            if args.map:
+                from online_lmn.canbus.signal_map import load_signal_map
+                frame_ids.update(load_signal_map(args.map).frame_ids)
+            frame_ids.update(parse_frame_ids(args.frame_id))
+            codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None,
+                             frame_ids={k: v for k, v in frame_ids.items() if k.startswith("LMN_")})
+            frames = load_source(args.source, codec, allow_implausible=args.allow_implausible)
+            bus = open_bus(args)
+        except (LMNError, OSError, ValueError) as err:
+            if args.debug:
+                raise
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+
+        def progress(sent, total, elapsed):
+            print(f"\rreplay: {sent}/{total} frames, {elapsed:6.1f} s", end="", file=sys.stderr, flush=True)
+        daemon = ReplayDaemon(frames, bus, rate=args.rate, loop=args.loop,
+                              progress=None if args.quiet else progress)
+        stop["daemon"] = daemon
+        if stop["requested"]:
+            daemon.stop()
+        print(f"replaying {len(frames)} frames of {args.source} on {args.interface} channel {args.channel} "
+              f"(rate {args.rate:g}{', looped' if args.loop else ''})", file=sys.stderr, flush=True)
         summary = daemon.run()
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        bus.shutdown()
+        if bus is not None:
+            bus.shutdown()
     if not args.quiet:
         print(file=sys.stderr)
+    summary["values_clamped"] = codec.clamped  # drive CSV values the encoder clamped to the DBC's ranges
+    if codec.clamped:
+        print(f"replay: {codec.clamped} value(s) were beyond the DBC's ranges and sent clamped", file=sys.stderr)
     print(json.dumps({"source": args.source, **summary}))
     return 0

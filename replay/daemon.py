@@ -34,8 +34,10 @@ def is_drive_csv(path) -> bool:
     return {"t", "slip_fl", "slip_fr", "steer"} <= set(header)
 
 
-def load_source(path, codec=None) -> list:
-    """All frames of a source, in time order (a drive CSV is encoded with our DBC)."""
+def load_source(path, codec=None, allow_implausible: bool = False) -> list:
+    """All frames of a source, in time order (a drive CSV is encoded with our DBC; its values must be plausible
+    unless ``allow_implausible``, and values beyond the DBC's ranges are clamped and counted in
+    ``codec.clamped``)."""
     from online_lmn.exceptions import DataValidationError
     p = Path(path)
     if not p.exists():
@@ -43,8 +45,12 @@ def load_source(path, codec=None) -> list:
     if is_drive_csv(p):
         from online_lmn.canbus.encode import drive_frames
         from online_lmn.schema import read_drive_csv
-        df = read_drive_csv(p, allow_missing_outputs=True)
+        df = read_drive_csv(p, allow_missing_outputs=True, allow_implausible=allow_implausible)
         return list(drive_frames(df, codec))
+    from online_lmn.canbus.convert import sniff_table
+    what = sniff_table(p)
+    if what is not None:  # a near-miss drive CSV would otherwise meet python-can's CSV reader ("base 16")
+        raise DataValidationError(what)
     try:
         with can.LogReader(str(p)) as reader:
             frames = list(reader)

@@ -8,7 +8,7 @@ import pytest
 
 import online_lmn
 from online_lmn import ConfigurationError
-from online_lmn.canbus.adapter import TickAdapter
+from online_lmn.canbus.adapter import REJECT_REASONS, TickAdapter
 from online_lmn.canbus.demo import bus_round_trip
 from online_lmn.canbus.database import LMNCodec, load_dbc
 from online_lmn.canbus.e2e import crc8_j1850, e2e_crc
@@ -130,18 +130,41 @@ def test_cycle_ticks_and_lost_frames(default_df, codec):
     assert [t.counter for t in ticks] == [k % 16 for k in range(40)]
     t10 = ticks[10]
     assert not t10.complete and t10.sample["vx"] == ticks[9].sample["vx"]  # held within the 250 ms timeout
-    # strict E2E: the frame after a lost one jumps its counter by 2 and is rejected too (motion 9 -> 11,
-    # slips 19 -> 24), so cycles 10, 11 and 20-24 are incomplete
-    assert adapter.stats["rejected_counter"] == 2
-    assert adapter.stats["incomplete_cycles"] == 7
-    assert [t.complete for t in ticks[9:13]] == [True, False, False, True]
+    # AUTOSAR-style E2E: a step of 2 (one lost frame: motion 9 -> 11) is accepted and the loss counted; a jump
+    # beyond it (slips 19 -> 24) is a wrong sequence, rejected; so cycles 10 and 20-24 are incomplete
+    assert adapter.stats["rejected_counter"] == 1 and adapter.stats["frames_lost"] == 1 + 4
+    assert adapter.stats["incomplete_cycles"] == 6
+    assert [t.complete for t in ticks[9:13]] == [True, False, True, True]
     # slips last arrived in cycle 19: held for 1 and 2 cycles (<= 250 ms), stale from the third
     assert ticks[20].sample["slip_fl"] == ticks[21].sample["slip_fl"] == ticks[19].sample["slip_fl"]
     assert all(math.isnan(ticks[k].sample["slip_fl"]) and "slip_fl" in ticks[k].stale for k in (22, 23, 24))
     assert ticks[25].complete and not math.isnan(ticks[25].sample["slip_fl"])
     st = adapter.stats
     assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + sum(
-        st[f"rejected_{r}"] for r in ("length", "decode", "range", "counter", "crc"))
+        st[f"rejected_{r}"] for r in ("length", "decode", "range", "counter", "duplicate", "crc"))
+
+
+def test_counter_check_follows_autosar_e2e_profile_1(default_df, codec, tmp_path):
+    from online_lmn.canbus.e2e import counter_check
+    assert counter_check(None, 5) == ("ok", 0) and counter_check(15, 0) == ("ok", 0)
+    assert counter_check(14, 0) == ("ok", 1)  # one lost, tolerated
+    assert counter_check(3, 3) == ("repeated", 0)
+    assert counter_check(3, 6) == ("wrong_sequence", 2) and counter_check(3, 6, max_delta=3) == ("ok", 2)
+    frames = list(drive_frames(default_df.iloc[:10], LMNCodec()))
+    adapter, ticks = _adapter(codec)
+    for i, f in enumerate(frames):
+        adapter.on_message_received(f)
+        if i == 7:  # the steering frame of cycle 2, twice
+            adapter.on_message_received(f)
+    adapter.finish()
+    assert adapter.stats["rejected_duplicate"] == 1 and adapter.stats["rejected_counter"] == 0
+    assert all(t.complete for t in ticks) and len(ticks) == 10
+    m = tmp_path / "m.toml"
+    m.write_text(load_signal_map("identity").path.read_text().replace("[bus]", "[bus]\nmax_delta_counter = 4"))
+    assert load_signal_map(m).max_delta_counter == 4
+    m.write_text(load_signal_map("identity").path.read_text().replace("[bus]", "[bus]\nmax_delta_counter = 0"))
+    with pytest.raises(ConfigurationError, match="max_delta_counter must be an integer in 1 .. 15"):
+        load_signal_map(m)
 
 
 def test_missing_measurement_bit_means_virtual_sensor(default_df, ident, codec):
@@ -234,8 +257,9 @@ def test_fuzz_100k_random_frames(ident, default_df):
     service.adapter.finish()
     st = service.adapter.stats
     assert st["frames"] == n
-    rejected = sum(st[f"rejected_{r}"] for r in ("length", "decode", "range", "counter", "crc"))
+    rejected = sum(st[f"rejected_{r}"] for r in REJECT_REASONS)
     assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + rejected
+    assert st["sink_errors"] == 0 and st["internal_errors"] == 0
     assert st["rejected_length"] > 0 and st["rejected_crc"] > 0 and st["rejected_counter"] > 0
     assert st["ticks"] > 0 and len(published) == 2 * st["ticks"]
     for msg in published:
@@ -312,3 +336,22 @@ def test_frame_ids_can_be_moved_off_a_cars_ids(ident, train_test):
     assert service.adapter.stats["ticks"] == 30 and service.adapter.stats["unknown"] == 9
     assert {m.arbitration_id for m in published} == {0x710, 0x711}
     assert all(codec.crc_ok(codec.by_frame_id[m.arbitration_id], m.data) for m in published)
+
+
+def test_a_failing_tick_sink_is_counted_apart_from_frame_rejections(default_df, codec, caplog):
+    calls = []
+
+    def sink(tick):
+        calls.append(tick.index)
+        if tick.index == 3:
+            raise RuntimeError("publish failed")
+    adapter = TickAdapter(load_signal_map("identity"), codec.db, sink, codec=codec)
+    for f in drive_frames(default_df.iloc[:8], LMNCodec()):
+        adapter.on_message_received(f)
+    adapter.finish()
+    st = adapter.stats
+    assert calls == list(range(8))  # the ticks after the failure still arrive
+    assert st["sink_errors"] == 1 and st["internal_errors"] == 0
+    assert sum(st[f"rejected_{r}"] for r in REJECT_REASONS) == 0
+    assert "the tick sink failed: RuntimeError: publish failed" in caplog.text
+    assert "rejected frame" not in caplog.text

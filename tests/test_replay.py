@@ -87,9 +87,11 @@ def test_lmn_replay_cli_runs_and_stops_on_sigterm(tmp_path, default_df):
                            "-q"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["frames_sent"] == 90
-    proc = subprocess.Popen([sys.executable, "-m", "replay", str(path), "-i", "virtual", "-c", "x", "--loop"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2.0)
+    proc = subprocess.Popen([sys.executable, "-m", "replay", str(path), "-i", "virtual", "-c", "x", "--loop",
+                             "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = proc.stderr.readline()  # the readiness line, printed once the handlers exist and the bus is open
+    assert ready.startswith("replaying 90 frames"), ready
+    time.sleep(0.3)  # some frames go out
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err

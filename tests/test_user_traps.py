@@ -6,6 +6,7 @@ import json
 import os
 import stat
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -174,3 +175,93 @@ def test_error_messages_say_what_and_where(tmp_path):
     assert "row 1 (line 3 of the file)" in msg and "np.float64" not in msg
     with pytest.raises(DataValidationError, match=r"the table has \['t', 'slip_fl'"):
         read_drive_csv(p, columns=("t", "slip_fl", "nope"))
+
+
+# ---------------------------------------------------------------- 5. implausible units
+def test_implausible_units_are_refused_with_the_likely_mix_up(files, tmp_path, capsys):
+    import subprocess
+    import sys
+    df = pd.read_csv(files / "drive.csv")
+    wheel_deg = df.copy()
+    wheel_deg["steer"] = np.degrees(df["steer"]) * 16.0  # a steering-wheel angle in degrees
+    bad = tmp_path / "deg.csv"
+    write_drive_csv(wheel_deg, bad)
+    assert main(["fit", str(bad), "-o", str(tmp_path / "m.json"), "--training", "one-step"]) == 2
+    err = capsys.readouterr().err
+    assert "deg.csv: column 'steer', row" in err and "degrees, or the steering-wheel angle" in err
+    assert main(["evaluate", str(files / "model.json"), str(bad)]) == 2
+    kmh = df.copy()
+    kmh["vx"] = df["vx"] * 3.6 * 2  # km/h of a fast drive
+    write_drive_csv(kmh, tmp_path / "kmh.csv")
+    if (kmh["vx"] > 120).any():
+        assert main(["evaluate", str(files / "model.json"), str(tmp_path / "kmh.csv")]) == 2
+        assert "is it km/h" in capsys.readouterr().err
+    with pytest.raises(DataValidationError, match="steer"):
+        VehicleIdentifier("paper").fit(wheel_deg)  # the Python API refuses it too
+    wheel_deg.attrs["allow_implausible"] = True
+    VehicleIdentifier("paper", training="one-step").fit(wheel_deg)  # ... unless told
+    assert main(["evaluate", str(files / "model.json"), str(bad), "--allow-implausible", "--json"]) == 0
+    capsys.readouterr()
+    rep = subprocess.run([sys.executable, "-m", "replay", str(bad), "-i", "virtual", "--rate", "0", "-q"],
+                         capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 2 and "steering-wheel angle" in rep.stderr
+    rep = subprocess.run([sys.executable, "-m", "replay", str(bad), "-i", "virtual", "--rate", "0", "-q",
+                          "--allow-implausible"], capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 0, rep.stderr
+    summary = json.loads(rep.stdout)
+    clamped = int((np.abs(wheel_deg["steer"]) > 0.65).sum())
+    assert summary["values_clamped"] == clamped > 0 and "sent clamped" in rep.stderr
+
+
+# ---------------------------------------------------------------- 16. import weight
+def test_the_can_side_does_not_load_sklearn_or_matplotlib():
+    import subprocess
+    import sys
+    code = ("import sys, online_lmn.canbus, replay.cli, online_lmn.cli.canopts\n"
+            "heavy = [m for m in ('sklearn', 'matplotlib', 'scipy') if m in sys.modules]\n"
+            "assert not heavy, heavy\n"
+            "import online_lmn\n"
+            "assert online_lmn.VehicleIdentifier.__name__ == 'VehicleIdentifier'  # the lazy names still resolve\n"
+            "assert 'simulate' in dir(online_lmn)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        import online_lmn
+        online_lmn.nope  # noqa: B018
+
+
+# ---------------------------------------------------------------- 11. near-miss drive CSVs
+def test_near_miss_csvs_are_named_not_misread_as_can_logs(files, tmp_path, capsys):
+    from replay import load_source
+    df = pd.read_csv(files / "drive.csv")
+    df.drop(columns=["steer"]).to_csv(tmp_path / "nosteer.csv", index=False)
+    df.to_csv(tmp_path / "semi.csv", index=False, sep=";")
+    with pytest.raises(DataValidationError, match=r"nosteer.csv: looks like a drive CSV but misses column\(s\) "
+                                                  r"\['steer'\]"):
+        load_source(tmp_path / "nosteer.csv")
+    with pytest.raises(DataValidationError, match="semi.csv: a ';'-separated table"):
+        load_source(tmp_path / "semi.csv")
+    assert main(["convert", str(files / "drive.csv"), "-o", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "drive.csv: is a drive CSV (our schema, 10 Hz), not a CAN log" in err and "base 16" not in err
+
+
+# ---------------------------------------------------------------- 12. cycle timing needs alive counters
+def test_cycle_timing_on_a_cars_dbc_is_refused(tmp_path):
+    from online_lmn.canbus.adapter import TickAdapter
+    from online_lmn.canbus.database import LMNCodec
+    dbc = tmp_path / "car.dbc"
+    dbc.write_text('VERSION ""\n\nBU_:\n\nBO_ 100 WHEELS: 8 Vector__XXX\n'
+                   ' SG_ FL : 0|16@1+ (0.0001,0) [0|0] "" Vector__XXX\n'
+                   ' SG_ FR : 16|16@1+ (0.0001,0) [0|0] "" Vector__XXX\n'
+                   ' SG_ ST : 32|16@1- (0.001,0) [0|0] "rad" Vector__XXX\n')
+    text = ('[signals.slip_fl]\nmessage = "WHEELS"\nsignal = "FL"\n[signals.slip_fr]\nmessage = "WHEELS"\n'
+            'signal = "FR"\n[signals.steer]\nmessage = "WHEELS"\nsignal = "ST"\nunit = "rad"\n')
+    m = tmp_path / "car.toml"
+    m.write_text('[bus]\ntiming = "cycle"\n' + text)
+    db = load_dbc(dbc)
+    with pytest.raises(ConfigurationError, match=r"car.toml: \[bus\] timing = \"cycle\" needs alive counters, "
+                                                 r"but message\(s\) \['WHEELS'\] have none"):
+        TickAdapter(load_signal_map(m), db, lambda t: None, codec=LMNCodec())
+    m.write_text('[bus]\ntiming = "resample"\n' + text)
+    TickAdapter(load_signal_map(m), db, lambda t: None, codec=LMNCodec())  # the right timing for it

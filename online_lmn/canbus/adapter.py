@@ -38,14 +38,14 @@ import can
 from ..exceptions import ConfigurationError
 from ..schema import SAMPLE_PERIOD
 from .database import message_cycle_time, signal_timeout
-from .e2e import COUNTER_MODULO, counter_step_ok, e2e_crc
+from .e2e import COUNTER_MODULO, counter_check, e2e_crc
 from .signal_map import SignalMap
 
 __all__ = ["Tick", "TickAdapter", "REJECT_REASONS"]
 
 logger = logging.getLogger(__name__)
 
-REJECT_REASONS = ("length", "decode", "range", "counter", "crc")
+REJECT_REASONS = ("length", "decode", "range", "counter", "duplicate", "crc")
 TICK_PERIOD = SAMPLE_PERIOD
 
 
@@ -126,7 +126,8 @@ class TickAdapter(can.Listener):
         self._lock = threading.RLock()
         self.stats = {"frames": 0, "decoded": 0, "unknown": 0, "own": 0, "not_data": 0,
                       **{f"rejected_{r}": 0 for r in REJECT_REASONS},
-                      "recv_errors": 0, "ticks": 0, "incomplete_cycles": 0, "stale_signals": 0}
+                      "frames_lost": 0, "recv_errors": 0, "sink_errors": 0, "internal_errors": 0, "ticks": 0,
+                      "incomplete_cycles": 0, "stale_signals": 0}
         self._last_log: dict[str, float] = {}
         self._since_log: dict[str, int] = {}
         self._stopped = False
@@ -155,6 +156,12 @@ class TickAdapter(can.Listener):
                 for name in ("slip_fl", "slip_fr"):
                     self._timeout[name] = signal_timeout(msg, slip.fl, TICK_PERIOD)
                     self._cycle_time[name] = message_cycle_time(msg) or TICK_PERIOD
+        if self.cycle_timing:  # a cycle is the frames sharing an alive counter: without counters there are none
+            bare = sorted(h.name for h in self._handlers.values() if not h.e2e)
+            if bare:
+                raise ConfigurationError(
+                    f"{signal_map.path or signal_map.name}: [bus] timing = \"cycle\" needs alive counters, but "
+                    f"message(s) {bare} have none (a car's DBC): use timing = \"resample\"")
         self._own_ids = frozenset(codec.frame_id[n] for n in ("LMN_ESTIMATE", "LMN_STATUS")) if codec else frozenset()
         self._own_ids -= set(self._handlers)
         self._required = frozenset(h.name for h in self._handlers.values())
@@ -181,6 +188,7 @@ class TickAdapter(can.Listener):
             with self._lock:
                 self._receive(msg)
         except Exception as exc:  # never let a frame take the notifier thread down
+            self.stats["internal_errors"] += 1
             self._report("internal", f"{type(exc).__name__}: {exc}")
 
     def on_error(self, exc: Exception) -> None:
@@ -221,9 +229,14 @@ class TickAdapter(can.Listener):
         if h.e2e:
             counter = int(decoded["COUNTER"])
             previous = self._last_counter[h.name]
+            status, lost = counter_check(previous, counter, self.map.max_delta_counter)
+            if status == "repeated":  # a duplicate: not new data (the sequence stays where it was)
+                return self._reject("duplicate", f"{h.name} (0x{fid:X}): counter {counter} repeated")
             self._last_counter[h.name] = counter
-            if not counter_step_ok(previous, counter):
-                return self._reject("counter", f"{h.name} (0x{fid:X}): counter {previous} -> {counter}")
+            st["frames_lost"] += lost
+            if status == "wrong_sequence":
+                return self._reject("counter", f"{h.name} (0x{fid:X}): counter {previous} -> {counter}, beyond "
+                                               f"the tolerated step {self.map.max_delta_counter}")
         for name, lo, hi in h.checks:
             v = decoded[name]
             if not lo <= v <= hi:
@@ -373,7 +386,15 @@ class TickAdapter(can.Listener):
         self._tick_index += 1
         self.stats["ticks"] += 1
         self.stats["stale_signals"] += len(tick.stale)
-        self.on_tick(tick)
+        try:
+            self.on_tick(tick)
+        except Exception as exc:  # the sink's failure (estimate, publish, record): not a frame's; counted apart
+            self.stats["sink_errors"] += 1
+            now = time.monotonic()
+            if now - self._last_log.get("sink", -math.inf) >= self.log_interval:
+                logger.error("tick %d: the tick sink failed: %s: %s", tick.index, type(exc).__name__, exc,
+                             exc_info=logger.isEnabledFor(logging.DEBUG))
+                self._last_log["sink"] = now
 
     @property
     def frame_ids(self) -> set[int]:

@@ -12,7 +12,39 @@ from ..exceptions import DataValidationError
 from ..schema import INPUTS, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
-__all__ = ["ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc"]
+__all__ = ["ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc", "sniff_table"]
+
+
+def sniff_table(path) -> str | None:
+    """For a ``.csv`` (or ``.csv.gz``) file that is not a python-can CSV log, what it looks like instead (a
+    message naming the file, for an error); None for python-can's CSV logs and for files of other formats."""
+    import gzip
+    from pathlib import Path
+
+    from ..schema import OPTIONAL, REQUIRED
+    p = Path(path)
+    name = p.name.lower()
+    if not name.endswith((".csv", ".csv.gz")):
+        return None
+    try:
+        opener = gzip.open if name.endswith(".gz") else open
+        with opener(p, "rt", encoding="utf-8", errors="replace") as fh:
+            header = fh.readline().strip()
+    except OSError as err:
+        return f"{p}: cannot read: {err}"
+    cols = [c.strip() for c in header.split(",")]
+    if cols[:2] == ["timestamp", "arbitration_id"]:
+        return None  # python-can's CSV log format
+    if ";" in header and "," not in header:
+        return (f"{p}: a ';'-separated table; drive CSVs (our schema) and python-can CSV logs are "
+                f"comma-separated")
+    if set(cols) & set(REQUIRED + OPTIONAL):
+        missing = [c for c in REQUIRED if c not in cols]
+        if missing:
+            return f"{p}: looks like a drive CSV but misses column(s) {missing} (has {cols[:10]})"
+        return f"{p}: is a drive CSV (our schema, 10 Hz), not a CAN log"
+    return (f"{p}: neither a drive CSV (columns {list(REQUIRED)}) nor a python-can CSV log (header "
+            f"timestamp,arbitration_id,...); its header is {cols[:8]}")
 
 
 def load_map_and_dbc(map_name: str = "identity", dbc=None, frame_ids: dict | None = None):
@@ -41,6 +73,9 @@ def convert_log(path, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
     import can
 
     from ..exceptions import LMNError
+    what = sniff_table(path)
+    if what is not None:
+        raise DataValidationError(f"{what}; convert reads CAN logs")
     try:
         with can.LogReader(str(path)) as reader:
             return convert_messages(reader, signal_map, db, codec)

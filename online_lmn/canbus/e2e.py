@@ -8,9 +8,11 @@ not change the CRC, while a frame copied onto another message's id fails it.
 
 from __future__ import annotations
 
-__all__ = ["crc8_j1850", "e2e_crc", "counter_step_ok", "COUNTER_MODULO"]
+__all__ = ["crc8_j1850", "e2e_crc", "counter_step_ok", "counter_check", "COUNTER_MODULO", "MAX_DELTA_COUNTER"]
 
 COUNTER_MODULO = 16
+MAX_DELTA_COUNTER = 2
+"""Largest accepted counter step (AUTOSAR E2E profile 1's ``MaxDeltaCounter``): 2 tolerates one lost frame."""
 
 
 def _table() -> list[int]:
@@ -44,6 +46,21 @@ def e2e_crc(data_id: int, payload: bytes) -> int:
     return crc ^ 0xFF
 
 
-def counter_step_ok(previous: int | None, current: int) -> bool:
-    """True when ``current`` follows ``previous`` by exactly one (modulo 16), or there is no previous frame."""
-    return previous is None or current == (previous + 1) % COUNTER_MODULO
+def counter_check(previous: int | None, current: int, max_delta: int = MAX_DELTA_COUNTER) -> tuple[str, int]:
+    """The AUTOSAR E2E profile 1 sequence check: ``(status, lost)``, ``lost`` the frames missing in between.
+
+    ``"ok"``: the first frame, or a step of 1 .. ``max_delta`` (``lost = step - 1``, "OK, some lost");
+    ``"repeated"``: the same counter again (a duplicate: not new data); ``"wrong_sequence"``: a jump beyond
+    ``max_delta`` (``lost = step - 1`` frames, or a resynchronisation).
+    """
+    if previous is None:
+        return "ok", 0
+    step = (current - previous) % COUNTER_MODULO
+    if step == 0:
+        return "repeated", 0
+    return ("ok" if step <= max_delta else "wrong_sequence"), step - 1
+
+
+def counter_step_ok(previous: int | None, current: int, max_delta: int = MAX_DELTA_COUNTER) -> bool:
+    """True when ``current`` follows ``previous`` by 1 .. ``max_delta`` (modulo 16), or there is no previous."""
+    return counter_check(previous, current, max_delta)[0] == "ok"

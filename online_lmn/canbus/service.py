@@ -111,7 +111,7 @@ class IdentifierService:
         status = {**{_MODE[o]: MODE_CODES[e.mode] for o, e in est.items()},
                   "ACTIVE_LEAVES": min(leaf_updates - self._leaf_updates, 63),
                   "INNOVATION_MAX": min(max(innov, default=0.0), 25.5),
-                  "REJ_CRC_COUNTER": min(st["rejected_crc"] + st["rejected_counter"], 255),
+                  "REJ_CRC_COUNTER": min(st["rejected_crc"] + st["rejected_counter"] + st["rejected_duplicate"], 255),
                   "REJ_LENGTH": min(st["rejected_length"] + st["rejected_decode"], 255),
                   "REJ_RANGE": min(st["rejected_range"], 255),
                   "STALE_INPUTS": min(sum(1 for s in tick.stale if s in INPUTS), 7),

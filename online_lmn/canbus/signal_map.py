@@ -9,6 +9,8 @@ A map is a TOML file (read with ``tomllib``)::
     strict = true             # load the DBC strictly (opendbc files need false)
     check_ranges = true       # reject frames whose signals leave the DBC's [min|max] (false where the DBC's
                               # ranges are not physical, as in opendbc's)
+    max_delta_counter = 2     # cycle timing: largest accepted alive-counter step (AUTOSAR E2E MaxDeltaCounter;
+                              # 2 tolerates one lost frame, counted in frames_lost); a repeat is a duplicate
 
     [signals.steer]           # one table per signal of ours
     message = "STEER_ANGLE_SENSOR"
@@ -112,6 +114,7 @@ class SignalMap:
     reduce: str = "mean"
     strict: bool = True
     check_ranges: bool = True
+    max_delta_counter: int = 2  # largest accepted alive-counter step (AUTOSAR MaxDeltaCounter): one lost frame
     sources: dict[str, SignalSource] = field(default_factory=dict)
     slip: SlipSource | None = None
     frame_ids: dict[str, int] = field(default_factory=dict)
@@ -260,7 +263,7 @@ def load_signal_map(path) -> SignalMap:
         if section in raw and not isinstance(raw[section], dict):
             raise ConfigurationError(f"{p}: [{section}] must be a table, got {raw[section]!r}")
     bus = raw.get("bus", {})
-    unknown_bus = set(bus) - {"timing", "reduce", "strict", "check_ranges"}
+    unknown_bus = set(bus) - {"timing", "reduce", "strict", "check_ranges", "max_delta_counter"}
     if unknown_bus:
         raise ConfigurationError(f"{p}: [bus] unknown key(s) {sorted(unknown_bus)}")
     timing = bus.get("timing", "cycle")
@@ -310,9 +313,12 @@ def load_signal_map(path) -> SignalMap:
         if {"slip_fl", "slip_fr"} & set(sources):
             raise ConfigurationError(f"{p}: slip_fl / slip_fr come either from [signals] or from [slip], not both")
     ids = {str(k): frame_id(f"{p}: [frame_ids]", k, v) for k, v in raw.get("frame_ids", {}).items()}
+    delta = bus.get("max_delta_counter", 2)
+    if isinstance(delta, bool) or not isinstance(delta, int) or not 1 <= delta <= 15:
+        raise ConfigurationError(f"{p}: [bus] max_delta_counter must be an integer in 1 .. 15, got {delta!r}")
     m = SignalMap(name=str(raw.get("name", p.stem)), timing=timing, reduce=reduce,
                   strict=_flag(f"{p}: [bus]", bus, "strict", True),
-                  check_ranges=_flag(f"{p}: [bus]", bus, "check_ranges", True),
+                  check_ranges=_flag(f"{p}: [bus]", bus, "check_ranges", True), max_delta_counter=delta,
                   sources=sources, slip=slip, frame_ids=ids, path=p)
     missing = [s for s in INPUTS if s not in m.provides]
     if missing:

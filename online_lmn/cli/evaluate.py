@@ -28,6 +28,10 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--predictions", metavar="PRED.csv",
                    help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
                         "mode each output's column holds its own run")
+    p.add_argument("--allow-implausible", action="store_true",
+                   help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
+                        "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
+                        "as a likely unit mix-up")
     p.set_defaults(func=run)
 
 
@@ -77,8 +81,8 @@ def run(args) -> int:
     model = load_model(args.model)
     mode = _check(args, model)
     start = getattr(model, "max_lag_", getattr(model, "warmup", 0))  # initial conditions (LMN) or warm-up (ST)
-    rows = {"min_rows": start + MIN_SCORED_ROWS, "needed_for": f"{start} of initial conditions and "
-                                                                f"{MIN_SCORED_ROWS} to score"}
+    rows = {"allow_implausible": args.allow_implausible, "min_rows": start + MIN_SCORED_ROWS,
+            "needed_for": f"{start} of initial conditions and {MIN_SCORED_ROWS} to score"}
     extra = {}
     if args.online:
         from ..online import OnlineIdentifier

@@ -18,6 +18,10 @@ def add_subparser(subparsers) -> None:
                    help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
                         "output error, the baseline for ay and yaw rate")
     add_fit_arguments(p)
+    p.add_argument("--allow-implausible", action="store_true",
+                   help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
+                        "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
+                        "as a likely unit mix-up")
     p.set_defaults(func=run)
 
 
@@ -80,7 +84,7 @@ def run(args) -> int:
         from ..singletrack import COLUMNS, SingleTrack
         if len(args.data) != 1:
             raise ConfigurationError(f"--model single-track fits one drive, got {len(args.data)} files")
-        df = read_drive_csv(args.data[0], columns=COLUMNS)
+        df = read_drive_csv(args.data[0], columns=COLUMNS, allow_implausible=args.allow_implausible)
         st = SingleTrack().fit(df)
         st.save(args.output)
         print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}))
@@ -89,7 +93,7 @@ def run(args) -> int:
     from ..regressors import resolve_regressors, signals_used
     options = fit_options(args)
     columns = ("t",) + signals_used(resolve_regressors(options["regressors"], args.drive))
-    drives = [read_drive_csv(path, columns=columns) for path in args.data]
+    drives = [read_drive_csv(path, columns=columns, allow_implausible=args.allow_implausible) for path in args.data]
     bar = Progress(label="fit")
     ident = VehicleIdentifier(**options)
     ident.fit(drives if len(drives) > 1 else drives[0], progress=lambda name: bar.step(f"fitted {name}"))
