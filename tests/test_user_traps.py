@@ -265,3 +265,78 @@ def test_cycle_timing_on_a_cars_dbc_is_refused(tmp_path):
         TickAdapter(load_signal_map(m), db, lambda t: None, codec=LMNCodec())
     m.write_text('[bus]\ntiming = "resample"\n' + text)
     TickAdapter(load_signal_map(m), db, lambda t: None, codec=LMNCodec())  # the right timing for it
+
+
+# ---------------------------------------------------------------- 6. bus defaults follow python-can
+def test_bus_defaults_come_from_python_can_configuration(tmp_path, monkeypatch):
+    import argparse
+
+    from online_lmn.cli.canopts import bus_config
+    from online_lmn.exceptions import BusError
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.canrc
+    monkeypatch.chdir(tmp_path)  # no ./can.ini
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+
+    def ns(i=None, c=None):
+        return argparse.Namespace(interface=i, channel=c)
+    with pytest.raises(BusError, match="no CAN interface: give -i/--interface"):
+        bus_config(ns())
+    assert bus_config(ns("udp_multicast")) == ("udp_multicast", "239.74.163.2",
+                                               "options and python-can's configuration")
+    assert bus_config(ns("virtual", "x")) == ("virtual", "x", "options")
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "from_env")
+    assert bus_config(ns()) == ("virtual", "from_env", "python-can's configuration")
+    (tmp_path / ".canrc").write_text("[default]\ninterface = virtual\nchannel = from_canrc\n")
+    monkeypatch.delenv("CAN_INTERFACE")
+    monkeypatch.delenv("CAN_CHANNEL")
+    assert bus_config(ns()) == ("virtual", "from_canrc", "python-can's configuration")
+
+
+def test_serve_names_its_bus_and_warns_on_silence(files, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    env = {**os.environ, "HOME": str(tmp_path), "CAN_INTERFACE": "virtual", "CAN_CHANNEL": "quiet"}
+    proc = subprocess.Popen([sys.executable, "-m", "online_lmn", "serve", "--model", str(files / "model.json"),
+                             "--warn-after", "0.5"], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            env=env, cwd=str(tmp_path))
+    try:
+        ready = proc.stderr.readline()
+        assert "serving on virtual channel quiet (from python-can's configuration" in ready, ready
+        warning = proc.stderr.readline()
+        assert "no CAN frame received on virtual channel quiet" in warning, warning
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+
+
+# ---------------------------------------------------------------- 7. losses are reported; one stats layout
+def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_path, capsys):
+    import can
+
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    from online_lmn.canbus.service import IdentifierService
+    from online_lmn.online import OnlineIdentifier
+    df = pd.read_csv(files / "drive.csv").iloc[:60]
+    frames = [f for k, f in enumerate(drive_frames(df, LMNCodec())) if k % 7 != 3]  # every 7th frame dropped
+    codec = LMNCodec()
+    service = IdentifierService(OnlineIdentifier(VehicleIdentifier.load(files / "model.json")),
+                                load_signal_map("identity"), codec.db, codec)
+    service.process(frames)
+    st = service.stats()
+    dropped = [k for k in range(180) if k % 7 == 3]
+    # a loss shows in the next frame of the same message (3 frames later): the last cycle's has none
+    assert st["frames"]["lost"] == sum(1 for k in dropped if k + 3 < 180) == 25
+    assert st["ticks"]["incomplete_cycles"] > 0
+    log = tmp_path / "d.asc"
+    with can.Logger(str(log)) as logger:
+        for f in frames:
+            logger.on_message_received(f)
+    assert main(["convert", str(log), "-o", str(tmp_path / "d.csv")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["frames"]) == set(st["frames"]) and out["frames"]["lost"] == st["frames"]["lost"]
+    assert set(out["ticks"]) == set(st["ticks"])

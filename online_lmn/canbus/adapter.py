@@ -41,7 +41,7 @@ from .database import message_cycle_time, signal_timeout
 from .e2e import COUNTER_MODULO, counter_check, e2e_crc
 from .signal_map import SignalMap
 
-__all__ = ["Tick", "TickAdapter", "REJECT_REASONS"]
+__all__ = ["Tick", "TickAdapter", "REJECT_REASONS", "frame_report"]
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +59,18 @@ class Tick:
     stale: tuple
     complete: bool = True  #: cycle timing: all input frames of the cycle arrived
     counter: int | None = None  #: cycle timing: the alive counter of the cycle
+
+
+def frame_report(stats: dict) -> dict:
+    """An adapter's flat ``stats`` in the one layout ``serve`` and ``convert`` report: ``frames`` (counts,
+    ``rejected`` by reason, ``rejected_total``, ``lost``, errors) and ``ticks``."""
+    st = dict(stats)
+    rejected = {r: st.pop(f"rejected_{r}") for r in REJECT_REASONS}
+    frames = {k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "not_data")}
+    frames.update(rejected=rejected, rejected_total=sum(rejected.values()), lost=st.pop("frames_lost"),
+                  recv_errors=st.pop("recv_errors"), sink_errors=st.pop("sink_errors"),
+                  internal_errors=st.pop("internal_errors"))
+    return {"frames": frames, "ticks": st}
 
 
 class _Handler:

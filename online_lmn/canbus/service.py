@@ -18,7 +18,7 @@ import can
 
 from ..online import OnlineIdentifier
 from ..schema import INPUTS, OUTPUTS
-from .adapter import REJECT_REASONS, Tick, TickAdapter
+from .adapter import REJECT_REASONS, Tick, TickAdapter, frame_report
 from ..flags import MODE_CODES
 from .database import LMNCodec
 
@@ -132,16 +132,31 @@ class IdentifierService:
             receive(msg)
         self.adapter.finish()
 
-    def serve(self, bus, *, state_interval: float = 30.0, max_ticks: int | None = None, ready=None) -> None:
+    def serve(self, bus, *, state_interval: float = 30.0, max_ticks: int | None = None, ready=None,
+              warn_after: float = 5.0, where: str = "the bus") -> None:
         """Listen on ``bus`` (a python-can ``Notifier`` thread) until :meth:`stop` or ``max_ticks`` ticks; flush
-        cycles whose deadline passed on a silent bus; save the state every ``state_interval`` s and at the end."""
+        cycles whose deadline passed on a silent bus; save the state every ``state_interval`` s and at the end.
+        Warns (once each) when no frame has arrived after ``warn_after`` s, and when frames arrive but none
+        decodes (the wrong bus, DBC, map or frame ids)."""
         notifier = can.Notifier(bus, [self.adapter], timeout=0.05)
-        last_save = time.monotonic()
+        last_save = t_start = time.monotonic()
+        warned = set()
         if ready is not None:
             ready()
         try:
             while not self._stop.wait(0.02):
                 self.adapter.flush()
+                st = self.adapter.stats
+                if time.monotonic() - t_start >= warn_after:
+                    if st["frames"] == 0 and "silent" not in warned:
+                        warned.add("silent")
+                        logger.warning("no CAN frame received on %s in %.0f s: is it the right interface and "
+                                       "channel, and is anything sending?", where, warn_after)
+                    elif st["frames"] >= 20 and st["decoded"] == 0 and "undecoded" not in warned:
+                        warned.add("undecoded")
+                        logger.warning("%d frames received on %s, none decoded (%d of unknown ids, %d rejected): "
+                                       "the right DBC, signal map and frame ids?", st["frames"], where,
+                                       st["unknown"], sum(st[f"rejected_{r}"] for r in REJECT_REASONS))
                 if max_ticks is not None and self.counters["ticks_processed"] >= max_ticks:
                     break
                 if self.state_path and time.monotonic() - last_save >= state_interval:
@@ -167,10 +182,6 @@ class IdentifierService:
 
     def stats(self) -> dict:
         """Frames seen, decoded, rejected by reason, ticks and estimates; the online identifier's counters."""
-        st = dict(self.adapter.stats)
-        rejected = {r: st.pop(f"rejected_{r}") for r in REJECT_REASONS}
-        return {"frames": {**{k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "not_data")},
-                           "rejected": rejected, "rejected_total": sum(rejected.values()),
-                           "recv_errors": st.pop("recv_errors")},
-                "ticks": st, **self.counters, "identifier": dict(self.online.counters_),
+        report = frame_report(self.adapter.stats)
+        return {**report, **self.counters, "identifier": dict(self.online.counters_),
                 "clamped_on_encode": self.codec.clamped}

@@ -8,9 +8,12 @@ from ..exceptions import ConfigurationError
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-i", "--interface", default="virtual",
-                   help="python-can interface (socketcan, pcan, vector, kvaser, udp_multicast, virtual, ...)")
-    p.add_argument("-c", "--channel", default="lmn", help="channel of the interface (default 'lmn')")
+    p.add_argument("-i", "--interface", default=None,
+                   help="python-can interface (socketcan, pcan, vector, kvaser, udp_multicast, virtual, ...); "
+                        "default: python-can's configuration (CAN_INTERFACE, ~/.canrc, can.ini)")
+    p.add_argument("-c", "--channel", default=None,
+                   help="channel of the interface; default: python-can's configuration (CAN_CHANNEL, ...), for "
+                        "udp_multicast its default group 239.74.163.2")
     p.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s")
     p.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
                    help="further keyword arguments of can.Bus, e.g. receive_own_messages=False")
@@ -58,11 +61,34 @@ def parse_frame_ids(items) -> dict:
     return {k: frame_id("--frame-id", k, v) for k, v in _pairs(items, "--frame-id", "MESSAGE=ID")}
 
 
-def open_bus(args):
-    """``can.Bus`` from the options; python-can errors become BusError naming the interface and channel."""
+def bus_config(args) -> tuple[str, object, str]:
+    """(interface, channel, where they came from) as python-can's own tools resolve them: the options first, then
+    python-can's configuration (``CAN_INTERFACE`` / ``CAN_CHANNEL``, ``~/.canrc``, ``can.ini``)."""
     import can
 
     from ..exceptions import BusError
+    given = {k: v for k, v in (("interface", args.interface), ("channel", args.channel)) if v is not None}
+    try:
+        cfg = can.util.load_config(config=dict(given))
+    except Exception as err:  # CanInterfaceNotImplementedError when nothing names an interface
+        raise BusError("no CAN interface: give -i/--interface (e.g. -i socketcan -c can0, -i virtual) or set "
+                       f"python-can's configuration (CAN_INTERFACE, ~/.canrc) ({err})") from err
+    interface, channel = cfg["interface"], cfg.get("channel")
+    if channel is None and interface == "udp_multicast":
+        from can.interfaces.udp_multicast import UdpMulticastBus
+        channel = UdpMulticastBus.DEFAULT_GROUP_IPv4
+    source = "options" if len(given) == 2 else ("python-can's configuration" if not given else
+                                                 "options and python-can's configuration")
+    return interface, channel, source
+
+
+def open_bus(args):
+    """``can.Bus`` from the options (or python-can's configuration); errors become BusError naming the interface
+    and channel. Sets ``args.interface`` / ``args.channel`` / ``args.bus_source`` to what was used."""
+    import can
+
+    from ..exceptions import BusError
+    args.interface, args.channel, args.bus_source = bus_config(args)
     kwargs = parse_kwargs(args.bus_kwargs)
     if args.bitrate is not None:
         kwargs["bitrate"] = args.bitrate
@@ -71,7 +97,7 @@ def open_bus(args):
     try:
         return can.Bus(interface=args.interface, channel=args.channel, **kwargs)
     except Exception as err:  # python-can raises CanError, ImportError, OSError, ValueError... per interface
-        raise BusError(f"cannot open {args.interface} bus on channel {args.channel!r}: "
+        raise BusError(f"cannot open {args.interface} bus on channel {args.channel!r} (from {args.bus_source}): "
                        f"{type(err).__name__}: {err}") from err
 
 

@@ -26,5 +26,6 @@ def run(args) -> int:
     smap, db, codec = load_map_and_dbc(args)
     df, stats = convert_log(args.log, smap, db, codec)
     write_drive_csv(df, args.output)
-    print(json.dumps({"rows": len(df), "output": args.output, "frames": stats}))
+    from ..canbus.adapter import frame_report
+    print(json.dumps({"rows": len(df), "output": args.output, **frame_report(stats)}))  # serve's layout
     return 0

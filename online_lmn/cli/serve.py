@@ -29,6 +29,8 @@ def add_subparser(subparsers) -> None:
                    help="forgetting factor lambda (default 0.995; given with a resumed --state, it replaces the "
                         "state's from the first tick)")
     p.add_argument("--max-ticks", type=int, default=None, help="exit after this many ticks")
+    p.add_argument("--warn-after", type=float, default=5.0, metavar="SECONDS",
+                   help="warn when no frame has arrived after this long, or none of the frames decodes (default 5)")
     p.add_argument("-q", "--quiet", action="store_true",
                    help="do not log rejected frames (they are logged at most once a second per reason, and counted)")
     p.set_defaults(func=run)
@@ -46,6 +48,8 @@ def run(args) -> int:
     if args.max_ticks is not None and args.max_ticks < 1:
         raise ConfigurationError(f"--max-ticks must be at least 1, got {args.max_ticks} (leave it out to run until "
                                  f"stopped)")
+    if not args.warn_after > 0:
+        raise ConfigurationError(f"--warn-after must be positive (seconds), got {args.warn_after}")
     if not args.state_interval > 0:
         raise ConfigurationError(f"--state-interval must be positive (seconds), got {args.state_interval}")
     # --state is read (if it exists) and written: it is an output that must not be the model or another output
@@ -74,10 +78,11 @@ def run(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def ready():
-        print(f"serving on {args.interface} channel {args.channel} ({smap.name} map, "
+        print(f"serving on {args.interface} channel {args.channel} (from {args.bus_source}; {smap.name} map, "
               f"{'resumed from ' + args.state if resumed else 'fresh state'})", file=sys.stderr, flush=True)
     try:
-        service.serve(bus, state_interval=args.state_interval, max_ticks=args.max_ticks, ready=ready)
+        service.serve(bus, state_interval=args.state_interval, max_ticks=args.max_ticks, ready=ready,
+                      warn_after=args.warn_after, where=f"{args.interface} channel {args.channel}")
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -86,7 +91,12 @@ def run(args) -> int:
     stats = service.stats()
     if args.stats_json:
         dump_json_atomic(stats, args.stats_json)
+    fr = stats["frames"]
+    if fr["lost"] or stats["ticks"]["incomplete_cycles"]:  # the receiver sees what the sender cannot: say it
+        print(f"serve: {fr['lost']} input frame(s) lost (alive-counter gaps), "
+              f"{stats['ticks']['incomplete_cycles']} incomplete cycle(s): the sender ran faster than the bus or this "
+              f"process carried, or frames were dropped", file=sys.stderr)
     print(json.dumps({"ticks": stats["ticks_processed"], "estimates_published": stats["estimates_published"],
-                      "frames": stats["frames"]["frames"], "rejected": stats["frames"]["rejected_total"]}),
-          file=sys.stderr)
+                      "frames": fr["frames"], "rejected": fr["rejected_total"], "lost": fr["lost"],
+                      "incomplete_cycles": stats["ticks"]["incomplete_cycles"]}), file=sys.stderr)
     return 0
