@@ -68,7 +68,8 @@ def main(argv=None) -> int:
         if stop["requested"]:
             daemon.stop()
         print(f"replaying {len(frames)} frames of {args.source} on {args.interface} channel {args.channel} "
-              f"(from {args.bus_source}; rate {args.rate:g}{', looped' if args.loop else ''})", file=sys.stderr, flush=True)
+              f"(from {args.bus_source}; rate {args.rate:g}{', looped' if args.loop else ''})", file=sys.stderr,
+              flush=True)
         summary = daemon.run()
     finally:
         for s, h in old.items():
