@@ -44,7 +44,7 @@ from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
 from .params import Hyperparameters
-from .persistence import dump_json_atomic, load_json
+from .persistence import JSONFile
 from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
 from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
@@ -180,7 +180,7 @@ class NARXPredictions:
                              getattr(self, "range_margin", RANGE_MARGIN))
 
 
-class VehicleIdentifier(NARXPredictions, Hyperparameters):
+class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     """Three local model networks, grown by HBT, that identify vx, ay and yaw_rate from slips and steering.
 
     Parameters
@@ -215,6 +215,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
     >>> sorted(ident.score(df.iloc[1750:]))
     ['ay', 'vx', 'yaw_rate']
     """
+
+    FILE_FORMAT, FILE_READS = FORMAT, READS
 
     def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
                  partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
@@ -438,12 +440,3 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters):
                         if o.get("history")}
         obj.fit_time_ = {}
         return obj
-
-    def save(self, path) -> None:
-        """Write the identifier as versioned JSON, atomically."""
-        dump_json_atomic(self.to_dict(), path)
-
-    @classmethod
-    def load(cls, path) -> "VehicleIdentifier":
-        """Read a file written by :meth:`save`; errors name the file and the problem."""
-        return cls.from_dict(load_json(path, FORMAT, READS), source=str(path))

@@ -15,8 +15,25 @@ from pathlib import Path
 
 from .exceptions import LMNError, ModelFileError
 
-__all__ = ["dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict", "online_state_from_dict",
+__all__ = ["JSONFile", "dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict", "online_state_from_dict",
            "dump_online_state", "load_online_state"]
+
+
+class JSONFile:
+    """``save(path)`` / ``load(path)`` for a class with ``to_dict()`` / ``from_dict(d, source)`` and the class
+    attributes ``FILE_FORMAT`` and ``FILE_READS`` (the versions it reads): the one place models meet files."""
+
+    FILE_FORMAT: str = ""
+    FILE_READS: tuple = ()
+
+    def save(self, path) -> None:
+        """Write as versioned JSON, atomically."""
+        dump_json_atomic(self.to_dict(), path)
+
+    @classmethod
+    def load(cls, path):
+        """Read a file written by :meth:`save`; errors name the file and the problem."""
+        return cls.from_dict(load_json(path, cls.FILE_FORMAT, cls.FILE_READS), source=str(path))
 
 
 def _finite_only(obj):

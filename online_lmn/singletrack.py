@@ -33,7 +33,7 @@ import pandas as pd
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .metrics import MIN_SCORED_ROWS, score_outputs
 from .params import Hyperparameters
-from .persistence import dump_json_atomic, load_json
+from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
 
 __all__ = ["SingleTrack", "PARAMETERS", "expm_batch"]
@@ -88,7 +88,7 @@ def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: f
     return ay, r
 
 
-class SingleTrack(Hyperparameters):
+class SingleTrack(Hyperparameters, JSONFile):
     """Linear single-track model fitted by output error (see the module docstring).
 
     Parameters
@@ -111,6 +111,8 @@ class SingleTrack(Hyperparameters):
     """
 
     outputs = list(OUTPUTS)
+
+    FILE_FORMAT, FILE_READS = FORMAT, (VERSION,)
 
     def __init__(self, *, initial: dict | None = None, warmup: int = 2, max_nfev: int = 200):
         self.initial = initial
@@ -189,10 +191,3 @@ class SingleTrack(Hyperparameters):
         if d.get("fit"):
             obj.fit_report_ = d["fit"]
         return obj
-
-    def save(self, path) -> None:
-        dump_json_atomic(self.to_dict(), path)
-
-    @classmethod
-    def load(cls, path) -> "SingleTrack":
-        return cls.from_dict(load_json(path, FORMAT, (VERSION,)), source=str(path))

@@ -212,6 +212,11 @@ class TickAdapter(can.Listener):
         """Stop handling frames (idempotent)."""
         self._stopped = True
 
+    def exclusive(self):
+        """``with adapter.exclusive(): ...``: no frame is handled and no tick delivered meanwhile (e.g. while the
+        tick sink's state is saved from another thread)."""
+        return self._lock
+
     # ------------------------------------------------------------------ the frame path
     def _receive(self, msg: can.Message) -> None:
         st = self.stats

@@ -173,7 +173,7 @@ class IdentifierService:
 
     def save_state(self) -> None:
         if self.state_path is not None:
-            with self.adapter._lock:  # the notifier thread must not step the identifier while we copy it
+            with self.adapter.exclusive():  # the notifier thread must not step the identifier while we copy it
                 self.online.save(self.state_path)
 
     def close(self) -> None:
