@@ -15,8 +15,8 @@ from pathlib import Path
 
 from .exceptions import LMNError, ModelFileError
 
-__all__ = ["JSONFile", "dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict", "online_state_from_dict",
-           "dump_online_state", "load_online_state"]
+__all__ = ["JSONFile", "dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict",
+           "online_state_from_dict", "dump_online_state", "load_online_state"]
 
 
 class JSONFile:
