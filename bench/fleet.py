@@ -38,10 +38,9 @@ def manifest_for(folder: Path, vehicles: int, drives: int, rows: int) -> Path:
 
 
 def timed_cluster(manifest, out, workers, options):
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client
     t0 = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      host="127.0.0.1") as lc, Client(lc) as c:
+    with fleet.local_cluster(workers) as lc, Client(lc) as c:  # the cluster `online-lmn fleet` starts
         c.wait_for_workers(workers)
         start = time.perf_counter() - t0
         t1 = time.perf_counter()
@@ -57,6 +56,8 @@ def main() -> int:
     ap.add_argument("--drives", type=int, default=4)
     ap.add_argument("--rows", type=int, default=2500)
     ap.add_argument("--scale-drives", type=int, default=100, help="drives of the one big vehicle (0: skip)")
+    ap.add_argument("--dask-defaults", action="store_true",
+                    help="workers with Dask's default settings instead of fleet.WORKER_CONFIG (to see the difference)")
     ap.add_argument("--training", default="simulation", choices=["one-step", "simulation"])
     ap.add_argument("--regressors", default="paper")
     ap.add_argument("--data", default="/tmp/online_lmn_bench_fleet", help="where the simulated drives go")
@@ -65,6 +66,8 @@ def main() -> int:
     data = Path(args.data)
     options = {"regressors": args.regressors, "training": args.training}
     manifest = manifest_for(data, args.vehicles, args.drives, args.rows)
+    if args.dask_defaults:
+        fleet.WORKER_CONFIG.clear()
     n_drives = args.vehicles * args.drives
 
     t0 = time.perf_counter()

@@ -43,8 +43,8 @@ from .exceptions import ConfigurationError, DataValidationError
 from .persistence import dump_json_atomic
 from .schema import OUTPUTS
 
-__all__ = ["run", "read_manifest", "DriveEntry", "vehicle_task", "simulated_fleet", "DRIFT_RATIO", "SCORE_MODES",
-           "SCORE_COLUMNS"]
+__all__ = ["run", "read_manifest", "DriveEntry", "vehicle_task", "simulated_fleet", "local_cluster", "WORKER_CONFIG",
+           "DRIFT_RATIO", "SCORE_MODES", "SCORE_COLUMNS"]
 
 FORMAT = "online_lmn.fleet"
 VERSION = 1
@@ -247,6 +247,32 @@ def _summary(res: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- the fleet
+WORKER_CONFIG = {
+    # the statistical profiler samples the task's thread every 10 ms, under the GIL: ~11 % of a vehicle's time
+    "distributed.worker.profile.enabled": False,
+    # Dask sets MALLOC_TRIM_THRESHOLD_ for its workers, which turns off glibc's dynamic mmap threshold: every numpy
+    # temporary of 128 KiB and more is then an mmap/munmap pair with fresh zeroed pages (~9 % here); the BLAS
+    # thread limits stay
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
+"""Dask settings for the workers of :func:`local_cluster` (measured with ``bench/fleet.py``: Dask's overhead
+against a plain loop 33 % with Dask's defaults, 9 % with these). For a cluster of your own, give its workers the
+same: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` and no ``MALLOC_TRIM_THRESHOLD_``."""
+
+
+def local_cluster(n_workers: int | None = None):
+    """A ``LocalCluster`` for the fleet: ``n_workers`` processes (default one per core), one thread each, loopback
+    only, no dashboard, :data:`WORKER_CONFIG`."""
+    import dask
+    from dask.distributed import LocalCluster
+    n = int(n_workers) if n_workers else (os.cpu_count() or 1)
+    if n < 1:
+        raise ConfigurationError(f"workers must be at least 1, got {n_workers}")
+    with dask.config.set(WORKER_CONFIG):
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                            host="127.0.0.1")
+
+
 def _groups(entries: list[DriveEntry]) -> dict[str, list[dict]]:
     groups: dict[str, list[dict]] = {}
     for e in entries:
@@ -334,19 +360,15 @@ def run(manifest, out, client=None, *, options: dict | None = None, online_optio
                             "workers": len(client.scheduler_info()["workers"])}
             results = _run_dask(client, groups, options, online_options, bar)
         else:
-            from dask.distributed import Client, LocalCluster
+            from dask.distributed import Client
             if scheduler:
                 with Client(scheduler) as c:
                     cluster_info = {"engine": "dask", "scheduler": scheduler,
                                     "workers": len(c.scheduler_info()["workers"])}
                     results = _run_dask(c, groups, options, online_options, bar)
             else:
-                n = int(workers) if workers else (os.cpu_count() or 1)
-                if n < 1:
-                    raise ConfigurationError(f"workers must be at least 1, got {workers}")
-                with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None) as lc, \
-                        Client(lc) as c:
-                    cluster_info = {"engine": "dask", "scheduler": "LocalCluster", "workers": n}
+                with local_cluster(workers) as lc, Client(lc) as c:
+                    cluster_info = {"engine": "dask", "scheduler": "LocalCluster", "workers": len(lc.workers)}
                     results = _run_dask(c, groups, options, online_options, bar)
     wall = time.perf_counter() - t0
     return _write(out, manifest, groups, results, options, cluster_info, wall, figure)

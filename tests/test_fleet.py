@@ -25,10 +25,20 @@ FAST = {"regressors": "paper", "training": "one-step"}
 
 @pytest.fixture(scope="module")
 def client():
-    """A real cluster: two worker processes (no dashboard, loopback only)."""
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  host="127.0.0.1") as cluster, distributed.Client(cluster) as c:
+    """A real cluster: two worker processes (no dashboard, loopback only), as ``online-lmn fleet`` starts it."""
+    from online_lmn.fleet import local_cluster
+    with local_cluster(2) as cluster, distributed.Client(cluster) as c:
         yield c
+
+
+def test_the_local_cluster_workers_get_the_fleet_settings(client):
+    def probe():
+        import os
+
+        import dask
+        return dask.config.get("distributed.worker.profile.enabled"), "MALLOC_TRIM_THRESHOLD_" in os.environ, \
+            os.environ.get("OPENBLAS_NUM_THREADS")
+    assert set(client.run(probe).values()) == {(False, False, "1")}
 
 
 @pytest.fixture(scope="module")

@@ -42,6 +42,10 @@ def add_fit_arguments(p) -> None:
     p.add_argument("--max-leaves", type=int, default=15, help="largest number of local models per output (default 15)")
     p.add_argument("--criterion", choices=["validation", "aicc", "max_leaves"], default="validation",
                    help="how the size is chosen: hold-out validation (default), AICc, or always max-leaves")
+    p.add_argument("--patience", type=int, default=3,
+                   help="divisions without improvement of the hold-out score before growing stops (default 3; "
+                        "a noisy hold-out may plateau longer: 5 grows the extended yaw-rate network to 9 leaves "
+                        "with one-step training)")
     p.add_argument("--smoothness", type=float, default=0.25,
                    help="split transition width relative to the new region (default 0.25)")
     p.add_argument("--validation-fraction", type=float, default=0.2,
@@ -53,7 +57,7 @@ def fit_options(args) -> dict:
     options (small and JSON-able: a fleet sends them to its workers)."""
     return {"regressors": load_regressors(args.regressors), "drive": args.drive, "training": args.training,
             "partition": args.partition, "divisions": args.divisions, "max_leaves": args.max_leaves,
-            "criterion": args.criterion, "smoothness": args.smoothness,
+            "criterion": args.criterion, "smoothness": args.smoothness, "patience": args.patience,
             "validation_fraction": args.validation_fraction}
 
 
