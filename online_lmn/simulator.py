@@ -221,7 +221,7 @@ def _derivatives(p: VehicleParameters, mu: float, fz, pos_x, pos_y, state, slip,
 
 
 def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
-             params: VehicleParameters | str | None = None, noise: bool = True) -> pd.DataFrame:
+             params: VehicleParameters | str | None = None, noise: bool = True, progress=None) -> pd.DataFrame:
     """Simulate a drive sampled at 10 Hz.
 
     Parameters
@@ -236,6 +236,8 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
         The vehicle, or the name of one of :data:`VEHICLES`; Volvo-V70-like by default.
     noise : bool
         Add sensor noise (:data:`NOISE_STD`) to the measured outputs.
+    progress : callable(k), optional
+        Called with the number of samples done, every 1000 samples (a long drive takes a while: about 8 ms each).
 
     Returns
     -------
@@ -313,6 +315,8 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
             slip = (s_f + d_l, s_f + d_r, s_r + d_l, s_r + d_r)
         if k % SUBSTEPS == 0:
             i = k // SUBSTEPS
+            if progress is not None and i % 1000 == 0:
+                progress(i)
             # the sample of tick i: inputs as applied now, outputs measured now
             _, ay = _derivatives(p, mu_fine[k], fz, pos_x, pos_y, state, slip, delta[k])
             out[i] = (t_fine[k], slip[0], slip[1], delta[k], state[0], ay, state[2], slip[2], slip[3])

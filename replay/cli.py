@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "default as a likely unit mix-up; values beyond the DBC's ranges are clamped and counted)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    from online_lmn import __version__
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     return p
 
 

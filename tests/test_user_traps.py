@@ -340,3 +340,50 @@ def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_pa
     out = json.loads(capsys.readouterr().out)
     assert set(out["frames"]) == set(st["frames"]) and out["frames"]["lost"] == st["frames"]["lost"]
     assert set(out["ticks"]) == set(st["ticks"])
+
+
+# ---------------------------------------------------------------- rough edges
+def test_debug_after_the_subcommand_version_help_and_progress(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from online_lmn.cli import build_parser
+    from online_lmn.simulator import simulate
+    bad = tmp_path / "x.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert main(["evaluate", str(bad), str(bad)]) == 2  # an error line without --debug
+    from online_lmn.exceptions import LMNError
+    with pytest.raises(LMNError):
+        main(["evaluate", str(bad), str(bad), "--debug"])  # ... and the traceback with it, after the subcommand
+    res = subprocess.run([sys.executable, "-m", "replay", "--version"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stdout.startswith("lmn-replay 0.")
+    demo_help = build_parser()._subparsers._group_actions[0].choices["demo"].format_help()
+    assert "70 % train" in demo_help and "%%" not in demo_help
+    seen = []
+    simulate(2100, seed=1, progress=seen.append)
+    assert seen == [0, 1000, 2000]
+
+
+def test_the_service_reports_status_while_serving(files):
+    import threading
+
+    import can
+
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    from online_lmn.canbus.service import IdentifierService
+    from online_lmn.online import OnlineIdentifier
+    codec = LMNCodec()
+    service = IdentifierService(OnlineIdentifier(VehicleIdentifier.load(files / "model.json")),
+                                load_signal_map("identity"), codec.db, codec)
+    lines = []
+    with can.Bus(interface="virtual", channel="status", preserve_timestamps=True) as rx, \
+            can.Bus(interface="virtual", channel="status") as tx:
+        th = threading.Thread(target=service.serve, args=(rx,),
+                              kwargs={"max_ticks": 30, "status": lines.append, "status_interval": 0.0})
+        th.start()
+        for f in drive_frames(pd.read_csv(files / "drive.csv").iloc[:31], LMNCodec()):
+            tx.send(f)
+        th.join(timeout=30)
+    assert lines and lines[-1]["ticks_processed"] >= 1 and "frames" in lines[-1]
+    assert set(service.last_modes) == {"vx", "ay", "yaw_rate"}

@@ -83,10 +83,12 @@ class IdentifierService:
         self._sigma = {o: math.sqrt(v) for o, v in online.noise_var.items()}
         self._leaf_updates = online.counters_["leaf_updates"]
         self._stop = threading.Event()
+        self.last_modes: dict[str, str] = {}  #: each output's mode at the last tick
 
     # ------------------------------------------------------------------ one tick
     def _on_tick(self, tick: Tick) -> None:
         est = self.online.step(tick.sample)
+        self.last_modes = {o: e.mode for o, e in est.items()}
         self.counters["ticks_processed"] += 1
         if self.bus is not None:
             self._publish(tick, est)
@@ -133,13 +135,14 @@ class IdentifierService:
         self.adapter.finish()
 
     def serve(self, bus, *, state_interval: float = 30.0, max_ticks: int | None = None, ready=None,
-              warn_after: float = 5.0, where: str = "the bus") -> None:
+              warn_after: float = 5.0, where: str = "the bus", status=None, status_interval: float = 1.0) -> None:
         """Listen on ``bus`` (a python-can ``Notifier`` thread) until :meth:`stop` or ``max_ticks`` ticks; flush
         cycles whose deadline passed on a silent bus; save the state every ``state_interval`` s and at the end.
         Warns (once each) when no frame has arrived after ``warn_after`` s, and when frames arrive but none
-        decodes (the wrong bus, DBC, map or frame ids)."""
+        decodes (the wrong bus, DBC, map or frame ids). ``status(stats)`` is called every ``status_interval`` s (a
+        terminal's status line)."""
         notifier = can.Notifier(bus, [self.adapter], timeout=0.05)
-        last_save = t_start = time.monotonic()
+        last_save = t_start = last_status = time.monotonic()
         warned = set()
         if ready is not None:
             ready()
@@ -147,6 +150,9 @@ class IdentifierService:
             while not self._stop.wait(0.02):
                 self.adapter.flush()
                 st = self.adapter.stats
+                if status is not None and time.monotonic() - last_status >= status_interval:
+                    last_status = time.monotonic()
+                    status(self.stats())
                 if time.monotonic() - t_start >= warn_after:
                     if st["frames"] == 0 and "silent" not in warned:
                         warned.add("silent")

@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in _subcommands():
         module.add_subparser(subparsers)
+    for sub in subparsers.choices.values():  # --debug before or after the subcommand
+        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                         help="show tracebacks on errors")
     return parser
 
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("demo", help="reproduce the paper's study on the embedded default data",
-                              description="LMN (HBT) vs linear ARX vs MLP on the default drive: first 70 %% train, "
-                                          "last 30 %% test, both regressor presets, one-step, virtual-sensor and "
+                              description="LMN (HBT) vs linear ARX vs MLP on the default drive: first 70 % train, "
+                                          "last 30 % test, both regressor presets, one-step, virtual-sensor and "
                                           "simulation mode; the virtual sensors against the single-track model.")
     p.add_argument("--out", default="lmn-demo", help="output folder for figures and report.json (default ./lmn-demo)")
     p.add_argument("--no-mlp", action="store_true", help="skip the MLP baseline (no scikit-learn needed)")

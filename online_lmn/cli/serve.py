@@ -80,9 +80,16 @@ def run(args) -> int:
     def ready():
         print(f"serving on {args.interface} channel {args.channel} (from {args.bus_source}; {smap.name} map, "
               f"{'resumed from ' + args.state if resumed else 'fresh state'})", file=sys.stderr, flush=True)
+    def status(st):  # candump-style: one rewritten line on a terminal
+        modes = "  ".join(f"{o} {m}" for o, m in service.last_modes.items())
+        sys.stderr.write(f"\rticks {st['ticks_processed']}  estimates {st['estimates_published']}  frames "
+                         f"{st['frames']['frames']}  rejected {st['frames']['rejected_total']}  lost "
+                         f"{st['frames']['lost']}  {modes}   ")
+        sys.stderr.flush()
     try:
         service.serve(bus, state_interval=args.state_interval, max_ticks=args.max_ticks, ready=ready,
-                      warn_after=args.warn_after, where=f"{args.interface} channel {args.channel}")
+                      warn_after=args.warn_after, where=f"{args.interface} channel {args.channel}",
+                      status=status if sys.stderr.isatty() and not args.quiet else None)
     finally:
         for s, h in old.items():
             signal.signal(s, h)

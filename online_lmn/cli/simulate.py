@@ -26,8 +26,11 @@ def run(args) -> int:
     from ..simulator import SCENARIOS, simulate
     from .paths import check_outputs
     check_outputs({}, {"-o": args.output})
-    df = simulate(args.samples, seed=args.seed, scenario=args.scenario, params=args.vehicle,
-                  noise=not args.no_noise)
+    from .progress import Progress
+    with Progress(args.samples, "simulate") as bar:
+        df = simulate(args.samples, seed=args.seed, scenario=args.scenario, params=args.vehicle,
+                      noise=not args.no_noise, progress=bar.update)
+        bar.update(args.samples)
     write_drive_csv(df, args.output)
     meta = {"rows": len(df), "vehicle_name": args.vehicle, "scenario": args.scenario,
             "description": SCENARIOS[args.scenario].description, **df.attrs}
