@@ -66,6 +66,7 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
     if not isinstance(df, pd.DataFrame):
         raise DataValidationError(f"{source}: expected a pandas DataFrame, got {type(df).__name__}")
     source = df.attrs.get("source") or source  # a table read from a file names the file
+    tolerance = max(tolerance, float(df.attrs.get("time_tolerance", 0.0)))  # as accepted when it was read
     in_file = "source" in df.attrs
 
     def at(row: int) -> str:  # rows count from 0; in a CSV file that is line row + 2 (after the header)
@@ -120,7 +121,8 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
             raise DataValidationError(
                 f"{source}: column 't', {at(row)}: the sample period must be uniform {period} s "
                 f"({1 / period:g} Hz); measured median period {measured:.6g} s, step at row {row} is "
-                f"{dt[row - 1]:.6g} s. Resample the drive to {1 / period:g} Hz first")
+                f"{dt[row - 1]:.6g} s. Resample the drive to {1 / period:g} Hz first, or accept the jitter: "
+                f"--time-tolerance (a share of the period; now {tolerance:g})")
     return out
 
 
@@ -132,6 +134,8 @@ def read_drive_csv(path, allow_implausible: bool = False, **kwargs) -> pd.DataFr
     except (OSError, ValueError, pd.errors.ParserError) as err:
         raise DataValidationError(f"{path}: cannot read CSV: {err}") from err
     df.attrs["source"] = str(path)
+    if "tolerance" in kwargs:
+        df.attrs["time_tolerance"] = float(kwargs["tolerance"])
     if allow_implausible:
         df.attrs["allow_implausible"] = True
     return validate_drive(df, **kwargs)

@@ -387,3 +387,29 @@ def test_the_service_reports_status_while_serving(files):
         th.join(timeout=30)
     assert lines and lines[-1]["ticks_processed"] >= 1 and "frames" in lines[-1]
     assert set(service.last_modes) == {"vx", "ay", "yaw_rate"}
+
+
+def test_an_interrupted_demo_leaves_its_folder_as_it_was(tmp_path, monkeypatch, capsys):
+    import online_lmn.cli.demo as demo
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier")
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(demo, "offline_section", interrupted)
+    assert main(["demo", "--out", str(out)]) == 130
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]  # no partial files, no temporary folder
+    assert "nothing was written" in capsys.readouterr().err
+
+
+def test_timestamp_jitter_can_be_accepted(files, tmp_path, capsys):
+    df = pd.read_csv(files / "drive.csv")
+    jitter = np.random.default_rng(1).uniform(-0.002, 0.002, len(df))
+    df["t"] = df["t"] + jitter  # 2 ms of jitter, as a logger's timestamps have
+    write_drive_csv(df, tmp_path / "jit.csv")
+    assert main(["fit", str(tmp_path / "jit.csv"), "-o", str(tmp_path / "m.json"), "--training", "one-step"]) == 2
+    assert "--time-tolerance" in capsys.readouterr().err
+    assert main(["fit", str(tmp_path / "jit.csv"), "-o", str(tmp_path / "m.json"), "--training", "one-step",
+                 "--time-tolerance", "0.05"]) == 0
+    assert main(["evaluate", str(tmp_path / "m.json"), str(tmp_path / "jit.csv"), "--time-tolerance", "0.05"]) == 0

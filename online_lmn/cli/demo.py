@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -136,16 +138,35 @@ def bus_section(study, bar):
 
 
 def run(args) -> int:
-    from ..datasets import load_default_dataset
-    from ..report import jsonable_results, plot_drift, plot_paper_figures, plot_virtual_sensor
+    import shutil
+    import tempfile
+
+    from .paths import check_outputs
     from .progress import Progress
 
     t_start = time.perf_counter()
     bar = Progress(label="demo")
-    from .paths import check_outputs
-    out = Path(args.out)
-    check_outputs({}, {}, folders={"--out": out})
-    out.mkdir(exist_ok=True)
+    final = Path(args.out)
+    check_outputs({}, {}, folders={"--out": final})
+    final.mkdir(exist_ok=True)
+    # everything is written into a temporary folder beside it and moved in at the end: an interrupted or failed
+    # demo leaves the output folder as it was, never half-written
+    out = Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-", dir=final))
+    try:
+        _run(args, final, out, t_start, bar)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        print(f"demo did not finish: nothing was written to {final}/", file=sys.stderr)
+        raise
+    for f in sorted(out.iterdir()):
+        os.replace(f, final / f.name)
+    out.rmdir()
+    return 0
+
+
+def _run(args, final: Path, out: Path, t_start: float, bar) -> None:
+    from ..datasets import load_default_dataset
+    from ..report import jsonable_results, plot_drift, plot_paper_figures, plot_virtual_sensor
     df = load_default_dataset()
     bar.step(f"default data set: {len(df)} rows at 10 Hz ({df.attrs.get('generator', '')})")
     study, checks = offline_section(df, not args.no_mlp, bar)
@@ -158,9 +179,9 @@ def run(args) -> int:
     figures = []
     if not args.no_figures:
         bar.step("writing figures")
-        figures = [str(p) for p in plot_paper_figures(study, out)]
-        figures += [str(plot_drift(d, out)) for d in drifts.values()]
-        figures.append(str(plot_virtual_sensor(study, out)))
+        figures = [Path(p).name for p in plot_paper_figures(study, out)]
+        figures += [Path(plot_drift(d, out)).name for d in drifts.values()]
+        figures.append(Path(plot_virtual_sensor(study, out)).name)
     report = {"data": {"rows": len(df), "noise_std": df.attrs["noise_std"], "generator": df.attrs.get("generator")},
               "protocol": {"train_fraction": 0.7, "train_rows": len(study["train"]), "test_rows": len(study["test"])},
               "offline": jsonable_results(study["results"]),
@@ -176,5 +197,5 @@ def run(args) -> int:
         models["LMN"].save(out / f"model_{preset}_one_step.json")
     study["single_track"]["model"].save(out / "model_single_track.json")
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
-    print(f"\nwrote {len(figures)} figures, models and report.json to {out}/ in {time.perf_counter() - t_start:.1f} s")
-    return 0
+    print(f"\nwrote {len(figures)} figures, models and report.json to {final}/ in "
+          f"{time.perf_counter() - t_start:.1f} s")

@@ -28,6 +28,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--predictions", metavar="PRED.csv",
                    help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
                         "mode each output's column holds its own run")
+    p.add_argument("--time-tolerance", type=float, default=0.01, metavar="FRACTION",
+                   help="accepted deviation of each time step from 0.1 s, as a share of it (default 0.01: 1 ms; "
+                        "e.g. 0.05 for a log with 5 ms timestamp jitter)")
     p.add_argument("--allow-implausible", action="store_true",
                    help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
                         "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
@@ -81,7 +84,8 @@ def run(args) -> int:
     model = load_model(args.model)
     mode = _check(args, model)
     start = getattr(model, "max_lag_", getattr(model, "warmup", 0))  # initial conditions (LMN) or warm-up (ST)
-    rows = {"allow_implausible": args.allow_implausible, "min_rows": start + MIN_SCORED_ROWS,
+    rows = {"allow_implausible": args.allow_implausible, "tolerance": args.time_tolerance,
+            "min_rows": start + MIN_SCORED_ROWS,
             "needed_for": f"{start} of initial conditions and {MIN_SCORED_ROWS} to score"}
     extra = {}
     if args.online:

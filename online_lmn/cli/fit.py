@@ -18,6 +18,9 @@ def add_subparser(subparsers) -> None:
                    help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
                         "output error, the baseline for ay and yaw rate")
     add_fit_arguments(p)
+    p.add_argument("--time-tolerance", type=float, default=0.01, metavar="FRACTION",
+                   help="accepted deviation of each time step from 0.1 s, as a share of it (default 0.01: 1 ms; "
+                        "e.g. 0.05 for a log with 5 ms timestamp jitter)")
     p.add_argument("--allow-implausible", action="store_true",
                    help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
                         "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
@@ -88,7 +91,8 @@ def run(args) -> int:
         from ..singletrack import COLUMNS, SingleTrack
         if len(args.data) != 1:
             raise ConfigurationError(f"--model single-track fits one drive, got {len(args.data)} files")
-        df = read_drive_csv(args.data[0], columns=COLUMNS, allow_implausible=args.allow_implausible)
+        df = read_drive_csv(args.data[0], columns=COLUMNS, allow_implausible=args.allow_implausible,
+                            tolerance=args.time_tolerance)
         st = SingleTrack().fit(df)
         st.save(args.output)
         print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}))
@@ -97,7 +101,8 @@ def run(args) -> int:
     from ..regressors import resolve_regressors, signals_used
     options = fit_options(args)
     columns = ("t",) + signals_used(resolve_regressors(options["regressors"], args.drive))
-    drives = [read_drive_csv(path, columns=columns, allow_implausible=args.allow_implausible) for path in args.data]
+    drives = [read_drive_csv(path, columns=columns, allow_implausible=args.allow_implausible,
+                             tolerance=args.time_tolerance) for path in args.data]
     bar = Progress(label="fit")
     ident = VehicleIdentifier(**options)
     ident.fit(drives if len(drives) > 1 else drives[0], progress=lambda name: bar.step(f"fitted {name}"))
