@@ -7,6 +7,7 @@ import sys
 
 
 def add_subparser(subparsers) -> None:
+    from .fit import add_data_arguments
     p = subparsers.add_parser("evaluate", help="score a model on a drive CSV",
                               description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
                                           "|estimate| and how many estimates were saturated to the plausibility "
@@ -28,13 +29,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--predictions", metavar="PRED.csv",
                    help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
                         "mode each output's column holds its own run")
-    p.add_argument("--time-tolerance", type=float, default=0.01, metavar="FRACTION",
-                   help="accepted deviation of each time step from 0.1 s, as a share of it (default 0.01: 1 ms; "
-                        "e.g. 0.05 for a log with 5 ms timestamp jitter)")
-    p.add_argument("--allow-implausible", action="store_true",
-                   help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
-                        "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
-                        "as a likely unit mix-up")
+    add_data_arguments(p)
     p.set_defaults(func=run)
 
 

@@ -18,6 +18,12 @@ def add_subparser(subparsers) -> None:
                    help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
                         "output error, the baseline for ay and yaw rate")
     add_fit_arguments(p)
+    add_data_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_data_arguments(p) -> None:
+    """How strictly drive CSVs are read (``fit`` and ``evaluate``)."""
     p.add_argument("--time-tolerance", type=float, default=0.01, metavar="FRACTION",
                    help="accepted deviation of each time step from 0.1 s, as a share of it (default 0.01: 1 ms; "
                         "e.g. 0.05 for a log with 5 ms timestamp jitter)")
@@ -25,7 +31,6 @@ def add_subparser(subparsers) -> None:
                    help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
                         "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
                         "as a likely unit mix-up")
-    p.set_defaults(func=run)
 
 
 def add_fit_arguments(p) -> None:
