@@ -110,19 +110,29 @@ def plot_paper_figures(study: dict, out_dir, preset: str = "paper", mode: str = 
     number = 6
     for out in OUTPUTS:
         for kind in ("estimate", "error"):
-            fig, ax = plt.subplots(figsize=(10, 3.6))
-            if kind == "estimate":
+            if kind == "estimate":  # the estimates sit on the measurement: their error below, on its own scale
+                fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(10, 5.4), sharex=True,
+                                                 gridspec_kw={"height_ratios": [2, 1]})
                 ax.plot(test["t"], test[out], color="k", lw=0.8, label="measured")
+            else:
+                fig, ax = plt.subplots(figsize=(10, 3.6))
+                ax_err = None
             for name, color in (("LMN", "tab:blue"), ("MLP", "tab:red")):
                 if name not in preds:
                     continue
                 est = preds[name][mode][out]
                 y = est if kind == "estimate" else test[out] - est
-                ax.plot(test["t"], y, color=color, lw=0.8, label=name)
+                ax.plot(test["t"], y, color=color, lw=0.8, alpha=0.8, label=name)
+                if ax_err is not None:
+                    ax_err.plot(test["t"], test[out] - est, color=color, lw=0.6, alpha=0.7, label=name)
             ax.set_ylabel(f"{out} {'' if kind == 'estimate' else 'error '}[{UNITS[out]}]")
-            ax.set_xlabel("t [s]")
-            ax.grid(alpha=0.3)
-            ax.legend(loc="upper right")
+            for a in (ax, ax_err):
+                if a is not None:
+                    a.grid(alpha=0.3)
+                    a.legend(loc="upper right", fontsize=8)
+            if ax_err is not None:
+                ax_err.set_ylabel(f"error [{UNITS[out]}]")
+            (ax_err or ax).set_xlabel("t [s]")
             ax.set_title(f"Fig. {number}: {out}, {'estimated vs actual' if kind == 'estimate' else 'estimation error'}"
                          f" ({preset} regressors, {mode}, test data)")
             fig.tight_layout()
@@ -209,11 +219,11 @@ def plot_drift(study: dict, out_dir) -> Path:
     fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
     axes[0].plot(run["t"], run["mu"], color="k")
     axes[0].set_ylabel("mu [1]")
-    axes[0].set_title(f"Drift: friction drop at t = {run['t'].iloc[study['drop_row']]:.0f} s; offline vs online "
-                      f"({study['preset']} regressors)")
-    for ax, out in zip(axes[1:], OUTPUTS):
-        ax.plot(run["t"], run[out] - off[out], color="tab:red", lw=0.6, label="offline error")
-        ax.plot(run["t"], run[out] - on[out], color="tab:blue", lw=0.6, label="online error")
+    axes[0].set_title(f"Fig. 12: friction drop at t = {run['t'].iloc[study['drop_row']]:.0f} s; offline vs online "
+                      f"estimation error ({study['preset']} regressors)")
+    for ax, out in zip(axes[1:], OUTPUTS):  # translucent, the offline error on top: neither hides the other
+        ax.plot(run["t"], run[out] - on[out], color="tab:blue", lw=0.6, alpha=0.7, label="online error")
+        ax.plot(run["t"], run[out] - off[out], color="tab:red", lw=0.6, alpha=0.55, label="offline error")
         ax.axvline(run["t"].iloc[study["drop_row"]], color="k", ls="--", lw=0.8)
         ax.set_ylabel(f"{out} error [{UNITS[out]}]")
         ax.grid(alpha=0.3)
