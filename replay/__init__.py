@@ -3,4 +3,6 @@ parts: ``can.LogReader`` reads the log, ``can.MessageSync`` paces it, a ``can.Bu
 
 from .daemon import ReplayDaemon, load_source
 
+__online_lmn__ = True  # marks this ``replay`` as online_lmn's (PyPI has an unrelated one): lmn-replay checks it
+
 __all__ = ["ReplayDaemon", "load_source"]

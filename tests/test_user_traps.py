@@ -413,3 +413,18 @@ def test_timestamp_jitter_can_be_accepted(files, tmp_path, capsys):
     assert main(["fit", str(tmp_path / "jit.csv"), "-o", str(tmp_path / "m.json"), "--training", "one-step",
                  "--time-tolerance", "0.05"]) == 0
     assert main(["evaluate", str(tmp_path / "m.json"), str(tmp_path / "jit.csv"), "--time-tolerance", "0.05"]) == 0
+
+
+def test_a_foreign_replay_package_gets_a_clear_message(tmp_path):
+    import subprocess
+    import sys
+    foreign = tmp_path / "replay"
+    foreign.mkdir()
+    (foreign / "__init__.py").write_text("VERSION = 'someone else'\n")
+    code = "import sys; from online_lmn.cli.replay_entry import main; sys.exit(main(['--version']))"
+    env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env,
+                         cwd=str(tmp_path))
+    assert res.returncode == 2 and "is not online_lmn's replay daemon" in res.stderr and "Traceback" not in res.stderr
+    ours = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert ours.returncode == 0 and ours.stdout.startswith("lmn-replay")
