@@ -17,7 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lmn-replay", description="Replay a CAN log or a drive CSV onto a CAN bus.")
     p.add_argument("source", help="CAN log (asc, blf, log, csv, trc, .gz) or a drive CSV in online_lmn's schema")
     add_bus_arguments(p)
-    p.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice real time; 0 = no pacing)")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="speed factor (default 1: real time; 2 = twice real time; 0 = no pacing, which loses frames "
+                        "on udp_multicast: up to 200 loses none here, see bench/udp_rate.py)")
     p.add_argument("--loop", action="store_true", help="repeat the source until stopped")
     p.add_argument("--dbc", help="DBC to encode a drive CSV (default: online_lmn's vehicle_dynamics.dbc)")
     p.add_argument("--map", help="signal map whose [frame_ids] place our messages (drive CSV only)")
