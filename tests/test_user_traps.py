@@ -428,3 +428,29 @@ def test_a_foreign_replay_package_gets_a_clear_message(tmp_path):
     assert res.returncode == 2 and "is not online_lmn's replay daemon" in res.stderr and "Traceback" not in res.stderr
     ours = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert ours.returncode == 0 and ours.stdout.startswith("lmn-replay")
+
+
+def test_serve_warns_when_frames_arrive_but_none_decodes(files, caplog):
+    import threading
+    import time as _time
+
+    import can
+
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.service import IdentifierService
+    from online_lmn.online import OnlineIdentifier
+    codec = LMNCodec()
+    service = IdentifierService(OnlineIdentifier(VehicleIdentifier.load(files / "model.json")),
+                                load_signal_map("identity"), codec.db, codec)
+    with can.Bus(interface="virtual", channel="undecoded") as rx, \
+            can.Bus(interface="virtual", channel="undecoded") as tx:
+        th = threading.Thread(target=service.serve, args=(rx,), kwargs={"warn_after": 0.2, "where": "test bus"})
+        th.start()
+        for k in range(40):  # a car's frames on ids our map does not read
+            tx.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
+        deadline = _time.monotonic() + 10
+        while "none decoded" not in caplog.text and _time.monotonic() < deadline:
+            _time.sleep(0.05)
+        service.stop()
+        th.join(timeout=10)
+    assert "40 frames received on test bus, none decoded (40 of unknown ids" in caplog.text
