@@ -1,0 +1,167 @@
+"""Frames to our signals' values: every configured frame id precompiled once, each frame checked and decoded.
+
+:meth:`FrameDecoder.decode` returns one of
+
+- ``"unknown"``, ``"own"`` (our own estimate / status frames, which ``udp_multicast`` echoes back), ``"not_data"``
+  (error and remote frames): ignored, counted by the caller;
+- :class:`Rejected`: the reason (:data:`REJECT_REASONS`) and a line for the log;
+- :class:`Decoded`: the message's values in our units.
+
+Checks, in this order (a corrupt frame's counter and values mean nothing): length; CRC (our E2E messages); decoding;
+the alive counter (AUTOSAR E2E profile 1, :func:`~online_lmn.canbus.e2e.counter_check`); the DBC's ranges; the
+map's plausible ranges. The only state is each E2E message's last counter. No I/O, no logging, no locks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .database import message_cycle_time, signal_timeout
+from .e2e import counter_check, e2e_crc
+
+__all__ = ["FrameDecoder", "Decoded", "Rejected", "REJECT_REASONS", "IGNORED"]
+
+REJECT_REASONS = ("length", "decode", "range", "counter", "duplicate", "crc")
+IGNORED = ("unknown", "own", "not_data")
+
+
+@dataclass(frozen=True)
+class Rejected:
+    reason: str  #: one of REJECT_REASONS
+    detail: str
+    lost: int = 0  #: frames missing before this one (a counter jump beyond the tolerated step)
+
+
+@dataclass(frozen=True)
+class Decoded:
+    message: str
+    values: dict  #: our signal -> value in our units (NaN: marked invalid by its validity bit)
+    counter: int | None  #: the alive counter (E2E messages)
+    lost: int = 0  #: frames missing before this one, within the tolerated counter step
+
+
+class _Handler:
+    """Everything about one configured frame id, precompiled."""
+
+    __slots__ = ("name", "message", "length", "sources", "slip", "checks", "e2e", "data_id", "decode")
+
+    def __init__(self, name, message, sources, slip, e2e, data_id, check_ranges=True):
+        self.name = name
+        self.message = message
+        self.length = message.length
+        self.sources = sources
+        self.slip = slip
+        self.e2e = e2e
+        self.data_id = data_id
+        used = set()
+        for s in sources:
+            used |= set(s.signals)
+        if slip is not None:
+            used |= {slip.fl, slip.fr, slip.rl, slip.rr}
+        self.checks = []
+        for sig in message.signals if check_ranges else ():
+            if sig.name not in used:
+                continue
+            lo, hi = sig.minimum, sig.maximum
+            if lo is None or hi is None or (lo == 0 and hi == 0) or lo >= hi:
+                continue  # no usable range in the DBC
+            tol = abs(sig.scale) / 2
+            self.checks.append((sig.name, lo - tol, hi + tol))
+        self.decode = message.decode
+
+
+class FrameDecoder:
+    """The frames a signal map reads from a DBC (see the module docstring).
+
+    Parameters
+    ----------
+    signal_map : SignalMap
+    db : cantools Database
+        The DBC the map reads (checked against the map: every message and signal must exist).
+    codec : LMNCodec, optional
+        Our own messages' codec: their frame ids, data IDs and E2E protection, and our output frames' ids.
+    tick_period : float
+        The fallback of a signal's timeout and cycle time when the DBC gives none.
+    """
+
+    def __init__(self, signal_map, db, codec=None, tick_period: float = 0.1):
+        signal_map.check_against(db)
+        self.max_delta_counter = signal_map.max_delta_counter
+        remap = dict(signal_map.frame_ids)
+        self.handlers: dict[int, _Handler] = {}
+        self.timeout: dict[str, float] = {}  #: our signal -> seconds without a fresh value before it is stale
+        self.cycle_time: dict[str, float] = {}  #: our signal -> its message's cycle time
+        for msg_name in sorted(signal_map.messages):
+            msg = db.get_message_by_name(msg_name)
+            ours = codec is not None and msg_name in codec.messages
+            fid = codec.frame_id[msg_name] if ours else int(remap.get(msg_name, msg.frame_id))
+            sources = [s for s in signal_map.sources.values() if s.message == msg_name]
+            slip = signal_map.slip if signal_map.slip is not None and signal_map.slip.message == msg_name else None
+            e2e = ours and any(s.name == "CRC" for s in msg.signals)
+            self.handlers[fid] = _Handler(msg_name, msg, sources, slip, e2e,
+                                          codec.data_id[msg_name] if ours else None, signal_map.check_ranges)
+            cycle = message_cycle_time(msg) or tick_period
+            for s in sources:
+                self.timeout[s.name] = signal_timeout(msg, s.signals[0], tick_period)
+                self.cycle_time[s.name] = cycle
+            if slip is not None:
+                for name in ("slip_fl", "slip_fr"):
+                    self.timeout[name] = signal_timeout(msg, slip.fl, tick_period)
+                    self.cycle_time[name] = cycle
+        own = frozenset(codec.frame_id[n] for n in ("LMN_ESTIMATE", "LMN_STATUS")) if codec else frozenset()
+        self.own_ids = own - set(self.handlers)
+        self.messages = frozenset(h.name for h in self.handlers.values())
+        self.without_counters = sorted(h.name for h in self.handlers.values() if not h.e2e)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last alive counters (a new drive)."""
+        self._last_counter: dict[str, int | None] = {h.name: None for h in self.handlers.values()}
+
+    def decode(self, msg):
+        """``"unknown"`` / ``"own"`` / ``"not_data"``, a :class:`Rejected` or a :class:`Decoded`."""
+        fid = msg.arbitration_id
+        h = self.handlers.get(fid)
+        if h is None or msg.is_extended_id:
+            return "own" if fid in self.own_ids else "unknown"
+        if msg.is_error_frame or msg.is_remote_frame:
+            return "not_data"
+        data = msg.data
+        if len(data) != h.length:
+            return Rejected("length", f"{h.name} (0x{fid:X}): {len(data)} bytes, the DBC says {h.length}")
+        if h.e2e and data[7] != e2e_crc(h.data_id, data):
+            return Rejected("crc", f"{h.name} (0x{fid:X}): CRC 0x{data[7]:02X} wrong")
+        try:
+            decoded = h.decode(data, decode_choices=False)
+        except Exception as exc:  # cantools raises several types on bad payloads
+            return Rejected("decode", f"{h.name} (0x{fid:X}): {exc}")
+        counter, lost = None, 0
+        if h.e2e:
+            counter = int(decoded["COUNTER"])
+            previous = self._last_counter[h.name]
+            status, lost = counter_check(previous, counter, self.max_delta_counter)
+            if status == "repeated":  # a duplicate: not new data (the sequence stays where it was)
+                return Rejected("duplicate", f"{h.name} (0x{fid:X}): counter {counter} repeated")
+            self._last_counter[h.name] = counter
+            if status == "wrong_sequence":
+                return Rejected("counter", f"{h.name} (0x{fid:X}): counter {previous} -> {counter}, beyond the "
+                                           f"tolerated step {self.max_delta_counter}", lost)
+        for name, lo, hi in h.checks:
+            v = decoded[name]
+            if not lo <= v <= hi:
+                return Rejected("range", f"{h.name}.{name} = {v} outside [{lo:g}, {hi:g}]", lost)
+        values = {}
+        for src in h.sources:
+            v = src.value(decoded)
+            if not src.lo <= v <= src.hi and not math.isnan(v):  # NaN: marked invalid by its validity bit
+                return Rejected("range", f"{h.name}: {src.name} = {v:g} outside [{src.lo:g}, {src.hi:g}]", lost)
+            values[src.name] = v
+        if h.slip is not None:
+            fl, fr = h.slip.values(decoded)
+            for name, v in (("slip_fl", fl), ("slip_fr", fr)):
+                if not h.slip.lo <= v <= h.slip.hi:
+                    return Rejected("range", f"{h.name}: {name} = {v:g} outside [{h.slip.lo:g}, {h.slip.hi:g}]",
+                                    lost)
+                values[name] = v
+        return Decoded(h.name, values, counter, lost)

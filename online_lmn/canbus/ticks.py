@@ -1,0 +1,156 @@
+"""Decoded frames to 10 Hz ticks, two ways (the signal map's ``timing``); see :mod:`online_lmn.canbus.adapter`.
+
+:class:`CycleAssembler` (``cycle``, our DBC): a tick is one alive-counter cycle; staleness counts cycles.
+:class:`GridAssembler` (``resample``, a car's DBC): ticks on a 100 ms grid of frame time; staleness counts seconds.
+
+Both call ``emit(t, sample, stale, complete, counter)`` for every tick, in order. A signal without a fresh value is
+held until its timeout, then stale (NaN in the sample, named in ``stale``). No I/O, no locks: the adapter holds
+the lock around every call.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from .e2e import COUNTER_MODULO
+
+__all__ = ["CycleAssembler", "GridAssembler"]
+
+
+class _Cycle:
+    __slots__ = ("counter", "t", "wall", "frames")
+
+    def __init__(self, counter, t, wall):
+        self.counter, self.t, self.wall, self.frames = counter, t, wall, {}
+
+
+class CycleAssembler:
+    """A tick per cycle: complete when every required message with the cycle's counter value has arrived, emitted
+    then; an incomplete one when a newer cycle completes, when a frame two or more cycles newer arrives, or when
+    its wall-clock deadline passes (:meth:`flush`, for a silent bus)."""
+
+    def __init__(self, signals, required, timeout: dict, cycle_time: dict, wall_deadline: float, emit):
+        self.signals, self.required = list(signals), frozenset(required)
+        self.timeout, self.cycle_time = timeout, cycle_time
+        self.wall_deadline, self.emit = wall_deadline, emit
+        self.reset()
+
+    def reset(self) -> None:
+        self._pending: dict[int, _Cycle] = {}
+        self._value = {s: math.nan for s in self.signals}
+        self._value_tick = {s: -(10 ** 9) for s in self.signals}
+        self._tick = 0
+
+    def add(self, message: str, values: dict, counter: int, t: float) -> None:
+        cyc = self._pending.get(counter)
+        if cyc is not None and message in cyc.frames:  # that counter value's cycle is 16 cycles old: close it
+            self._emit_up_to(cyc)
+            cyc = None
+        if cyc is None:
+            # frames two or more cycles newer close the cycles they overtake
+            for c in list(self._pending):
+                if (counter - c) % COUNTER_MODULO >= 2:
+                    self._emit(self._pending.pop(c), complete=False)
+            cyc = self._pending[counter] = _Cycle(counter, t, time.monotonic())
+        cyc.frames[message] = values
+        if len(cyc.frames) == len(self.required):
+            self._emit_up_to(cyc)
+
+    def flush(self, now: float) -> int:
+        """Emit pending cycles whose wall-clock deadline has passed; returns how many."""
+        n = 0
+        for c in list(self._pending):
+            cyc = self._pending.get(c)
+            if cyc is not None and now - cyc.wall >= self.wall_deadline:
+                self._emit_up_to(cyc)
+                n += 1
+        return n
+
+    def finish(self) -> None:
+        """End of a recording: emit what is pending."""
+        if self._pending:
+            self._emit_up_to(list(self._pending.values())[-1])
+
+    def _emit_up_to(self, cyc: _Cycle) -> None:
+        """Emit every pending cycle older than ``cyc`` (incomplete), then ``cyc`` itself."""
+        for c in list(self._pending):
+            other = self._pending.pop(c)
+            self._emit(other, complete=len(other.frames) == len(self.required))
+            if other is cyc:
+                break
+
+    def _emit(self, cyc: _Cycle, complete: bool) -> None:
+        k = self._tick
+        fresh = {}
+        for values in cyc.frames.values():
+            fresh.update(values)
+        sample, stale = {}, []
+        for s in self.signals:
+            if s in fresh:
+                self._value[s] = fresh[s]
+                self._value_tick[s] = k
+                sample[s] = fresh[s]
+            elif (k - self._value_tick[s]) * self.cycle_time[s] <= self.timeout[s] + 1e-9:
+                sample[s] = self._value[s]  # held within the timeout
+            else:
+                sample[s] = math.nan
+                stale.append(s)
+        self._tick += 1
+        self.emit(cyc.t, sample, tuple(stale), complete, cyc.counter)
+
+
+class GridAssembler:
+    """Ticks at t0 + k 100 ms of frame time: tick k holds the frames in (t_k - 0.1 s, t_k], each signal reduced by
+    ``reduce`` (``"mean"`` or ``"last"``); emitted when the first frame after its end arrives."""
+
+    def __init__(self, signals, timeout: dict, reduce: str, period: float, emit):
+        self.signals, self.timeout, self.mean, self.period, self.emit = list(signals), timeout, reduce == "mean", \
+            period, emit
+        self.reset()
+
+    def reset(self) -> None:
+        self._value = {s: math.nan for s in self.signals}
+        self._value_time = {s: -math.inf for s in self.signals}
+        self._acc = {s: [0.0, 0, math.nan] for s in self.signals}
+        self._t_next = None
+
+    def add(self, values: dict, t: float) -> None:
+        if self._t_next is None:
+            self._t_next = t + self.period
+        elif t > self._t_next + 60.0:  # a long pause in the log: start a new grid rather than 600 stale ticks
+            self._emit(self._t_next)
+            self._t_next = t + self.period
+        while t > self._t_next:
+            self._emit(self._t_next)
+            self._t_next += self.period
+        for name, v in values.items():
+            if not math.isfinite(v):
+                continue
+            acc = self._acc[name]
+            acc[0] += v
+            acc[1] += 1
+            acc[2] = v
+            self._value_time[name] = t
+
+    def finish(self) -> None:
+        """End of a recording: emit the last, partial interval."""
+        if self._t_next is not None and any(a[1] for a in self._acc.values()):
+            self._emit(self._t_next)
+            self._t_next += self.period
+
+    def _emit(self, t: float) -> None:
+        sample, stale = {}, []
+        for s in self.signals:
+            acc = self._acc[s]
+            if acc[1]:
+                v = acc[0] / acc[1] if self.mean else acc[2]
+                self._value[s] = v
+                acc[0], acc[1] = 0.0, 0
+                sample[s] = v
+            elif t - self._value_time[s] <= self.timeout[s] + 1e-9:
+                sample[s] = self._value[s]
+            else:
+                sample[s] = math.nan
+                stale.append(s)
+        self.emit(t, sample, tuple(stale), True, None)
