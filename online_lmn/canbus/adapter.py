@@ -41,7 +41,7 @@ import can
 
 from ..exceptions import ConfigurationError
 from ..schema import SAMPLE_PERIOD
-from .decode import IGNORED, REJECT_REASONS, FrameDecoder, Rejected
+from .decode import REJECT_REASONS, FrameDecoder
 from .signal_map import SignalMap
 from .ticks import CycleAssembler, GridAssembler
 
@@ -115,6 +115,8 @@ class TickAdapter(can.Listener):
         if self.cycle_timing and codec is None:
             raise ConfigurationError("cycle timing needs online_lmn's own DBC codec (alive counters and CRCs)")
         self.decoder = FrameDecoder(signal_map, db, codec, TICK_PERIOD)
+        self._decode = self.decoder.decode
+        self._handled = frozenset(self.decoder.handlers)
         if self.cycle_timing and self.decoder.without_counters:
             # a cycle is the frames sharing an alive counter: without counters there are none
             raise ConfigurationError(
@@ -165,20 +167,25 @@ class TickAdapter(can.Listener):
     def _receive(self, msg: can.Message) -> None:
         st = self.stats
         st["frames"] += 1
-        out = self.decoder.decode(msg)
-        if out in IGNORED:
-            st[out] += 1
+        if msg.arbitration_id not in self._handled:  # most of a car's bus: counted without a call (10 % of the rate)
+            st["own" if msg.arbitration_id in self.decoder.own_ids else "unknown"] += 1
             return
-        st["frames_lost"] += out.lost
-        if isinstance(out, Rejected):
+        out = self._decode(msg)
+        kind = out.__class__
+        if kind is str:  # "unknown", "own" or "not_data": most of a car's bus
+            st[out] += 1
+        elif kind is tuple:
+            message, values, counter, lost = out
+            st["frames_lost"] += lost
+            st["decoded"] += 1
+            if self.cycle_timing:
+                self.assembler.add(message, values, counter, msg.timestamp)
+            else:
+                self.assembler.add(values, msg.timestamp)
+        else:
+            st["frames_lost"] += out.lost
             st[f"rejected_{out.reason}"] += 1
             self._report(out.reason, out.detail)
-            return
-        st["decoded"] += 1
-        if self.cycle_timing:
-            self.assembler.add(out.message, out.values, out.counter, msg.timestamp)
-        else:
-            self.assembler.add(out.values, msg.timestamp)
 
     def _report(self, reason: str, detail: str) -> None:
         """Rate-limited log line: at most one per ``log_interval`` per reason, with the count since the last."""

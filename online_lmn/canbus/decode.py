@@ -5,7 +5,9 @@
 - ``"unknown"``, ``"own"`` (our own estimate / status frames, which ``udp_multicast`` echoes back), ``"not_data"``
   (error and remote frames): ignored, counted by the caller;
 - :class:`Rejected`: the reason (:data:`REJECT_REASONS`) and a line for the log;
-- :class:`Decoded`: the message's values in our units.
+- a tuple ``(message, values, counter, lost)``: the message's values in our units (:data:`DECODED` names the
+  fields; a plain tuple because one is made per frame on the notifier's thread, where an object costs 10 % of the
+  adapter's rate).
 
 Checks, in this order (a corrupt frame's counter and values mean nothing): length; CRC (our E2E messages); decoding;
 the alive counter (AUTOSAR E2E profile 1, :func:`~online_lmn.canbus.e2e.counter_check`); the DBC's ranges; the
@@ -15,30 +17,30 @@ map's plausible ranges. The only state is each E2E message's last counter. No I/
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 from .database import message_cycle_time, signal_timeout
 from .e2e import counter_check, e2e_crc
 
-__all__ = ["FrameDecoder", "Decoded", "Rejected", "REJECT_REASONS", "IGNORED"]
+__all__ = ["FrameDecoder", "Rejected", "REJECT_REASONS", "IGNORED", "DECODED"]
 
 REJECT_REASONS = ("length", "decode", "range", "counter", "duplicate", "crc")
 IGNORED = ("unknown", "own", "not_data")
 
 
-@dataclass(frozen=True)
 class Rejected:
-    reason: str  #: one of REJECT_REASONS
-    detail: str
-    lost: int = 0  #: frames missing before this one (a counter jump beyond the tolerated step)
+    """A frame refused: ``reason`` (one of :data:`REJECT_REASONS`), a ``detail`` line for the log, and ``lost``,
+    the frames missing before it (a counter jump beyond the tolerated step)."""
+
+    __slots__ = ("reason", "detail", "lost")
+
+    def __init__(self, reason: str, detail: str, lost: int = 0):
+        self.reason, self.detail, self.lost = reason, detail, lost
 
 
-@dataclass(frozen=True)
-class Decoded:
-    message: str
-    values: dict  #: our signal -> value in our units (NaN: marked invalid by its validity bit)
-    counter: int | None  #: the alive counter (E2E messages)
-    lost: int = 0  #: frames missing before this one, within the tolerated counter step
+DECODED = ("message", "values", "counter", "lost")
+"""The fields of a decoded frame's tuple: the message's name; our signal -> value in our units (NaN: marked invalid
+by its validity bit); the alive counter (E2E messages, else None); the frames missing before it within the
+tolerated counter step."""
 
 
 class _Handler:
@@ -120,7 +122,7 @@ class FrameDecoder:
         self._last_counter: dict[str, int | None] = {h.name: None for h in self.handlers.values()}
 
     def decode(self, msg):
-        """``"unknown"`` / ``"own"`` / ``"not_data"``, a :class:`Rejected` or a :class:`Decoded`."""
+        """``"unknown"`` / ``"own"`` / ``"not_data"``, a :class:`Rejected` or ``(message, values, counter, lost)``."""
         fid = msg.arbitration_id
         h = self.handlers.get(fid)
         if h is None or msg.is_extended_id:
@@ -164,4 +166,4 @@ class FrameDecoder:
                     return Rejected("range", f"{h.name}: {name} = {v:g} outside [{h.slip.lo:g}, {h.slip.hi:g}]",
                                     lost)
                 values[name] = v
-        return Decoded(h.name, values, counter, lost)
+        return h.name, values, counter, lost
