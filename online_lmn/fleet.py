@@ -129,9 +129,9 @@ def _read_drive(entry: DriveEntry) -> pd.DataFrame:
     from .schema import read_drive_csv
     if not Path(entry.path).exists():
         raise DataValidationError(f"{entry.path}: no such file")
-    if entry.path.lower().endswith(".csv"):
-        return read_drive_csv(entry.path)
-    from .canbus.convert import convert_log, load_map_and_dbc
+    from .canbus.convert import convert_log, load_map_and_dbc, sniff_table
+    if entry.path.lower().endswith((".csv", ".csv.gz")) and sniff_table(entry.path) is not None:
+        return read_drive_csv(entry.path)  # a drive CSV (python-can's CSV logs, header timestamp,..., go below)
     smap, db, codec = load_map_and_dbc(entry.map or "identity", entry.dbc)
     df, _ = convert_log(entry.path, smap, db, codec)
     from .schema import validate_drive

@@ -177,3 +177,17 @@ def test_cli_against_a_scheduler_and_worker_started_as_processes(tmp_path, fleet
                     p.wait(timeout=20)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+def test_gzipped_drive_csvs_and_python_can_csv_logs_are_told_apart(tmp_path):
+    simulated_fleet(tmp_path, n_vehicles=1, n_drives=3, n_rows=300, seed=9)
+    pd.read_csv(tmp_path / "car000_drive1.csv").to_csv(tmp_path / "car000_drive1.csv.gz", index=False)
+    with can.Logger(str(tmp_path / "car000_drive2_can.csv")) as logger:  # python-can's CSV log format
+        for msg in drive_frames(pd.read_csv(tmp_path / "car000_drive2.csv"), LMNCodec()):
+            logger.on_message_received(msg)
+    m = tmp_path / "m.csv"
+    m.write_text("vehicle,drive\ncar000,car000_drive0.csv\ncar000,car000_drive1.csv.gz\ncar000,car000_drive2_can.csv\n")
+    scores = run(m, tmp_path / "out", options=FAST, sequential=True, figure=False)
+    report = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    assert report["failures"] == [] and set(scores["drive"]) == {"car000_drive2_can.csv"}
+    assert report["vehicles"]["car000"]["train"] == ["car000_drive0.csv", "car000_drive1.csv.gz"]
