@@ -13,7 +13,7 @@ from online_lmn.canbus.demo import bus_round_trip
 from online_lmn.canbus.database import LMNCodec, load_dbc
 from online_lmn.canbus.e2e import crc8_j1850, e2e_crc
 from online_lmn.canbus.encode import drive_frames
-from online_lmn.canbus.service import EST_SIGNALS as EST
+from online_lmn.canbus.publish import EST_SIGNALS as EST
 from online_lmn.canbus.service import IdentifierService
 from online_lmn.canbus.signal_map import load_signal_map
 from online_lmn.simulator import NOISE_STD

@@ -14,7 +14,8 @@ from ..online import OnlineIdentifier
 from .database import LMNCodec
 from .encode import drive_frames, quantised_drive
 from .pacing import paced
-from .service import EST_SIGNALS, IdentifierService
+from .publish import EST_SIGNALS
+from .service import IdentifierService
 from .signal_map import load_signal_map
 
 __all__ = ["bus_round_trip"]

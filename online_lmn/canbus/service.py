@@ -17,17 +17,14 @@ from pathlib import Path
 import can
 
 from ..online import OnlineIdentifier
-from ..schema import INPUTS, OUTPUTS
 from .adapter import REJECT_REASONS, Tick, TickAdapter, frame_report
-from ..flags import MODE_CODES
 from .database import LMNCodec
+from .publish import EST_SIGNALS, estimate_signals, status_signals
 
 __all__ = ["IdentifierService", "EST_SIGNALS"]
 
 logger = logging.getLogger(__name__)
 
-EST_SIGNALS = {"vx": "VX_EST", "ay": "AY_EST", "yaw_rate": "YAW_RATE_EST"}  # our output -> LMN_ESTIMATE
-_MODE = {"vx": "MODE_VX", "ay": "MODE_AY", "yaw_rate": "MODE_YAW_RATE"}
 
 
 class _Recorder:
@@ -99,25 +96,9 @@ class IdentifierService:
             self.on_estimate(tick, est)
 
     def _publish(self, tick: Tick, est: dict) -> None:
-        values = {}
-        for o, sig in EST_SIGNALS.items():
-            v = est[o].value if o in est else math.nan
-            ok = math.isfinite(v)
-            values[sig] = v if ok else 0.0
-            # valid only if the estimate is (plausible, from a full history) and the frame can carry it unclamped
-            values[f"{sig}_VALID"] = 1 if ok and est[o].valid and self.codec.in_range("LMN_ESTIMATE", sig, v) else 0
-        st = self.adapter.stats
         leaf_updates = self.online.counters_["leaf_updates"]
-        innov = [abs(e.innovation) / self._sigma[o] for o, e in est.items()
-                 if math.isfinite(e.innovation) and self._sigma[o] > 0]
-        status = {**{_MODE[o]: MODE_CODES[e.mode] for o, e in est.items()},
-                  "ACTIVE_LEAVES": min(leaf_updates - self._leaf_updates, 63),
-                  "INNOVATION_MAX": min(max(innov, default=0.0), 25.5),
-                  "REJ_CRC_COUNTER": min(st["rejected_crc"] + st["rejected_counter"] + st["rejected_duplicate"], 255),
-                  "REJ_LENGTH": min(st["rejected_length"] + st["rejected_decode"], 255),
-                  "REJ_RANGE": min(st["rejected_range"], 255),
-                  "STALE_INPUTS": min(sum(1 for s in tick.stale if s in INPUTS), 7),
-                  "STALE_OUTPUTS": min(sum(1 for s in tick.stale if s in OUTPUTS), 7)}
+        values = estimate_signals(est, self.codec)
+        status = status_signals(est, tick.stale, self.adapter.stats, leaf_updates - self._leaf_updates, self._sigma)
         self._leaf_updates = leaf_updates
         for name, vals in (("LMN_ESTIMATE", values), ("LMN_STATUS", status)):
             try:
