@@ -289,6 +289,17 @@ def _model_name(vehicle: str, taken: set) -> str:
     return name
 
 
+def _workers(client, timeout: float = 60.0) -> int:
+    """How many workers the client's cluster has (all of them: ``nthreads`` lists every one); waits for the first
+    so that a scheduler without workers is an error, not a run that never ends."""
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except (TimeoutError, OSError) as err:
+        raise ConfigurationError(f"no Dask worker joined the scheduler {client.scheduler.address} within "
+                                 f"{timeout:.0f} s: start some with 'dask worker {client.scheduler.address}'") from err
+    return len(client.nthreads())
+
+
 def _run_sequential(groups, options, online_options, progress):
     out = {}
     for k, (vehicle, entries) in enumerate(groups.items(), start=1):
@@ -356,15 +367,17 @@ def run(manifest, out, client=None, *, options: dict | None = None, online_optio
         if sequential:
             results = _run_sequential(groups, options, online_options, bar)
         elif client is not None:
-            cluster_info = {"engine": "dask", "scheduler": client.scheduler.address,
-                            "workers": len(client.scheduler_info()["workers"])}
+            cluster_info = {"engine": "dask", "scheduler": client.scheduler.address, "workers": _workers(client)}
             results = _run_dask(client, groups, options, online_options, bar)
         else:
             from dask.distributed import Client
             if scheduler:
-                with Client(scheduler) as c:
-                    cluster_info = {"engine": "dask", "scheduler": scheduler,
-                                    "workers": len(c.scheduler_info()["workers"])}
+                try:
+                    c = Client(scheduler, timeout=30)
+                except OSError as err:
+                    raise ConfigurationError(f"--scheduler {scheduler}: cannot connect: {err}") from err
+                with c:
+                    cluster_info = {"engine": "dask", "scheduler": scheduler, "workers": _workers(c)}
                     results = _run_dask(c, groups, options, online_options, bar)
             else:
                 with local_cluster(workers) as lc, Client(lc) as c:
