@@ -29,6 +29,7 @@ n``), ``fleet.json`` (per-vehicle summary, drift flags, failures, timings, peak 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import re
@@ -153,17 +154,20 @@ def vehicle_task(vehicle: str, entries: list[dict], options: dict, online_option
     JSON dict, score rows, failures, timings, the worker's peak memory. Failures of single drives are reported
     and the rest go on; a vehicle with no readable train drive is reported failed, without a model. BLAS runs on
     one thread (threadpoolctl), so the result is the same bits in any process."""
-
     try:  # one BLAS thread, wherever the task runs: a worker holds one core, and the bits do not depend on it
         from threadpoolctl import threadpool_limits
+        one_thread = threadpool_limits(limits=1)
     except ImportError:  # pragma: no cover - threadpoolctl comes with the fleet extra
-        return _vehicle_task(vehicle, entries, options, online_options)
-    with threadpool_limits(limits=1):
-        return _vehicle_task(vehicle, entries, options, online_options)
+        one_thread = contextlib.nullcontext()
+    with one_thread:
+        result = _vehicle_task(vehicle, entries, options, online_options)
+    result["peak_rss_mib"] = _peak_rss_mib()
+    return result
 
 
 def _vehicle_task(vehicle, entries, options, online_options) -> dict:
     from .identifier import VehicleIdentifier
+    from .metrics import score_outputs
     from .online import OnlineIdentifier
     from .studies import prequential
 
@@ -185,14 +189,12 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
     if not train:
         failures.append({"vehicle": vehicle, "drive": None, "path": None, "stage": "fit",
                          "reason": "no readable train drive: the vehicle is not fitted"})
-        result["peak_rss_mib"] = _peak_rss_mib()
         return result
     t1 = time.perf_counter()
     try:
         ident = VehicleIdentifier(**options).fit([drives[e.drive] for e in train])
     except (DataValidationError, ConfigurationError, ValueError, np.linalg.LinAlgError) as err:
         failures.append({"vehicle": vehicle, "drive": None, "path": None, "stage": "fit", "reason": str(err)})
-        result["peak_rss_mib"] = _peak_rss_mib()
         return result
     timings["fit_s"] = time.perf_counter() - t1
     result["model"] = ident.to_dict()
@@ -206,7 +208,6 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
             scores = {mode: ident.score(df, mode) for mode in ("one-step", "virtual-sensor")}
             online.new_drive()
             run = prequential(online, df)
-            from .metrics import score_outputs
             scores["online"] = score_outputs({o: df[o].to_numpy(float) for o in ident.outputs},
                                              {o: run[o].to_numpy(float) for o in ident.outputs})
         except (DataValidationError, ConfigurationError, ValueError) as err:
@@ -221,7 +222,6 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
     timings["score_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t0
     result["scores"] = rows
-    result["peak_rss_mib"] = _peak_rss_mib()
     return result
 
 

@@ -111,17 +111,18 @@ class NARXPredictions:
         self._check_fitted()
         return list(self.networks_)
 
-    def _signals(self, df: pd.DataFrame, min_rows: int, source: str = "data"):
+    def _signals(self, df: pd.DataFrame, min_rows: int, source: str = "data", **check):
         columns = ("t",) + signals_used(self.specs_)
-        df = validate_drive(df, min_rows=min_rows, source=source, columns=columns)
+        df = validate_drive(df, min_rows=min_rows, source=source, columns=columns, **check)
         return df, {c: df[c].to_numpy(dtype=float) for c in columns[1:]}
 
-    def _estimates(self, df: pd.DataFrame, mode: str):
-        """Estimates and saturation marks per output (NaN / False before the first estimated row)."""
+    def _estimates(self, df: pd.DataFrame, mode: str, min_rows: int | None = None, **check):
+        """Estimates and saturation marks per output (NaN / False before the first estimated row); the drive
+        needs ``min_rows`` (default ``max_lag_ + 1``)."""
         self._check_fitted()
         if mode not in PREDICTION_MODES:
             raise ConfigurationError(f"mode must be one of {PREDICTION_MODES}, got {mode!r}")
-        df, signals = self._signals(df, self.max_lag_ + 1)
+        df, signals = self._signals(df, self.max_lag_ + 1 if min_rows is None else min_rows, **check)
         lag, bounds = self.max_lag_, self.bounds_
         est, sat = {}, {}
         if mode == "one-step":
@@ -158,9 +159,9 @@ class NARXPredictions:
         self._check_fitted()
         measured, est, sat = {}, {}, {}
         for d in as_drives(df):
-            validate_drive(d, min_rows=self.max_lag_ + MIN_SCORED_ROWS, columns=("t",) + signals_used(self.specs_),
-                           needed_for=f"{self.max_lag_} of initial conditions and {MIN_SCORED_ROWS} to score")
-            d, e, s = self._estimates(d, mode)
+            d, e, s = self._estimates(d, mode, self.max_lag_ + MIN_SCORED_ROWS,
+                                      needed_for=f"{self.max_lag_} of initial conditions and {MIN_SCORED_ROWS} "
+                                                 f"to score")
             for o in e:
                 measured.setdefault(o, []).append(d[o].to_numpy(dtype=float))
                 est.setdefault(o, []).append(e[o])
@@ -293,7 +294,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             self.training_report_[name] = report
             if progress is not None:
                 progress(name)
-        self.n_train_ = int(sum(len(d[spec.output]) for d in drives))
+        self.n_train_ = int(sum(len(d) for d in frames))
         self.n_drives_ = len(drives)
         return self
 

@@ -28,3 +28,11 @@ def fitted_extended(train_test):
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+def cli_drive_and_model(folder, rows: int, seed: int, *fit_args):
+    """``folder/drive.csv`` simulated and ``folder/model.json`` fitted on it, through the CLI itself."""
+    from online_lmn.cli import main
+    assert main(["simulate", "-n", str(rows), "--seed", str(seed), "-o", str(folder / "drive.csv")]) == 0
+    assert main(["fit", str(folder / "drive.csv"), "-o", str(folder / "model.json"), *fit_args]) == 0
+    return folder

@@ -5,13 +5,12 @@ import pytest
 
 from online_lmn.cli import main
 
+from conftest import cli_drive_and_model
+
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cli")
-    assert main(["simulate", "-n", "600", "--seed", "3", "-o", str(d / "drive.csv")]) == 0
-    assert main(["fit", str(d / "drive.csv"), "-o", str(d / "model.json"), "--regressors", "extended"]) == 0
-    return d
+    return cli_drive_and_model(tmp_path_factory.mktemp("cli"), 600, 3, "--regressors", "extended")
 
 
 def test_evaluate_json_and_predictions(files, capsys):

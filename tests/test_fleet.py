@@ -76,6 +76,7 @@ def test_fleet_on_a_cluster_equals_a_sequential_run_bit_for_bit(client, fleet_da
     assert report["cluster"]["engine"] == "dask" and report["cluster"]["workers"] == 2
     assert report["n_fitted"] == 3 and report["failures"] == []
     assert len({v["worker_pid"] for v in report["vehicles"].values()} - {os.getpid()}) >= 1
+    assert len(report["peak_rss_mib_per_worker"]) >= 1
     assert all(v > 50 for v in report["peak_rss_mib_per_worker"].values())
     assert (tmp_path / "dask" / "fleet.png").stat().st_size > 10_000
     model = json.loads((tmp_path / "dask" / "models" / "car000.json").read_text())

@@ -95,6 +95,14 @@ def test_rows():
     return online_lmn.load_default_dataset().iloc[1750:].reset_index(drop=True)
 
 
+def _stepped(ident, rows, n):
+    """A learner after the first ``n`` rows of ``rows``."""
+    online = OnlineIdentifier(ident)
+    for r in rows.to_dict("records")[:n]:
+        online.step(r)
+    return online
+
+
 def test_frozen_online_run_equals_offline_one_step(ident, test_rows):
     frozen = OnlineIdentifier(ident, learn=False).run(test_rows)
     offline = ident.predict(test_rows, "one-step")
@@ -294,9 +302,7 @@ def test_save_resume_is_bit_identical(ident, test_rows, tmp_path):
 
 
 def test_corrupt_state_file_gives_clear_error(ident, test_rows, tmp_path):
-    online = OnlineIdentifier(ident)
-    for r in test_rows.to_dict("records")[:5]:
-        online.step(r)
+    online = _stepped(ident, test_rows, 5)
     path = tmp_path / "state.json"
     online.save(path)
     text = path.read_text()
@@ -335,9 +341,7 @@ def test_atomic_save_leaves_no_partial_file(ident, tmp_path, monkeypatch):
 
 
 def test_diagnostics(ident, test_rows):
-    online = OnlineIdentifier(ident)
-    for r in test_rows.to_dict("records")[:100]:
-        online.step(r)
+    online = _stepped(ident, test_rows, 100)
     d = online.diagnostics()
     assert d["counters"]["ticks"] == 100
     leaf = max(d["outputs"]["ay"], key=lambda s: s["updates"])
@@ -368,9 +372,7 @@ def test_global_error_option(ident, test_rows):
 
 
 def test_a_state_resumes_only_on_its_own_model(ident, test_rows, tmp_path):
-    online = OnlineIdentifier(ident)
-    for r in test_rows.to_dict("records")[:20]:
-        online.step(r)
+    online = _stepped(ident, test_rows, 20)
     path = tmp_path / "state.json"
     online.save(path)
     d = json.loads(path.read_text())

@@ -14,6 +14,8 @@ from online_lmn import ConfigurationError, DataValidationError, VehicleIdentifie
 from online_lmn.canbus.database import load_dbc
 from online_lmn.canbus.signal_map import load_signal_map
 from online_lmn.cli import main
+
+from conftest import cli_drive_and_model
 from online_lmn.schema import read_drive_csv, write_drive_csv
 
 GOOD_MAP = ('[signals.slip_fl]\nmessage = "LMN_WHEEL_SLIP"\nsignal = "SLIP_FL"\n'
@@ -23,10 +25,7 @@ GOOD_MAP = ('[signals.slip_fl]\nmessage = "LMN_WHEEL_SLIP"\nsignal = "SLIP_FL"\n
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("traps")
-    assert main(["simulate", "-n", "400", "--seed", "4", "-o", str(d / "drive.csv")]) == 0
-    assert main(["fit", str(d / "drive.csv"), "-o", str(d / "model.json"), "--training", "one-step"]) == 0
-    return d
+    return cli_drive_and_model(tmp_path_factory.mktemp("traps"), 400, 4, "--training", "one-step")
 
 
 # ---------------------------------------------------------------- 3. malformed signal maps
@@ -120,10 +119,11 @@ def test_too_few_rows_one_rule_one_message(files, tmp_path, capsys):
         short = tmp_path / f"short{n}.csv"
         write_drive_csv(df.iloc[:n], short)
         for extra in ([], ["--online"], ["--mode", "virtual-sensor"]):
-            assert main(["evaluate", str(files / "model.json"), str(short), *extra]) == 2
+            assert main(["evaluate", str(files / "model.json"), str(short), *extra, "--predictions",
+                         str(tmp_path / "p.csv")]) == 2
             err = capsys.readouterr().err
             assert f"short{n}.csv: {n} row{'s' if n > 1 else ''}, but at least {lag + 10} are needed" in err
-        assert not (tmp_path / "p.csv").exists()
+        assert not (tmp_path / "p.csv").exists()  # no NaN files written
     write_drive_csv(df.iloc[:lag + 10], tmp_path / "enough.csv")
     assert main(["evaluate", str(files / "model.json"), str(tmp_path / "enough.csv"), "--json"]) == 0
     scores = json.loads(capsys.readouterr().out)["outputs"]
@@ -193,9 +193,9 @@ def test_implausible_units_are_refused_with_the_likely_mix_up(files, tmp_path, c
     kmh = df.copy()
     kmh["vx"] = df["vx"] * 3.6 * 2  # km/h of a fast drive
     write_drive_csv(kmh, tmp_path / "kmh.csv")
-    if (kmh["vx"] > 120).any():
-        assert main(["evaluate", str(files / "model.json"), str(tmp_path / "kmh.csv")]) == 2
-        assert "is it km/h" in capsys.readouterr().err
+    assert (kmh["vx"] > 120).any()
+    assert main(["evaluate", str(files / "model.json"), str(tmp_path / "kmh.csv")]) == 2
+    assert "is it km/h" in capsys.readouterr().err
     with pytest.raises(DataValidationError, match="steer"):
         VehicleIdentifier("paper").fit(wheel_deg)  # the Python API refuses it too
     wheel_deg.attrs["allow_implausible"] = True
