@@ -255,8 +255,9 @@ WORKER_CONFIG = {
     # thread limits stay
     "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
 }
-"""Dask settings for the workers of :func:`local_cluster` (measured with ``bench/fleet.py``: Dask's overhead
-against a plain loop 33 % with Dask's defaults, 9 % with these). For a cluster of your own, give its workers the
+"""Dask settings for the workers of :func:`local_cluster`. Dask's overhead against a plain loop, 6 vehicles on one
+worker: 33 % with Dask's defaults, 9 % with these; ``bench/fleet.py`` (``--dask-defaults`` for the other case) measured
+-3 % with these on 16 vehicles. For a cluster of your own, give its workers the
 same: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` and no ``MALLOC_TRIM_THRESHOLD_``."""
 
 
