@@ -20,11 +20,10 @@ import warnings
 import numpy as np
 
 from .envelope import RANGE_MARGIN
-from .exceptions import ConfigurationError
 from .identifier import NARXPredictions, VehicleIdentifier
 from .narx import narx_design
-from .params import Hyperparameters
-from .regressors import max_lag, resolve_regressors, signals_used
+from .params import Hyperparameters, Interval, Options
+from .regressors import DRIVES, max_lag, resolve_regressors, signals_used
 from .schema import validate_drive
 from .singletrack import SingleTrack
 
@@ -59,6 +58,9 @@ class _StandardisedMLP:
 class MLPIdentifier(NARXPredictions, Hyperparameters):
     """MLP baseline with the identifiers' ``predict`` / ``score`` in every mode. Needs scikit-learn."""
 
+    _parameter_constraints = {"target": Options(("level", "delta")), "drive": Options(tuple(DRIVES)),
+                              "hidden": Interval(1), "alpha": Interval(0.0)}
+
     def __init__(self, regressors="paper", *, drive: str = "fwd", hidden: int = 10, alpha: float = 1e-3,
                  max_iter: int = 1000, n_seeds: int = 3, random_state: int = 0, target: str = "level"):
         self.regressors = regressors
@@ -84,8 +86,7 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
             from sklearn.neural_network import MLPRegressor
         except ImportError as err:  # pragma: no cover - depends on the environment
             raise ImportError("the MLP baseline needs scikit-learn: pip install 'online-lmn[report]'") from err
-        if self.target not in ("level", "delta"):
-            raise ConfigurationError(f"target must be 'level' or 'delta', got {self.target!r}")
+        self._validate_params()
         specs = resolve_regressors(self.regressors, self.drive)
         lag = max_lag(specs)
         columns = ("t",) + signals_used(specs)

@@ -25,7 +25,7 @@ import math
 
 from .exceptions import ConfigurationError
 
-__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "output_bounds", "check_ranges"]
+__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "output_bounds", "check_ranges", "saturate"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -34,6 +34,18 @@ RANGE_MARGIN = 0.25
 """Default widening of the training range, as a share of its span, on each side."""
 
 _MIN_SPAN = 0.01  # share of the physical range below which a training span counts as that (a constant signal)
+
+
+def saturate(v: float, lo: float, hi: float) -> tuple[float, bool]:
+    """An estimate held inside its envelope ``[lo, hi]``, and whether it had to be (it was implausible). A NaN
+    (only from non-finite parameters, which the learners never keep) becomes the bound nearest zero, flagged."""
+    if v < lo:
+        return lo, True
+    if v > hi:
+        return hi, True
+    if v != v:
+        return min(max(0.0, lo), hi), True
+    return v, False
 
 
 def check_ranges(plausible) -> dict[str, tuple[float, float]]:

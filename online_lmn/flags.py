@@ -18,7 +18,7 @@ from __future__ import annotations
 import enum
 from typing import NamedTuple
 
-__all__ = ["Flags", "OutputEstimate", "ESTIMATE_MODES", "MODE_CODES", "VALID_MODES"]
+__all__ = ["Flags", "OutputEstimate", "ESTIMATE_MODES", "MODE_CODES", "VALID_MODES", "mode_and_flags", "WARMUP_FLAGS"]
 
 ESTIMATE_MODES = ("one-step", "virtual-sensor", "held", "warmup")
 MODE_CODES = {m: i for i, m in enumerate(ESTIMATE_MODES)}
@@ -58,3 +58,23 @@ class OutputEstimate(NamedTuple):
     @property
     def flag_set(self) -> Flags:
         return Flags(self.flags)
+
+
+_BIT = {f.name: int(f) for f in Flags}  # plain ints: IntFlag arithmetic is slow enough to show in a tick
+
+
+def mode_and_flags(held: bool, missing: bool, virtual: bool, extrapolating: bool, updated: bool, rejected: bool,
+                   excited: bool, implausible: bool, projected: bool, /) -> tuple[str, int]:
+    """The mode and the flags of one output's estimate after warm-up, from what its tick found (positional: it
+    runs three times a tick). Held beats virtual sensor beats one-step."""
+    b = _BIT
+    return ("held" if held else "virtual-sensor" if virtual or missing else "one-step",
+            (b["INPUT_INVALID"] if held else 0) | (b["OUTPUT_MISSING"] if missing else 0)
+            | (b["VIRTUAL"] if virtual else 0) | (b["EXTRAPOLATION"] if extrapolating else 0)
+            | (0 if updated else b["NOT_UPDATED"]) | (b["REJECTED"] if rejected else 0)
+            | (0 if excited else b["NOT_EXCITED"]) | (b["IMPLAUSIBLE"] if implausible else 0)
+            | (b["PROJECTED"] if projected else 0))
+
+
+WARMUP_FLAGS = _BIT["WARMUP"] | _BIT["NOT_UPDATED"]
+"""The flags of a warm-up estimate (with ``Flags.OUTPUT_MISSING`` when its measurement is missing too)."""

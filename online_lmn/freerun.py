@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .envelope import saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
 from .regressors import evaluation_order
@@ -111,16 +112,6 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     return FreeRun(est, sat, lin)
 
 
-def _clip(v: float, lo: float, hi: float) -> tuple[float, bool]:
-    if v < lo:
-        return lo, True
-    if v > hi:
-        return hi, True
-    if v != v:  # NaN (only from non-finite parameters): the bound nearest zero stands in, flagged
-        return min(max(0.0, lo), hi), True
-    return v, False
-
-
 def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise):
     rows = []
     split_axes = set(networks[linearise].tree.feature.tolist()) if linearise else set()
@@ -134,7 +125,7 @@ def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linear
             u = u_all[r].copy()
             for j, t in fb:
                 u[j] = term_value(t, value_of)
-            v, clipped = _clip(net.predict_one(u), *limits[o])  # eqs. 1, 2, 7-13
+            v, clipped = saturate(net.predict_one(u), *limits[o])  # eqs. 1, 2, 7-13
             est[o][k] = sim[o][k] = v
             sat[o][k] = clipped
             if o == linearise:
@@ -179,7 +170,7 @@ def _linear_recursion(networks, plans, sim, est, sat, limits, start, n, linearis
             br = b[r]
             for i, (sig, lag) in enumerate(fb):
                 v += br[i] * sim[sig][k - lag]
-            v, clipped = _clip(v, *limits[o])
+            v, clipped = saturate(v, *limits[o])
             est[o][k] = sim[o][k] = v
             sat[o][k] = clipped
     if linearise is None:

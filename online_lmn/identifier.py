@@ -43,7 +43,7 @@ from .metrics import MIN_SCORED_ROWS, score_outputs
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
-from .params import Hyperparameters
+from .params import Hyperparameters, Interval, Options
 from .persistence import JSONFile
 from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
 from .schema import OUTPUTS, validate_drive
@@ -219,6 +219,10 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
 
     FILE_FORMAT, FILE_READS = FORMAT, READS
 
+    _parameter_constraints = {"drive": Options(tuple(DRIVES)), "training": Options(TRAININGS),
+                              "partition": Options(PARTITIONS), "divisions": Options(DIVISIONS),
+                              "shrinkage": Interval(0.0)}
+
     def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
                  partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
                  smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
@@ -241,17 +245,11 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.range_margin = range_margin
 
     # ------------------------------------------------------------------ fitting
-    def _check_params(self) -> None:
-        for name, value, allowed in (("drive", self.drive, tuple(DRIVES)), ("training", self.training, TRAININGS),
-                                     ("partition", self.partition, PARTITIONS),
-                                     ("divisions", self.divisions, DIVISIONS)):
-            if value not in allowed:
-                raise ConfigurationError(f"{name} must be one of {list(allowed)}, got {value!r}")
+    def _validate_params(self) -> None:
+        super()._validate_params()
         for o, m in stability_margins(self.stability_margin, OUTPUTS).items():
             if not 0.0 <= m < 1.0:
                 raise ConfigurationError(f"stability_margin of {o} must be in [0, 1), got {m}")
-        if not float(self.shrinkage) >= 0.0:
-            raise ConfigurationError(f"shrinkage must be >= 0, got {self.shrinkage}")
         check_ranges(self.plausible_range)
 
     def fit(self, df, progress=None) -> "VehicleIdentifier":
@@ -260,7 +258,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         With several drives no regressor reaches across a boundary (each drive's first ``max_lag`` rows are only
         initial conditions), the HBT's hold-out is the last ``validation_fraction`` of each drive, and free runs
         (hold-out scores, output-error training) start afresh on each drive."""
-        self._check_params()
+        self._validate_params()
         specs = resolve_regressors(self.regressors, self.drive)
         lag = max_lag(specs)
         columns = ("t",) + signals_used(specs)

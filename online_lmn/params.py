@@ -1,21 +1,79 @@
 """Hyperparameters are ``__init__``'s keyword arguments, stored as given (scikit-learn's and river's convention):
-``get_params`` / ``set_params`` / ``clone`` read them off the signature, so no class lists them twice."""
+``get_params`` / ``set_params`` / ``clone`` read them off the signature, so no class lists them twice.
+
+A class states what each may be in ``_parameter_constraints`` (scikit-learn's name for the same table), with
+:class:`Interval` and :class:`Options`; :meth:`Hyperparameters._validate_params` checks them all, with one message
+shape, where the class asks for it (``fit``, ``reset``, ``set_params``).
+"""
 
 from __future__ import annotations
 
 import inspect
+import math
+from dataclasses import dataclass
 
 from .exceptions import ConfigurationError
 
-__all__ = ["Hyperparameters"]
+__all__ = ["Hyperparameters", "Interval", "Options"]
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A real number between ``low`` and ``high`` (None: unbounded); ``closed`` is "both", "left", "right" or
+    "neither"."""
+
+    low: float | None = None
+    high: float | None = None
+    closed: str = "both"
+
+    def __contains__(self, v) -> bool:
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            return False
+        if math.isnan(v):
+            return False
+        left, right = self.closed in ("both", "left"), self.closed in ("both", "right")
+        return ((self.low is None or (v >= self.low if left else v > self.low))
+                and (self.high is None or (v <= self.high if right else v < self.high)))
+
+    def __str__(self) -> str:
+        lo = "-inf" if self.low is None else f"{self.low:g}"
+        hi = "inf" if self.high is None else f"{self.high:g}"
+        return (("[" if self.closed in ("both", "left") and self.low is not None else "(") + f"{lo}, {hi}"
+                + ("]" if self.closed in ("both", "right") and self.high is not None else ")"))
+
+
+@dataclass(frozen=True)
+class Options:
+    """One of a fixed set of values."""
+
+    values: tuple
+
+    def __contains__(self, v) -> bool:
+        return any(v == o for o in self.values)
+
+    def __str__(self) -> str:
+        return f"one of {list(self.values)}"
 
 
 class Hyperparameters:
+    _parameter_constraints: dict = {}
+
     @classmethod
     def _get_param_names(cls) -> list[str]:
         sig = inspect.signature(cls.__init__)
         return sorted(p.name for p in sig.parameters.values()
                       if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD))
+
+    def _validate_params(self) -> None:
+        """Every hyperparameter named in ``_parameter_constraints`` lies in its set, or a ConfigurationError says
+        which one, what it is and what it may be."""
+        for name, allowed in self._parameter_constraints.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ConfigurationError(f"{name} must be {'in ' if isinstance(allowed, Interval) else ''}"
+                                         f"{allowed}, got {value!r}")
 
     def get_params(self, deep: bool = True) -> dict:
         """The hyperparameters, as given to ``__init__``."""

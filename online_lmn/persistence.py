@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .exceptions import LMNError, ModelFileError
 
-__all__ = ["JSONFile", "dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict",
+__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict",
            "online_state_from_dict", "dump_online_state", "load_online_state"]
 
 
@@ -34,6 +34,30 @@ class JSONFile:
     def load(cls, path):
         """Read a file written by :meth:`save`; errors name the file and the problem."""
         return cls.from_dict(load_json(path, cls.FILE_FORMAT, cls.FILE_READS), source=str(path))
+
+
+class OnlineStateFile:
+    """``to_dict`` / ``from_dict`` / ``save`` / ``load`` of an online learner's state (the functions below): the
+    state names its model by :func:`model_fingerprint` instead of embedding it, so loading needs the model."""
+
+    def to_dict(self) -> dict:
+        """The learned state as plain data (:func:`online_state_to_dict`)."""
+        return online_state_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, identifier=None, source: str = "<dict>"):
+        """Inverse of :meth:`to_dict` (:func:`online_state_from_dict`)."""
+        return online_state_from_dict(cls, d, identifier, source)
+
+    def save(self, path) -> None:
+        """The learned state as versioned JSON, atomically, with the model's fingerprint (not the model)."""
+        dump_online_state(self, path)
+
+    @classmethod
+    def load(cls, path, identifier=None):
+        """Resume from a state file; ``identifier`` must be the model it was learned on (its fingerprint is
+        checked). Files of version 1, which embed their model, need none."""
+        return load_online_state(cls, path, identifier)
 
 
 def _finite_only(obj):
@@ -122,8 +146,13 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
 ONLINE_FORMAT = "online_lmn.OnlineIdentifier"
 ONLINE_VERSION = 2
 ONLINE_READS = (1, 2)
-_STATE_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_", "validity_", "last_valid_",
-                 "last_estimate_")
+_LEAF_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")  # online.leaves_
+_TICK_ARRAYS = ("validity_", "last_valid_", "last_estimate_")  # the online learner's own
+_STATE_ARRAYS = _LEAF_ARRAYS + _TICK_ARRAYS
+
+
+def _owner(online, key: str):
+    return online.leaves_ if key in _LEAF_ARRAYS else online
 
 
 def model_fingerprint(identifier) -> str:
@@ -144,7 +173,7 @@ def online_state_to_dict(online) -> dict:
     (without the model) so a resumed learner continues exactly.
     """
     params = {k: v for k, v in online.get_params().items() if k != "identifier"}
-    state = {k.rstrip("_"): _plain(getattr(online, k)) for k in _STATE_ARRAYS}
+    state = {k.rstrip("_"): _plain(getattr(_owner(online, k), k)) for k in _STATE_ARRAYS}
     lags, exc = online.lags_, online.excitation_
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
@@ -166,15 +195,15 @@ def load_online_state(cls, path, identifier=None):
 def _version_1_parameters(obj, arr) -> None:
     """theta, P and the trace bound of a version-1 state (natural order, padded) in the stacked layout."""
     import numpy as np
-    stack = obj.stack_
+    stack, leaves = obj.stack_, obj.leaves_
     q1 = max(obj.identifier.networks_[o].n_features for o in obj.outputs) + 1
     theta = arr("theta", np.empty((stack.n_leaves, q1)))
     p = arr("P", np.empty((stack.n_leaves, q1, q1)))
     for k, o in enumerate(obj.outputs):
         qn, sl = obj.identifier.networks_[o].n_features + 1, stack.leaf_slices[k]
-        obj.theta_[sl] = stack.to_stacked(k, theta[sl, :qn])
-        obj.P_[sl] = stack.covariance_to_stacked(k, p[sl, :qn, :qn])
-    obj.seed_trace_ = arr("trace_max", obj.seed_trace_) / obj.trace_factor
+        leaves.theta_[sl] = stack.to_stacked(k, theta[sl, :qn])
+        leaves.P_[sl] = stack.covariance_to_stacked(k, p[sl, :qn, :qn])
+    leaves.seed_trace_ = arr("trace_max", leaves.seed_trace_) / obj.trace_factor
 
 
 def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"):
@@ -213,7 +242,8 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
             key = k.rstrip("_")
             if d["version"] == 1 and key in ("theta", "P", "seed_trace"):
                 continue
-            setattr(obj, k, arr(key, getattr(obj, k), np.int64 if k == "n_updates_" else float))
+            owner = _owner(obj, k)
+            setattr(owner, k, arr(key, getattr(owner, k), np.int64 if k == "n_updates_" else float))
         if d["version"] == 1:  # natural parameter order padded to the widest network, the bound itself kept
             _version_1_parameters(obj, arr)
         obj.lags_.values = arr("history", obj.lags_.values)
@@ -227,7 +257,7 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         raise
     except (KeyError, TypeError, ValueError, LMNError) as err:
         raise ModelFileError(f"{source}: corrupt online state: {type(err).__name__}: {err}") from err
-    bad = [k for k, a in (("theta", obj.theta_), ("P", obj.P_), ("history", obj.lags_.values),
+    bad = [k for k, a in (("theta", obj.leaves_.theta_), ("P", obj.leaves_.P_), ("history", obj.lags_.values),
                           ("input_var", obj.excitation_.var_)) if not np.all(np.isfinite(a))]
     if bad:
         raise ModelFileError(f"{source}: corrupt online state: non-finite values in {bad}")

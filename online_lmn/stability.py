@@ -26,8 +26,8 @@ import numpy as np
 
 from .wls import DEFAULT_RIDGE, weighted_least_squares
 
-__all__ = ["ARPart", "spectral_radius", "is_stable", "project_stable", "stable_wls", "STABILITY_MARGIN",
-           "stability_margins", "reflection_to_ar", "ar_to_reflection"]
+__all__ = ["ARPart", "spectral_radius", "is_stable", "project_stable", "project_posterior", "stable_wls",
+           "STABILITY_MARGIN", "stability_margins", "reflection_to_ar", "ar_to_reflection"]
 
 STABILITY_MARGIN = {"vx": 0.001, "ay": 0.02, "yaw_rate": 0.02}
 """Default margin per output. vx's is small on purpose: a car's speed integrates its traction force, and drag alone
@@ -145,6 +145,32 @@ def project_stable(a: np.ndarray, rho_max: float) -> tuple[np.ndarray, np.ndarra
         poles = np.where(mod > rim, poles * (rim / np.maximum(mod, 1e-300)), poles)
         a[i] = -np.real(np.poly(poles))[1:]
     return a, changed
+
+
+def project_posterior(theta: np.ndarray, p: np.ndarray, cols: np.ndarray, rest: np.ndarray, present: np.ndarray,
+                      ar_scale: np.ndarray, a: np.ndarray, rho_max: float) -> np.ndarray:
+    """One leaf's parameters ``theta`` (q,) with every pole of its AR part ``a`` (physical coefficients) scaled by
+    one factor onto the disc of radius ``rho_max`` (``a_l -> a_l c^l``, which keeps absent lags absent), and the
+    other parameters moved to their conditional mean given the new AR part under the RLS posterior N(theta, P):
+    correlated parameters compensate (as :func:`stable_wls` re-estimates them offline) instead of keeping values
+    that only fitted the unstable AR part. P is not changed: the data may still move the AR part inside the disc.
+
+    ``cols`` are the AR part's columns in ``theta``, ``rest`` the leaf's other used columns, ``present`` which lags
+    are present and ``ar_scale`` the scales of the AR columns (:class:`~online_lmn.stack.NetworkStack`)."""
+    c = rho_max * (1.0 - 1e-6) / float(spectral_radius(a[None, :])[0])
+    target = (a * c ** np.arange(1, a.size + 1))[present] * ar_scale[present]
+    shift = target - theta[cols]
+    p_aa = p[cols][:, cols]
+    if len(cols) == 2:  # the presets: a 2 x 2 solve in closed form
+        det = p_aa[0, 0] * p_aa[1, 1] - p_aa[0, 1] * p_aa[1, 0]
+        w = np.array([p_aa[1, 1] * shift[0] - p_aa[0, 1] * shift[1],
+                      p_aa[0, 0] * shift[1] - p_aa[1, 0] * shift[0]]) / det
+    else:
+        w = np.linalg.solve(p_aa, shift)
+    out = theta.copy()
+    out[rest] += p[rest][:, cols] @ w
+    out[cols] = target
+    return out
 
 
 def stable_wls(r: np.ndarray, y: np.ndarray, w: np.ndarray, part: ARPart, scale: np.ndarray, rho_max: float,

@@ -267,7 +267,7 @@ def test_fuzz_100k_random_frames(ident, default_df):
             d = codec.decode("LMN_ESTIMATE", msg.data)
             assert all(math.isfinite(v) for v in d.values())
     online = service.online
-    assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all()
+    assert np.isfinite(online.leaves_.theta_).all() and np.isfinite(online.leaves_.P_).all()
 
 
 # ---------------------------------------------------------------- robustness of the listener

@@ -164,13 +164,13 @@ def test_an_hour_without_excitation_changes_nothing(ident):
     trace(P) bounded, theta unchanged, estimates finite (the default learner: conditional updating)."""
     point = _consistent_operating_point(ident)
     online = OnlineIdentifier(ident)
-    theta0, p0 = online.theta_.copy(), online.P_.copy()
+    theta0, p0 = online.leaves_.theta_.copy(), online.leaves_.P_.copy()
     rng = np.random.default_rng(7)
     for i in range(36_000):
         est = online.step(_noisy(point, rng))
         assert i < 2 or all(math.isfinite(e.value) for e in est.values())
     assert all(e.flags & Flags.NOT_EXCITED for e in est.values())
-    assert np.array_equal(online.theta_, theta0) and np.array_equal(online.P_, p0)
+    assert np.array_equal(online.leaves_.theta_, theta0) and np.array_equal(online.leaves_.P_, p0)
     for o in online.outputs:
         assert abs(est[o].value - point[o]) < 4 * online_lmn.NOISE_STD[o]
 
@@ -181,13 +181,13 @@ def test_windup_bounded_when_learning_without_excitation(ident):
     bound (and with every leaf updated) the covariance winds up."""
     point = _consistent_operating_point(ident)
     online = OnlineIdentifier(ident, min_excitation=0.0)
-    bound = online.trace_max_.copy()
+    bound = online.trace_factor * online.leaves_.seed_trace_
     rng = np.random.default_rng(8)
     for i in range(36_000):
         est = online.step(_noisy(point, rng))
         assert i < 2 or all(math.isfinite(e.value) for e in est.values())
     assert online.counters_["leaf_updates"] >= 3 * (36_000 - 2)
-    tr = np.einsum("mii->m", online.P_)
+    tr = np.einsum("mii->m", online.leaves_.P_)
     assert np.all(tr <= bound * (1 + 1e-12)) and tr.max() > 0
     for o in online.outputs:
         for p in online.covariances(o):
@@ -197,7 +197,7 @@ def test_windup_bounded_when_learning_without_excitation(ident):
     free = OnlineIdentifier(ident, min_excitation=0.0, trace_factor=1e30, activity_threshold=1e-12)
     for i in range(3000):
         free.step(_noisy(point, rng))
-    assert np.einsum("mii->m", free.P_).max() > 10 * bound.max()
+    assert np.einsum("mii->m", free.leaves_.P_).max() > 10 * bound.max()
 
 
 def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
@@ -205,7 +205,7 @@ def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
     rows = test_rows.to_dict("records")
     for r in rows[:20]:
         online.step(r)
-    theta = online.theta_.copy()
+    theta = online.leaves_.theta_.copy()
     last = {o: online.last_estimate_[k] for k, o in enumerate(online.outputs)}
     bad = dict(rows[20], steer=float("nan"))
     est = online.step(bad)
@@ -215,9 +215,9 @@ def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
     assert est["vx"].mode == "one-step"  # vx's regressors do not include the steering
     k_vx = online.outputs.index("vx")
     sl = online.stack_.leaf_slices
-    assert not np.array_equal(online.theta_[sl[k_vx]], theta[sl[k_vx]])  # vx still learned
+    assert not np.array_equal(online.leaves_.theta_[sl[k_vx]], theta[sl[k_vx]])  # vx still learned
     for k in (1, 2):
-        assert np.array_equal(online.theta_[sl[k]], theta[sl[k]])
+        assert np.array_equal(online.leaves_.theta_[sl[k]], theta[sl[k]])
     assert online.counters_["invalid_inputs"] == 1 and online.counters_["held"] == 2
     # the substituted steering must not count as a measurement in the next ticks either
     est = online.step(rows[21])
@@ -230,7 +230,8 @@ def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
         r = dict(rows[25])
         r["slip_fl"] = bad_value
         online.step(r)
-    assert np.isfinite(online.theta_).all() and np.isfinite(online.P_).all() and np.isfinite(online.lags_.values).all()
+    assert np.isfinite(online.leaves_.theta_).all() and np.isfinite(online.leaves_.P_).all()
+    assert np.isfinite(online.lags_.values).all()
 
 
 def test_missing_measurement_is_a_virtual_sensor(ident, test_rows):
@@ -281,7 +282,7 @@ def test_predict_one_does_not_change_state_and_learn_one_equals_step(ident, test
         if not math.isnan(pred["ay"]):
             assert pred == {o: e.value for o, e in est.items()}
         b.learn_one({k: r[k] for k in ("slip_fl", "slip_fr", "steer")}, {o: r[o] for o in ("vx", "ay", "yaw_rate")})
-    assert np.array_equal(a.theta_, b.theta_) and np.array_equal(a.P_, b.P_)
+    assert np.array_equal(a.leaves_.theta_, b.leaves_.theta_) and np.array_equal(a.leaves_.P_, b.leaves_.P_)
     c = a.clone()
     assert c.get_params() == a.get_params() and c.counters_["ticks"] == 0
 
@@ -297,7 +298,8 @@ def test_save_resume_is_bit_identical(ident, test_rows, tmp_path):
     resumed = OnlineIdentifier.load(path, ident)
     got += [resumed.step(r) for r in rows[333:]]
     assert got == ref  # NamedTuples: value, mode, flags and innovation, bit for bit (NaN innovations aside)
-    assert np.array_equal(resumed.theta_, whole.theta_) and np.array_equal(resumed.P_, whole.P_)
+    assert np.array_equal(resumed.leaves_.theta_, whole.leaves_.theta_)
+    assert np.array_equal(resumed.leaves_.P_, whole.leaves_.P_)
     assert resumed.counters_ == whole.counters_
 
 
@@ -397,18 +399,19 @@ def test_a_state_resumes_only_on_its_own_model(ident, test_rows, tmp_path):
     v1["state"] = st
     path.write_text(json.dumps(v1))
     for resumed in (OnlineIdentifier.load(path), OnlineIdentifier.load(path, ident)):
-        np.testing.assert_array_equal(resumed.theta_, online.theta_)
+        np.testing.assert_array_equal(resumed.leaves_.theta_, online.leaves_.theta_)
         assert resumed.counters_ == online.counters_
 
 
 def test_set_params_acts_at_once_or_refuses(ident, test_rows):
     online = OnlineIdentifier(ident)
     online.set_params(trace_factor=10.0, forgetting=0.99)
-    np.testing.assert_allclose(online.trace_max_, 10.0 * online.seed_trace_)
+    bounds = [leaf["trace_bound"] for o in online.outputs for leaf in online.diagnostics()["outputs"][o]]
+    np.testing.assert_allclose(bounds, 10.0 * online.leaves_.seed_trace_)
     online.set_params(seed_ridge=1e-2)  # before any update: re-seeds
     for r in test_rows.to_dict("records")[:30]:
         online.step(r)
-    assert online.n_updates_.any()
+    assert online.leaves_.n_updates_.any()
     with pytest.raises(online_lmn.ConfigurationError, match="seed_ridge"):
         online.set_params(seed_ridge=1e-3)
     with pytest.raises(online_lmn.ConfigurationError, match="forgetting"):
@@ -431,7 +434,7 @@ def test_new_drive_forgets_the_lags_and_keeps_what_was_learned(ident, test_rows)
         np.testing.assert_allclose(second[c][lag:], offline[c][lag:], rtol=0, atol=1e-12)
     learner = OnlineIdentifier(ident)
     learner.run(a)
-    theta = learner.theta_.copy()
+    theta = learner.leaves_.theta_.copy()
     learner.new_drive()
-    np.testing.assert_array_equal(learner.theta_, theta)
+    np.testing.assert_array_equal(learner.leaves_.theta_, theta)
     assert learner.lags_.filled == 0

@@ -250,7 +250,7 @@ def test_adversarial_updates_are_projected_back_to_stability(limit_drive):
         row["ay"] = ay
         e = online.step(row)["ay"]
         projected += bool(e.flags & Flags.PROJECTED)
-        a = st.ar_coefficients(online.theta_[leaves], leaves)
+        a = st.ar_coefficients(online.leaves_.theta_[leaves], leaves)
         assert spectral_radius(a).max() <= 0.98 + 1e-9
     assert projected > 0 and online.counters_["projected_updates"] >= projected
-    assert np.isfinite(online.theta_).all() and math.isfinite(online.P_.sum())
+    assert np.isfinite(online.leaves_.theta_).all() and math.isfinite(online.leaves_.P_.sum())

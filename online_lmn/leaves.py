@@ -1,0 +1,146 @@
+"""The leaves' recursive estimators: what the online learner learns, and the one update it makes.
+
+Every leaf of every network (stacked by :class:`~online_lmn.stack.NetworkStack`) carries its local model's
+parameters theta_i and covariance P_i, seeded from the offline fit (:func:`~online_lmn.rls.seed_covariance`). An
+update is, for the leaves its caller marks active:
+
+1. validity-weighted RLS (:func:`~online_lmn.rls.rls_step`, forgetting ``lambda_i = 1 - (1 - lambda) Phi_i``, the
+   trace bound);
+2. a non-finite result discards the whole update of that leaf's network (never expected; counted);
+3. a leaf whose autoregressive part the update would make unstable is projected back onto the stable disc
+   (:func:`~online_lmn.stability.project_posterior`), flagged and counted.
+
+State is O(1) per leaf. Nothing here does I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .rls import rls_step, seed_covariance
+from .stability import is_stable, project_posterior
+
+__all__ = ["LeafEstimators", "LeafUpdate"]
+
+
+class LeafUpdate(NamedTuple):
+    """What one update did, per network: whether it was discarded (non-finite) and whether a leaf was projected
+    back to stability; and per leaf whether it was updated."""
+
+    rejected: tuple
+    projected: tuple
+    updated: np.ndarray
+    n_rejected: int = 0  # leaves with a non-finite result
+    n_projected: int = 0  # leaves projected back
+
+
+class LeafEstimators:
+    """The RLS state of all stacked leaves.
+
+    Attributes
+    ----------
+    theta_ : ndarray (m, q)
+        Local model parameters, stacked layout (:meth:`NetworkStack.to_stacked
+        <online_lmn.stack.NetworkStack.to_stacked>`), scaled coordinates.
+    P_ : ndarray (m, q, q)
+        Their covariances, in the units of a parameter covariance (:mod:`online_lmn.rls`).
+    seed_trace_ : ndarray (m,)
+        trace(P_i) of the seed: the trace bound is a multiple of it.
+    lambda_, innovation_, n_updates_ : ndarray (m,)
+        Last forgetting factor applied, last error used, number of updates.
+    """
+
+    def __init__(self, stack, theta: np.ndarray, p: np.ndarray, noise_var: np.ndarray, rho_max: np.ndarray):
+        self.stack = stack
+        self.theta_ = theta
+        self.P_ = p
+        self.seed_trace_ = np.einsum("mii->m", p)
+        self._bound = (None, None, None)
+        self.r = np.asarray(noise_var, dtype=float)[stack.leaf_net]  # measurement-noise variance per leaf
+        self.rho_max = np.asarray(rho_max, dtype=float)  # spectral-radius bound per leaf
+        m = stack.n_leaves
+        self.lambda_ = np.ones(m)
+        self.innovation_ = np.full(m, np.nan)
+        self.n_updates_ = np.zeros(m, dtype=np.int64)
+
+    @classmethod
+    def seeded(cls, identifier, stack, noise_var, ridge: float, rho_max) -> "LeafEstimators":
+        """From the offline fit: theta_i as fitted, ``P_i = sigma^2 (R' D_i R + rho I)^-1`` (a vague prior
+        ``1e3 sigma^2 I`` for a model saved without its information matrices)."""
+        theta = np.zeros((stack.n_leaves, stack.q))
+        p = np.zeros((stack.n_leaves, stack.q, stack.q))
+        for k, o in enumerate(stack.outputs):
+            net = identifier.networks_[o]
+            info = getattr(identifier, "leaf_information_", {}).get(o)
+            seed = np.stack([seed_covariance(info[i], noise_var[k], ridge) if info is not None
+                             else np.eye(net.n_features + 1) * noise_var[k] * 1e3 for i in range(net.n_leaves)])
+            theta[stack.leaf_slices[k]] = stack.to_stacked(k, net.theta)
+            p[stack.leaf_slices[k]] = stack.covariance_to_stacked(k, seed)
+        return cls(stack, theta, p, noise_var, rho_max)
+
+    def update(self, x: np.ndarray, y: np.ndarray, phi: np.ndarray, active: np.ndarray, forgetting: float,
+               trace_factor: float, prediction: np.ndarray) -> LeafUpdate:
+        """Update the ``active`` leaves from regressors ``x`` (m, q), each leaf's measured output ``y`` (m,),
+        validities ``phi`` and the prediction the error is measured against (each leaf's own output for the local
+        error, its network's for the global one).
+
+        Every leaf goes through :func:`~online_lmn.rls.rls_step` (a fixed handful of vector operations, whatever
+        is active) and the inactive ones keep their parameters and covariances: cheaper than gathering and
+        scattering the active ones, and the same arithmetic for each leaf."""
+        st = self.stack
+        y = np.where(active, y, prediction)  # inactive leaves: no error
+        lam = 1.0 - (1.0 - forgetting) * (phi * active)  # leaf_forgetting; 1 for inactive leaves
+        theta, p, e, ok = rls_step(self.theta_, self.P_, x, y, np.where(active, phi, 1.0), lam, self.r,
+                                   self.trace_bound(trace_factor), prediction)
+        rejected = projected = (False,) * st.n_nets
+        keep, n_bad, n_proj = active, 0, 0
+        if not ok.all():  # (inactive leaves have no error, so they are always ok)
+            bad = active & ~ok
+            nets = set(st.leaf_net[bad].tolist())  # one bad leaf discards its network's whole update
+            rejected = tuple(k in nets for k in range(st.n_nets))
+            n_bad = int(bad.sum())
+            keep = active & ~np.asarray(rejected)[st.leaf_net]
+        if st.order:  # the updated leaves' AR parts: rarely unstable, then projected back
+            a = st.ar_coefficients(theta)
+            unstable = np.flatnonzero(keep & ~is_stable(a, self.rho_max))
+            for leaf in unstable:
+                cols, rest, present = st.ar_split[leaf]
+                theta[leaf] = project_posterior(theta[leaf], p[leaf], cols, rest, present, st.ar_scale[leaf],
+                                                a[leaf], float(self.rho_max[leaf]))
+            if unstable.size:
+                nets = set(st.leaf_net[unstable].tolist())
+                projected, n_proj = tuple(k in nets for k in range(st.n_nets)), int(unstable.size)
+        np.copyto(self.theta_, theta, where=keep[:, None])
+        np.copyto(self.P_, p, where=keep[:, None, None])
+        np.copyto(self.lambda_, lam, where=keep)
+        np.copyto(self.innovation_, e, where=keep)
+        self.n_updates_ += keep
+        return LeafUpdate(rejected, projected, keep, n_bad, n_proj)
+
+    def trace_bound(self, trace_factor: float) -> np.ndarray:
+        """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""
+        if self._bound[0] != trace_factor or self._bound[1] is not self.seed_trace_:
+            self._bound = (trace_factor, self.seed_trace_, trace_factor * self.seed_trace_)
+        return self._bound[2]
+
+    def parameters(self, k: int) -> np.ndarray:
+        """Network k's current parameters (M, p + 1), scaled coordinates, natural order."""
+        return self.stack.from_stacked(k, self.theta_[self.stack.leaf_slices[k]])
+
+    def covariances(self, k: int) -> np.ndarray:
+        """Network k's current covariances (M, p + 1, p + 1), natural order."""
+        return self.stack.covariance_from_stacked(k, self.P_[self.stack.leaf_slices[k]])
+
+    def diagnostics(self, k: int, trace_factor: float, validity: np.ndarray) -> list[dict]:
+        """Per leaf of network k: effective memory 1 / (1 - lambda_i) in ticks, trace(P_i) and its bound,
+        lambda_i, last innovation, update count, last validity."""
+        tr = np.einsum("mii->m", self.P_)
+        sl = self.stack.leaf_slices[k]
+        return [{"effective_memory": math.inf if self.lambda_[i] >= 1.0 else 1.0 / (1.0 - float(self.lambda_[i])),
+                 "trace_P": float(tr[i]), "trace_bound": float(self.trace_bound(trace_factor)[i]),
+                 "lambda": float(self.lambda_[i]), "last_innovation": float(self.innovation_[i]),
+                 "updates": int(self.n_updates_[i]), "validity": float(validity[i])}
+                for i in range(sl.start, sl.stop)]

@@ -1,0 +1,139 @@
+"""One tick's estimates, computed from the lag history and the tick's sample before anything is learned or stored.
+
+1. The tick's inputs enter a copy of the lag history (:meth:`LagBuffer.advanced
+   <online_lmn.narx.LagBuffer.advanced>`); a NaN, inf or missing input is replaced by the signal's last valid value
+   and marked.
+2. Every network's estimate: eqs. 1, 2, 7-13 of all networks at once (:class:`~online_lmn.stack.NetworkStack`). An
+   output another network reads at the same tick (ay for the yaw rate in the extended preset) enters as measured
+   or, when its sensor is out, as its own estimate, saturated to its envelope, in further passes in evaluation
+   order.
+3. The estimates held inside their plausibility envelope (:mod:`online_lmn.envelope`: saturated, flagged
+   implausible, never valid; :meth:`TickEstimator.bounded`).
+4. Per network, what its estimate rests on: a substituted input (``held``), an output regressor that is not a
+   measurement (``virtual``), a regressor outside the training range by more than the margin (``extrapolating``).
+
+After the learner has used the tick, :meth:`TickEstimator.store` enters the tick's measured outputs into the history,
+or, where one is missing, the network's own (saturated) estimate: the virtual sensor. Apart from that, nothing here
+changes state; nothing does I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .envelope import saturate
+from .regressors import evaluation_order, same_tick_outputs
+
+__all__ = ["Tick", "TickEstimator", "as_float"]
+
+
+def as_float(v) -> float:
+    """A sample's value as a float; None or anything that is not a number is NaN (a missing value)."""
+    try:
+        return math.nan if v is None else float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+class Tick(NamedTuple):
+    """What one tick computed before anything is stored."""
+
+    values: np.ndarray  # the advanced lag history, row 0 this tick
+    measured: np.ndarray
+    bad_inputs: int
+    z: np.ndarray | None = None  # None while warming up
+    phi: np.ndarray | None = None
+    x: np.ndarray | None = None
+    f: np.ndarray | None = None
+    y_hat: np.ndarray | None = None
+    held: tuple = ()  # per network: an input regressor was substituted
+    virtual: tuple = ()  # an output regressor is not a measurement
+    extrapolating: tuple = ()  # a regressor lies outside the training range by more than the margin
+
+
+class TickEstimator:
+    """The estimates of one tick (:meth:`estimate`) for a learner whose history is ``lags`` (a
+    :class:`~online_lmn.narx.LagBuffer` over ``signals``: the inputs first, then ``outputs``)."""
+
+    def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list):
+        self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
+        self.n_inputs = len(signals) - len(outputs)
+        self.output_columns = [signals.index(o) for o in outputs]
+        read_now = set().union(*(same_tick_outputs(specs[o]) for o in outputs)) & set(outputs)
+        self.same_tick = [k for k, o in enumerate(outputs) if o in read_now]
+        self.same_tick_cols = np.array([self.output_columns[k] for k in self.same_tick], dtype=np.intp)
+        depth = {}
+        for o in evaluation_order(specs):
+            depth[o] = 1 + max((depth[d] for d in same_tick_outputs(specs[o]) if d in depth), default=-1)
+        self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
+        self.input_terms = np.flatnonzero(~stack.term_is_output)
+
+    def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
+        """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
+        are, for those read at the same tick), the inputs' last valid values and the leaves' parameters."""
+        values, measured = self.lags.advanced()
+        for k, col in zip(self.same_tick, self.same_tick_cols):
+            v = as_float(outputs.get(self.outputs[k]))
+            if math.isfinite(v):
+                values[0, col], measured[0, col] = v, True
+        bad = 0
+        for j in range(self.n_inputs):
+            v = as_float(sample.get(self.signals[j]))
+            if math.isfinite(v):
+                values[0, j], measured[0, j] = v, True
+            else:
+                values[0, j] = last_valid[j]
+                bad += 1
+        if not self.lags.full:
+            return Tick(values, measured, bad)
+        st = self.stack
+        same_measured = measured[0, self.same_tick_cols].all()
+        if bad == 0 and same_measured and measured[1:].all():  # the common case
+            z, stand_in = st.regressors(values.ravel()), None
+        else:
+            z, stand_in = st.scaled(values.ravel(), measured.ravel())
+        phi, x, f, y_hat = st.forward(z, theta)
+        if not same_measured:  # a same-tick output is missing: its estimate stands in, in evaluation order
+            for _ in range(self.passes):
+                for k, col in zip(self.same_tick, self.same_tick_cols):
+                    if not measured[0, col]:
+                        values[0, col] = saturate(float(y_hat[k]), *self.bounds[k])[0]
+                z, stand_in = st.scaled(values.ravel(), measured.ravel())
+                phi, x, f, y_hat = st.forward(z, theta)
+        if stand_in is None and z.min() >= -margin and z.max() <= 1 + margin:
+            none = (False,) * st.n_nets
+            return Tick(values, measured, bad, z, phi, x, f, y_hat, none, none, none)
+        if stand_in is None:
+            stand_in = np.zeros(st.positions.shape, dtype=bool)
+        held_t = (stand_in & ~st.factor_is_output & (st.powers != 0)).any(axis=1)
+        virtual_t = (stand_in & st.factor_is_output).any(axis=1)
+        per_term = np.stack((held_t, virtual_t, (z < -margin) | (z > 1 + margin)))
+        held, virtual, extra = (tuple(r) for r in (per_term.astype(float) @ st.term_onehot.T > 0))
+        return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra)
+
+    def bounded(self, tick: Tick, last: list) -> tuple[list, list]:
+        """Each network's estimate inside its envelope, and whether it had to be saturated (implausible); a held
+        network gives its ``last`` estimate, which is inside already."""
+        values, implausible = [], []
+        y_hat = tick.y_hat.tolist()
+        for k, (lo, hi) in enumerate(self.bounds):
+            held = tick.held[k]
+            v = last[k] if held else y_hat[k]
+            v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
+            values.append(v)
+            implausible.append(out)
+        return values, implausible
+
+    def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
+        """The tick enters the history: each measured output, or where it is missing the network's estimate (the
+        virtual sensor; the previous value while there is none); returns the signals' last valid values."""
+        for k, col in enumerate(self.output_columns):
+            ok = math.isfinite(measured[k])
+            v = measured[k] if ok else estimates[k]
+            tick.values[0, col] = v if math.isfinite(v) else tick.values[1, col]
+            tick.measured[0, col] = ok
+        self.lags.store(tick.values, tick.measured)
+        return np.where(tick.measured[0], tick.values[0], last_valid)
