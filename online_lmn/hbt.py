@@ -72,6 +72,20 @@ class HBTHistory:
     selected: int = 1  # number of leaves of the network returned
     networks: list = field(default_factory=list, repr=False)  # every size's network (not saved with the model)
 
+    def append(self, net, feature: int, fit, score: float, aicc_ridge: float | None) -> None:
+        """Record the network of the next size: ``feature`` the axis of the division that made it, ``fit`` its
+        training rows (``_Rows``), ``score`` its validation score; with ``aicc_ridge`` its AICc too."""
+        n_fit = len(fit.y)
+        sse = float(np.sum((fit.y - fit.yhat) ** 2))
+        n_eff = _effective_parameters(fit.r, fit.phi, aicc_ridge) if aicc_ridge is not None else float("nan")
+        self.n_leaves.append(net.n_leaves)
+        self.train_rmse.append(float(np.sqrt(sse / n_fit)))
+        self.validation_rmse.append(score)
+        self.effective_parameters.append(n_eff)
+        self.aicc.append(_aicc(sse, n_fit, n_eff) if aicc_ridge is not None else float("nan"))
+        self.split_feature.append(feature)
+        self.networks.append(net)
+
     def as_dict(self) -> dict:
         """Plain data for JSON; NaN (a measure the criterion did not need) becomes None."""
         def clean(v):
@@ -215,6 +229,28 @@ def _check(u, y, max_leaves, smoothness, criterion, validation_fraction, split_f
     return axes
 
 
+def unit_box(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Offset and scale that map each column of ``u`` onto [0, 1] (a constant column: scale 1), the partition
+    space of eqs. 7-11."""
+    offset = u.min(axis=0)
+    span = u.max(axis=0) - offset
+    return offset, np.where(span > 0, span, 1.0)
+
+
+class _LocalFit:
+    """Step III's estimator of a new leaf: weighted least squares (eq. 4) with a small ridge towards zero, or with
+    ``shrinkage`` towards its parent's parameters; with an AR part, constrained to be stable (``stable_wls``)."""
+
+    def __init__(self, ridge: float, shrinkage: float, ar_part, scale: np.ndarray, rho_max: float):
+        self.ridge, self.shrinkage, self.ar_part, self.scale, self.rho_max = ridge, shrinkage, ar_part, scale, rho_max
+
+    def __call__(self, r: np.ndarray, y: np.ndarray, w: np.ndarray, parent: np.ndarray | None = None) -> np.ndarray:
+        rg, prior = (self.shrinkage, parent) if self.shrinkage > 0 and parent is not None else (self.ridge, None)
+        if self.ar_part is None or self.ar_part.order == 0:
+            return weighted_least_squares(r, y, w, rg, prior)[0]
+        return stable_wls(r, y, w, self.ar_part, self.scale, self.rho_max, rg, prior)[0]
+
+
 def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: float = 0.25,
             criterion: str = "validation", validation_fraction: float = 0.2, patience: int = 3,
             min_improvement: float = 0.005, split_features=None, min_samples_leaf: float | None = None,
@@ -282,18 +318,10 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     if n_fit < p + 2 and not allow_underdetermined:
         raise ConfigurationError(f"{n_fit} training rows are too few for {p} inputs")
 
-    # scaling from the rows that train (the validation part must not shape the partition)
-    offset = u[:n_fit].min(axis=0)
-    span = u[:n_fit].max(axis=0) - offset
-    scale = np.where(span > 0, span, 1.0)
+    offset, scale = unit_box(u[:n_fit])  # from the rows that train: the hold-out must not shape the partition
     z = (u - offset) / scale
 
-    def local_fit(r, yy, w, parent=None):
-        rg, prior = (shrinkage, parent) if shrinkage > 0 and parent is not None else (ridge, None)
-        if ar_part is None or ar_part.order == 0:
-            return weighted_least_squares(r, yy, w, rg, prior)[0]
-        return stable_wls(r, yy, w, ar_part, scale, rho_max, rg, prior)[0]
-
+    local_fit = _LocalFit(ridge, shrinkage, ar_part, scale, rho_max)
     fit = _Rows(z[:n_fit], y[:n_fit], np.zeros(p + 1))
     theta0 = local_fit(fit.r, fit.y, np.ones(n_fit))  # step I
     fit = _Rows(z[:n_fit], y[:n_fit], theta0)
@@ -303,17 +331,9 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
 
     def record(feature: int) -> None:
         net = tree.to_network(offset, scale, feature_names)
-        sse = float(np.sum((fit.y - fit.yhat) ** 2))
-        n_eff = _effective_parameters(fit.r, fit.phi, ridge) if criterion == "aicc" else float("nan")
         score = (float(validation_score(net)) if validation_score is not None else hold.rmse()) if n_val else \
             float("nan")
-        hist.n_leaves.append(tree.n_leaves)
-        hist.train_rmse.append(float(np.sqrt(sse / n_fit)))
-        hist.validation_rmse.append(score)
-        hist.effective_parameters.append(n_eff)
-        hist.aicc.append(_aicc(sse, n_fit, n_eff) if criterion == "aicc" else float("nan"))
-        hist.split_feature.append(feature)
-        hist.networks.append(net)
+        hist.append(net, feature, fit, score, ridge if criterion == "aicc" else None)
 
     record(-1)
     while tree.n_leaves < max_leaves:

@@ -220,6 +220,45 @@ def _derivatives(p: VehicleParameters, mu: float, fz, pos_x, pos_y, state, slip,
     return (fx_tot / p.mass + r * vy, ay - r * vx, mz / p.yaw_inertia), ay
 
 
+def _driver(rng, sc, p, n_fine: int, dt: float):
+    """The driver and the road on the fine grid: target speed, steering, left/right slip fluctuations (all smooth),
+    friction (a ramp from ``mu_start`` to ``mu_end`` at ``drop_at``) as lists, and the ramp's first step."""
+    lo, hi = sc.speed_range
+    v_target = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.tanh(_smooth_noise(rng, n_fine, dt, 6.0, 1.0))
+    delta = _smooth_noise(rng, n_fine, dt, 0.6, sc.steer_std) + _events(rng, n_fine, dt, sc.event_rate,
+                                                                           sc.steer_events)
+    slip_diff = _smooth_noise(rng, n_fine, dt, 0.4, p.slip_noise)
+    slip_common = _smooth_noise(rng, n_fine, dt, 0.8, 0.002)
+    drop_k = int(sc.drop_at * n_fine)
+    ramp = np.clip((np.arange(n_fine) - drop_k) / (2.0 / dt), 0.0, 1.0)
+    mu_fine = sc.mu_start + (sc.mu_end - sc.mu_start) * ramp
+    return (*(a.tolist() for a in (v_target, delta, slip_diff, slip_common, mu_fine)), drop_k)
+
+
+def _wheel_slips(p, rear: bool, fz, slip_cmd: float, common: float, diff: float) -> tuple:
+    """Longitudinal slips (FL, FR, RL, RR) from the speed controller's lagged command and the left/right
+    fluctuation ``common +- diff``."""
+    d_l, d_r = common + diff, common - diff
+    if not rear:  # the paper's car: traction and braking on the front wheels, rear wheels free
+        return (slip_cmd + d_l, slip_cmd + d_r, 0.0, 0.0)
+    if slip_cmd >= 0.0 or p.brake_front <= 0.0:  # rear-wheel drive, traction
+        return (0.0, 0.0, slip_cmd + d_l, slip_cmd + d_r)
+    # braking on both axles: the lagged command is a force on the rear axle's scale, split by the balance
+    force = slip_cmd * fz[2]
+    s_f = p.brake_front * force / fz[0]
+    s_r = (1.0 - p.brake_front) * force / fz[2]
+    return (s_f + d_l, s_f + d_r, s_r + d_l, s_r + d_r)
+
+
+def _rk4_step(args: tuple, state: tuple, slip: tuple, d: float, dt: float) -> tuple:
+    """One classical Runge-Kutta step of the two-track model with the inputs held over it."""
+    k1, _ = _derivatives(*args, state, slip, d)
+    k2, _ = _derivatives(*args, tuple(s + 0.5 * dt * g for s, g in zip(state, k1)), slip, d)
+    k3, _ = _derivatives(*args, tuple(s + 0.5 * dt * g for s, g in zip(state, k2)), slip, d)
+    k4, _ = _derivatives(*args, tuple(s + dt * g for s, g in zip(state, k3)), slip, d)
+    return tuple(s + dt / 6.0 * (a + 2 * b + 2 * c + e) for s, a, b, c, e in zip(state, k1, k2, k3, k4))
+
+
 def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
              params: VehicleParameters | str | None = None, noise: bool = True, progress=None) -> pd.DataFrame:
     """Simulate a drive sampled at 10 Hz.
@@ -269,24 +308,13 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     dt = TS / SUBSTEPS
     n_fine = n_samples * SUBSTEPS
 
-    # driver: target speed, steering, left/right slip fluctuations, all smooth
-    lo, hi = sc.speed_range
-    v_target = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.tanh(_smooth_noise(rng, n_fine, dt, 6.0, 1.0))
-    delta = _smooth_noise(rng, n_fine, dt, 0.6, sc.steer_std) + _events(rng, n_fine, dt, sc.event_rate,
-                                                                           sc.steer_events)
-    slip_diff = _smooth_noise(rng, n_fine, dt, 0.4, p.slip_noise)
-    slip_common = _smooth_noise(rng, n_fine, dt, 0.8, 0.002)
+    v_target, delta, slip_diff, slip_common, mu_fine, drop_k = _driver(rng, sc, p, n_fine, dt)
     t_fine = np.arange(n_fine) * dt
-    drop_k = int(sc.drop_at * n_fine)
-    ramp = np.clip((np.arange(n_fine) - drop_k) / (2.0 / dt), 0.0, 1.0)
-    mu_fine = sc.mu_start + (sc.mu_end - sc.mu_start) * ramp
 
     # geometry and static wheel loads (FL, FR, RL, RR)
     pos_x = (p.a, p.a, -p.b, -p.b)
     pos_y = (p.track / 2, -p.track / 2, p.track / 2, -p.track / 2)
     fz = tuple(p.mass * G * np.array([p.b, p.b, p.a, p.a]) / (2 * p.wheelbase))
-    v_target, delta, slip_diff, slip_common, mu_fine = (a.tolist() for a in (v_target, delta, slip_diff,
-                                                                               slip_common, mu_fine))
 
     state = (v_target[0], 0.0, 0.0)
     slip_cmd = 0.0
@@ -302,17 +330,7 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
         s_des = f_need / (2 * fz_drive * p.bx * p.cx * mu_fine[k])
         s_des = min(max(s_des, -0.08), p.slip_limit)
         slip_cmd += dt / 0.3 * (s_des - slip_cmd)
-        d_l = slip_common[k] * 0.25 + slip_diff[k]
-        d_r = slip_common[k] * 0.25 - slip_diff[k]
-        if not rear:  # the paper's car: traction and braking on the front wheels, rear wheels free
-            slip = (slip_cmd + d_l, slip_cmd + d_r, 0.0, 0.0)
-        elif slip_cmd >= 0.0 or p.brake_front <= 0.0:  # rear-wheel drive, traction
-            slip = (0.0, 0.0, slip_cmd + d_l, slip_cmd + d_r)
-        else:  # braking on both axles: the lagged command is a force on the rear axle's scale, split by the balance
-            force = slip_cmd * fz[2]
-            s_f = p.brake_front * force / fz[0]
-            s_r = (1.0 - p.brake_front) * force / fz[2]
-            slip = (s_f + d_l, s_f + d_r, s_r + d_l, s_r + d_r)
+        slip = _wheel_slips(p, rear, fz, slip_cmd, slip_common[k] * 0.25, slip_diff[k])
         if k % SUBSTEPS == 0:
             i = k // SUBSTEPS
             if progress is not None and i % 1000 == 0:
@@ -321,14 +339,7 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
             _, ay = _derivatives(p, mu_fine[k], fz, pos_x, pos_y, state, slip, delta[k])
             out[i] = (t_fine[k], slip[0], slip[1], delta[k], state[0], ay, state[2], slip[2], slip[3])
             mu_out[i] = mu_fine[k]
-        # RK4 with inputs held over the 10 ms step
-        args = (p, mu_fine[k], fz, pos_x, pos_y)
-        d = delta[k]
-        k1, _ = _derivatives(*args, state, slip, d)
-        k2, _ = _derivatives(*args, tuple(s + 0.5 * dt * g for s, g in zip(state, k1)), slip, d)
-        k3, _ = _derivatives(*args, tuple(s + 0.5 * dt * g for s, g in zip(state, k2)), slip, d)
-        k4, _ = _derivatives(*args, tuple(s + dt * g for s, g in zip(state, k3)), slip, d)
-        state = tuple(s + dt / 6.0 * (a + 2 * b + 2 * c + e) for s, a, b, c, e in zip(state, k1, k2, k3, k4))
+        state = _rk4_step((p, mu_fine[k], fz, pos_x, pos_y), state, slip, delta[k], dt)
 
     df = pd.DataFrame(out, columns=["t", "slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate", "slip_rl", "slip_rr"])
     df["t"] = np.round(np.arange(n_samples) * TS, 10)
