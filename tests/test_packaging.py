@@ -25,7 +25,7 @@ def test_a_non_editable_wheel_install_ships_the_dbc_and_maps(tmp_path):
     pytest.importorskip("setuptools")
     import shutil
     src = tmp_path / "src"  # a copy: building in place would leave build/ in the repository
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "lmn_replay.py"):
         shutil.copy(ROOT / name, src / name) if src.exists() else (src.mkdir(), shutil.copy(ROOT / name, src / name))
     for name in ("online_lmn", "replay", "dbc"):
         shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
@@ -36,7 +36,8 @@ def test_a_non_editable_wheel_install_ships_the_dbc_and_maps(tmp_path):
     (wheel,) = wheels.glob("online_lmn-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     assert {"online_lmn/dbc/vehicle_dynamics.dbc", "online_lmn/dbc/maps/identity.toml",
-            "online_lmn/dbc/maps/toyota_rav4.toml", "online_lmn/data/default.csv.gz"} <= names
+            "online_lmn/dbc/maps/toyota_rav4.toml", "online_lmn/data/default.csv.gz", "lmn_replay.py",
+            "replay/cli.py"} <= names
     target = tmp_path / "site"
     inst = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
                            str(wheel)], capture_output=True, text=True, timeout=600)
@@ -51,3 +52,20 @@ def test_a_non_editable_wheel_install_ships_the_dbc_and_maps(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     n, name, where = out.stdout.split()
     assert n == "5" and name == "toyota_rav4" and where.startswith(str(target))
+    launch = subprocess.run([sys.executable, "-c", "import sys, lmn_replay; sys.exit(lmn_replay.main(['--version']))"],
+                            capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                            env={"PYTHONPATH": str(target), "PATH": ""})
+    assert launch.returncode == 0 and launch.stdout.startswith("lmn-replay"), launch.stderr[-2000:]
+
+
+def test_online_lmn_never_imports_the_replay_daemon():
+    """The daemon depends on the library, never the other way round (the launcher ``lmn_replay`` stands apart)."""
+    import ast
+    found = []
+    for path in sorted((ROOT / "online_lmn").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            found += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
+                      if n == "replay" or n.startswith("replay.")]
+    assert not found, found

@@ -421,7 +421,7 @@ def test_a_foreign_replay_package_gets_a_clear_message(tmp_path):
     foreign = tmp_path / "replay"
     foreign.mkdir()
     (foreign / "__init__.py").write_text("VERSION = 'someone else'\n")
-    code = "import sys; from online_lmn.cli.replay_entry import main; sys.exit(main(['--version']))"
+    code = "import sys; from lmn_replay import main; sys.exit(main(['--version']))"
     env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env,
                          cwd=str(tmp_path))

@@ -1,7 +1,9 @@
-"""The ``lmn-replay`` command's entry point: our ``replay`` package, or a clear message when another one shadows it.
+"""The ``lmn-replay`` command's launcher: our ``replay`` package, or a clear message when another one shadows it.
 
 PyPI has an unrelated distribution named ``replay``; installed in the same environment (or a ``replay`` folder on
-``sys.path``), it would hide ours and ``lmn-replay`` would die with an obscure import error.
+``sys.path``), it would hide ours and ``lmn-replay`` would die with an obscure import error. The launcher is a
+module of its own, beside ``online_lmn`` and ``replay``, because the check must run before ``replay`` is imported
+and ``online_lmn`` does not depend on the daemon (the daemon depends on it).
 """
 
 from __future__ import annotations
