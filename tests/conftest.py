@@ -36,3 +36,12 @@ def cli_drive_and_model(folder, rows: int, seed: int, *fit_args):
     assert main(["simulate", "-n", str(rows), "--seed", str(seed), "-o", str(folder / "drive.csv")]) == 0
     assert main(["fit", str(folder / "drive.csv"), "-o", str(folder / "model.json"), *fit_args]) == 0
     return folder
+
+
+def write_can_log(path, frames):
+    """``frames`` written by python-can's own writer for ``path``'s suffix (.asc, .blf, .log, .csv, ...)."""
+    import can
+    with can.Logger(str(path)) as logger:
+        for f in frames:
+            logger.on_message_received(f)
+    return path

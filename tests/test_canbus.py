@@ -122,10 +122,7 @@ def test_cycle_ticks_and_lost_frames(default_df, codec):
     frames = list(drive_frames(default_df.iloc[:40], LMNCodec()))
     adapter, ticks = _adapter(codec)
     lost = {3 * 10 + 2, 3 * 20, 3 * 21, 3 * 22, 3 * 23}  # motion of cycle 10; slips of cycles 20-23
-    for i, f in enumerate(frames):
-        if i not in lost:
-            adapter.on_message_received(f)
-    adapter.finish()
+    adapter.feed(f for i, f in enumerate(frames) if i not in lost)
     assert len(ticks) == 40 and [t.index for t in ticks] == list(range(40))
     assert [t.counter for t in ticks] == [k % 16 for k in range(40)]
     t10 = ticks[10]
@@ -152,11 +149,7 @@ def test_counter_check_follows_autosar_e2e_profile_1(default_df, codec, tmp_path
     assert counter_check(3, 6) == ("wrong_sequence", 2) and counter_check(3, 6, max_delta=3) == ("ok", 2)
     frames = list(drive_frames(default_df.iloc[:10], LMNCodec()))
     adapter, ticks = _adapter(codec)
-    for i, f in enumerate(frames):
-        adapter.on_message_received(f)
-        if i == 7:  # the steering frame of cycle 2, twice
-            adapter.on_message_received(f)
-    adapter.finish()
+    adapter.feed(frames[:8] + frames[7:])  # the steering frame of cycle 2, twice
     assert adapter.stats["rejected_duplicate"] == 1 and adapter.stats["rejected_counter"] == 0
     assert all(t.complete for t in ticks) and len(ticks) == 10
     m = tmp_path / "m.toml"
@@ -346,9 +339,7 @@ def test_a_failing_tick_sink_is_counted_apart_from_frame_rejections(default_df, 
         if tick.index == 3:
             raise RuntimeError("publish failed")
     adapter = TickAdapter(load_signal_map("identity"), codec.db, sink, codec=codec)
-    for f in drive_frames(default_df.iloc[:8], LMNCodec()):
-        adapter.on_message_received(f)
-    adapter.finish()
+    adapter.feed(drive_frames(default_df.iloc[:8], LMNCodec()))
     st = adapter.stats
     assert calls == list(range(8))  # the ticks after the failure still arrive
     assert st["sink_errors"] == 1 and st["internal_errors"] == 0

@@ -8,7 +8,6 @@ import sys
 import time
 from pathlib import Path
 
-import can
 import pandas as pd
 import pytest
 
@@ -17,6 +16,7 @@ from online_lmn.canbus.database import LMNCodec
 from online_lmn.canbus.encode import drive_frames
 from online_lmn.cli import main
 from online_lmn.fleet import SCORE_COLUMNS, read_manifest, run, simulated_fleet
+from conftest import write_can_log
 
 distributed = pytest.importorskip("distributed")
 
@@ -48,9 +48,7 @@ def fleet_data(tmp_path_factory):
     manifest = simulated_fleet(folder, n_vehicles=3, n_drives=3, n_rows=500, seed=1)
     csv = folder / "car001_drive2.csv"
     log = folder / "car001_drive2.log"
-    with can.Logger(str(log)) as logger:
-        for msg in drive_frames(pd.read_csv(csv), LMNCodec()):
-            logger.on_message_received(msg)
+    write_can_log(log, drive_frames(pd.read_csv(csv), LMNCodec()))
     text = manifest.read_text().replace("car001,car001_drive2.csv", "car001,car001_drive2.log")
     manifest.write_text(text)
     return manifest
@@ -183,9 +181,8 @@ def test_cli_against_a_scheduler_and_worker_started_as_processes(tmp_path, fleet
 def test_gzipped_drive_csvs_and_python_can_csv_logs_are_told_apart(tmp_path):
     simulated_fleet(tmp_path, n_vehicles=1, n_drives=3, n_rows=300, seed=9)
     pd.read_csv(tmp_path / "car000_drive1.csv").to_csv(tmp_path / "car000_drive1.csv.gz", index=False)
-    with can.Logger(str(tmp_path / "car000_drive2_can.csv")) as logger:  # python-can's CSV log format
-        for msg in drive_frames(pd.read_csv(tmp_path / "car000_drive2.csv"), LMNCodec()):
-            logger.on_message_received(msg)
+    write_can_log(tmp_path / "car000_drive2_can.csv",  # python-can's CSV log format
+                  drive_frames(pd.read_csv(tmp_path / "car000_drive2.csv"), LMNCodec()))
     m = tmp_path / "m.csv"
     m.write_text("vehicle,drive\ncar000,car000_drive0.csv\ncar000,car000_drive1.csv.gz\ncar000,car000_drive2_can.csv\n")
     scores = run(m, tmp_path / "out", options=FAST, sequential=True, figure=False)

@@ -15,6 +15,7 @@ import pytest
 import online_lmn
 from online_lmn.canbus.database import LMNCodec
 from online_lmn.canbus.encode import quantised_drive
+from conftest import write_can_log
 
 HELPER = Path(__file__).with_name("netns_helper.py")
 CHANNEL = "239.74.163.2"
@@ -132,9 +133,7 @@ def test_real_log_through_separate_processes(tmp_path, model_and_data):
     t0 = frames[0].timestamp
     part = [f for f in frames if f.timestamp - t0 < 8.0]
     log = tmp_path / "rav4_8s.log"
-    with can.Logger(str(log)) as logger:
-        for f in part:
-            logger.on_message_received(f)
+    write_can_log(log, part)
     record, stats = tmp_path / "est.csv", tmp_path / "stats.json"
     res = run_phases(tmp_path, [{
         "serve": ["serve", "--model", str(d / "model.json"), "--map", "toyota_rav4", "--dbc",

@@ -12,6 +12,7 @@ from online_lmn import DataValidationError
 from online_lmn.canbus.database import LMNCodec
 from online_lmn.canbus.encode import drive_frames
 from replay import ReplayDaemon, load_source
+from conftest import write_can_log
 
 
 @pytest.fixture(scope="module")
@@ -22,9 +23,7 @@ def frames(default_df):
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".log", ".csv", ".trc", ".log.gz", ".asc.gz"])
 def test_replay_reads_every_python_can_log_format(tmp_path, frames, suffix):
     path = tmp_path / f"drive{suffix}"
-    with can.Logger(str(path)) as logger:  # python-can's own writers
-        for f in frames:
-            logger.on_message_received(f)
+    write_can_log(path, frames)  # python-can's own writers
     back = load_source(path)
     assert len(back) == len(frames)
     assert [m.arbitration_id for m in back] == [f.arbitration_id for f in frames]

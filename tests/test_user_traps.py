@@ -15,7 +15,7 @@ from online_lmn.canbus.database import load_dbc
 from online_lmn.canbus.signal_map import load_signal_map
 from online_lmn.cli import main
 
-from conftest import cli_drive_and_model
+from conftest import cli_drive_and_model, write_can_log
 from online_lmn.schema import read_drive_csv, write_drive_csv
 
 GOOD_MAP = ('[signals.slip_fl]\nmessage = "LMN_WHEEL_SLIP"\nsignal = "SLIP_FL"\n'
@@ -315,7 +315,6 @@ def test_serve_names_its_bus_and_warns_on_silence(files, tmp_path):
 
 # ---------------------------------------------------------------- 7. losses are reported; one stats layout
 def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_path, capsys):
-    import can
 
     from online_lmn.canbus.database import LMNCodec
     from online_lmn.canbus.encode import drive_frames
@@ -333,9 +332,7 @@ def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_pa
     assert st["frames"]["lost"] == sum(1 for k in dropped if k + 3 < 180) == 25
     assert st["ticks"]["incomplete_cycles"] > 0
     log = tmp_path / "d.asc"
-    with can.Logger(str(log)) as logger:
-        for f in frames:
-            logger.on_message_received(f)
+    write_can_log(log, frames)
     assert main(["convert", str(log), "-o", str(tmp_path / "d.csv")]) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["frames"]) == set(st["frames"]) and out["frames"]["lost"] == st["frames"]["lost"]

@@ -211,6 +211,14 @@ class TickAdapter(can.Listener):
         with self._lock:
             self.assembler.finish()
 
+    def feed(self, messages) -> None:
+        """A recording: every frame of ``messages`` (e.g. a ``can.LogReader``) in turn, then :meth:`finish`. The
+        one offline path through the adapter (``convert``, the service without a bus, the tests)."""
+        receive = self.on_message_received
+        for msg in messages:
+            receive(msg)
+        self.finish()
+
     def _deliver(self, t: float, sample: dict, stale: tuple, complete: bool, counter) -> None:
         tick = Tick(self._tick_index, t, sample, stale, complete, counter)
         self._tick_index += 1

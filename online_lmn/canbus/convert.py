@@ -91,9 +91,7 @@ def convert_messages(messages, signal_map, db, codec=None) -> tuple[pd.DataFrame
     """Decode ``messages`` into one row per tick; returns the table and the adapter's statistics."""
     rows = []
     adapter = TickAdapter(signal_map, db, rows.append, codec=codec)
-    for msg in messages:
-        adapter.on_message_received(msg)
-    adapter.finish()
+    adapter.feed(messages)
     return ticks_to_frame(rows, signal_map), dict(adapter.stats)
 
 

@@ -110,10 +110,7 @@ class IdentifierService:
     # ------------------------------------------------------------------ drivers
     def process(self, messages) -> None:
         """Feed frames directly (no bus, no thread), then emit what is pending."""
-        receive = self.adapter.on_message_received
-        for msg in messages:
-            receive(msg)
-        self.adapter.finish()
+        self.adapter.feed(messages)
 
     def serve(self, bus, *, state_interval: float = 30.0, max_ticks: int | None = None, ready=None,
               warn_after: float = 5.0, where: str = "the bus", status=None, status_interval: float = 1.0) -> None:
