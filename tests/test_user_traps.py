@@ -315,7 +315,6 @@ def test_serve_names_its_bus_and_warns_on_silence(files, tmp_path):
 
 # ---------------------------------------------------------------- 7. losses are reported; one stats layout
 def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_path, capsys):
-
     from online_lmn.canbus.database import LMNCodec
     from online_lmn.canbus.encode import drive_frames
     from online_lmn.canbus.service import IdentifierService
