@@ -98,6 +98,13 @@ def leaf_information(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray) -> tu
     return info, float(np.mean(resid ** 2))
 
 
+def _prediction_table(df: pd.DataFrame, est: dict) -> pd.DataFrame:
+    out = pd.DataFrame({"t": df["t"].to_numpy()})
+    for name, v in est.items():
+        out[name] = v
+    return out
+
+
 class NARXPredictions:
     """Prediction and scoring in the three modes, for any identifier with ``networks_`` (models with
     ``predict`` / ``predict_one`` on physical regressors), ``specs_``, ``max_lag_`` and ``bounds_``."""
@@ -145,23 +152,23 @@ class NARXPredictions:
         ``max_lag_`` rows, whose regressors reach before the table). Estimates outside the envelope
         (:attr:`bounds_`) are saturated to it."""
         df, est, _ = self._estimates(df, mode)
-        out = pd.DataFrame({"t": df["t"].to_numpy()})
-        for name, v in est.items():
-            out[name] = v
-        return out
+        return _prediction_table(df, est)
 
-    def score(self, df, mode: str = "one-step") -> dict:
+    def score(self, df, mode: str = "one-step", *, return_predictions: bool = False):
         """Per output over the rows that have an estimate: RMSE and NMSE (eqs. 15-17), ``n``, the largest
         ``|estimate|`` (``max_abs``) and how many estimates were saturated to the envelope (``saturated``).
 
         ``df`` may be a list of drives: each is run on its own (its first ``max_lag_`` rows its initial
-        conditions) and the errors of all their rows are pooled (the RMSE of all rows, not a mean of RMSEs)."""
+        conditions) and the errors of all their rows are pooled (the RMSE of all rows, not a mean of RMSEs).
+        With ``return_predictions``, also the estimates that were scored (what :meth:`predict` gives; a list for a
+        list of drives): ``(scores, predictions)``, one run for both."""
         self._check_fitted()
-        measured, est, sat = {}, {}, {}
+        measured, est, sat, tables = {}, {}, {}, []
         for d in as_drives(df):
             d, e, s = self._estimates(d, mode, self.max_lag_ + MIN_SCORED_ROWS,
                                       needed_for=f"{self.max_lag_} of initial conditions and {MIN_SCORED_ROWS} "
                                                  f"to score")
+            tables.append(_prediction_table(d, e) if return_predictions else None)
             for o in e:
                 measured.setdefault(o, []).append(d[o].to_numpy(dtype=float))
                 est.setdefault(o, []).append(e[o])
@@ -170,7 +177,9 @@ class NARXPredictions:
                                {o: np.concatenate(v) for o, v in est.items()})
         for name, s in scores.items():
             s["saturated"] = int(np.concatenate(sat[name]).sum())
-        return scores
+        if not return_predictions:
+            return scores
+        return scores, (tables if isinstance(df, (list, tuple)) else tables[0])
 
     @property
     def bounds_(self) -> dict:

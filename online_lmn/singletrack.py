@@ -164,14 +164,16 @@ class SingleTrack(Hyperparameters, JSONFile):
                           df["steer"].to_numpy(float), r0, SAMPLE_PERIOD)
         return pd.DataFrame({"t": df["t"].to_numpy(), "ay": ay, "yaw_rate": r})
 
-    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> dict:
-        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later."""
+    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, return_predictions: bool = False):
+        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later; with
+        ``return_predictions`` also the run that was scored: ``(scores, predictions)``."""
         df = validate_drive(df, min_rows=self.warmup + MIN_SCORED_ROWS, source="data", columns=COLUMNS,
                             needed_for=f"{self.warmup} of warm-up and {MIN_SCORED_ROWS} to score")
         pred = self.predict(df, mode)
         rows = slice(self.warmup, None)
-        return score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
-                             {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
+        scores = score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
+                               {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
+        return (scores, pred) if return_predictions else scores
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:

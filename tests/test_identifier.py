@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import online_lmn
@@ -127,3 +128,17 @@ def test_scores_carry_max_abs_and_saturation(fitted_extended, train_test):
             assert v["max_abs"] <= max(abs(b) for b in fitted_extended.bounds_[o])
     report = fitted_extended.training_report_
     assert set(report) == {"vx", "ay", "yaw_rate"} and all("refined" in r for r in report.values())
+
+
+def test_score_can_return_the_estimates_it_scored(fitted_extended, train_test):
+    """One run for both (what ``evaluate --predictions`` writes is what it scored): equal to predict()."""
+    from online_lmn.metrics import score_outputs
+    test = train_test[1]
+    for mode in ("one-step", "virtual-sensor"):
+        scores, pred = fitted_extended.score(test, mode, return_predictions=True)
+        pd.testing.assert_frame_equal(pred, fitted_extended.predict(test, mode))
+        assert scores == fitted_extended.score(test, mode)
+        again = score_outputs({o: test[o].to_numpy() for o in scores}, {o: pred[o].to_numpy() for o in scores})
+        assert all(again[o]["rmse"] == scores[o]["rmse"] for o in scores)
+    _, preds = fitted_extended.score([test.iloc[:300], test.iloc[300:]], "one-step", return_predictions=True)
+    assert [len(p) for p in preds] == [300, len(test) - 300]

@@ -101,8 +101,7 @@ def run(args) -> int:
             online.save(args.state)
     else:
         df = read_drive_csv(args.data, **rows)
-        pred = model.predict(df, mode)
-        scores = model.score(df, mode)
+        scores, pred = model.score(df, mode, return_predictions=True)  # one run for both
     if args.compare:
         other = load_model(args.compare)
         theirs = other.score(df, mode)
