@@ -36,15 +36,15 @@ import numpy as np
 import pandas as pd
 
 from .envelope import RANGE_MARGIN, check_ranges, output_bounds
-from .exceptions import ConfigurationError, DataValidationError, ModelFileError, NotFittedError
+from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .freerun import free_run
-from .hbt import DIVISIONS, HBTHistory, fit_hbt, validation_rows
+from .hbt import DIVISIONS, fit_hbt, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
 from .params import Hyperparameters, Interval, Options
-from .persistence import JSONFile
+from .persistence import MODEL_FORMAT, MODEL_READS, JSONFile, identifier_from_dict, identifier_to_dict
 from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
 from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
@@ -52,9 +52,6 @@ from .wls import information_matrix
 
 __all__ = ["VehicleIdentifier", "NARXPredictions", "as_drives", "PREDICTION_MODES", "TRAININGS", "PARTITIONS"]
 
-FORMAT = "online_lmn.VehicleIdentifier"
-VERSION = 2
-READS = (1, 2)  # version 1 files (no envelope, no training record) load with the physical envelope
 PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
 TRAININGS = ("one-step", "simulation")
 PARTITIONS = ("preset", "auto")
@@ -226,7 +223,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     ['ay', 'vx', 'yaw_rate']
     """
 
-    FILE_FORMAT, FILE_READS = FORMAT, READS
+    FILE_FORMAT, FILE_READS = MODEL_FORMAT, MODEL_READS
 
     _parameter_constraints = {"drive": Options(tuple(DRIVES)), "training": Options(TRAININGS),
                               "partition": Options(PARTITIONS), "divisions": Options(DIVISIONS),
@@ -394,57 +391,13 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                        "training": self.training_report_.get(name)}
                 for name, net in self.networks_.items()}
 
-    # ------------------------------------------------------------------ persistence
+    # ------------------------------------------------------------------ persistence (online_lmn.persistence)
     def to_dict(self) -> dict:
+        """The fitted model as plain data (:func:`~online_lmn.persistence.identifier_to_dict`)."""
         self._check_fitted()
-        params = self.get_params()
-        if not isinstance(params["regressors"], str):
-            params["regressors"] = {k: s.to_dict() for k, s in resolve_regressors(self.regressors).items()}
-        return {"format": FORMAT, "version": VERSION, "params": params, "max_lag": self.max_lag_,
-                "n_train": self.n_train_, "n_drives": getattr(self, "n_drives_", 1),
-                "output_range": {o: list(r) for o, r in getattr(self, "output_range_", {}).items()},
-                "outputs": {name: {"regressors": self.specs_[name].to_dict(), "network": net.to_dict(),
-                                   "history": self.history_[name].as_dict() if name in self.history_ else None,
-                                   "training": self.training_report_.get(name),
-                                   "noise_var": self.noise_var_.get(name),
-                                   "leaf_information": self.leaf_information_[name].tolist()
-                                   if name in self.leaf_information_ else None}
-                            for name, net in self.networks_.items()}}
+        return identifier_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "VehicleIdentifier":
-        try:
-            params = dict(d["params"])
-            if isinstance(params["regressors"], dict):
-                params["regressors"] = {k: RegressorSpec.from_dict(v) for k, v in params["regressors"].items()}
-            obj = cls(**params)
-            obj.specs_ = {name: RegressorSpec.from_dict(o["regressors"]) for name, o in d["outputs"].items()}
-            obj.networks_ = {name: LocalModelNetwork.from_dict(o["network"], source=f"{source} [{name}]")
-                             for name, o in d["outputs"].items()}
-            obj.max_lag_ = int(d["max_lag"])
-            if d.get("output_range"):
-                obj.output_range_ = {o: (float(r[0]), float(r[1])) for o, r in d["output_range"].items()}
-            obj.noise_var_ = {name: float(o["noise_var"]) for name, o in d["outputs"].items()
-                              if o.get("noise_var") is not None}
-            obj.leaf_information_ = {}
-            for name, o in d["outputs"].items():
-                if o.get("leaf_information") is not None:
-                    net = obj.networks_[name]
-                    q = net.n_features + 1
-                    obj.leaf_information_[name] = np.asarray(o["leaf_information"], dtype=float).reshape(
-                        net.n_leaves, q, q)
-            obj.training_report_ = {name: o["training"] for name, o in d["outputs"].items() if o.get("training")}
-            obj.n_train_ = int(d.get("n_train", 0))
-            obj.n_drives_ = int(d.get("n_drives", 1))
-        except ModelFileError:
-            raise
-        except (KeyError, TypeError, ValueError) as err:
-            raise ModelFileError(f"{source}: corrupt identifier: {type(err).__name__}: {err}") from err
-        for name, net in obj.networks_.items():
-            if net.n_features != len(obj.specs_[name].terms):
-                raise ModelFileError(f"{source}: network {name!r} has {net.n_features} inputs but "
-                                     f"{len(obj.specs_[name].terms)} regressors")
-        obj.history_ = {name: HBTHistory.from_dict(o["history"]) for name, o in d["outputs"].items()
-                        if o.get("history")}
-        obj.fit_time_ = {}
-        return obj
+        """Inverse of :meth:`to_dict`; errors name ``source`` and the problem."""
+        return identifier_from_dict(cls, d, source)

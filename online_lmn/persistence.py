@@ -1,7 +1,8 @@
 """Versioned JSON files, written atomically (temporary file in the same folder, fsync, rename). No pickle.
 
 Every file is a JSON object with ``format`` (what it holds) and ``version``; readers check both and name the file
-in every error.
+in every error. The layouts of the two files a user keeps live here: the model (:func:`identifier_to_dict`) and
+the online learner's state (:func:`online_state_to_dict`, which names its model by fingerprint).
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ from pathlib import Path
 
 from .exceptions import LMNError, ModelFileError
 
-__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "load_json", "model_fingerprint", "online_state_to_dict",
-           "online_state_from_dict", "dump_online_state", "load_online_state"]
+__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "load_json", "model_fingerprint", "MODEL_FORMAT",
+           "identifier_to_dict", "identifier_from_dict", "online_state_to_dict", "online_state_from_dict",
+           "dump_online_state", "load_online_state"]
 
 
 class JSONFile:
@@ -153,6 +155,74 @@ _STATE_ARRAYS = _LEAF_ARRAYS + _TICK_ARRAYS
 
 def _owner(online, key: str):
     return online.leaves_ if key in _LEAF_ARRAYS else online
+
+
+MODEL_FORMAT = "online_lmn.VehicleIdentifier"
+MODEL_VERSION = 2
+MODEL_READS = (1, 2)  # version 1 files (no envelope, no training record) load with the physical envelope
+
+
+def identifier_to_dict(ident) -> dict:
+    """A fitted :class:`~online_lmn.identifier.VehicleIdentifier` as plain data: its hyperparameters, and per
+    output the regressors, the network, the HBT history, the training report, the residual variance and the
+    leaves' information matrices (the online learner's seed)."""
+    from .regressors import resolve_regressors
+    params = ident.get_params()
+    if not isinstance(params["regressors"], str):
+        params["regressors"] = {k: s.to_dict() for k, s in resolve_regressors(ident.regressors).items()}
+    return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "params": params, "max_lag": ident.max_lag_,
+            "n_train": ident.n_train_, "n_drives": getattr(ident, "n_drives_", 1),
+            "output_range": {o: list(r) for o, r in getattr(ident, "output_range_", {}).items()},
+            "outputs": {name: {"regressors": ident.specs_[name].to_dict(), "network": net.to_dict(),
+                               "history": ident.history_[name].as_dict() if name in ident.history_ else None,
+                               "training": ident.training_report_.get(name),
+                               "noise_var": ident.noise_var_.get(name),
+                               "leaf_information": ident.leaf_information_[name].tolist()
+                               if name in ident.leaf_information_ else None}
+                        for name, net in ident.networks_.items()}}
+
+
+def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
+    """Inverse of :func:`identifier_to_dict`; every failure is a :class:`ModelFileError` naming ``source``."""
+    import numpy as np
+
+    from .hbt import HBTHistory
+    from .network import LocalModelNetwork
+    from .regressors import RegressorSpec
+    try:
+        params = dict(d["params"])
+        if isinstance(params["regressors"], dict):
+            params["regressors"] = {k: RegressorSpec.from_dict(v) for k, v in params["regressors"].items()}
+        obj = cls(**params)
+        outputs = d["outputs"]
+        obj.specs_ = {name: RegressorSpec.from_dict(o["regressors"]) for name, o in outputs.items()}
+        obj.networks_ = {name: LocalModelNetwork.from_dict(o["network"], source=f"{source} [{name}]")
+                         for name, o in outputs.items()}
+        obj.max_lag_ = int(d["max_lag"])
+        if d.get("output_range"):
+            obj.output_range_ = {o: (float(r[0]), float(r[1])) for o, r in d["output_range"].items()}
+        obj.noise_var_ = {name: float(o["noise_var"]) for name, o in outputs.items() if o.get("noise_var") is not None}
+        obj.leaf_information_ = {}
+        for name, o in outputs.items():
+            if o.get("leaf_information") is not None:
+                net = obj.networks_[name]
+                q = net.n_features + 1
+                obj.leaf_information_[name] = np.asarray(o["leaf_information"], dtype=float).reshape(
+                    net.n_leaves, q, q)
+        obj.training_report_ = {name: o["training"] for name, o in outputs.items() if o.get("training")}
+        obj.n_train_ = int(d.get("n_train", 0))
+        obj.n_drives_ = int(d.get("n_drives", 1))
+    except ModelFileError:
+        raise
+    except (KeyError, TypeError, ValueError) as err:
+        raise ModelFileError(f"{source}: corrupt identifier: {type(err).__name__}: {err}") from err
+    for name, net in obj.networks_.items():
+        if net.n_features != len(obj.specs_[name].terms):
+            raise ModelFileError(f"{source}: network {name!r} has {net.n_features} inputs but "
+                                 f"{len(obj.specs_[name].terms)} regressors")
+    obj.history_ = {name: HBTHistory.from_dict(o["history"]) for name, o in outputs.items() if o.get("history")}
+    obj.fit_time_ = {}
+    return obj
 
 
 def model_fingerprint(identifier) -> str:
