@@ -69,3 +69,17 @@ def test_online_lmn_never_imports_the_replay_daemon():
             found += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
                       if n == "replay" or n.startswith("replay.")]
     assert not found, found
+
+
+def test_no_module_reads_another_objects_private_attributes():
+    """``obj._name`` only on ``self`` / ``cls`` / ``super()``: what crosses an object's boundary is its public
+    interface."""
+    import ast
+    found = []
+    for path in sorted([*(ROOT / "online_lmn").rglob("*.py"), *(ROOT / "replay").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")
+                    and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))
+                    and not (isinstance(node.value, ast.Call) and ast.unparse(node.value) == "super()")):
+                found.append(f"{path.relative_to(ROOT)}:{node.lineno} {ast.unparse(node)}")
+    assert not found, found
