@@ -48,7 +48,7 @@ import pandas as pd  # noqa: E402
 import online_lmn  # noqa: E402
 from online_lmn.baselines import SingleTrack, linear_arx  # noqa: E402
 from online_lmn.envelope import PLAUSIBLE_RANGE  # noqa: E402
-from online_lmn.simulator import NOISE_STD, SCENARIOS, VEHICLES  # noqa: E402
+from online_lmn.simulator import NOISE_STD, REVISION, SCENARIOS, VEHICLES  # noqa: E402
 from online_lmn.studies import split_train_test  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
@@ -57,11 +57,11 @@ OUTPUTS = ("ay", "yaw_rate", "vx")
 CACHE = Path(tempfile.gettempdir()) / "online_lmn_bench_drives"
 
 
-def _model(method: str, drive: str):
+def _model(method: str, drive: str, fit: dict | None = None):
     if method == "LMN-sim":
-        return online_lmn.VehicleIdentifier("extended", drive=drive, training="simulation")
+        return online_lmn.VehicleIdentifier("extended", drive=drive, training="simulation", **(fit or {}))
     if method == "LMN-1s":
-        return online_lmn.VehicleIdentifier("extended", drive=drive, training="one-step")
+        return online_lmn.VehicleIdentifier("extended", drive=drive, training="one-step", **(fit or {}))
     if method == "ARX":
         return linear_arx("extended", drive)
     return SingleTrack()
@@ -73,13 +73,14 @@ def sigma_estimate(y: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
-def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict) -> list[dict]:
-    """Every method on one drive; one row per output and method."""
+def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, fit: dict | None = None) -> list[dict]:
+    """Every method on one drive; one row per output and method (``fit``: more VehicleIdentifier settings of
+    both LMNs)."""
     train, test = split_train_test(df)
     saturating = float(np.abs(df["ay"]).max()) >= 0.8 * 9.81 * float(df["mu"].min() if "mu" in df else 1.0)
     rows = []
     for method in METHODS:
-        model = _model(method, drive)
+        model = _model(method, drive, fit)
         t0 = time.perf_counter()
         model.fit(train)
         fit_s = time.perf_counter() - t0
@@ -107,9 +108,9 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict) -
 
 
 def _simulated(job):
-    vehicle, scenario, seed, n = job
+    vehicle, scenario, seed, n, fit = job
     CACHE.mkdir(parents=True, exist_ok=True)
-    path = CACHE / f"{vehicle}_{scenario}_{seed}_{n}.csv"
+    path = CACHE / f"{vehicle}_{scenario}_{seed}_{n}_r{REVISION}.csv"
     if path.exists():
         df = pd.read_csv(path)
     else:
@@ -118,7 +119,7 @@ def _simulated(job):
         online_lmn.write_drive_csv(df, tmp)
         os.replace(tmp, path)
     meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
-    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, NOISE_STD, meta)
+    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, NOISE_STD, meta, fit)
 
 
 def real_drives(real: Path = REAL) -> list[tuple]:
@@ -141,11 +142,23 @@ def real_drives(real: Path = REAL) -> list[tuple]:
     return out
 
 
-def _real(item):
+def _real(item, fit=None):
     name, df, drive = item
     sigma = {o: sigma_estimate(df[o].to_numpy(float)) for o in OUTPUTS}
     return evaluate(name, df, drive, sigma, {"vehicle": name.split("/")[1], "scenario": "real", "seed": -1,
-                                             "real": True})
+                                             "real": True}, fit)
+
+
+def _setting(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SystemExit(f"--fit takes KEY=VALUE, got {text!r}")
+    for conv in (int, float):
+        try:
+            return key, conv(value)
+        except ValueError:
+            pass
+    return key, value
 
 
 def _seeds(text: str) -> list[int]:
@@ -217,8 +230,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-real", action="store_true", help="skip the real logs")
     ap.add_argument("--real", type=Path, default=REAL, help=f"folder of the real logs (default {REAL})")
     ap.add_argument("--out", help="write every row (drive x output x method) to this CSV")
+    ap.add_argument("--fit", action="append", default=[], metavar="KEY=VALUE",
+                    help="a VehicleIdentifier setting of both LMNs, e.g. --fit divisions=quantiles --fit patience=5 "
+                         "(to compare settings; the defaults are what the package ships)")
     args = ap.parse_args(argv)
-    jobs = [(v, s, seed, args.samples) for v in args.vehicles.split(",") for s in args.scenarios.split(",")
+    fit = dict(_setting(kv) for kv in args.fit)
+    jobs = [(v, s, seed, args.samples, fit) for v in args.vehicles.split(",") for s in args.scenarios.split(",")
             for seed in _seeds(args.seeds)]
     t0 = time.perf_counter()
     rows: list[dict] = []
@@ -232,7 +249,7 @@ def main(argv=None) -> int:
         if not real:
             print(f"note: no real logs at {args.real}; skipped", file=sys.stderr)
         for item in real:
-            rows += _real(item)
+            rows += _real(item, fit)
     res = pd.DataFrame(rows)
     if args.out:
         res.to_csv(args.out, index=False)

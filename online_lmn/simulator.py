@@ -36,12 +36,17 @@ import pandas as pd
 from .exceptions import ConfigurationError
 from .schema import SAMPLE_PERIOD
 
-__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "vehicle_variant", "TS"]
+__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "vehicle_variant", "TS", "REVISION"]
 
 TS = SAMPLE_PERIOD
 """Sample period of the produced data, s (10 Hz): the schema's."""
 
 SUBSTEPS = 10
+
+REVISION = 2
+"""Bumped whenever a drive of the same arguments changes (a cache of simulated drives keys on it). 2: in the drift
+scenario the driver slows for curves to keep within 80 % of the grip, and a rear-wheel-drive car's stability
+control cuts the drive while it slides: revision 1's rear-wheel-drive car spun on the wet road (vx < 0)."""
 """RK4 steps per sample: 100 Hz integration."""
 
 G = 9.81
@@ -71,6 +76,7 @@ class VehicleParameters:
     slip_noise: float = 0.0015  # std of the independent left/right slip fluctuation (road, differential)
     slip_limit: float = 0.08  # largest commanded slip (a traction control's limit)
     rear_grip: float = 1.0  # rear tyres' lateral peak (D) relative to the front's (wider rear tyres)
+    esc_slip_angle: float = 0.15  # rad: side-slip angle above which stability control cuts a rear-wheel drive
 
     @property
     def wheelbase(self) -> float:
@@ -123,6 +129,7 @@ class Scenario:
     mu_start: float = 1.0
     mu_end: float = 1.0
     drop_at: float = 1.0  # fraction of the run at which mu ramps from mu_start to mu_end
+    driver_grip: float | None = None  # the driver slows for curves to use at most this share of the road's grip
     description: str = ""
 
 
@@ -135,8 +142,9 @@ SCENARIOS: dict[str, Scenario] = {
         description="strong lateral excitation up to tyre saturation"),
     "drift": Scenario(
         speed_range=(12.0, 28.0), steer_std=0.004, steer_events=0.025, event_rate=0.06,
-        mu_start=1.0, mu_end=0.45, drop_at=0.5,
-        description="moderate driving; the friction coefficient drops from 1.0 to 0.45 half-way (wet road)"),
+        mu_start=1.0, mu_end=0.45, drop_at=0.5, driver_grip=0.8,
+        description="moderate driving; the friction coefficient drops from 1.0 to 0.45 half-way (wet road); the "
+                    "driver slows for curves to keep within 80 % of the grip, so the car does not spin"),
     "highway": Scenario(
         speed_range=(24.0, 36.0), steer_std=0.0015, steer_events=0.012, event_rate=0.04,
         description="motorway: high speed, gentle lane changes and long curves"),
@@ -326,10 +334,16 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     for k in range(n_fine):
         vx = state[0]
         # speed controller: feed-forward for drag and rolling, proportional feedback, actuator lag 0.3 s
-        f_need = p.drag * vx * vx + p.rolling * p.mass * G + 0.35 * p.mass * (v_target[k] - vx)
+        v_want = v_target[k]
+        if sc.driver_grip is not None and delta[k] != 0.0:  # slower in curves: v^2 |delta| / L <= grip mu g
+            v_want = min(v_want, math.sqrt(sc.driver_grip * mu_fine[k] * G * p.wheelbase / abs(delta[k])))
+        f_need = p.drag * vx * vx + p.rolling * p.mass * G + 0.35 * p.mass * (v_want - vx)
         s_des = f_need / (2 * fz_drive * p.bx * p.cx * mu_fine[k])
         s_des = min(max(s_des, -0.08), p.slip_limit)
         slip_cmd += dt / 0.3 * (s_des - slip_cmd)
+        if rear and slip_cmd > 0.0 and abs(state[1]) > p.esc_slip_angle * abs(vx):
+            slip_cmd = 0.0  # stability control: no rear drive torque while the car slides (traction at the rear
+            # eats the rear tyres' lateral grip: oversteer); at the front it would be lift-off oversteer instead
         slip = _wheel_slips(p, rear, fz, slip_cmd, slip_common[k] * 0.25, slip_diff[k])
         if k % SUBSTEPS == 0:
             i = k // SUBSTEPS

@@ -49,6 +49,15 @@ def test_drift_scenario_drops_friction():
     assert df["mu"].iloc[k - 1] == 1.0
 
 
+def test_drift_drives_do_not_spin():
+    """In revision 1 of the simulator the rear-wheel-drive car spun on the wet road in these drives (vx < 0: a
+    drive our own schema refuses). Now the driver slows for curves and the car's stability control acts."""
+    for vehicle, seed in (("rwd", 0), ("rwd", 9)):
+        df = simulate(2500, seed=seed, scenario="drift", params=vehicle)
+        assert df["vx"].min() > 10.0, (vehicle, seed, df["vx"].min())
+        assert df["ay"].abs().iloc[1300:].max() < 0.9 * 9.81 * df["mu"].iloc[-1] + 0.5  # within the wet grip
+
+
 def test_unknown_scenario():
     with pytest.raises(ConfigurationError, match="unknown scenario"):
         simulate(10, scenario="snow")
