@@ -3,9 +3,9 @@ validity-weighted recursive least squares, so the model follows the car.
 
 One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
 
-1. the tick's inputs enter the lag history (:class:`~online_lmn.narx.LagBuffer`); a NaN, inf or missing input is
-   replaced there by the signal's last valid value and marked, and every network that needs it holds its last
-   estimate (``held``);
+1. (:class:`~online_lmn.tick.TickEstimator`, steps 1-2) the tick's inputs enter the lag history
+   (:class:`~online_lmn.narx.LagBuffer`); a NaN, inf or missing input is replaced there by the signal's last valid
+   value and marked, and every network that needs it holds its last estimate (``held``);
 2. the three estimates are computed from the history *before* each output's own measurement of the tick is used
    (:class:`~online_lmn.stack.NetworkStack`: eqs. 1, 2, 7-13 of all networks at once; an output that another
    network reads at the same tick, ay for the yaw rate in the extended preset, enters as measured, or, when its
@@ -13,11 +13,13 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
    (:mod:`online_lmn.envelope`: saturated, flagged ``IMPLAUSIBLE``, not valid);
 3. each network whose measured output is present and whose regressors are all real measurements learns, if its
    inputs are excited (:class:`~online_lmn.excitation.ExcitationMonitor`), by :func:`~online_lmn.rls.rls_step` on
-   its leaves with validity >= ``activity_threshold``; an update that would make a leaf's autoregressive part
-   unstable is projected back (:mod:`online_lmn.stability`), flagged ``PROJECTED`` and counted;
-4. the measured outputs enter the history; a missing one is replaced by the network's own (saturated) estimate: a
-   virtual sensor, exactly :meth:`VehicleIdentifier.predict(mode="virtual-sensor")
-   <online_lmn.identifier.VehicleIdentifier.predict>` when the model is frozen.
+   its leaves with validity >= ``activity_threshold`` (:class:`~online_lmn.leaves.LeafEstimators`, which hold
+   every leaf's parameters and covariance); an update that would make a leaf's autoregressive part unstable is
+   projected back (:func:`~online_lmn.stability.project_posterior`), flagged ``PROJECTED`` and counted;
+4. (:meth:`TickEstimator.store <online_lmn.tick.TickEstimator.store>`) the measured outputs enter the history; a
+   missing one is replaced by the network's own (saturated) estimate: a virtual sensor, exactly
+   :meth:`VehicleIdentifier.predict(mode="virtual-sensor") <online_lmn.identifier.VehicleIdentifier.predict>` when
+   the model is frozen.
 
 State is O(1) per leaf: no growing histories.
 """
