@@ -197,7 +197,8 @@ def test_windup_bounded_when_learning_without_excitation(ident):
     free = OnlineIdentifier(ident, min_excitation=0.0, trace_factor=1e30, activity_threshold=1e-12)
     for i in range(3000):
         free.step(_noisy(point, rng))
-    assert np.einsum("mii->m", free.leaves_.P_).max() > 10 * bound.max()
+    wound_up = np.einsum("mii->m", free.leaves_.P_) / bound  # each leaf's trace against its own bound
+    assert wound_up.max() > 10, wound_up
 
 
 def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
