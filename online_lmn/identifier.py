@@ -201,10 +201,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     partition : {"preset", "auto"}
         ``preset``: the partition (scheduling) inputs the regressors name. ``auto``: also try a wider set (the
         other outputs' first lags and the current steering besides the preset's; never the output's own lag) and
-        keep the one with the better validation score (virtual-sensor error with ``training="simulation"``). The
-        default, ``auto``, was chosen on the development drives of ``bench/virtual_sensor.py`` (seeds 1000-1009):
-        virtual-sensor RMSE of ay and yaw rate 3.4 % lower, one-step RMSE 4.5 % lower (geometric means). It changes
-        nothing for presets that partition on every regressor (``paper``).
+        keep the one with the better validation score (virtual-sensor error with ``training="simulation"``).  It
+        changes nothing for presets that partition on every regressor (``paper``); measured against ``preset`` in
+        the README ("Using it").
     divisions : {"half", "quantiles"}
         Candidate split positions (:func:`online_lmn.hbt.fit_hbt`).
     max_leaves, smoothness, criterion, validation_fraction, patience, min_improvement, shrinkage
@@ -233,7 +232,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                               "shrinkage": Interval(0.0)}
 
     def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
-                 partition: str = "auto", divisions: str = "half", max_leaves: int = 15,
+                 partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
                  smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
                  patience: int = 3, min_improvement: float = 0.005, shrinkage: float = 0.0, stability_margin=None,
                  plausible_range=None, range_margin: float = RANGE_MARGIN):

@@ -42,9 +42,9 @@ def add_fit_arguments(p) -> None:
     p.add_argument("--training", choices=["one-step", "simulation"], default="simulation",
                    help="simulation (default): size chosen by virtual-sensor error, refined by output error; "
                         "one-step: the paper's equation error alone")
-    p.add_argument("--partition", choices=["preset", "auto"], default="auto",
-                   help="auto (default): also try the other outputs' first lags and the steering as partition inputs "
-                        "and keep the better by validation; preset: the preset's partition inputs alone")
+    p.add_argument("--partition", choices=["preset", "auto"], default="preset",
+                   help="preset (default): the preset's partition inputs; auto: also try the other outputs' first lags "
+                        "and the steering as partition inputs and keep the better by validation")
     p.add_argument("--divisions", choices=["half", "quantiles"], default="half",
                    help="candidate split positions: half (the paper's, default) or also the data's quartiles")
     p.add_argument("--max-leaves", type=int, default=15, help="largest number of local models per output (default 15)")
