@@ -1,9 +1,11 @@
 """Virtual sensors on drives nobody tuned on: the LMN trained one-step and for free run, a linear ARX and the linear
 single-track model, over both simulated vehicles, every scenario, 20 seeds, and the real logs.
 
-Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 15 minutes on 2 cores with
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 8 minutes on 2 cores with
 the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the repository for the real logs
-(skipped with a note otherwise).
+(skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs another setting, to compare it
+with the defaults on the same drives: decide on the development seeds (``--seeds 1000-1009 --no-real``, about
+3.5 minutes), then check on these.
 
 Protocol per drive: the first 70 % of the rows fit every method, the last 30 % test it. Virtual sensor: each output
 in turn blanked after the first rows (initial conditions), the others measured, the frozen model run tick by tick
