@@ -237,6 +237,13 @@ def main(argv=None) -> int:
                          "(to compare settings; the defaults are what the package ships)")
     args = ap.parse_args(argv)
     fit = dict(_setting(kv) for kv in args.fit)
+    known = set(online_lmn.VehicleIdentifier().get_params()) - {"regressors", "drive", "training"}
+    if set(fit) - known:
+        raise SystemExit(f"--fit: unknown or fixed settings {sorted(set(fit) - known)}; settable: {sorted(known)}")
+    try:  # a bad value fails here, once, not in every worker
+        online_lmn.VehicleIdentifier(**fit)._validate_params()
+    except online_lmn.ConfigurationError as err:
+        raise SystemExit(f"--fit: {err}") from None
     jobs = [(v, s, seed, args.samples, fit) for v in args.vehicles.split(",") for s in args.scenarios.split(",")
             for seed in _seeds(args.seeds)]
     t0 = time.perf_counter()
