@@ -58,6 +58,9 @@ def add_fit_arguments(p) -> None:
                    help="split transition width relative to the new region (default 0.25)")
     p.add_argument("--validation-fraction", type=float, default=0.2,
                    help="share of each drive's rows, from its end, held out for validation (default 0.2)")
+    p.add_argument("--shrinkage", type=float, default=0.0,
+                   help="relative ridge that pulls each new leaf's slopes towards its parent's (default 0: the "
+                        "paper's plain WLS)")
 
 
 def fit_options(args) -> dict:
@@ -66,7 +69,7 @@ def fit_options(args) -> dict:
     return {"regressors": load_regressors(args.regressors), "drive": args.drive, "training": args.training,
             "partition": args.partition, "divisions": args.divisions, "max_leaves": args.max_leaves,
             "criterion": args.criterion, "smoothness": args.smoothness, "patience": args.patience,
-            "validation_fraction": args.validation_fraction}
+            "validation_fraction": args.validation_fraction, "shrinkage": args.shrinkage}
 
 
 def load_regressors(value: str):
