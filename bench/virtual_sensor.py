@@ -87,10 +87,10 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, f
         model.fit(train)
         fit_s = time.perf_counter() - t0
         if method == "SingleTrack":
-            vs, one, pred = model.score(test), {}, model.predict(test)
+            (vs, pred), one = model.score(test, return_predictions=True), {}
         else:
-            vs, one = model.score(test, "virtual-sensor"), model.score(test, "one-step")
-            pred = model.predict(test, "virtual-sensor")
+            vs, pred = model.score(test, "virtual-sensor", return_predictions=True)  # one run for both
+            one = model.score(test, "one-step")
         for out in OUTPUTS:
             if out not in vs:
                 continue

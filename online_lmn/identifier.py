@@ -201,7 +201,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     partition : {"preset", "auto"}
         ``preset``: the partition (scheduling) inputs the regressors name. ``auto``: also try a wider set (the
         other outputs' first lags and the current steering besides the preset's; never the output's own lag) and
-        keep the one with the better validation score (virtual-sensor error with ``training="simulation"``).  It
+        keep the one with the better validation score (virtual-sensor error with ``training="simulation"``). It
         changes nothing for presets that partition on every regressor (``paper``); measured against ``preset`` in
         the README ("Using it").
     divisions : {"half", "quantiles"}

@@ -104,9 +104,8 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
             model.fit(train)
             fit_time = time.perf_counter() - t0
             scores, preds = {}, {}
-            for mode in PREDICTION_MODES:
-                preds[mode] = model.predict(test, mode)
-                scores[mode] = model.score(test, mode)
+            for mode in PREDICTION_MODES:  # one run per mode for both the scores and the figures
+                scores[mode], preds[mode] = model.score(test, mode, return_predictions=True)
             results[preset][name] = {"fit_time_s": fit_time,
                                      "leaves": {c: int(model.networks_[c].n_leaves) for c in OUTPUTS},
                                      "scores": scores}
@@ -120,8 +119,10 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
             progress("fitting the single-track model")
         t0 = time.perf_counter()
         st = SingleTrack().fit(train)
-        study["single_track"] = {"model": st, "fit_time_s": time.perf_counter() - t0, "parameters": st.params_,
-                                 "scores": {"virtual-sensor": st.score(test)}, "prediction": st.predict(test)}
+        fit_time = time.perf_counter() - t0
+        st_scores, st_pred = st.score(test, return_predictions=True)
+        study["single_track"] = {"model": st, "fit_time_s": fit_time, "parameters": st.params_,
+                                 "scores": {"virtual-sensor": st_scores}, "prediction": st_pred}
     return study
 
 

@@ -172,7 +172,7 @@ class TickAdapter(can.Listener):
             return
         out = self._decode(msg)
         kind = out.__class__
-        if kind is str:  # "unknown", "own" or "not_data": most of a car's bus
+        if kind is str:  # "not_data", or an extended id that shares a handled standard id
             st[out] += 1
         elif kind is tuple:
             message, values, counter, lost = out

@@ -80,12 +80,12 @@ class IdentifierService:
         self._sigma = {o: math.sqrt(v) for o, v in online.noise_var.items()}
         self._leaf_updates = online.counters_["leaf_updates"]
         self._stop = threading.Event()
-        self.last_modes: dict[str, str] = {}  #: each output's mode at the last tick
+        self._last_estimates: dict = {}
 
     # ------------------------------------------------------------------ one tick
     def _on_tick(self, tick: Tick) -> None:
         est = self.online.step(tick.sample)
-        self.last_modes = {o: e.mode for o, e in est.items()}
+        self._last_estimates = est
         self.counters["ticks_processed"] += 1
         if self.bus is not None:
             self._publish(tick, est)
@@ -106,6 +106,11 @@ class IdentifierService:
             except (can.CanError, OSError) as err:  # a full queue or a bus-off must not stop the estimates
                 self.counters["send_errors"] += 1
                 logger.warning("cannot send %s: %s", name, err)
+
+    @property
+    def last_modes(self) -> dict[str, str]:
+        """Each output's mode at the last tick (read by the status line, not built every tick)."""
+        return {o: e.mode for o, e in self._last_estimates.items()}
 
     # ------------------------------------------------------------------ drivers
     def process(self, messages) -> None:

@@ -27,10 +27,12 @@ def add_data_arguments(p) -> None:
     p.add_argument("--time-tolerance", type=float, default=0.01, metavar="FRACTION",
                    help="accepted deviation of each time step from 0.1 s, as a share of it (default 0.01: 1 ms; "
                         "e.g. 0.05 for a log with 5 ms timestamp jitter)")
+    from ..schema import PLAUSIBLE, UNITS
+    limits = ", ".join(f"{lo:g} <= {c} <= {hi:g}" + ("" if UNITS[c] == "1" else f" {UNITS[c]}")
+                       for c, (lo, hi, _) in PLAUSIBLE.items() if c not in ("slip_rl", "slip_rr"))
     p.add_argument("--allow-implausible", action="store_true",
-                   help="accept values beyond the plausible physical limits (|steer| <= 1.2 rad, |slip| <= 1, "
-                        "-5 <= vx <= 120 m/s, |ay| <= 30 m/s^2, |yaw_rate| <= 5 rad/s), which are refused by default "
-                        "as a likely unit mix-up")
+                   help=f"accept values beyond the plausible physical limits ({limits}), which are refused by "
+                        f"default as a likely unit mix-up")
 
 
 def add_fit_arguments(p) -> None:
