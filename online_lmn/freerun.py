@@ -9,7 +9,9 @@ Two of :class:`~online_lmn.identifier.VehicleIdentifier`'s modes are free runs:
 The first ``start`` rows are initial conditions: measured. From row ``start`` on, a free output's estimate enters
 the history in place of its measurement; within a row the outputs are estimated in their evaluation order
 (:func:`online_lmn.regressors.evaluation_order`), so an output that reads another's same-tick value reads its
-estimate. An estimate outside its output's bounds (the plausibility envelope, see
+estimate; where two free outputs read each other's (ay and the yaw rate of the ``extended`` preset), the one
+estimated first reads the other's previous value (:func:`online_lmn.regressors.deferred_reads`), as the online
+learner does. An estimate outside its output's bounds (the plausibility envelope, see
 :mod:`online_lmn.envelope`) is saturated to them before it is fed back and reported as saturated: a runaway
 estimate can then neither grow without limit nor poison the estimates that follow.
 
@@ -36,7 +38,7 @@ import numpy as np
 from .envelope import saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
-from .regressors import evaluation_order
+from .regressors import deferred_reads, evaluation_order, with_deferred_at_previous_tick
 
 __all__ = ["free_run", "FreeRun", "Linearisation"]
 
@@ -92,7 +94,9 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     vectorise : bool
         Use the precomputed-validity path where it applies (False forces the general step loop).
     """
-    free = tuple(o for o in evaluation_order({o: specs[o] for o in networks}) if o in set(free))
+    modelled = {o: specs[o] for o in networks}
+    free = tuple(o for o in evaluation_order(modelled) if o in set(free))
+    deferred = deferred_reads(modelled)
     if linearise is not None and free != (linearise,):
         raise ValueError("linearise needs exactly that one output free")
     n = len(next(iter(signals.values())))
@@ -100,7 +104,8 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     sim = {o: np.asarray(signals[o], dtype=float).copy() for o in free}
     est = {o: np.full(n, np.nan) for o in free}
     sat = {o: np.zeros(n, dtype=bool) for o in free}
-    plans = {o: _plan(specs[o], signals, free, start) for o in free}
+    plans = {o: _plan(with_deferred_at_previous_tick(specs[o], deferred[o] & set(free)), signals, free, start)
+             for o in free}
     limits = {o: tuple(float(b) for b in bounds.get(o, (-math.inf, math.inf))) for o in free}
     lmn = all(isinstance(networks[o], LocalModelNetwork) for o in free)
     linear = lmn and all(t.plain and j not in set(networks[o].tree.feature.tolist())

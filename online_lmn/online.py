@@ -9,7 +9,8 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
 2. the three estimates are computed from the history *before* each output's own measurement of the tick is used
    (:class:`~online_lmn.stack.NetworkStack`: eqs. 1, 2, 7-13 of all networks at once; an output that another
    network reads at the same tick, ay for the yaw rate in the extended preset, enters as measured, or, when its
-   sensor is out, as its estimate in a second pass) and held inside their plausibility envelope
+   sensor is out, as its estimate in a second pass; the yaw rate, which ay reads but which is estimated after it,
+   as its previous value) and held inside their plausibility envelope
    (:mod:`online_lmn.envelope`: saturated, flagged ``IMPLAUSIBLE``, not valid);
 3. each network whose measured output is present and whose regressors are all real measurements learns, if its
    inputs are excited (:class:`~online_lmn.excitation.ExcitationMonitor`), by :func:`~online_lmn.rls.rls_step` on

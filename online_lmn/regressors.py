@@ -2,9 +2,11 @@
 
 A term is a signal and a lag: ``("vx", 1)`` is vx(k-1). Inputs (slips, steering) may have lag 0, since at tick k
 they are measured before the outputs are estimated; an output's own value needs lag >= 1 (its value at k is what
-we estimate), another output's may have lag 0: its measurement of the same tick, or, when that sensor is out, its
-estimate, computed first (:func:`evaluation_order`; the outputs may not read each other's same-tick value in a
-cycle).
+we estimate), another output's may have lag 0: its measurement of the same tick or, when that sensor is out, its
+estimate. The outputs are estimated in :func:`evaluation_order`: an output comes after those whose same-tick value
+it reads. Two outputs may read each other's (ay reads the yaw rate of the tick, the yaw rate reads ay: each is the
+other's best virtual sensor); then the one listed first is estimated first, and when *both* sensors are out it
+reads the other's value of the previous tick, the newest one there is (:func:`deferred_reads`).
 
 Presets
 -------
@@ -23,9 +25,11 @@ Presets
       quasi-steady turn ``ay = vx r``, a relation no local linear model in vx and r can carry across speeds. They
       let the model generalise to speeds and steering its training drive never combined, and make either output a
       good virtual sensor of the other;
-    - for the yaw rate also the same tick's ``ay(k)`` and ``ay(k)/vx(k)``: the yaw rate is estimated after ay, so
-      a yaw-rate virtual sensor reads the accelerometer of the same tick (``r = (ay - dvy/dt) / vx``) rather than
-      the one 0.1 s old, which on transients is a sizeable error;
+    - the same relations at the same tick: ``yaw_rate(k)`` and ``vx(k)*yaw_rate(k)`` for ay, ``ay(k)`` and
+      ``ay(k)/vx(k)`` for the yaw rate. A virtual sensor of either then reads the other's measurement of the same
+      tick (``ay = dvy/dt + vx r``, ``r = (ay - dvy/dt) / vx``) rather than the one 0.1 s old, which on transients
+      is a sizeable error. (On the development drives the same-tick yaw rate took 12 % off ay's virtual-sensor and
+      one-step errors.) ay is estimated first: with both sensors out, it reads the yaw rate of the previous tick;
     - vx(k-1) as the only partition (scheduling) input of ay and yaw_rate: the bicycle model's coefficients scale
       with 1 / vx, which a local linear model per speed band captures; the other regressors act linearly in each
       band. vx's own network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
@@ -44,7 +48,8 @@ from .exceptions import ConfigurationError
 from .schema import INPUTS, OPTIONAL, OUTPUTS
 
 __all__ = ["Term", "V_MIN", "RegressorSpec", "PRESETS", "PRESET_NAMES", "DRIVES", "preset", "resolve_regressors",
-           "max_lag", "signals_used", "evaluation_order", "same_tick_outputs"]
+           "max_lag", "signals_used", "evaluation_order", "same_tick_outputs", "deferred_reads",
+           "with_deferred_at_previous_tick"]
 
 SIGNALS = INPUTS + OPTIONAL + OUTPUTS
 
@@ -143,7 +148,8 @@ def _extended(slips) -> dict[str, RegressorSpec]:
                             split_terms=(0,) + tuple(2 + 2 * i for i in range(ns))),
         "ay": RegressorSpec("ay", _t(("vx", 1), ("ay", 1), ("ay", 2), ("yaw_rate", 1), ("yaw_rate", 2),
                                      ("steer", 0), ("steer", 1), ("steer", 2))
-                            + (Term("vx", 1, (("yaw_rate", 1, 1),)),), split_terms=(0,)),
+                            + (Term("vx", 1, (("yaw_rate", 1, 1),)), Term("yaw_rate", 0),
+                               Term("vx", 0, (("yaw_rate", 0, 1),))), split_terms=(0,)),
         "yaw_rate": RegressorSpec("yaw_rate", _t(("vx", 1), ("yaw_rate", 1), ("yaw_rate", 2), ("ay", 1),
                                                  ("steer", 0), ("steer", 1), ("steer", 2),
                                                  *((s, 0) for s in slips))
@@ -226,33 +232,57 @@ def same_tick_outputs(spec: RegressorSpec) -> set[str]:
 
 
 def evaluation_order(specs: dict[str, RegressorSpec]) -> list[str]:
-    """The outputs in an order in which every output comes after those whose same-tick value it reads
-    (``ay(k)`` in the yaw rate's regressors: the yaw rate is estimated after ay); a cycle is an error."""
-    order, done, visiting = [], set(), []
+    """The order in which the outputs are estimated within a tick: each comes after the outputs whose same-tick
+    value it reads (``ay(k)`` in the yaw rate's regressors: the yaw rate comes after ay), except where two or more
+    read each other's; among those the one listed first in ``specs`` comes first (:func:`deferred_reads`).
 
-    def visit(o: str) -> None:
-        if o in done:
-            return
-        if o in visiting:
-            cycle = visiting[visiting.index(o):] + [o]
-            raise ConfigurationError(f"outputs read each other's value of the same tick: {' -> '.join(cycle)}; "
-                                     "one of them must use a lag of at least 1")
-        visiting.append(o)
-        for dep in sorted(same_tick_outputs(specs[o]) & set(specs)):
-            visit(dep)
-        visiting.pop()
-        done.add(o)
-        order.append(o)
-    for o in specs:
-        visit(o)
+    An output's same-tick value may not be read both by an output estimated before it and by one after it: one
+    value of it would have to be two (a :class:`ConfigurationError` says which).
+    """
+    deps = {o: same_tick_outputs(s) & set(specs) for o, s in specs.items()}
+    order, left = [], list(specs)
+    while left:  # Kahn's algorithm; where a cycle blocks it, the first listed output goes next
+        ready = [o for o in left if deps[o] <= set(order)]
+        nxt = ready[0] if ready else left[0]
+        order.append(nxt)
+        left.remove(nxt)
+    for o in order:
+        earlier = [e for e in order[:order.index(o)] if o in deps[e]]
+        later = [e for e in order[order.index(o) + 1:] if o in deps[e]]
+        if earlier and later:
+            raise ConfigurationError(f"{o}'s value of the same tick is read by {earlier[0]}, estimated before it, "
+                                     f"and by {later[0]}, estimated after it; one of them must use a lag of at "
+                                     "least 1")
     return order
+
+
+def deferred_reads(specs: dict[str, RegressorSpec]) -> dict[str, set[str]]:
+    """Per output, the outputs whose same-tick value it reads although they are estimated after it (in a cycle of
+    same-tick reads; see :func:`evaluation_order`). While such an output's sensor is out its value of the tick is
+    not known yet, and its newest value stands in: the previous tick's, measured or estimated."""
+    order = evaluation_order(specs)
+    return {o: {d for d in same_tick_outputs(specs[o]) & set(specs) if order.index(d) > order.index(o)}
+            for o in order}
+
+
+def with_deferred_at_previous_tick(spec: RegressorSpec, deferred) -> RegressorSpec:
+    """``spec`` with every same-tick factor of a ``deferred`` output read one tick earlier (the stand-in of
+    :func:`deferred_reads`); the terms keep their positions."""
+    if not deferred:
+        return spec
+
+    def earlier(sig: str, lag: int) -> tuple[str, int]:
+        return sig, 1 if lag == 0 and sig in deferred else lag
+    terms = tuple(Term(*earlier(t.signal, t.lag), tuple((*earlier(s, lag), pw) for s, lag, pw in t.factors))
+                  for t in spec.terms)
+    return RegressorSpec(spec.output, terms, spec.split_terms)
 
 
 def resolve_regressors(regressors="paper", drive: str = "fwd") -> dict[str, RegressorSpec]:
     """A preset name (its slips those of the ``drive``), or a mapping ``output -> list of terms`` (or
     ``{"terms": [...], "split": [...]}``), which names its slips itself."""
     out = _resolve(regressors, drive)
-    evaluation_order(out)  # no cycle of same-tick outputs
+    evaluation_order(out)  # no same-tick value read both before and after it is estimated
     return out
 
 

@@ -6,7 +6,9 @@
 2. Every network's estimate: eqs. 1, 2, 7-13 of all networks at once (:class:`~online_lmn.stack.NetworkStack`). An
    output another network reads at the same tick (ay for the yaw rate in the extended preset) enters as measured
    or, when its sensor is out, as its own estimate, saturated to its envelope, in further passes in evaluation
-   order.
+   order; one estimated *after* the network that reads it (the yaw rate for ay) enters, when its sensor is out,
+   as its previous value (:func:`~online_lmn.regressors.deferred_reads`), which row 0 of the advanced history
+   holds.
 3. The estimates held inside their plausibility envelope (:mod:`online_lmn.envelope`: saturated, flagged
    implausible, never valid; :meth:`TickEstimator.bounded`).
 4. Per network, what its estimate rests on: a substituted input (``held``), an output regressor that is not a
@@ -25,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .envelope import saturate
-from .regressors import evaluation_order, same_tick_outputs
+from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
 
@@ -65,9 +67,13 @@ class TickEstimator:
         read_now = set().union(*(same_tick_outputs(specs[o]) for o in outputs)) & set(outputs)
         self.same_tick = [k for k, o in enumerate(outputs) if o in read_now]
         self.same_tick_cols = np.array([self.output_columns[k] for k in self.same_tick], dtype=np.intp)
+        deferred = deferred_reads({o: specs[o] for o in outputs})
+        ahead = {o: (same_tick_outputs(specs[o]) & set(outputs)) - deferred[o] for o in outputs}  # estimated before o
+        read_ahead = set().union(*ahead.values())
+        self.filled = [(k, self.output_columns[k]) for k in self.same_tick if outputs[k] in read_ahead]
         depth = {}
-        for o in evaluation_order(specs):
-            depth[o] = 1 + max((depth[d] for d in same_tick_outputs(specs[o]) if d in depth), default=-1)
+        for o in evaluation_order({o: specs[o] for o in outputs}):
+            depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
 
@@ -98,7 +104,7 @@ class TickEstimator:
         phi, x, f, y_hat = st.forward(z, theta)
         if not same_measured:  # a same-tick output is missing: its estimate stands in, in evaluation order
             for _ in range(self.passes):
-                for k, col in zip(self.same_tick, self.same_tick_cols):
+                for k, col in self.filled:
                     if not measured[0, col]:
                         values[0, col] = saturate(float(y_hat[k]), *self.bounds[k])[0]
                 z, stand_in = st.scaled(values.ravel(), measured.ravel())

@@ -54,14 +54,25 @@ def test_product_and_quotient_terms():
             resolve_regressors({"yaw_rate": bad})
 
 
-def test_same_tick_outputs_are_evaluated_in_order_and_may_not_cycle():
-    from online_lmn.regressors import evaluation_order
+def test_same_tick_outputs_are_evaluated_in_order_and_a_cycle_is_broken_where_listed():
+    from online_lmn.regressors import deferred_reads, evaluation_order, with_deferred_at_previous_tick
     ext = PRESETS["extended"]
-    order = evaluation_order(ext)
-    assert order.index("ay") < order.index("yaw_rate")  # the yaw rate reads ay(k)
-    assert "ay(k)/vx(k)" in ext["yaw_rate"].names
-    with pytest.raises(ConfigurationError, match="ay -> yaw_rate -> ay|yaw_rate -> ay -> yaw_rate"):
-        resolve_regressors({"ay": ["ay(k-1)", "yaw_rate(k)"], "yaw_rate": ["yaw_rate(k-1)", "ay(k)"]})
+    assert evaluation_order(ext) == ["vx", "ay", "yaw_rate"]  # both read vx(k); ay and the yaw rate each other's
+    assert "ay(k)/vx(k)" in ext["yaw_rate"].names and "vx(k)*yaw_rate(k)" in ext["ay"].names
+    assert deferred_reads(ext) == {"vx": set(), "ay": {"yaw_rate"}, "yaw_rate": set()}
+    late = with_deferred_at_previous_tick(ext["ay"], {"yaw_rate"})
+    assert [str(t) for t in late.terms[-2:]] == ["yaw_rate(k-1)", "vx(k)*yaw_rate(k-1)"]  # vx(k) stays
+    assert late.names[:-2] == ext["ay"].names[:-2] and late.split_terms == ext["ay"].split_terms
+    # the first listed goes first, whatever the names
+    cyc = resolve_regressors({"yaw_rate": ["yaw_rate(k-1)", "ay(k)"], "ay": ["ay(k-1)", "yaw_rate(k)"]})
+    assert evaluation_order(cyc) == ["yaw_rate", "ay"] and deferred_reads(cyc)["yaw_rate"] == {"ay"}
+    # a chain is ordered whatever the listing: vx reads ay(k), ay reads the yaw rate's
+    chain = {"vx": ["vx(k-1)", "ay(k)"], "ay": ["ay(k-1)", "yaw_rate(k)"], "yaw_rate": ["yaw_rate(k-1)"]}
+    assert evaluation_order(resolve_regressors(chain)) == ["yaw_rate", "ay", "vx"]
+    # ay's same-tick value read by yaw_rate (after it) and, in a cycle, by vx (before it): one value cannot be two
+    with pytest.raises(ConfigurationError, match="read by .* estimated before it, and by .* after it"):
+        resolve_regressors({"vx": ["vx(k-1)", "ay(k)"], "ay": ["ay(k-1)", "vx(k)"],
+                            "yaw_rate": ["yaw_rate(k-1)", "ay(k)"]})
 
 
 def test_kinematic_terms_batch_and_tick_by_tick_agree(rng):

@@ -103,6 +103,33 @@ def test_virtual_sensor_mode_equals_the_online_identifier_with_that_column_blank
         assert all(e.mode == "virtual-sensor" for e in got[lag:])
 
 
+@pytest.mark.parametrize("free", [("ay", "yaw_rate"), OUTPUTS])
+def test_free_runs_of_outputs_that_read_each_other_equal_the_online_identifier(trained, limit_drive, free):
+    """ay and the yaw rate read each other's value of the same tick; with both sensors out, ay (estimated first)
+    reads the yaw rate's previous estimate, offline (``free_run``) and online alike, and never a measurement."""
+    test = limit_drive[1].iloc[:400].reset_index(drop=True)
+    lag = trained.max_lag_
+    bounds = trained.bounds_
+    signals = _signals(test)
+    offline = free_run(trained.networks_, trained.specs_, signals, free, lag, bounds).estimate
+    scrambled = {**signals, **{o: signals[o] + np.where(np.arange(len(test)) >= lag, 5.0, 0.0) for o in free}}
+    cheat = free_run(trained.networks_, trained.specs_, scrambled, free, lag, bounds).estimate
+    online = OnlineIdentifier(trained, learn=False)
+    got = []
+    for i, row in enumerate(test.to_dict("records")):
+        if i >= lag:
+            row.update({o: float("nan") for o in free})
+        got.append(online.step(row))
+    for o in free:
+        assert np.array_equal(offline[o][lag:], cheat[o][lag:])  # the blanked measurements are never read
+        values = np.array([e[o].value for e in got])
+        np.testing.assert_allclose(values[lag:], offline[o][lag:], rtol=0, atol=1e-9)
+        assert all(e[o].mode == "virtual-sensor" for e in got[lag:])
+    if set(free) == set(OUTPUTS):
+        np.testing.assert_allclose(trained.predict(test, "simulation")["ay"].to_numpy()[lag:], offline["ay"][lag:],
+                                   rtol=0, atol=1e-12)
+
+
 def test_sensitivities_are_the_jacobian_of_the_free_run(limit_drive, rng):
     """The analytic Jacobian of output-error training (the sensitivity recursion, through the reflection
     parameterisation) against central differences, for a network scheduled by its own lag (vx) and one that is
