@@ -5,8 +5,8 @@
   :meth:`LagBuffer.gather`, the positions a spec's terms are computed from.
 
 Both compute a term the same way: the product of its factors' values ``lag`` samples before the row estimated, a
-divisor ``vx`` floored at :data:`~online_lmn.regressors.V_MIN` (:func:`term_value` for one term from any source of
-lagged values). Nothing here does I/O.
+divisor ``vx`` floored at :data:`~online_lmn.regressors.V_MIN`, and its absolute value where the term says so
+(:func:`term_value` for one term from any source of lagged values). Nothing here does I/O.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def term_value(term, value_of) -> float:
     for sig, lag, power in term.parts:
         v = value_of(sig, lag)
         out *= v if power > 0 else 1.0 / max(v, V_MIN)
-    return out
+    return abs(out) if term.absolute else out
 
 
 def narx_design(signals, spec, start: int) -> np.ndarray:
@@ -51,7 +51,7 @@ def narx_design(signals, spec, start: int) -> np.ndarray:
         col = np.ones(max(n - start, 0))
         for sig, lag, power in t.parts:
             col = col * _factor(np.asarray(signals[sig], dtype=float)[start - lag:n - lag], power)
-        cols.append(col)
+        cols.append(np.abs(col) if t.absolute else col)
     return np.column_stack(cols) if cols else np.empty((max(n - start, 0), 0))
 
 
@@ -86,14 +86,19 @@ class LagBuffer:
         return pos, powers
 
     @staticmethod
-    def terms(flat: np.ndarray, measured_flat: np.ndarray, pos: np.ndarray, powers: np.ndarray):
-        """Term values (T,) and whether each is made of measurements only, from a flattened buffer."""
+    def terms(flat: np.ndarray, measured_flat: np.ndarray, pos: np.ndarray, powers: np.ndarray,
+              absolute: np.ndarray | None = None):
+        """Term values (T,) and whether each is made of measurements only, from a flattened buffer (``absolute``:
+        per term, whether its absolute value is taken)."""
         vals = np.append(flat, 1.0)[pos]
         ok = np.append(measured_flat, True)[pos].all(axis=1)
         if pos.shape[1] == 1:
-            return vals[:, 0], ok
-        vals = np.where(powers < 0, 1.0 / np.maximum(vals, V_MIN), vals)
-        return vals.prod(axis=1), ok
+            out = vals[:, 0]
+        else:
+            out = np.where(powers < 0, 1.0 / np.maximum(vals, V_MIN), vals).prod(axis=1)
+        if absolute is not None and absolute.any():
+            out = np.where(absolute, np.abs(out), out)
+        return out, ok
 
     @property
     def full(self) -> bool:

@@ -158,8 +158,10 @@ def _owner(online, key: str):
 
 
 MODEL_FORMAT = "online_lmn.VehicleIdentifier"
-MODEL_VERSION = 2
-MODEL_READS = (1, 2)  # version 1 files (no envelope, no training record) load with the physical envelope
+MODEL_VERSION = 3
+MODEL_READS = (1, 2, 3)  # version 1 files (no envelope, no training record) load with the physical envelope;
+# version 3 may hold absolute-value regressors ("|ay(k)|") and outputs reading each other's same-tick value, which
+# a reader of version 2 would misread: it refuses them by the version
 
 
 def identifier_to_dict(ident) -> dict:

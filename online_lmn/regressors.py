@@ -30,9 +30,15 @@ Presets
       tick (``ay = dvy/dt + vx r``, ``r = (ay - dvy/dt) / vx``) rather than the one 0.1 s old, which on transients
       is a sizeable error. (On the development drives the same-tick yaw rate took 12 % off ay's virtual-sensor and
       one-step errors.) ay is estimated first: with both sensors out, it reads the yaw rate of the previous tick;
-    - vx(k-1) as the only partition (scheduling) input of ay and yaw_rate: the bicycle model's coefficients scale
-      with 1 / vx, which a local linear model per speed band captures; the other regressors act linearly in each
-      band. vx's own network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
+    - two partition (scheduling) inputs for ay and yaw_rate: vx(k-1), since the bicycle model's coefficients
+      scale with 1 / vx, which a local linear model per speed band captures; and how hard the tyres work, in
+      either direction of turn: ``|ay(k)|`` for the yaw rate, ``|vx(k)*yaw_rate(k)|`` (the steady-state ay) for
+      ay. The tyres' side force saturates at ``mu m g``; a linear model per band of utilisation carries the
+      saturated regime apart from the linear one. (On a development ``limit`` drive, 87 % of the virtual sensors'
+      squared error came from the 12 % of rows where the tyres used 80 % of the grip or more. Scheduled so, over
+      the development drives, the virtual sensors of ay and the yaw rate were 4.6 % and 3.8 % better in the
+      geometric mean, 14-37 % on ``limit`` drives.) The other regressors act linearly in each band. vx's own
+      network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
 
 Both presets take the driven wheels' slips (:data:`DRIVES`: front for ``fwd``, the paper's car; rear for ``rwd``;
 all four for ``awd``).
@@ -64,16 +70,20 @@ def _lagged(signal: str, lag: int) -> str:
 
 @dataclass(frozen=True)
 class Term:
-    """A regressor: ``signal(k - lag)``, optionally times or divided by further lagged signals.
+    """A regressor: ``signal(k - lag)``, optionally times or divided by further lagged signals, optionally its
+    absolute value.
 
     ``factors`` holds ``(signal, lag, power)`` with power +1 (times) or -1 (divided by; only ``vx``, floored at
     :data:`V_MIN`), e.g. ``vx(k-1)*yaw_rate(k-1)`` or ``ay(k-1)/vx(k-1)``: the kinematic relations
-    ``ay = dvy/dt + vx r`` and ``r = (ay - dvy/dt) / vx`` as regressors of a local linear model.
+    ``ay = dvy/dt + vx r`` and ``r = (ay - dvy/dt) / vx`` as regressors of a local linear model. ``absolute``
+    makes it ``|...|``, e.g. ``|ay(k)|``: how hard the tyres work in either direction of turn, a scheduling
+    (partition) input.
     """
 
     signal: str
     lag: int
     factors: tuple = ()
+    absolute: bool = False
 
     @property
     def parts(self) -> tuple:
@@ -82,15 +92,17 @@ class Term:
 
     @property
     def plain(self) -> bool:
-        return not self.factors
+        """A bare lagged signal (no factor, no absolute value)."""
+        return not self.factors and not self.absolute
 
     @property
     def max_lag(self) -> int:
         return max(lag for _, lag, _ in self.parts)
 
     def __str__(self) -> str:
-        return _lagged(self.signal, self.lag) + "".join(("*" if p > 0 else "/") + _lagged(s, lag)
+        text = _lagged(self.signal, self.lag) + "".join(("*" if p > 0 else "/") + _lagged(s, lag)
                                                         for s, lag, p in self.factors)
+        return f"|{text}|" if self.absolute else text
 
 
 @dataclass(frozen=True)
@@ -111,16 +123,22 @@ class RegressorSpec:
 
     def to_dict(self) -> dict:
         return {"output": self.output,
-                "terms": [[t.signal, t.lag] + ([[list(f) for f in t.factors]] if t.factors else [])
-                          for t in self.terms],
+                "terms": [[t.signal, t.lag] + ([[list(f) for f in t.factors]] if t.factors or t.absolute else [])
+                          + (["abs"] if t.absolute else []) for t in self.terms],
                 "split_terms": list(self.split_terms) if self.split_terms is not None else None}
 
     @classmethod
     def from_dict(cls, d: dict) -> "RegressorSpec":
         terms = tuple(Term(str(t[0]), int(t[1]), tuple((str(f[0]), int(f[1]), int(f[2])) for f in t[2])
-                           if len(t) > 2 else ()) for t in d["terms"])
+                           if len(t) > 2 else (), _absolute(t)) for t in d["terms"])
         return _validated(cls(d["output"], terms, tuple(int(i) for i in d["split_terms"])
                               if d.get("split_terms") is not None else None))
+
+
+def _absolute(t: list) -> bool:
+    if len(t) > 3 and t[3] != "abs":
+        raise ConfigurationError(f"regressor {t!r}: the fourth entry may only be 'abs'")
+    return len(t) > 3
 
 
 def _t(*pairs) -> tuple[Term, ...]:
@@ -149,12 +167,14 @@ def _extended(slips) -> dict[str, RegressorSpec]:
         "ay": RegressorSpec("ay", _t(("vx", 1), ("ay", 1), ("ay", 2), ("yaw_rate", 1), ("yaw_rate", 2),
                                      ("steer", 0), ("steer", 1), ("steer", 2))
                             + (Term("vx", 1, (("yaw_rate", 1, 1),)), Term("yaw_rate", 0),
-                               Term("vx", 0, (("yaw_rate", 0, 1),))), split_terms=(0,)),
+                               Term("vx", 0, (("yaw_rate", 0, 1),)), Term("vx", 0, (("yaw_rate", 0, 1),), True)),
+                            split_terms=(0, 11)),
         "yaw_rate": RegressorSpec("yaw_rate", _t(("vx", 1), ("yaw_rate", 1), ("yaw_rate", 2), ("ay", 1),
                                                  ("steer", 0), ("steer", 1), ("steer", 2),
                                                  *((s, 0) for s in slips))
-                                  + (Term("ay", 1, (("vx", 1, -1),)), Term("ay", 0), Term("ay", 0, (("vx", 0, -1),))),
-                                  split_terms=(0,)),
+                                  + (Term("ay", 1, (("vx", 1, -1),)), Term("ay", 0), Term("ay", 0, (("vx", 0, -1),)),
+                                     Term("ay", 0, (), True)),
+                                  split_terms=(0, 10 + ns)),
     }
 
 
@@ -179,20 +199,23 @@ _TERM_RE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*\(\s*k\s*(?:-\s*(\d+))?\s
 
 
 def parse_term(term) -> Term:
-    """``"vx(k-1)"``, ``"steer(k)"``, ``"vx(k-1)*yaw_rate(k-1)"``, ``"ay(k-1)/vx(k-1)"``, ``("vx", 1)`` or a
-    :class:`Term`."""
+    """``"vx(k-1)"``, ``"steer(k)"``, ``"vx(k-1)*yaw_rate(k-1)"``, ``"ay(k-1)/vx(k-1)"``, ``"|ay(k)|"``,
+    ``("vx", 1)`` or a :class:`Term`."""
     if isinstance(term, Term):
         return term
     if isinstance(term, str):
-        pieces = re.split(r"([*/])", term)
+        inner = term.strip()
+        absolute = len(inner) > 2 and inner[0] == inner[-1] == "|"
+        pieces = re.split(r"([*/])", inner[1:-1] if absolute else inner)
         parts = []
         for i in range(0, len(pieces), 2):
             m = _TERM_RE.match(pieces[i])
             if not m:
                 raise ConfigurationError(f"cannot read regressor {term!r}: write it as 'signal(k-LAG)' or "
-                                         "'signal(k)', optionally times ('*') or divided by ('/') more of them")
+                                         "'signal(k)', optionally times ('*') or divided by ('/') more of them, "
+                                         "optionally in '|...|' (its absolute value)")
             parts.append((m.group(1), int(m.group(2) or 0), -1 if i and pieces[i - 1] == "/" else 1))
-        return Term(parts[0][0], parts[0][1], tuple(parts[1:]))
+        return Term(parts[0][0], parts[0][1], tuple(parts[1:]), absolute)
     try:
         s, lag = term
         return Term(str(s), int(lag))
@@ -216,9 +239,10 @@ def _validated(spec: RegressorSpec) -> RegressorSpec:
             if power not in (1, -1) or (power < 0 and sig != "vx"):
                 raise ConfigurationError(f"{spec.output}: regressor {t}: only vx may divide (and powers are "
                                          "+1 or -1)")
-        if t.factors and spec.output in {sig for sig, _, _ in t.parts}:
-            raise ConfigurationError(f"{spec.output}: regressor {t}: a product term may not contain the output "
-                                     "itself (its own lags stay plain, so that its dynamics stay checkable)")
+        if not t.plain and spec.output in {sig for sig, _, _ in t.parts}:
+            raise ConfigurationError(f"{spec.output}: regressor {t}: a product or absolute term may not contain "
+                                     "the output itself (its own lags stay plain, so that its dynamics stay "
+                                     "checkable)")
     if len(set(spec.terms)) != len(spec.terms):
         raise ConfigurationError(f"{spec.output}: a regressor is listed twice")
     if spec.split_terms is not None and any(not 0 <= i < len(spec.terms) for i in spec.split_terms):
@@ -273,8 +297,8 @@ def with_deferred_at_previous_tick(spec: RegressorSpec, deferred) -> RegressorSp
 
     def earlier(sig: str, lag: int) -> tuple[str, int]:
         return sig, 1 if lag == 0 and sig in deferred else lag
-    terms = tuple(Term(*earlier(t.signal, t.lag), tuple((*earlier(s, lag), pw) for s, lag, pw in t.factors))
-                  for t in spec.terms)
+    terms = tuple(Term(*earlier(t.signal, t.lag), tuple((*earlier(s, lag), pw) for s, lag, pw in t.factors),
+                       t.absolute) for t in spec.terms)
     return RegressorSpec(spec.output, terms, spec.split_terms)
 
 

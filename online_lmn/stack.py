@@ -49,6 +49,7 @@ class NetworkStack:
         self.positions = np.vstack([np.pad(g[0], ((0, 0), (0, k - g[0].shape[1])), constant_values=pad)
                                     for g in gathered])
         self.powers = np.vstack([np.pad(g[1], ((0, 0), (0, k - g[1].shape[1]))) for g in gathered])
+        self.absolute = np.array([t.absolute for o in self.outputs for t in specs[o].terms], dtype=bool)
         outputs_at = np.append(np.isin(np.arange(buffer.values.size) % len(buffer.signals),
                                        [buffer.signals.index(o) for o in self.outputs]), False)
         self.factor_is_output = outputs_at[self.positions] & (self.powers != 0)
@@ -101,6 +102,7 @@ class NetworkStack:
         extra = np.flatnonzero((self.powers[:, 1:] != 0).any(axis=1)) if self.positions.shape[1] > 1 else []
         self._products = [(int(i), [(int(q), int(pw)) for q, pw in zip(self.positions[i, 1:], self.powers[i, 1:])
                                     if pw != 0]) for i in extra]
+        self._absolute = np.flatnonzero(self.absolute)
 
     def to_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
         """Network k's parameters (M, p + 1), natural order, in the stacked layout (M, q)."""
@@ -139,12 +141,14 @@ class NetworkStack:
             for q, pw in factors:
                 v = float(flat_values[q])
                 u[i] *= v if pw > 0 else 1.0 / max(v, V_MIN)
+        if self._absolute.size:
+            u[self._absolute] = np.abs(u[self._absolute])
         return (u - self.offset) / self.scale
 
     def scaled(self, flat_values: np.ndarray, flat_measured: np.ndarray):
         """Every network's scaled regressors ``z_all`` from the flattened lag buffer (:meth:`LagBuffer.terms
         <online_lmn.narx.LagBuffer.terms>`), and per factor whether it is a stand-in (not a measurement)."""
-        u, _ = LagBuffer.terms(flat_values, flat_measured, self.positions, self.powers)
+        u, _ = LagBuffer.terms(flat_values, flat_measured, self.positions, self.powers, self.absolute)
         stand_in = ~np.append(flat_measured, True)[self.positions]
         return (u - self.offset) / self.scale, stand_in
 

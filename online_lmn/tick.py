@@ -66,7 +66,7 @@ class TickEstimator:
         self.output_columns = [signals.index(o) for o in outputs]
         read_now = set().union(*(same_tick_outputs(specs[o]) for o in outputs)) & set(outputs)
         self.same_tick = [k for k, o in enumerate(outputs) if o in read_now]
-        self.same_tick_cols = np.array([self.output_columns[k] for k in self.same_tick], dtype=np.intp)
+        self.same_tick_cols = [self.output_columns[k] for k in self.same_tick]
         deferred = deferred_reads({o: specs[o] for o in outputs})
         ahead = {o: (same_tick_outputs(specs[o]) & set(outputs)) - deferred[o] for o in outputs}  # estimated before o
         read_ahead = set().union(*ahead.values())
@@ -81,10 +81,13 @@ class TickEstimator:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
         are, for those read at the same tick), the inputs' last valid values and the leaves' parameters."""
         values, measured = self.lags.advanced()
+        same_measured = True
         for k, col in zip(self.same_tick, self.same_tick_cols):
             v = as_float(outputs.get(self.outputs[k]))
             if math.isfinite(v):
                 values[0, col], measured[0, col] = v, True
+            else:
+                same_measured = False
         bad = 0
         for j in range(self.n_inputs):
             v = as_float(sample.get(self.signals[j]))
@@ -96,7 +99,6 @@ class TickEstimator:
         if not self.lags.full:
             return Tick(values, measured, bad)
         st = self.stack
-        same_measured = measured[0, self.same_tick_cols].all()
         if bad == 0 and same_measured and measured[1:].all():  # the common case
             z, stand_in = st.regressors(values.ravel()), None
         else:

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -61,8 +63,8 @@ def test_same_tick_outputs_are_evaluated_in_order_and_a_cycle_is_broken_where_li
     assert "ay(k)/vx(k)" in ext["yaw_rate"].names and "vx(k)*yaw_rate(k)" in ext["ay"].names
     assert deferred_reads(ext) == {"vx": set(), "ay": {"yaw_rate"}, "yaw_rate": set()}
     late = with_deferred_at_previous_tick(ext["ay"], {"yaw_rate"})
-    assert [str(t) for t in late.terms[-2:]] == ["yaw_rate(k-1)", "vx(k)*yaw_rate(k-1)"]  # vx(k) stays
-    assert late.names[:-2] == ext["ay"].names[:-2] and late.split_terms == ext["ay"].split_terms
+    assert late.names[-3:] == ["yaw_rate(k-1)", "vx(k)*yaw_rate(k-1)", "|vx(k)*yaw_rate(k-1)|"]  # vx(k) stays
+    assert late.names[:-3] == ext["ay"].names[:-3] and late.split_terms == ext["ay"].split_terms
     # the first listed goes first, whatever the names
     cyc = resolve_regressors({"yaw_rate": ["yaw_rate(k-1)", "ay(k)"], "ay": ["ay(k-1)", "yaw_rate(k)"]})
     assert evaluation_order(cyc) == ["yaw_rate", "ay"] and deferred_reads(cyc)["yaw_rate"] == {"ay"}
@@ -75,11 +77,12 @@ def test_same_tick_outputs_are_evaluated_in_order_and_a_cycle_is_broken_where_li
                             "yaw_rate": ["yaw_rate(k-1)", "ay(k)"]})
 
 
-def test_kinematic_terms_batch_and_tick_by_tick_agree(rng):
-    """narx_design (whole drive) and LagBuffer (tick by tick, the online learner) compute every term, products
-    and the floored quotient included, identically."""
+@pytest.mark.parametrize("output", ["ay", "yaw_rate"])
+def test_kinematic_terms_batch_and_tick_by_tick_agree(rng, output):
+    """narx_design (whole drive) and LagBuffer (tick by tick, the online learner) compute every term, products,
+    the floored quotient and absolute values included, identically."""
     from online_lmn.narx import LagBuffer
-    spec = PRESETS["extended"]["yaw_rate"]
+    spec = PRESETS["extended"][output]
     n = 50
     sig = {c: rng.normal(size=n) for c in ("slip_fl", "slip_fr", "steer", "ay", "yaw_rate")}
     sig["vx"] = rng.uniform(-0.5, 30.0, n)  # also below the 1 m/s floor of the divisor
@@ -87,16 +90,38 @@ def test_kinematic_terms_batch_and_tick_by_tick_agree(rng):
     names = ("slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate")
     buf = LagBuffer(names, 2)
     pos, powers = buf.gather(spec)
+    absolute = np.array([t.absolute for t in spec.terms])
+    assert absolute.sum() == 1
     for k in range(n):
         values, measured = buf.advanced()
         values[0] = [sig[c][k] for c in names]
         measured[0] = True
         if k >= 2:
-            u, ok = LagBuffer.terms(values.ravel(), measured.ravel(), pos, powers)
+            u, ok = LagBuffer.terms(values.ravel(), measured.ravel(), pos, powers, absolute)
             np.testing.assert_array_equal(u, batch[k - 2])
             assert ok.all()
         buf.store(values, measured)
     assert np.all(np.isfinite(batch))
+    j = int(np.flatnonzero(absolute)[0])
+    signed = narx_design(sig, dataclasses.replace(spec, terms=(dataclasses.replace(spec.terms[j], absolute=False),)),
+                         start=2)[:, 0]
+    np.testing.assert_array_equal(batch[:, j], np.abs(signed))
+    assert (signed < 0).any()
+
+
+def test_absolute_terms_read_write_and_are_checked():
+    from online_lmn.regressors import RegressorSpec, Term, parse_term
+    t = parse_term("|vx(k)*yaw_rate(k)|")
+    assert t == Term("vx", 0, (("yaw_rate", 0, 1),), True) and str(t) == "|vx(k)*yaw_rate(k)|" and not t.plain
+    assert parse_term(" |ay(k)| ") == Term("ay", 0, (), True)
+    specs = resolve_regressors({"yaw_rate": {"terms": ["yaw_rate(k-1)", "vx(k-1)", "|ay(k)|"],
+                                             "split": ["vx(k-1)", "|ay(k)|"]}})
+    assert RegressorSpec.from_dict(specs["yaw_rate"].to_dict()) == specs["yaw_rate"]
+    assert specs["yaw_rate"].to_dict()["terms"][-1] == ["ay", 0, [], "abs"]
+    with pytest.raises(ConfigurationError, match="may not contain the output itself"):
+        resolve_regressors({"yaw_rate": ["yaw_rate(k-1)", "|yaw_rate(k-1)|"]})
+    with pytest.raises(ConfigurationError, match="only be 'abs'"):
+        RegressorSpec.from_dict({"output": "ay", "terms": [["ay", 1], ["vx", 1, [], "sqrt"]], "split_terms": None})
 
 
 def test_presets_follow_the_driven_axle():

@@ -103,6 +103,14 @@ def test_virtual_sensor_mode_equals_the_online_identifier_with_that_column_blank
         assert all(e.mode == "virtual-sensor" for e in got[lag:])
 
 
+def test_where_the_tyres_saturate_the_tree_schedules_on_their_utilisation(trained, fitted_extended):
+    """The extended preset offers a speed axis and a tyre-utilisation axis (|ay(k)|, |vx(k) yaw_rate(k)|): the
+    HBT divides a tyre-saturation drive first by utilisation, the default drive (below 0.6 g) by speed only."""
+    for out, axis in (("ay", "|vx(k)*yaw_rate(k)|"), ("yaw_rate", "|ay(k)|")):
+        assert trained.summary()[out]["splits"][0]["name"] == axis
+        assert {s["name"] for s in fitted_extended.summary()[out]["splits"]} <= {"vx(k-1)"}
+
+
 @pytest.mark.parametrize("free", [("ay", "yaw_rate"), OUTPUTS])
 def test_free_runs_of_outputs_that_read_each_other_equal_the_online_identifier(trained, limit_drive, free):
     """ay and the yaw rate read each other's value of the same tick; with both sensors out, ay (estimated first)
