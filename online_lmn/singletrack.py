@@ -88,6 +88,9 @@ def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: f
     return ay, r
 
 
+_RES_MAX = 1e6  # largest normalised residual of a trial step (a sane fit's are of order 1)
+
+
 class SingleTrack(Hyperparameters, JSONFile):
     """Linear single-track model fitted by output error (see the module docstring).
 
@@ -135,9 +138,11 @@ class SingleTrack(Hyperparameters, JSONFile):
         sa, sr = float(np.std(ay)) or 1.0, float(np.std(r)) or 1.0
 
         def residuals(eta):
-            ay_hat, r_hat = _simulate(np.exp(eta), vx, steer, r[0], SAMPLE_PERIOD)
-            res = np.concatenate(((ay_hat - ay) / sa, (r_hat - r) / sr))
-            return np.where(np.isfinite(res), res, 1e6)  # a diverging trial step: a huge cost, not a NaN
+            with np.errstate(over="ignore", invalid="ignore"):  # a trial step whose model diverges
+                ay_hat, r_hat = _simulate(np.exp(eta), vx, steer, r[0], SAMPLE_PERIOD)
+                res = np.concatenate(((ay_hat - ay) / sa, (r_hat - r) / sr))
+            # ... gets a huge but finite cost (not a NaN, nor an overflow inside the solver) and is rejected
+            return np.where(np.isfinite(res), np.clip(res, -_RES_MAX, _RES_MAX), _RES_MAX)
 
         sol = least_squares(residuals, np.log([float(start[k]) for k in PARAMETERS]), method="trf",
                             max_nfev=self.max_nfev)
