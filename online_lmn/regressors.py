@@ -28,8 +28,9 @@ Presets
     - the same relations at the same tick: ``yaw_rate(k)`` and ``vx(k)*yaw_rate(k)`` for ay, ``ay(k)`` and
       ``ay(k)/vx(k)`` for the yaw rate. A virtual sensor of either then reads the other's measurement of the same
       tick (``ay = dvy/dt + vx r``, ``r = (ay - dvy/dt) / vx``) rather than the one 0.1 s old, which on transients
-      is a sizeable error. (On the development drives the same-tick yaw rate took 12 % off ay's virtual-sensor and
-      one-step errors.) ay is estimated first: with both sensors out, it reads the yaw rate of the previous tick;
+      is a sizeable error. (On the development drives the same-tick yaw rate took 14 % off ay's virtual-sensor error
+      and 13 % off its one-step error.) ay is estimated first: with both sensors out, it reads the yaw rate of the
+      previous tick;
     - two partition (scheduling) inputs for ay and yaw_rate: vx(k-1), since the bicycle model's coefficients
       scale with 1 / vx, which a local linear model per speed band captures; and how hard the tyres work, in
       either direction of turn: ``|ay(k)|`` for the yaw rate, ``|vx(k)*yaw_rate(k)|`` (the steady-state ay) for

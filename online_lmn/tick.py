@@ -65,12 +65,13 @@ class TickEstimator:
         self.n_inputs = len(signals) - len(outputs)
         self.output_columns = [signals.index(o) for o in outputs]
         read_now = set().union(*(same_tick_outputs(specs[o]) for o in outputs)) & set(outputs)
-        self.same_tick = [k for k, o in enumerate(outputs) if o in read_now]
-        self.same_tick_cols = [self.output_columns[k] for k in self.same_tick]
         deferred = deferred_reads({o: specs[o] for o in outputs})
         ahead = {o: (same_tick_outputs(specs[o]) & set(outputs)) - deferred[o] for o in outputs}  # estimated before o
         read_ahead = set().union(*ahead.values())
-        self.filled = [(k, self.output_columns[k]) for k in self.same_tick if outputs[k] in read_ahead]
+        # per output read at the same tick: its index, its column, whether a network after it reads its estimate
+        self.same_tick = [(k, self.output_columns[k], o in read_ahead) for k, o in enumerate(outputs)
+                          if o in read_now]
+        self.estimated_first = [(k, col) for k, col, first in self.same_tick if first]
         depth = {}
         for o in evaluation_order({o: specs[o] for o in outputs}):
             depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
@@ -81,13 +82,13 @@ class TickEstimator:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
         are, for those read at the same tick), the inputs' last valid values and the leaves' parameters."""
         values, measured = self.lags.advanced()
-        same_measured = True
-        for k, col in zip(self.same_tick, self.same_tick_cols):
+        same_measured, refill = True, False
+        for k, col, first in self.same_tick:
             v = as_float(outputs.get(self.outputs[k]))
             if math.isfinite(v):
                 values[0, col], measured[0, col] = v, True
             else:
-                same_measured = False
+                same_measured, refill = False, refill or first
         bad = 0
         for j in range(self.n_inputs):
             v = as_float(sample.get(self.signals[j]))
@@ -104,9 +105,9 @@ class TickEstimator:
         else:
             z, stand_in = st.scaled(values.ravel(), measured.ravel())
         phi, x, f, y_hat = st.forward(z, theta)
-        if not same_measured:  # a same-tick output is missing: its estimate stands in, in evaluation order
+        if refill:  # a same-tick output read after it is estimated is missing: its estimate stands in, in order
             for _ in range(self.passes):
-                for k, col in self.filled:
+                for k, col in self.estimated_first:
                     if not measured[0, col]:
                         values[0, col] = saturate(float(y_hat[k]), *self.bounds[k])[0]
                 z, stand_in = st.scaled(values.ravel(), measured.ravel())

@@ -108,7 +108,7 @@ def test_where_the_tyres_saturate_the_tree_schedules_on_their_utilisation(traine
     HBT divides a tyre-saturation drive first by utilisation, the default drive (below 0.6 g) by speed only."""
     for out, axis in (("ay", "|vx(k)*yaw_rate(k)|"), ("yaw_rate", "|ay(k)|")):
         assert trained.summary()[out]["splits"][0]["name"] == axis
-        assert {s["name"] for s in fitted_extended.summary()[out]["splits"]} <= {"vx(k-1)"}
+        assert {s["name"] for s in fitted_extended.summary()[out]["splits"]} == {"vx(k-1)"}
 
 
 @pytest.mark.parametrize("free", [("ay", "yaw_rate"), OUTPUTS])
