@@ -38,8 +38,10 @@ Presets
       saturated regime apart from the linear one. (On a development ``limit`` drive, 87 % of the virtual sensors'
       squared error came from the 12 % of rows where the tyres used 80 % of the grip or more. Scheduled so, over
       the development drives, the virtual sensors of ay and the yaw rate were 4.6 % and 3.8 % better in the
-      geometric mean, 14-37 % on ``limit`` drives.) The other regressors act linearly in each band. vx's own
-      network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
+      geometric mean, 14-37 % on ``limit`` drives. Both changes together, on the check drives nobody tuned on,
+      seeds 0-19 and the real logs of ``bench/virtual_sensor.py``: ay's virtual sensor 14 % lower, the yaw rate's
+      3 %; see the README.) The other regressors act linearly in each band. vx's own network is partitioned on
+      vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
 
 Both presets take the driven wheels' slips (:data:`DRIVES`: front for ``fwd``, the paper's car; rear for ``rwd``;
 all four for ``awd``).
