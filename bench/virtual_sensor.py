@@ -26,6 +26,12 @@ Targets (issue 7), checked on the ``LMN-sim`` (extended, trained for free run) r
   measured |value| + 3 sigma;
 - ay and yaw_rate RMSE <= 0.5 x the single-track model's on drives where the tyres saturate (max |ay| >= 0.8 mu g),
   <= 1.0 x on every other drive, and <= 3 sigma on default-like driving (scenario ``default``).
+
+The targets score against the measurements, as a user can. A simulated drive also knows its noise-free outputs
+(measured minus :func:`online_lmn.simulator.sensor_noise`): every estimate is scored against those too
+(``vs_rmse_true`` in ``--out``), and the same comparisons are printed that way after the targets. They show what
+the sensor noise hides: a measured RMSE never falls below the sensor's sigma, so where the single-track model is
+within 2 sigma, half of its RMSE lies under that floor and no estimator can meet 0.5 x there.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ import pandas as pd  # noqa: E402
 import online_lmn  # noqa: E402
 from online_lmn.baselines import SingleTrack, linear_arx  # noqa: E402
 from online_lmn.envelope import PLAUSIBLE_RANGE  # noqa: E402
-from online_lmn.simulator import NOISE_STD, REVISION, SCENARIOS, VEHICLES  # noqa: E402
+from online_lmn.simulator import NOISE_STD, REVISION, SCENARIOS, VEHICLES, sensor_noise  # noqa: E402
 from online_lmn.studies import split_train_test  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
@@ -75,9 +81,11 @@ def sigma_estimate(y: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
-def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, fit: dict | None = None) -> list[dict]:
+def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, fit: dict | None = None,
+             truth: dict | None = None) -> list[dict]:
     """Every method on one drive; one row per output and method (``fit``: more VehicleIdentifier settings of
-    both LMNs)."""
+    both LMNs). ``truth``: output -> the drive's noise-free values, known on a simulated drive: each estimate is
+    then also scored against them (``vs_rmse_true``), on the same rows."""
     train, test = split_train_test(df)
     saturating = float(np.abs(df["ay"]).max()) >= 0.8 * 9.81 * float(df["mu"].min() if "mu" in df else 1.0)
     rows = []
@@ -96,11 +104,18 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, f
                 continue
             y = test[out].to_numpy(float)
             est = pred[out].to_numpy(float)
+            true_rmse = np.nan
+            if truth is not None:
+                scored = np.isfinite(est)
+                scored[:getattr(model, "warmup", 0)] = False  # the rows its score skips
+                e = est[scored] - np.asarray(truth[out], float)[len(train):][scored]
+                true_rmse = float(np.sqrt(np.mean(e * e)))
             lo, hi = PLAUSIBLE_RANGE[out]
             s = vs[out]
             rows.append({"drive": name, **meta, "output": out, "method": method, "saturating": saturating,
                          "vs_rmse": s["rmse"], "vs_nmse": s["nmse"], "sigma": sigma[out],
-                         "vs_rmse_sigma": s["rmse"] / sigma[out], "max_abs": s["max_abs"],
+                         "vs_rmse_sigma": s["rmse"] / sigma[out], "vs_rmse_true": true_rmse,
+                         "max_abs": s["max_abs"],
                          "y_max_abs": float(np.abs(y).max()),
                          "bound": 1.5 * float(np.abs(y).max()) + 3.0 * sigma[out],
                          "outside_plausible": int(np.sum((est < lo) | (est > hi))),
@@ -121,7 +136,9 @@ def _simulated(job):
         online_lmn.write_drive_csv(df, tmp)
         os.replace(tmp, path)
     meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
-    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, NOISE_STD, meta, fit)
+    noise = sensor_noise(len(df), seed)
+    truth = {o: df[o].to_numpy(float) - noise[o] for o in OUTPUTS}
+    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, NOISE_STD, meta, fit, truth)
 
 
 def real_drives(real: Path = REAL) -> list[tuple]:
@@ -219,7 +236,31 @@ def check_targets(res: pd.DataFrame) -> bool:
               f"{len(default)} drive-outputs (median {default['vs_rmse_sigma'].median():.2f} sigma, worst "
               f"{default['vs_rmse_sigma'].max():.2f})")
         ok &= met == len(default)
+    _against_truth(both, st)
     return bool(ok)
+
+
+def _against_truth(both: pd.DataFrame, st: pd.DataFrame) -> None:
+    """The comparisons of the targets scored against the simulated drives' noise-free outputs instead of their
+    measurements (not the issue's targets, which score against the measurements): a measured RMSE can never go
+    below the sensor's own sigma, so where SingleTrack is within 2 sigma, 0.5 x its RMSE is under that floor."""
+    sim = both[~both["real"].astype(bool)].join(st[["vs_rmse_true"]].rename(columns={"vs_rmse_true": "true_st"}))
+    if not len(sim) or sim["vs_rmse_true"].isna().all():
+        return
+    sim = sim.assign(true_ratio=sim["vs_rmse_true"] / sim["true_st"])
+    print("\nThe same comparisons against the noise-free outputs (simulated drives; not the targets above)")
+    for label, sel, bar in (("tyres saturate", sim["saturating"], 0.5), ("other drives", ~sim["saturating"], 1.0)):
+        part = sim[sel]
+        if len(part):
+            met = int((part["true_ratio"] <= bar).sum())
+            floor = int((part["ratio"] > bar).sum() - ((part["ratio"] > bar) & (part["true_ratio"] > bar)).sum())
+            print(f"  {label}: RMSE <= {bar} x SingleTrack on {met} of {len(part)} drive-outputs (median ratio "
+                  f"{part['true_ratio'].median():.3f}); of the measured misses, {floor} meet it against the truth")
+    default = sim[sim["scenario"] == "default"]
+    if len(default):
+        rel = default["vs_rmse_true"] / default["sigma"]
+        print(f"  default-like driving: error of the estimate itself <= 3 sigma on {int((rel <= 3).sum())} of "
+              f"{len(default)} drive-outputs (median {rel.median():.2f} sigma, worst {rel.max():.2f})")
 
 
 def main(argv=None) -> int:

@@ -36,7 +36,8 @@ import pandas as pd
 from .exceptions import ConfigurationError
 from .schema import SAMPLE_PERIOD
 
-__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "vehicle_variant", "TS", "REVISION"]
+__all__ = ["VehicleParameters", "NOISE_STD", "SCENARIOS", "VEHICLES", "simulate", "sensor_noise", "vehicle_variant",
+           "TS", "REVISION"]
 
 TS = SAMPLE_PERIOD
 """Sample period of the produced data, s (10 Hz): the schema's."""
@@ -267,6 +268,20 @@ def _rk4_step(args: tuple, state: tuple, slip: tuple, d: float, dt: float) -> tu
     return tuple(s + dt / 6.0 * (a + 2 * b + 2 * c + e) for s, a, b, c, e in zip(state, k1, k2, k3, k4))
 
 
+def sensor_noise(n_samples: int, seed: int) -> dict[str, np.ndarray]:
+    """The sensor noise :func:`simulate` adds to each measured output of the drive of ``seed``: output -> (n,).
+
+    Drawn from its own generator, apart from the driver's and the road's, so a drive's noise-free outputs (its ground
+    truth) are exactly its measured ones minus these, and ``simulate(..., noise=False)`` is the same trajectory.
+
+    >>> df, clean = simulate(30, seed=4), simulate(30, seed=4, noise=False)
+    >>> bool(np.allclose(df["ay"] - sensor_noise(30, 4)["ay"], clean["ay"], rtol=0, atol=1e-12))
+    True
+    """
+    nrng = np.random.default_rng([int(seed), 7919])
+    return {col: nrng.normal(0.0, sd, int(n_samples)) for col, sd in NOISE_STD.items()}
+
+
 def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
              params: VehicleParameters | str | None = None, noise: bool = True, progress=None) -> pd.DataFrame:
     """Simulate a drive sampled at 10 Hz.
@@ -358,9 +373,8 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     df = pd.DataFrame(out, columns=["t", "slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate", "slip_rl", "slip_rr"])
     df["t"] = np.round(np.arange(n_samples) * TS, 10)
     if noise:
-        nrng = np.random.default_rng([seed, 7919])
-        for col, sd in NOISE_STD.items():
-            df[col] = df[col] + nrng.normal(0.0, sd, n_samples)
+        for col, e in sensor_noise(n_samples, seed).items():
+            df[col] = df[col] + e
     df["mu"] = mu_out
     df.attrs["noise_std"] = dict(NOISE_STD) if noise else {k: 0.0 for k in NOISE_STD}
     df.attrs["scenario"] = scenario
