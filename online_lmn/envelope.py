@@ -5,7 +5,11 @@ An estimate is *plausible* when it lies inside both
 - the physical range of the output (:data:`PLAUSIBLE_RANGE`, configurable): no passenger car on a road has
   ``|ay| > 15 m/s^2`` or ``|yaw_rate| > 2.5 rad/s``, nor drives faster than 90 m/s;
 - the output's training range widened by ``range_margin`` of its span on each side: further out the network is
-  extrapolating from data it never saw, and its local models say nothing there.
+  extrapolating from data it never saw, and its local models say nothing there. For ``ay`` and ``yaw_rate``
+  (:data:`SYMMETRIC`) the training range is first mirrored about zero: their sign is only the direction of the
+  turn (ISO 8855, positive to the left), and a car that turned left at 4.7 m/s^2 can turn right at 4.7 too. (Taken
+  as it came, a training drive with gentler right turns than left ones clipped the virtual sensors in the first
+  hard right turn: on two development ``default`` drives 4.2 sigma, 1.3-1.5 sigma mirrored.)
 
 What is done with an implausible estimate (the same offline and online, so that both agree):
 
@@ -25,10 +29,13 @@ import math
 
 from .exceptions import ConfigurationError
 
-__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "output_bounds", "check_ranges", "saturate"]
+__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "output_bounds", "check_ranges", "saturate"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
+
+SYMMETRIC = ("ay", "yaw_rate")
+"""Outputs whose training range counts for both directions of turn: ``(-max |y|, max |y|)``."""
 
 RANGE_MARGIN = 0.25
 """Default widening of the training range, as a share of its span, on each side."""
@@ -72,7 +79,8 @@ def output_bounds(training_range: dict | None, plausible=None, margin: float = R
     Parameters
     ----------
     training_range : mapping output -> (min, max), optional
-        The outputs' range over the training rows (none: the physical range alone).
+        The outputs' range over the training rows (none: the physical range alone); mirrored about zero for the
+        outputs of :data:`SYMMETRIC`.
     plausible : mapping output -> (low, high), optional
         Overrides of :data:`PLAUSIBLE_RANGE`.
     margin : float
@@ -86,6 +94,8 @@ def output_bounds(training_range: dict | None, plausible=None, margin: float = R
         lo, hi = plo, phi
         if training_range and name in training_range:
             tlo, thi = training_range[name]
+            if name in SYMMETRIC:
+                tlo, thi = -max(abs(tlo), abs(thi)), max(abs(tlo), abs(thi))
             span = max(thi - tlo, _MIN_SPAN * (phi - plo))
             lo, hi = max(plo, tlo - margin * span), min(phi, thi + margin * span)
             if not lo < hi:  # the training data lie outside the physical range: trust the physics

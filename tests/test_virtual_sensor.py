@@ -204,11 +204,27 @@ def test_estimates_stay_in_the_envelope_and_are_flagged(limit_drive):
 
 
 def test_envelope_of_the_training_range():
-    b = output_bounds({"ay": (-2.0, 4.0), "vx": (10.0, 20.0)})
-    assert b["ay"] == (-3.5, 5.5) and b["vx"] == (7.5, 22.5) and b["yaw_rate"] == PLAUSIBLE_RANGE["yaw_rate"]
+    b = output_bounds({"ay": (-2.0, 4.0), "vx": (10.0, 20.0), "yaw_rate": (-0.3, 0.1)})
+    # ay and the yaw rate count for both directions of turn: (-2, 4) is taken as (-4, 4), widened by 25 % of 8
+    assert b["ay"] == (-6.0, 6.0) and b["yaw_rate"] == pytest.approx((-0.45, 0.45))
+    assert b["vx"] == (7.5, 22.5)  # vx has no mirror image
+    assert output_bounds({"ay": (-2.0, 4.0)})["yaw_rate"] == PLAUSIBLE_RANGE["yaw_rate"]
     assert output_bounds({"vx": (1.0, 80.0)})["vx"] == (0.0, 90.0)  # the physical range caps the widened one
     with pytest.raises(online_lmn.ConfigurationError, match="plausible_range"):
         output_bounds(None, {"ay": (3, -3)})
+
+
+def test_a_turn_the_training_drive_took_only_gently_is_not_clipped():
+    """This training drive's right turns stayed within 1.33 m/s^2, its left turns reached 1.90; the test part turns
+    right at 2.21. Taken as it came, the training range (widened by 25 % of its span) clipped the ay virtual sensor
+    there; mirrored, the envelope knows the car turns right as hard as it turned left."""
+    train, test = split_train_test(online_lmn.simulate(1000, seed=7))
+    assert -train["ay"].min() < 0.75 * train["ay"].max() and test["ay"].min() < -1.15 * train["ay"].max()
+    ident = VehicleIdentifier("extended").fit(train)
+    lo, hi = ident.bounds_["ay"]
+    assert lo == -hi and hi == pytest.approx(1.5 * train["ay"].abs().max())
+    assert ident.bounds_["yaw_rate"][0] == -ident.bounds_["yaw_rate"][1]
+    assert ident.score(test, "virtual-sensor")["ay"]["saturated"] == 0
 
 
 def _unstable_model(ident):
