@@ -23,7 +23,8 @@ estimated from the second differences (white noise: var(d2 y) = 6 sigma^2), mark
 Targets (issue 7), checked on the ``LMN-sim`` (extended, trained for free run) rows and printed at the end:
 
 - bounded: no virtual-sensor estimate outside the plausible range, and none above 1.5 x the drive's largest
-  measured |value| + 3 sigma;
+  measured |value| + 3 sigma (the largest of the test part, where the estimates are: stricter than the whole drive's,
+  which is printed beside it);
 - ay and yaw_rate RMSE <= 0.5 x the single-track model's on drives where the tyres saturate (max |ay| >= 0.8 mu g),
   <= 1.0 x on every other drive, and <= 3 sigma on default-like driving (scenario ``default``).
 
@@ -118,6 +119,7 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, f
                          "max_abs": s["max_abs"],
                          "y_max_abs": float(np.abs(y).max()),
                          "bound": 1.5 * float(np.abs(y).max()) + 3.0 * sigma[out],
+                         "bound_drive": 1.5 * float(np.abs(df[out]).max()) + 3.0 * sigma[out],
                          "outside_plausible": int(np.sum((est < lo) | (est > hi))),
                          "saturated": s.get("saturated", 0), "one_step_rmse": one.get(out, {}).get("rmse", np.nan),
                          "fit_s": fit_s})
@@ -216,6 +218,9 @@ def check_targets(res: pd.DataFrame) -> bool:
     worst = (lmn["max_abs"] / lmn["bound"]).max()
     print(f"  [{'ok' if bounded else 'MISSED'}] no virtual-sensor estimate above 1.5 x max|y| + 3 sigma "
           f"(worst max|est| / bound = {worst:.3f} over {len(lmn)} drive-outputs)")
+    over_drive = int((lmn["max_abs"] > lmn["bound_drive"]).sum())
+    print(f"      (the bound from the test part's largest |value|, stricter than the whole drive's: from the whole "
+          f"drive's, {over_drive} above it)")
     print(f"  [{'ok' if plausible else 'MISSED'}] no virtual-sensor estimate outside the plausible range")
     ok = bounded and plausible
     both = lmn.join(st[["vs_rmse"]].rename(columns={"vs_rmse": "vs_rmse_st"}), how="inner")
