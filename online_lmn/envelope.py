@@ -9,7 +9,7 @@ An estimate is *plausible* when it lies inside both
   (:data:`SYMMETRIC`) the training range is first mirrored about zero: their sign is only the direction of the
   turn (ISO 8855, positive to the left), and a car that turned left at 4.7 m/s^2 can turn right at 4.7 too. (Taken
   as it came, a training drive with gentler right turns than left ones clipped the virtual sensors in the first
-  hard right turn: on two development ``default`` drives 4.2 sigma, 1.3-1.5 sigma mirrored.)
+  hard right turn: on both cars' development ``default`` drive of seed 1004, 3.2-4.6 sigma; mirrored, 1.3-1.8.)
 
 What is done with an implausible estimate (the same offline and online, so that both agree):
 
