@@ -258,7 +258,7 @@ def _against_truth(both: pd.DataFrame, st: pd.DataFrame) -> None:
         part = sim[sel]
         if len(part):
             met = int((part["true_ratio"] <= bar).sum())
-            floor = int((part["ratio"] > bar).sum() - ((part["ratio"] > bar) & (part["true_ratio"] > bar)).sum())
+            floor = int(((part["ratio"] > bar) & (part["true_ratio"] <= bar)).sum())
             print(f"  {label}: RMSE <= {bar} x SingleTrack on {met} of {len(part)} drive-outputs (median ratio "
                   f"{part['true_ratio'].median():.3f}); of the measured misses, {floor} meet it against the truth")
     default = sim[sim["scenario"] == "default"]

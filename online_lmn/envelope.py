@@ -95,7 +95,8 @@ def output_bounds(training_range: dict | None, plausible=None, margin: float = R
         if training_range and name in training_range:
             tlo, thi = training_range[name]
             if name in SYMMETRIC:
-                tlo, thi = -max(abs(tlo), abs(thi)), max(abs(tlo), abs(thi))
+                thi = max(abs(tlo), abs(thi))
+                tlo = -thi
             span = max(thi - tlo, _MIN_SPAN * (phi - plo))
             lo, hi = max(plo, tlo - margin * span), min(phi, thi + margin * span)
             if not lo < hi:  # the training data lie outside the physical range: trust the physics
