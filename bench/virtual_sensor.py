@@ -32,7 +32,8 @@ The targets score against the measurements, as a user can. A simulated drive als
 (measured minus :func:`online_lmn.simulator.sensor_noise`): every estimate is scored against those too
 (``vs_rmse_true`` in ``--out``), and the same comparisons are printed that way after the targets. They show what
 the sensor noise hides: a measured RMSE never falls below the sensor's sigma, so where the single-track model is
-within 2 sigma, half of its RMSE lies under that floor and no estimator can meet 0.5 x there.
+within 2 sigma, half of its RMSE lies under that floor and no estimator can meet 0.5 x there (the targets count
+those drive-outputs).
 """
 
 from __future__ import annotations
@@ -233,6 +234,10 @@ def check_targets(res: pd.DataFrame) -> bool:
         met = int((part["ratio"] <= bar).sum())
         print(f"  [{'ok' if met == len(part) else 'MISSED'}] {label}: RMSE <= {bar} x SingleTrack on {met} of "
               f"{len(part)} drive-outputs (median ratio {part['ratio'].median():.3f}, worst {part['ratio'].max():.3f})")
+        unreachable = int(((part["ratio"] > bar) & (bar * part["vs_rmse_st"] < part["sigma"])).sum())
+        if unreachable:  # a virtual sensor's error is independent of its own sensor's noise: RMSE^2 = e^2 + sigma^2
+            print(f"      of the misses, {unreachable} are out of any estimator's reach: {bar} x SingleTrack's RMSE is "
+                  f"below the sensor's sigma there")
         ok &= met == len(part)
     default = both[both["scenario"] == "default"]
     if len(default):
