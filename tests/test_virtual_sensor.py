@@ -1,6 +1,7 @@
 """Issue 7: a virtual sensor that holds. Free-run training, stable local models, bounded estimates, the equality of
 the offline virtual-sensor mode with the online identifier, and the bus never calling nonsense valid."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -225,6 +226,20 @@ def test_a_turn_the_training_drive_took_only_gently_is_not_clipped():
     assert lo == -hi and hi == pytest.approx(1.5 * train["ay"].abs().max())
     assert ident.bounds_["yaw_rate"][0] == -ident.bounds_["yaw_rate"][1]
     assert ident.score(test, "virtual-sensor")["ay"]["saturated"] == 0
+
+
+def test_at_town_speeds_the_yaw_rate_virtual_sensor_reads_the_steerings_kinematic_yaw_rate():
+    """At 4-14 m/s ay(k)/vx(k) carries the ay sensor's noise over vx, several times the yaw-rate sensor's own; the
+    preset's steer(k)*vx(k) (Ackermann, r = vx delta / L) is noise-free. On this town drive the yaw rate's virtual
+    sensor with it has well under the error it has without it (0.39 x when written)."""
+    train, test = split_train_test(online_lmn.simulate(1200, seed=7, scenario="city"))
+    spec = PRESETS["extended"]["yaw_rate"]
+    assert str(spec.terms[-1]) == "steer(k)*vx(k)"
+    rmse = {}
+    for name, s in (("with", spec), ("without", dataclasses.replace(spec, terms=spec.terms[:-1]))):
+        ident = VehicleIdentifier({"yaw_rate": s}).fit(train)
+        rmse[name] = ident.score(test, "virtual-sensor")["yaw_rate"]["rmse"]
+    assert rmse["with"] < 0.6 * rmse["without"]
 
 
 def _unstable_model(ident):
