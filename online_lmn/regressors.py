@@ -31,14 +31,14 @@ Presets
       is a sizeable error. (On the development drives the same-tick yaw rate took 14 % off ay's virtual-sensor error
       and 13 % off its one-step error.) ay is estimated first: with both sensors out, it reads the yaw rate of the
       previous tick;
-    - the steering's kinematic yaw rate ``steer(k)*vx(k)`` for the yaw rate (Ackermann: ``r = vx delta / L`` for
-      a car that rolls without side slip, the low-speed limit of the bicycle model). At town speeds ``ay(k)/vx(k)``
-      carries the ay sensor's noise divided by vx, at 5 m/s five times the yaw-rate sensor's own, while the steering
-      is noise-free; a local linear model per speed band in ``steer(k)`` alone would need a band per few m/s to
-      follow the ``vx`` factor. (On the development drives, seeds 1000-1009 of both cars: the yaw-rate virtual
-      sensor 31 % lower on ``city`` drives in the geometric mean, 3 % on ``default``, the same on ``drift``, 1 %
-      higher on ``highway``, 9 % on ``limit``, where the steering runs past the grip and the term extrapolates; 6 %
-      lower over all. On the check drives, see the README.)
+    - the steering's kinematic yaw rate ``steer(k)*vx(k)`` for the yaw rate (Ackermann: ``r = vx delta / L`` for a car
+      that rolls without side slip, the low-speed limit of the bicycle model). At town speeds ``ay(k)/vx(k)`` carries
+      the ay sensor's noise divided by vx (at 5 m/s, with the simulator's :data:`~online_lmn.simulator.NOISE_STD`, five
+      times the yaw-rate sensor's own), while the steering is noise-free; a local linear model per speed band in
+      ``steer(k)`` alone can follow the ``vx`` factor only piecewise. (On the development drives, seeds 1000-1009 of
+      both cars: the yaw-rate virtual sensor 31 % lower on ``city`` drives in the geometric mean, 3 % on ``default``,
+      the same on ``drift``, 1 % higher on ``highway``, 9 % on ``limit``, where the steering runs past the grip and the
+      term extrapolates; 6 % lower over all. On the check drives, see the README.)
     - two partition (scheduling) inputs for ay and yaw_rate: vx(k-1), since the bicycle model's coefficients
       scale with 1 / vx, which a local linear model per speed band captures; and how hard the tyres work, in
       either direction of turn: ``|ay(k)|`` for the yaw rate, ``|vx(k)*yaw_rate(k)|`` (the steady-state ay) for
