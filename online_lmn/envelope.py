@@ -20,16 +20,40 @@ What is done with an implausible estimate (the same offline and online, so that 
 - on the bus its validity bit is cleared (``*_EST_VALID = 0``).
 
 When the measurement returns, the measured value replaces the estimate in the history at once, so the estimate
-recovers within the regressors' largest lag. Nothing here does I/O.
+recovers within the regressors' largest lag.
+
+The kinematic band
+------------------
+ay and the yaw rate are tied by ``ay = dvy/dt + vx r`` (planar motion, ISO 8855). While one of them is a virtual
+sensor (its own sensor out) and the other and vx are measured, the measured pair says where the estimate may lie:
+the yaw rate within ``w`` of ``ay / vx``, ay within ``w`` of ``vx r``, where ``w`` is the largest ``|dvy/dt| / vx``
+(or ``|dvy/dt|``) of the training rows, widened like the envelope (``1 + 2 range_margin`` times: 1.5 by default,
+as the mirrored training range). An estimate outside the band contradicts the sensors that are still working: it
+is treated as implausible (saturated to the band, fed back so, flagged, not valid), the same as one outside the
+envelope. The band is only ever narrower than the envelope: where the two do not meet, the envelope alone counts.
+A one-step estimate (its own sensor working) has no band: there the measurement itself may leave the training
+drive's transients, and a band would only clip the estimate that follows it. Nor have the fit's own free runs
+(hold-out scores, output-error training): the band is made of the same training rows, which lie inside it.
+
+It catches the yaw rate's virtual sensor in a spin, where the local models extrapolate: on a development
+``limit`` drive of the front-wheel-drive car (seed 1006) the car turns right at 9 m/s^2 while the driver
+counter-steers left, and the virtual sensor said +0.6 rad/s; with the band its RMSE is 0.065 rad/s instead of
+0.111. Over the development drives, seeds 1000-1009 of both cars and every scenario, the yaw rate's virtual sensor
+is 7.5 % lower in the geometric mean on ``limit`` drives and within 1.3 % elsewhere (either way), ay's within 1 %:
+its band is as wide as the drives' lateral-velocity transients (8.4 m/s^2 on a ``limit`` drive) and rarely binds.
+Nothing here does I/O.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .exceptions import ConfigurationError
 
-__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "output_bounds", "check_ranges", "saturate"]
+__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER", "output_bounds", "check_ranges",
+           "saturate", "kinematic_partner", "kinematic_widths", "banded"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -39,6 +63,12 @@ SYMMETRIC = ("ay", "yaw_rate")
 
 RANGE_MARGIN = 0.25
 """Default widening of the training range, as a share of its span, on each side."""
+
+KINEMATIC_PARTNER = {"yaw_rate": (("ay", 1), ("vx", -1)), "ay": (("vx", 1), ("yaw_rate", 1))}
+"""Per output, its kinematic partner as ``(signal, power)`` factors of the same tick: ``ay / vx`` for the yaw rate,
+``vx r`` for ay (``ay = dvy/dt + vx r``); a divisor vx is floored at 1 m/s, as in the regressors."""
+
+_V_FLOOR = 1.0  # m/s, the regressors' V_MIN (not imported: the envelope does not depend on the regressors)
 
 _MIN_SPAN = 0.01  # share of the physical range below which a training span counts as that (a constant signal)
 
@@ -103,3 +133,39 @@ def output_bounds(training_range: dict | None, plausible=None, margin: float = R
                 lo, hi = plo, phi
         out[name] = (float(lo), float(hi))
     return out
+
+
+def kinematic_partner(output: str, value_of):
+    """The kinematic partner of ``output`` (:data:`KINEMATIC_PARTNER`) from ``value_of(signal)``, scalars or
+    arrays; None for an output that has none."""
+    if output not in KINEMATIC_PARTNER:
+        return None
+    out = 1.0
+    for sig, power in KINEMATIC_PARTNER[output]:
+        v = value_of(sig)
+        out = out * (v if power > 0 else 1.0 / np.maximum(v, _V_FLOOR))
+    return out
+
+
+def kinematic_widths(drives, outputs, margin: float = RANGE_MARGIN) -> dict[str, float]:
+    """The band's half-width per output with a partner: ``(1 + 2 margin)`` times the largest ``|y - partner|``
+    over the rows of ``drives`` (mappings signal -> ndarray); outputs whose partner's signals are not all there
+    get none."""
+    out = {}
+    for o in outputs:
+        need = {o} | {sig for sig, _ in KINEMATIC_PARTNER.get(o, ())}
+        if o not in KINEMATIC_PARTNER or not all(need <= set(d) for d in drives):
+            continue
+        dev = max(float(np.max(np.abs(d[o] - kinematic_partner(o, d.__getitem__)))) for d in drives)
+        if math.isfinite(dev):
+            out[o] = (1.0 + 2.0 * margin) * dev
+    return out
+
+
+def banded(lo: float, hi: float, partner: float, width: float) -> tuple[float, float]:
+    """The envelope ``[lo, hi]`` narrowed to the kinematic band ``partner +- width``; the envelope alone where
+    the two do not meet (or the partner is not finite)."""
+    if not math.isfinite(partner):
+        return lo, hi
+    blo, bhi = max(lo, partner - width), min(hi, partner + width)
+    return (blo, bhi) if blo <= bhi else (lo, hi)

@@ -12,8 +12,9 @@ the history in place of its measurement; within a row the outputs are estimated 
 estimate; where two free outputs read each other's (ay and the yaw rate of the ``extended`` preset), the one
 estimated first reads the other's previous value (:func:`online_lmn.regressors.deferred_reads`), as the online
 learner does. An estimate outside its output's bounds (the plausibility envelope, see
-:mod:`online_lmn.envelope`) is saturated to them before it is fed back and reported as saturated: a runaway
-estimate can then neither grow without limit nor poison the estimates that follow.
+:mod:`online_lmn.envelope`, narrowed to the kinematic band where its partner's signals are measured) is saturated
+to them before it is fed back and reported as saturated: a runaway estimate can then neither grow without limit nor
+poison the estimates that follow.
 
 Two ways to compute the same run:
 
@@ -35,12 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .envelope import saturate
+from .envelope import KINEMATIC_PARTNER, banded, kinematic_partner, saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
 from .regressors import deferred_reads, evaluation_order, with_deferred_at_previous_tick
 
-__all__ = ["free_run", "FreeRun", "Linearisation"]
+__all__ = ["free_run", "row_bounds", "FreeRun", "Linearisation"]
 
 
 @dataclass
@@ -73,7 +74,7 @@ def _plan(spec, signals, free, start):
 
 
 def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bounds: dict | None = None,
-             linearise: str | None = None, vectorise: bool = True) -> FreeRun:
+             linearise: str | None = None, vectorise: bool = True, bands: dict | None = None) -> FreeRun:
     """Run the networks of the ``free`` outputs with their own estimates fed back.
 
     Parameters
@@ -93,6 +94,9 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
         A free output (the only one) whose :class:`Linearisation` to return.
     vectorise : bool
         Use the precomputed-validity path where it applies (False forces the general step loop).
+    bands : mapping output -> float, optional
+        Half-widths of the kinematic band (:func:`online_lmn.envelope.kinematic_widths`): a free output whose
+        partner's signals are all measured (none of them free) is saturated to its band as well.
     """
     modelled = {o: specs[o] for o in networks}
     free = tuple(o for o in evaluation_order(modelled) if o in set(free))
@@ -106,7 +110,7 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     sat = {o: np.zeros(n, dtype=bool) for o in free}
     plans = {o: _plan(with_deferred_at_previous_tick(specs[o], deferred[o] & set(free)), signals, free, start)
              for o in free}
-    limits = {o: tuple(float(b) for b in bounds.get(o, (-math.inf, math.inf))) for o in free}
+    limits = {o: row_bounds(o, bounds or {}, bands, signals, free, start, n) for o in free}
     lmn = all(isinstance(networks[o], LocalModelNetwork) for o in free)
     linear = lmn and all(t.plain and j not in set(networks[o].tree.feature.tolist())
                          for o in free for j, t in plans[o][1])
@@ -115,6 +119,20 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     else:
         lin = _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise)
     return FreeRun(est, sat, lin)
+
+
+def row_bounds(o, bounds, bands, signals, free, start, n=None) -> tuple[list, list]:
+    """Each row's bounds of output ``o`` from row ``start`` on (lists of floats): its envelope, narrowed to the
+    kinematic band where it has one and its partner's signals are measured."""
+    n = len(next(iter(signals.values()))) if n is None else n
+    lo, hi = (float(b) for b in bounds.get(o, (-math.inf, math.inf)))
+    width = (bands or {}).get(o)
+    need = {sig for sig, _ in KINEMATIC_PARTNER.get(o, ())}
+    if width is None or not need or need & set(free) or not need <= set(signals):
+        return [lo] * (n - start), [hi] * (n - start)
+    partner = kinematic_partner(o, lambda sig: np.asarray(signals[sig], dtype=float)[start:])
+    rows = [banded(lo, hi, float(p), float(width)) for p in partner]
+    return [r[0] for r in rows], [r[1] for r in rows]
 
 
 def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise):
@@ -130,7 +148,7 @@ def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linear
             u = u_all[r].copy()
             for j, t in fb:
                 u[j] = term_value(t, value_of)
-            v, clipped = saturate(net.predict_one(u), *limits[o])  # eqs. 1, 2, 7-13
+            v, clipped = saturate(net.predict_one(u), limits[o][0][r], limits[o][1][r])  # eqs. 1, 2, 7-13
             est[o][k] = sim[o][k] = v
             sat[o][k] = clipped
             if o == linearise:
@@ -175,7 +193,7 @@ def _linear_recursion(networks, plans, sim, est, sat, limits, start, n, linearis
             br = b[r]
             for i, (sig, lag) in enumerate(fb):
                 v += br[i] * sim[sig][k - lag]
-            v, clipped = saturate(v, *limits[o])
+            v, clipped = saturate(v, limits[o][0][r], limits[o][1][r])
             est[o][k] = sim[o][k] = v
             sat[o][k] = clipped
     if linearise is None:

@@ -24,7 +24,8 @@ Training (``training``):
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
-published as valid, when it leaves it.
+published as valid, when it leaves it; a virtual sensor of ay or the yaw rate also inside its kinematic band
+around the measured partner (``kinematic_band_``, fitted from the training rows).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from .envelope import RANGE_MARGIN, check_ranges, output_bounds
+from .envelope import RANGE_MARGIN, check_ranges, kinematic_widths, output_bounds
 from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, fit_hbt, validation_rows
@@ -127,7 +128,7 @@ class NARXPredictions:
         if mode not in PREDICTION_MODES:
             raise ConfigurationError(f"mode must be one of {PREDICTION_MODES}, got {mode!r}")
         df, signals = self._signals(df, self.max_lag_ + 1 if min_rows is None else min_rows, **check)
-        lag, bounds = self.max_lag_, self.bounds_
+        lag, bounds, bands = self.max_lag_, self.bounds_, getattr(self, "kinematic_band_", None)
         est, sat = {}, {}
         if mode == "one-step":
             for name, net in self.networks_.items():
@@ -136,11 +137,11 @@ class NARXPredictions:
                 est[name] = np.concatenate((np.full(lag, np.nan), np.clip(raw, lo, hi)))
                 sat[name] = np.concatenate((np.zeros(lag, bool), (raw < lo) | (raw > hi) | np.isnan(raw)))
         elif mode == "simulation":
-            run = free_run(self.networks_, self.specs_, signals, self.networks_, lag, bounds)
+            run = free_run(self.networks_, self.specs_, signals, self.networks_, lag, bounds, bands=bands)
             est, sat = run.estimate, run.saturated
         else:
             for name in self.networks_:
-                run = free_run(self.networks_, self.specs_, signals, (name,), lag, bounds)
+                run = free_run(self.networks_, self.specs_, signals, (name,), lag, bounds, bands=bands)
                 est[name], sat[name] = run.estimate[name], run.saturated[name]
         return df, {o: est[o] for o in self.networks_}, {o: sat[o] for o in self.networks_}
 
@@ -214,7 +215,14 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     plausible_range : dict, optional
         Physical range per output (default :data:`online_lmn.envelope.PLAUSIBLE_RANGE`).
     range_margin : float
-        Widening of the training range (share of its span per side) in the plausibility envelope.
+        Widening of the training range (share of its span per side) in the plausibility envelope; the kinematic
+        band is ``1 + 2 range_margin`` times the training rows' largest deviation from the partner.
+
+    Attributes
+    ----------
+    kinematic_band_ : dict
+        Half-width of the kinematic band per output that has a partner (:func:`online_lmn.envelope.kinematic_widths`;
+        empty for a model file written before it).
 
     Examples
     --------
@@ -280,6 +288,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.max_lag_ = lag
         self.output_range_ = {o: (float(min(d[o].min() for d in drives)), float(max(d[o].max() for d in drives)))
                               for o in specs}
+        self.kinematic_band_ = kinematic_widths(drives, specs, self.range_margin)
         bounds = self.bounds_
         margins = stability_margins(self.stability_margin, list(specs))
         self.specs_, self.networks_, self.history_, self.fit_time_ = {}, {}, {}, {}

@@ -164,7 +164,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.lags_ = LagBuffer(self.signals, self.max_lag)
         self.stack_ = NetworkStack(ident.networks_, ident.specs_, self.lags_)
         self.bounds_ = [ident.bounds_.get(o, (-math.inf, math.inf)) for o in self.outputs]
-        self.ticks_ = TickEstimator(ident.specs_, self.outputs, self.signals, self.lags_, self.stack_, self.bounds_)
+        self.ticks_ = TickEstimator(ident.specs_, self.outputs, self.signals, self.lags_, self.stack_, self.bounds_,
+                                    getattr(ident, "kinematic_band_", None))
         self.excitation_ = ExcitationMonitor(self.stack_.term_onehot[:, self.ticks_.input_terms])
         self.leaves_ = self._seeded_leaves()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
@@ -202,7 +203,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def _estimate_and_learn(self, tick: Tick, measured: list, missing: list):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
-        values, implausible = self.ticks_.bounded(tick, last)
+        values, implausible = self.ticks_.bounded(tick, last, measured)
         if tick.bad_inputs == 0:
             self.excitation_.update(tick.z[self.ticks_.input_terms], self.forgetting)
         excited = self.excitation_.excited(self.min_excitation)
@@ -256,7 +257,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         tick = self._estimate(x)
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
-        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist())[0]))
+        measured = [as_float(x.get(o)) for o in self.outputs]
+        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured)[0]))
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""

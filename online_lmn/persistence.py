@@ -175,6 +175,7 @@ def identifier_to_dict(ident) -> dict:
     return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "params": params, "max_lag": ident.max_lag_,
             "n_train": ident.n_train_, "n_drives": getattr(ident, "n_drives_", 1),
             "output_range": {o: list(r) for o, r in getattr(ident, "output_range_", {}).items()},
+            "kinematic_band": dict(getattr(ident, "kinematic_band_", {})),
             "outputs": {name: {"regressors": ident.specs_[name].to_dict(), "network": net.to_dict(),
                                "history": ident.history_[name].as_dict() if name in ident.history_ else None,
                                "training": ident.training_report_.get(name),
@@ -203,6 +204,8 @@ def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
         obj.max_lag_ = int(d["max_lag"])
         if d.get("output_range"):
             obj.output_range_ = {o: (float(r[0]), float(r[1])) for o, r in d["output_range"].items()}
+        # a file written before the kinematic band has none: its estimates keep the envelope alone
+        obj.kinematic_band_ = {o: float(w) for o, w in (d.get("kinematic_band") or {}).items()}
         obj.noise_var_ = {name: float(o["noise_var"]) for name, o in outputs.items() if o.get("noise_var") is not None}
         obj.leaf_information_ = {}
         for name, o in outputs.items():

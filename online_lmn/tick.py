@@ -10,7 +10,9 @@
    as its previous value (:func:`~online_lmn.regressors.deferred_reads`), which row 0 of the advanced history
    holds.
 3. The estimates held inside their plausibility envelope (:mod:`online_lmn.envelope`: saturated, flagged
-   implausible, never valid; :meth:`TickEstimator.bounded`).
+   implausible, never valid; :meth:`TickEstimator.bounded`); a virtual sensor's narrowed to the kinematic band
+   where the tick measured the output's partner (``ay`` and ``vx`` for the yaw rate, ``vx`` and the yaw rate for
+   ay).
 4. Per network, what its estimate rests on: a substituted input (``held``), an output regressor that is not a
    measurement (``virtual``), a regressor outside the training range by more than the margin (``extrapolating``).
 
@@ -26,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .envelope import saturate
+from .envelope import KINEMATIC_PARTNER, banded, kinematic_partner, saturate
 from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
@@ -60,8 +62,13 @@ class TickEstimator:
     """The estimates of one tick (:meth:`estimate`) for a learner whose history is ``lags`` (a
     :class:`~online_lmn.narx.LagBuffer` over ``signals``: the inputs first, then ``outputs``)."""
 
-    def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list):
+    def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
+                 bands: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
+        # per network: the kinematic band's half-width and its partner's signals, or None
+        self.bands = [(bands[o], [s for s, _ in KINEMATIC_PARTNER[o]])
+                      if bands and o in bands and all(s in signals for s, _ in KINEMATIC_PARTNER[o]) else None
+                      for o in outputs]
         self.n_inputs = len(signals) - len(outputs)
         self.output_columns = [signals.index(o) for o in outputs]
         read_now = set().union(*(same_tick_outputs(specs[o]) for o in outputs)) & set(outputs)
@@ -123,18 +130,36 @@ class TickEstimator:
         held, virtual, extra = (tuple(r) for r in (per_term.astype(float) @ st.term_onehot.T > 0))
         return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra)
 
-    def bounded(self, tick: Tick, last: list) -> tuple[list, list]:
+    def bounded(self, tick: Tick, last: list, measured: list | None = None) -> tuple[list, list]:
         """Each network's estimate inside its envelope, and whether it had to be saturated (implausible); a held
-        network gives its ``last`` estimate, which is inside already."""
+        network gives its ``last`` estimate, which is inside already. A virtual sensor (its output missing from
+        ``measured``, the outputs' measurements with NaN where missing) is held inside its kinematic band as well
+        where the tick measured the partner."""
         values, implausible = [], []
         y_hat = tick.y_hat.tolist()
         for k, (lo, hi) in enumerate(self.bounds):
             held = tick.held[k]
+            if self.bands[k] is not None and measured is not None and not math.isfinite(measured[k]):
+                lo, hi = self._banded(k, lo, hi, tick, measured)
             v = last[k] if held else y_hat[k]
             v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
             values.append(v)
             implausible.append(out)
         return values, implausible
+
+    def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
+        width, partner_signals = self.bands[k]
+        now = {}
+        for sig in partner_signals:
+            if sig in self.outputs:
+                v = measured[self.outputs.index(sig)]
+            else:
+                col = self.signals.index(sig)
+                v = tick.values[0, col] if tick.measured[0, col] else math.nan
+            if not math.isfinite(v):
+                return lo, hi  # the partner is not measured at this tick: the envelope alone
+            now[sig] = v
+        return banded(lo, hi, float(kinematic_partner(self.outputs[k], now.__getitem__)), width)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the

@@ -10,7 +10,7 @@ import pytest
 import online_lmn
 import online_lmn.regressors
 from online_lmn import Flags, OnlineIdentifier, VehicleIdentifier
-from online_lmn.envelope import PLAUSIBLE_RANGE, output_bounds
+from online_lmn.envelope import PLAUSIBLE_RANGE, banded, output_bounds
 from online_lmn.freerun import free_run
 from online_lmn.hbt import fit_hbt
 from online_lmn.narx import narx_design
@@ -242,6 +242,60 @@ def test_at_town_speeds_the_yaw_rate_virtual_sensor_reads_the_steerings_kinemati
     assert rmse["with"] < 0.6 * rmse["without"]
 
 
+def test_the_kinematic_band_is_the_training_drives_largest_lateral_velocity_transient(trained, limit_drive):
+    train = limit_drive[0]
+    vx = np.maximum(train["vx"].to_numpy(), 1.0)
+    dev = {"yaw_rate": np.abs(train["yaw_rate"] - train["ay"] / vx).max(),
+           "ay": np.abs(train["ay"] - train["vx"] * train["yaw_rate"]).max()}
+    assert trained.kinematic_band_ == pytest.approx({o: 1.5 * d for o, d in dev.items()}, rel=1e-12)
+    assert banded(-1.0, 1.0, 0.5, 0.2) == pytest.approx((0.3, 0.7))
+    assert banded(-1.0, 1.0, 2.0, 0.2) == (-1.0, 1.0)  # no overlap with the envelope: the envelope alone
+    assert banded(-1.0, 1.0, math.nan, 0.2) == (-1.0, 1.0)
+    back = VehicleIdentifier.from_dict(trained.to_dict())
+    assert back.kinematic_band_ == trained.kinematic_band_
+    old = trained.to_dict()
+    del old["kinematic_band"]  # a file written before the band: the envelope alone
+    assert VehicleIdentifier.from_dict(old).kinematic_band_ == {}
+
+
+def test_a_narrow_kinematic_band_binds_alike_offline_and_online_and_is_never_valid(trained, limit_drive):
+    """With a band of 0.01 rad/s (this drive's spins make the fitted one 0.45), the yaw rate's virtual sensor is
+    saturated to ``ay/vx +- width`` on many rows: the offline virtual-sensor mode and the online identifier (yaw-rate
+    column blanked) give the same estimates, and every saturated one is flagged implausible, never valid."""
+    narrow = VehicleIdentifier.from_dict(trained.to_dict())
+    narrow.kinematic_band_ = {"yaw_rate": 0.01}
+    test = limit_drive[1].iloc[:400].reset_index(drop=True)
+    lag = narrow.max_lag_
+    offline = narrow.predict(test, "virtual-sensor")["yaw_rate"].to_numpy()
+    partner = test["ay"].to_numpy() / np.maximum(test["vx"].to_numpy(), 1.0)
+    w = narrow.kinematic_band_["yaw_rate"]
+    lo, hi = narrow.bounds_["yaw_rate"]
+    assert np.all(np.abs(offline[lag:] - partner[lag:]) <= w + 1e-12)
+    online = OnlineIdentifier(narrow, learn=False)
+    got = []
+    for i, row in enumerate(test.to_dict("records")):
+        if i >= lag:
+            row["yaw_rate"] = float("nan")
+        got.append(online.step(row)["yaw_rate"])
+    np.testing.assert_allclose([e.value for e in got[lag:]], offline[lag:], rtol=0, atol=1e-9)
+    on_edge = [abs(abs(e.value - p) - w) < 1e-9 and lo < e.value < hi for e, p in zip(got[lag:], partner[lag:])]
+    flagged = [bool(e.flags & Flags.IMPLAUSIBLE) for e in got[lag:]]
+    assert sum(flagged) > 20 and on_edge == flagged and not any(e.valid for e, f in zip(got[lag:], flagged) if f)
+    assert narrow.score(test, "virtual-sensor")["yaw_rate"]["saturated"] == sum(flagged)
+
+
+def test_the_kinematic_band_catches_the_yaw_rate_virtual_sensor_in_a_spin():
+    """On this tyre-saturation drive of the front-wheel-drive car the car spins: turning right at 9 m/s^2 while the
+    driver counter-steers left, the yaw rate's virtual sensor (the local models extrapolating) says +0.6 rad/s. Held
+    to within the band of ay/vx, its RMSE is well under (0.58 x when written) what it is without the band."""
+    train, test = split_train_test(online_lmn.simulate(2500, seed=1006, scenario="limit"))
+    ident = VehicleIdentifier("extended").fit(train)
+    with_band = ident.score(test, "virtual-sensor")["yaw_rate"]
+    ident.kinematic_band_ = {}
+    without = ident.score(test, "virtual-sensor")["yaw_rate"]
+    assert with_band["rmse"] < 0.7 * without["rmse"] and with_band["saturated"] > without["saturated"]
+
+
 def _unstable_model(ident):
     """A copy whose ay leaves got the AR part ay(k) = 1.06 ay(k-1) (as a corrupt or hand-edited model might): one
     step ahead it is a few per cent off, but its virtual sensor runs away exponentially."""
@@ -274,7 +328,7 @@ def test_an_implausible_virtual_sensor_recovers_when_its_measurement_returns(lim
     one_step = bad.predict(test.iloc[:300], "one-step")["ay"].to_numpy()
     np.testing.assert_allclose([e.value for e in history[first:]], one_step[first:], rtol=0, atol=1e-9)
     assert all(e.mode == "one-step" for e in history[first:])
-    assert all(e.valid == bool(lo < e.value < hi) for e in history[first:])
+    assert all(e.valid == bool(lo < e.value < hi) for e in history[first:])  # one step ahead: no kinematic band
     assert any(e.valid for e in history[first:])
 
 
