@@ -41,7 +41,8 @@ counter-steers left, and the virtual sensor said +0.6 rad/s; with the band its R
 0.111. Over the development drives, seeds 1000-1009 of both cars and every scenario, the yaw rate's virtual sensor
 is 7.5 % lower in the geometric mean on ``limit`` drives and within 1.3 % elsewhere (either way), ay's within 1 %:
 its band is as wide as the drives' lateral-velocity transients (8.4 m/s^2 on a ``limit`` drive) and rarely binds.
-Nothing here does I/O.
+(On the check drives, see the README: the spins cut to a third, and a cost on some ``default`` drives, whose mild
+training part makes the band narrow.) Nothing here does I/O.
 """
 
 from __future__ import annotations
