@@ -52,9 +52,11 @@ import math
 import numpy as np
 
 from .exceptions import ConfigurationError
+from .narx import narx_design
+from .regressors import RegressorSpec, Term
 
 __all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER", "output_bounds", "check_ranges",
-           "saturate", "kinematic_partner", "kinematic_widths", "banded"]
+           "saturate", "partner_signals", "kinematic_widths", "banded"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -65,11 +67,11 @@ SYMMETRIC = ("ay", "yaw_rate")
 RANGE_MARGIN = 0.25
 """Default widening of the training range, as a share of its span, on each side."""
 
-KINEMATIC_PARTNER = {"yaw_rate": (("ay", 1), ("vx", -1)), "ay": (("vx", 1), ("yaw_rate", 1))}
-"""Per output, its kinematic partner as ``(signal, power)`` factors of the same tick: ``ay / vx`` for the yaw rate,
-``vx r`` for ay (``ay = dvy/dt + vx r``); a divisor vx is floored at 1 m/s, as in the regressors."""
-
-_V_FLOOR = 1.0  # m/s, the regressors' V_MIN (not imported: the envelope does not depend on the regressors)
+KINEMATIC_PARTNER = {"yaw_rate": Term("ay", 0, (("vx", 0, -1),)), "ay": Term("vx", 0, (("yaw_rate", 0, 1),))}
+"""Per output, its kinematic partner as a regressor term of the same tick, computed as the regressors are
+(:func:`online_lmn.narx.term_value`, :func:`~online_lmn.narx.narx_design`: the divisor vx floored at
+:data:`~online_lmn.regressors.V_MIN`): ``ay(k)/vx(k)`` for the yaw rate, ``vx(k)*yaw_rate(k)`` for ay
+(``ay = dvy/dt + vx r``)."""
 
 _MIN_SPAN = 0.01  # share of the physical range below which a training span counts as that (a constant signal)
 
@@ -136,16 +138,10 @@ def output_bounds(training_range: dict | None, plausible=None, margin: float = R
     return out
 
 
-def kinematic_partner(output: str, value_of):
-    """The kinematic partner of ``output`` (:data:`KINEMATIC_PARTNER`) from ``value_of(signal)``, scalars or
-    arrays; None for an output that has none."""
-    if output not in KINEMATIC_PARTNER:
-        return None
-    out = 1.0
-    for sig, power in KINEMATIC_PARTNER[output]:
-        v = value_of(sig)
-        out = out * (v if power > 0 else 1.0 / np.maximum(v, _V_FLOOR))
-    return out
+def partner_signals(output: str) -> tuple[str, ...]:
+    """The signals of the kinematic partner of ``output`` (none for an output that has no partner)."""
+    term = KINEMATIC_PARTNER.get(output)
+    return tuple(sig for sig, _, _ in term.parts) if term is not None else ()
 
 
 def kinematic_widths(drives, outputs, margin: float = RANGE_MARGIN) -> dict[str, float]:
@@ -154,10 +150,11 @@ def kinematic_widths(drives, outputs, margin: float = RANGE_MARGIN) -> dict[str,
     get none."""
     out = {}
     for o in outputs:
-        need = {o} | {sig for sig, _ in KINEMATIC_PARTNER.get(o, ())}
+        need = {o, *partner_signals(o)}
         if o not in KINEMATIC_PARTNER or not all(need <= set(d) for d in drives):
             continue
-        dev = max(float(np.max(np.abs(d[o] - kinematic_partner(o, d.__getitem__)))) for d in drives)
+        spec = RegressorSpec(o, (KINEMATIC_PARTNER[o],))
+        dev = max(float(np.max(np.abs(d[o] - narx_design(d, spec, 0)[:, 0]))) for d in drives)
         if math.isfinite(dev):
             out[o] = (1.0 + 2.0 * margin) * dev
     return out

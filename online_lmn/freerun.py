@@ -36,12 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .envelope import KINEMATIC_PARTNER, banded, kinematic_partner, saturate
+from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
-from .regressors import deferred_reads, evaluation_order, with_deferred_at_previous_tick
+from .regressors import RegressorSpec, deferred_reads, evaluation_order, with_deferred_at_previous_tick
 
-__all__ = ["free_run", "row_bounds", "FreeRun", "Linearisation"]
+__all__ = ["free_run", "FreeRun", "Linearisation"]
 
 
 @dataclass
@@ -110,7 +110,7 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     sat = {o: np.zeros(n, dtype=bool) for o in free}
     plans = {o: _plan(with_deferred_at_previous_tick(specs[o], deferred[o] & set(free)), signals, free, start)
              for o in free}
-    limits = {o: row_bounds(o, bounds or {}, bands, signals, free, start, n) for o in free}
+    limits = {o: _row_bounds(o, bounds, bands, signals, free, start) for o in free}
     lmn = all(isinstance(networks[o], LocalModelNetwork) for o in free)
     linear = lmn and all(t.plain and j not in set(networks[o].tree.feature.tolist())
                          for o in free for j, t in plans[o][1])
@@ -121,16 +121,15 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     return FreeRun(est, sat, lin)
 
 
-def row_bounds(o, bounds, bands, signals, free, start, n=None) -> tuple[list, list]:
+def _row_bounds(o, bounds, bands, signals, free, start) -> tuple[list, list]:
     """Each row's bounds of output ``o`` from row ``start`` on (lists of floats): its envelope, narrowed to the
-    kinematic band where it has one and its partner's signals are measured."""
-    n = len(next(iter(signals.values()))) if n is None else n
+    kinematic band where it has one and its partner's signals are measured (none of them free)."""
+    n = len(next(iter(signals.values())))
     lo, hi = (float(b) for b in bounds.get(o, (-math.inf, math.inf)))
-    width = (bands or {}).get(o)
-    need = {sig for sig, _ in KINEMATIC_PARTNER.get(o, ())}
+    width, need = (bands or {}).get(o), set(partner_signals(o))
     if width is None or not need or need & set(free) or not need <= set(signals):
         return [lo] * (n - start), [hi] * (n - start)
-    partner = kinematic_partner(o, lambda sig: np.asarray(signals[sig], dtype=float)[start:])
+    partner = narx_design(signals, RegressorSpec(o, (KINEMATIC_PARTNER[o],)), start)[:, 0]
     rows = [banded(lo, hi, float(p), float(width)) for p in partner]
     return [r[0] for r in rows], [r[1] for r in rows]
 

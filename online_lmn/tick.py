@@ -28,7 +28,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .envelope import KINEMATIC_PARTNER, banded, kinematic_partner, saturate
+from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
+from .narx import term_value
 from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
@@ -65,9 +66,11 @@ class TickEstimator:
     def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
                  bands: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
-        # per network: the kinematic band's half-width and its partner's signals, or None
-        self.bands = [(bands[o], [s for s, _ in KINEMATIC_PARTNER[o]])
-                      if bands and o in bands and all(s in signals for s, _ in KINEMATIC_PARTNER[o]) else None
+        # per network: the kinematic band's half-width and where its partner's signals are (an output's index in
+        # the measured outputs, or an input's column in the history), or None
+        self.bands = [(bands[o], [(True, outputs.index(s)) if s in outputs else (False, signals.index(s))
+                                  for s in partner_signals(o)])
+                      if bands and o in bands and set(partner_signals(o)) <= set(signals) else None
                       for o in outputs]
         self.n_inputs = len(signals) - len(outputs)
         self.output_columns = [signals.index(o) for o in outputs]
@@ -148,18 +151,14 @@ class TickEstimator:
         return values, implausible
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
-        width, partner_signals = self.bands[k]
+        width, where = self.bands[k]
         now = {}
-        for sig in partner_signals:
-            if sig in self.outputs:
-                v = measured[self.outputs.index(sig)]
-            else:
-                col = self.signals.index(sig)
-                v = tick.values[0, col] if tick.measured[0, col] else math.nan
+        for sig, (is_output, i) in zip(partner_signals(self.outputs[k]), where):
+            v = measured[i] if is_output else tick.values[0, i] if tick.measured[0, i] else math.nan
             if not math.isfinite(v):
                 return lo, hi  # the partner is not measured at this tick: the envelope alone
             now[sig] = v
-        return banded(lo, hi, float(kinematic_partner(self.outputs[k], now.__getitem__)), width)
+        return banded(lo, hi, term_value(KINEMATIC_PARTNER[self.outputs[k]], lambda sig, lag: now[sig]), width)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the
