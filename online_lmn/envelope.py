@@ -30,7 +30,23 @@ the yaw rate within ``w`` of ``ay / vx``, ay within ``w`` of ``vx r``, where ``w
 (or ``|dvy/dt|``) of the training rows, widened like the envelope (``1 + 2 range_margin`` times: 1.5 by default,
 as the mirrored training range). An estimate outside the band contradicts the sensors that are still working: it
 is treated as implausible (saturated to the band, fed back so, flagged, not valid), the same as one outside the
-envelope. The band is only ever narrower than the envelope: where the two do not meet, the envelope alone counts.
+envelope.
+
+Where the measured partner lies *beyond* the envelope (the car turns harder than on any training row), the working
+sensors say that the output is out there too, and the training range no longer says where it may lie: the
+envelope is stretched toward the partner, up to the partner less :data:`BAND_SHORTFALL` (a quarter) of the band's
+width, never past the physical range, and then narrowed to the band. An estimate there is plausible and valid (its
+regressors beyond the training range still set ``Flags.EXTRAPOLATION``). It stops short of the partner because in a
+spin the partner itself is off by up to the band's width (``ay/vx`` said 1.55 rad/s where the car yawed at 0.95 on
+a development ``limit`` drive). Where band and envelope do not meet (a partner beyond the physical range), the
+envelope alone counts. (On the development drives: held to the training range, ay's virtual sensor was 6.4 sigma
+on the ``default`` drive of seed 1024 of the front-wheel-drive car, whose test part turns at 6.4 m/s^2 after a
+training part within 2.7; with the stretch 2.6 sigma. Over 80 ``default`` drives, seeds 1010-1049 of both cars, ay
+2.2 % lower in the geometric mean, none worse by 10 %, the worst 6.4 sigma -> 2.6; on seeds 1000-1019 of ``limit``
+and ``drift``, the yaw rate 1 % higher on ``limit``, from one drive, 0.038 -> 0.057 rad/s, and no bound exceeded;
+``city``, ``highway`` and ``default`` of seeds 1000-1009 unchanged. Stretching to the partner itself (a shortfall
+of 0) doubled that ``limit`` drive's error and took it past the bench's bound; a shortfall of 0.5 or 1 left a
+``default`` drive above 3 sigma.)
 A one-step estimate (its own sensor working) has no band: there the measurement itself may leave the training
 drive's transients, and a band would only clip the estimate that follows it. Nor have the fit's own free runs
 (hold-out scores, output-error training): the band is made of the same training rows, which lie inside it.
@@ -48,6 +64,7 @@ training part makes the band narrow.) Nothing here does I/O.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -56,7 +73,8 @@ from .narx import narx_design
 from .regressors import RegressorSpec, Term
 
 __all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER", "output_bounds", "check_ranges",
-           "saturate", "partner_signals", "kinematic_widths", "banded"]
+           "saturate", "partner_signals", "kinematic_widths", "KinematicBand", "BAND_SHORTFALL", "kinematic_bands",
+           "banded"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -72,6 +90,21 @@ KINEMATIC_PARTNER = {"yaw_rate": Term("ay", 0, (("vx", 0, -1),)), "ay": Term("vx
 (:func:`online_lmn.narx.term_value`, :func:`~online_lmn.narx.narx_design`: the divisor vx floored at
 :data:`~online_lmn.regressors.V_MIN`): ``ay(k)/vx(k)`` for the yaw rate, ``vx(k)*yaw_rate(k)`` for ay
 (``ay = dvy/dt + vx r``)."""
+
+BAND_SHORTFALL = 0.25
+"""Where a virtual sensor's measured partner lies beyond the envelope, the envelope is stretched toward it, up to
+the partner less this share of the band's width (chosen on the development drives from 0, 0.25, 0.5 and 1; see
+the module's text)."""
+
+
+class KinematicBand(NamedTuple):
+    """A virtual sensor's kinematic band as it is applied: its half-width, and the output's physical range, which
+    bounds the envelope's stretch toward the partner."""
+
+    width: float
+    low: float = -math.inf
+    high: float = math.inf
+
 
 _MIN_SPAN = 0.01  # share of the physical range below which a training span counts as that (a constant signal)
 
@@ -160,10 +193,21 @@ def kinematic_widths(drives, outputs, margin: float = RANGE_MARGIN) -> dict[str,
     return out
 
 
-def banded(lo: float, hi: float, partner: float, width: float) -> tuple[float, float]:
-    """The envelope ``[lo, hi]`` narrowed to the kinematic band ``partner +- width``; the envelope alone where
-    the two do not meet (or the partner is not finite)."""
+def kinematic_bands(widths: dict | None, plausible=None) -> dict[str, KinematicBand]:
+    """The bands as the estimators apply them: per output with a width (:func:`kinematic_widths`), that width
+    and the output's physical range (:func:`check_ranges` of ``plausible``)."""
+    phys = check_ranges(plausible)
+    return {o: KinematicBand(float(w), *phys[o]) for o, w in (widths or {}).items() if o in phys}
+
+
+def banded(lo: float, hi: float, partner: float, band: KinematicBand) -> tuple[float, float]:
+    """The envelope ``[lo, hi]`` stretched toward a partner beyond it (to ``partner -+ BAND_SHORTFALL * width``,
+    inside the band's physical range) and narrowed to the band ``partner +- width``; the envelope alone where the
+    two do not meet (or the partner is not finite)."""
     if not math.isfinite(partner):
         return lo, hi
-    blo, bhi = max(lo, partner - width), min(hi, partner + width)
+    width = band.width
+    reach = BAND_SHORTFALL * width
+    slo, shi = max(band.low, min(lo, partner + reach)), min(band.high, max(hi, partner - reach))
+    blo, bhi = max(slo, partner - width), min(shi, partner + width)
     return (blo, bhi) if blo <= bhi else (lo, hi)

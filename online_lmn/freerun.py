@@ -94,9 +94,9 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
         A free output (the only one) whose :class:`Linearisation` to return.
     vectorise : bool
         Use the precomputed-validity path where it applies (False forces the general step loop).
-    bands : mapping output -> float, optional
-        Half-widths of the kinematic band (:func:`online_lmn.envelope.kinematic_widths`): a free output whose
-        partner's signals are all measured (none of them free) is saturated to its band as well.
+    bands : mapping output -> KinematicBand, optional
+        The kinematic bands (:func:`online_lmn.envelope.kinematic_bands`): a free output whose partner's signals
+        are all measured (none of them free) is held to its band as well (:func:`online_lmn.envelope.banded`).
     """
     modelled = {o: specs[o] for o in networks}
     free = tuple(o for o in evaluation_order(modelled) if o in set(free))
@@ -126,11 +126,11 @@ def _row_bounds(o, bounds, bands, signals, free, start) -> tuple[list, list]:
     kinematic band where it has one and its partner's signals are measured (none of them free)."""
     n = len(next(iter(signals.values())))
     lo, hi = (float(b) for b in bounds.get(o, (-math.inf, math.inf)))
-    width, need = (bands or {}).get(o), set(partner_signals(o))
-    if width is None or not need or need & set(free) or not need <= set(signals):
+    band, need = (bands or {}).get(o), set(partner_signals(o))
+    if band is None or not need or need & set(free) or not need <= set(signals):
         return [lo] * (n - start), [hi] * (n - start)
     partner = narx_design(signals, RegressorSpec(o, (KINEMATIC_PARTNER[o],)), start)[:, 0]
-    rows = [banded(lo, hi, float(p), float(width)) for p in partner]
+    rows = [banded(lo, hi, float(p), band) for p in partner]
     return [r[0] for r in rows], [r[1] for r in rows]
 
 

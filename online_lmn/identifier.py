@@ -36,7 +36,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from .envelope import RANGE_MARGIN, check_ranges, kinematic_widths, output_bounds
+from .envelope import RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
 from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, fit_hbt, validation_rows
@@ -128,7 +128,8 @@ class NARXPredictions:
         if mode not in PREDICTION_MODES:
             raise ConfigurationError(f"mode must be one of {PREDICTION_MODES}, got {mode!r}")
         df, signals = self._signals(df, self.max_lag_ + 1 if min_rows is None else min_rows, **check)
-        lag, bounds, bands = self.max_lag_, self.bounds_, getattr(self, "kinematic_band_", None)
+        lag, bounds = self.max_lag_, self.bounds_
+        bands = kinematic_bands(getattr(self, "kinematic_band_", None), getattr(self, "plausible_range", None))
         est, sat = {}, {}
         if mode == "one-step":
             for name, net in self.networks_.items():

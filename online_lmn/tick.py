@@ -66,8 +66,8 @@ class TickEstimator:
     def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
                  bands: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
-        # per network: the kinematic band's half-width and where its partner's signals are (an output's index in
-        # the measured outputs, or an input's column in the history), or None
+        # per network: its kinematic band (online_lmn.envelope.KinematicBand) and where its partner's signals are
+        # (an output's index in the measured outputs, or an input's column in the history), or None
         self.bands = [(bands[o], [(True, outputs.index(s)) if s in outputs else (False, signals.index(s))
                                   for s in partner_signals(o)])
                       if bands and o in bands and set(partner_signals(o)) <= set(signals) else None
@@ -151,14 +151,14 @@ class TickEstimator:
         return values, implausible
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
-        width, where = self.bands[k]
+        band, where = self.bands[k]
         now = {}
         for sig, (is_output, i) in zip(partner_signals(self.outputs[k]), where):
             v = measured[i] if is_output else tick.values[0, i] if tick.measured[0, i] else math.nan
             if not math.isfinite(v):
                 return lo, hi  # the partner is not measured at this tick: the envelope alone
             now[sig] = v
-        return banded(lo, hi, term_value(KINEMATIC_PARTNER[self.outputs[k]], lambda sig, lag: now[sig]), width)
+        return banded(lo, hi, term_value(KINEMATIC_PARTNER[self.outputs[k]], lambda sig, lag: now[sig]), band)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the

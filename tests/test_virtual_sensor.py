@@ -10,7 +10,7 @@ import pytest
 import online_lmn
 import online_lmn.regressors
 from online_lmn import Flags, OnlineIdentifier, VehicleIdentifier
-from online_lmn.envelope import PLAUSIBLE_RANGE, banded, output_bounds
+from online_lmn.envelope import PLAUSIBLE_RANGE, KinematicBand, banded, kinematic_bands, output_bounds
 from online_lmn.freerun import free_run
 from online_lmn.hbt import fit_hbt
 from online_lmn.narx import narx_design
@@ -248,9 +248,16 @@ def test_the_kinematic_band_is_the_training_drives_largest_lateral_velocity_tran
     dev = {"yaw_rate": np.abs(train["yaw_rate"] - train["ay"] / vx).max(),
            "ay": np.abs(train["ay"] - train["vx"] * train["yaw_rate"]).max()}
     assert trained.kinematic_band_ == pytest.approx({o: 1.5 * d for o, d in dev.items()}, rel=1e-12)
-    assert banded(-1.0, 1.0, 0.5, 0.2) == pytest.approx((0.3, 0.7))
-    assert banded(-1.0, 1.0, 2.0, 0.2) == (-1.0, 1.0)  # no overlap with the envelope: the envelope alone
-    assert banded(-1.0, 1.0, math.nan, 0.2) == (-1.0, 1.0)
+    band = KinematicBand(0.2, -2.5, 2.5)
+    assert banded(-1.0, 1.0, 0.5, band) == pytest.approx((0.3, 0.7))
+    # a partner beyond the envelope stretches it, to the partner less BAND_SHORTFALL of the width (0.05)
+    assert banded(-1.0, 1.0, 2.0, band) == pytest.approx((1.8, 1.95))
+    assert banded(-1.0, 1.0, -1.04, band) == pytest.approx((-1.0, -0.84))  # beyond by under 0.05: no stretch
+    assert banded(-1.0, 1.0, -1.1, band) == pytest.approx((-1.05, -0.9))
+    assert banded(-1.0, 1.0, 2.1, KinematicBand(0.2, -2.0, 2.0)) == pytest.approx((1.9, 2.0))  # physics caps it
+    assert banded(-1.0, 1.0, 2.5, KinematicBand(0.2, -2.0, 2.0)) == (-1.0, 1.0)  # band beyond the physical range
+    assert banded(-1.0, 1.0, math.nan, band) == (-1.0, 1.0)
+    assert kinematic_bands({"yaw_rate": 0.2}, {"yaw_rate": (-2.0, 2.0)}) == {"yaw_rate": (0.2, -2.0, 2.0)}
     back = VehicleIdentifier.from_dict(trained.to_dict())
     assert back.kinematic_band_ == trained.kinematic_band_
     old = trained.to_dict()
@@ -282,6 +289,35 @@ def test_a_narrow_kinematic_band_binds_alike_offline_and_online_and_is_never_val
     flagged = [bool(e.flags & Flags.IMPLAUSIBLE) for e in got[lag:]]
     assert sum(flagged) > 20 and on_edge == flagged and not any(e.valid for e, f in zip(got[lag:], flagged) if f)
     assert narrow.score(test, "virtual-sensor")["yaw_rate"]["saturated"] == sum(flagged)
+
+
+def test_a_virtual_sensor_follows_its_measured_partner_beyond_the_training_range():
+    """This drive's test part turns harder (2.21 m/s^2) than its training part did (1.90); with no widening of the
+    training range (``range_margin=0``) the envelope of ay ends at 1.90. The measured yaw rate and vx say where the
+    car is: there ay's virtual sensor follows, up to vx r less a quarter of the band, rather than being held at the
+    training range, and it is valid (not implausible) on those rows, offline and online alike."""
+    train, test = split_train_test(online_lmn.simulate(1000, seed=7))
+    ident = VehicleIdentifier("extended", range_margin=0.0).fit(train)
+    hi = ident.bounds_["ay"][1]
+    assert hi == pytest.approx(train["ay"].abs().max()) and test["ay"].abs().max() > 1.1 * hi
+    pred = ident.predict(test, "virtual-sensor")["ay"].to_numpy()
+    s = ident.score(test, "virtual-sensor")["ay"]
+    envelope_only = VehicleIdentifier.from_dict(ident.to_dict())
+    envelope_only.kinematic_band_ = {}
+    clipped = envelope_only.score(test, "virtual-sensor")["ay"]
+    assert clipped["max_abs"] == pytest.approx(hi) and s["max_abs"] > hi + 0.1
+    assert s["rmse"] < 0.95 * clipped["rmse"] and s["saturated"] < clipped["saturated"]
+    online = OnlineIdentifier(ident, learn=False)
+    lag = ident.max_lag_
+    got = []
+    for i, row in enumerate(test.to_dict("records")):
+        if i >= lag:
+            row["ay"] = float("nan")
+        got.append(online.step(row)["ay"])
+    np.testing.assert_allclose([e.value for e in got[lag:]], pred[lag:], rtol=0, atol=1e-9)
+    beyond = [e for e in got[lag:] if abs(e.value) > hi + 1e-9]
+    assert len(beyond) >= 5 and sum(e.valid for e in beyond) >= 3
+    assert all(e.valid == (not e.flags & Flags.IMPLAUSIBLE) for e in beyond)
 
 
 def test_the_kinematic_band_catches_the_yaw_rate_virtual_sensor_in_a_spin():
