@@ -295,7 +295,8 @@ def test_a_virtual_sensor_follows_its_measured_partner_beyond_the_training_range
     """This drive's test part turns harder (2.21 m/s^2) than its training part did (1.90); with no widening of the
     training range (``range_margin=0``) the envelope of ay ends at 1.90. The measured yaw rate and vx say where the
     car is: there ay's virtual sensor follows, up to vx r less a quarter of the band, rather than being held at the
-    training range, and it is valid (not implausible) on those rows, offline and online alike."""
+    training range, and it is valid (not implausible, but flagged as extrapolating) on those rows, offline and online
+    alike."""
     train, test = split_train_test(online_lmn.simulate(1000, seed=7))
     ident = VehicleIdentifier("extended", range_margin=0.0).fit(train)
     hi = ident.bounds_["ay"][1]
@@ -317,7 +318,7 @@ def test_a_virtual_sensor_follows_its_measured_partner_beyond_the_training_range
     np.testing.assert_allclose([e.value for e in got[lag:]], pred[lag:], rtol=0, atol=1e-9)
     beyond = [e for e in got[lag:] if abs(e.value) > hi + 1e-9]
     assert len(beyond) >= 5 and sum(e.valid for e in beyond) >= 3
-    assert all(e.valid == (not e.flags & Flags.IMPLAUSIBLE) for e in beyond)
+    assert all(e.valid == (not e.flags & Flags.IMPLAUSIBLE) and e.flags & Flags.EXTRAPOLATION for e in beyond)
 
 
 def test_the_kinematic_band_catches_the_yaw_rate_virtual_sensor_in_a_spin():
