@@ -47,6 +47,7 @@ and ``drift``, the yaw rate 1 % higher on ``limit``, from one drive, 0.038 -> 0.
 ``city``, ``highway`` and ``default`` of seeds 1000-1009 unchanged. Stretching to the partner itself (a shortfall
 of 0) doubled that ``limit`` drive's error and took it past the bench's bound; a shortfall of 0.5 or 1 left a
 ``default`` drive above 3 sigma.)
+
 A one-step estimate (its own sensor working) has no band: there the measurement itself may leave the training
 drive's transients, and a band would only clip the estimate that follows it. Nor have the fit's own free runs
 (hold-out scores, output-error training): the band is made of the same training rows, which lie inside it.
