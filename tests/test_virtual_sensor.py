@@ -88,17 +88,24 @@ def test_the_whole_network_stays_in_range_on_random_inputs(trained, limit_drive,
         assert est.min() >= lo - 0.25 * (hi - lo) and est.max() <= hi + 0.25 * (hi - lo), (o, est.min(), est.max())
 
 
+def _online_virtual_sensor(ident, test, output):
+    """The frozen online identifier over ``test`` with ``output``'s measurement blanked after the warm-up rows (as
+    the offline virtual-sensor mode does): that output's estimate of every row."""
+    online = OnlineIdentifier(ident, learn=False)
+    got = []
+    for i, row in enumerate(test.to_dict("records")):
+        if i >= ident.max_lag_:
+            row[output] = float("nan")
+        got.append(online.step(row)[output])
+    return got
+
+
 def test_virtual_sensor_mode_equals_the_online_identifier_with_that_column_blanked(trained, limit_drive):
     test = limit_drive[1].iloc[:400].reset_index(drop=True)
     offline = trained.predict(test, "virtual-sensor")
     lag = trained.max_lag_
     for o in OUTPUTS:
-        online = OnlineIdentifier(trained, learn=False)
-        got = []
-        for i, row in enumerate(test.to_dict("records")):
-            if i >= lag:
-                row[o] = float("nan")
-            got.append(online.step(row)[o])
+        got = _online_virtual_sensor(trained, test, o)
         values = np.array([e.value for e in got])
         np.testing.assert_allclose(values[lag:], offline[o].to_numpy()[lag:], rtol=0, atol=1e-9)
         assert all(e.mode == "virtual-sensor" for e in got[lag:])
@@ -278,12 +285,7 @@ def test_a_narrow_kinematic_band_binds_alike_offline_and_online_and_is_never_val
     w = narrow.kinematic_band_["yaw_rate"]
     lo, hi = narrow.bounds_["yaw_rate"]
     assert np.all(np.abs(offline[lag:] - partner[lag:]) <= w + 1e-12)
-    online = OnlineIdentifier(narrow, learn=False)
-    got = []
-    for i, row in enumerate(test.to_dict("records")):
-        if i >= lag:
-            row["yaw_rate"] = float("nan")
-        got.append(online.step(row)["yaw_rate"])
+    got = _online_virtual_sensor(narrow, test, "yaw_rate")
     np.testing.assert_allclose([e.value for e in got[lag:]], offline[lag:], rtol=0, atol=1e-9)
     on_edge = [abs(abs(e.value - p) - w) < 1e-9 and lo < e.value < hi for e, p in zip(got[lag:], partner[lag:])]
     flagged = [bool(e.flags & Flags.IMPLAUSIBLE) for e in got[lag:]]
@@ -308,13 +310,8 @@ def test_a_virtual_sensor_follows_its_measured_partner_beyond_the_training_range
     clipped = envelope_only.score(test, "virtual-sensor")["ay"]
     assert clipped["max_abs"] == pytest.approx(hi) and s["max_abs"] > hi + 0.1
     assert s["rmse"] < 0.95 * clipped["rmse"] and s["saturated"] < clipped["saturated"]
-    online = OnlineIdentifier(ident, learn=False)
     lag = ident.max_lag_
-    got = []
-    for i, row in enumerate(test.to_dict("records")):
-        if i >= lag:
-            row["ay"] = float("nan")
-        got.append(online.step(row)["ay"])
+    got = _online_virtual_sensor(ident, test, "ay")
     np.testing.assert_allclose([e.value for e in got[lag:]], pred[lag:], rtol=0, atol=1e-9)
     beyond = [e for e in got[lag:] if abs(e.value) > hi + 1e-9]
     assert len(beyond) >= 5 and sum(e.valid for e in beyond) >= 3
