@@ -25,7 +25,8 @@ Training (``training``):
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
 published as valid, when it leaves it; a virtual sensor of ay or the yaw rate also inside its kinematic band
-around the measured partner (``kinematic_band_``, fitted from the training rows).
+around the measured partner (``kinematic_band_``, fitted from the training rows), its envelope stretched toward
+that partner where the partner lies beyond it (:func:`online_lmn.envelope.banded`).
 """
 
 from __future__ import annotations
