@@ -46,7 +46,9 @@ training part within 2.7; with the stretch 2.6 sigma. Over 80 ``default`` drives
 and ``drift``, the yaw rate 1 % higher on ``limit``, from one drive, 0.038 -> 0.057 rad/s, and no bound exceeded;
 ``city``, ``highway`` and ``default`` of seeds 1000-1009 unchanged. Stretching to the partner itself (a shortfall
 of 0) doubled that ``limit`` drive's error and took it past the bench's bound; a shortfall of 0.5 or 1 left a
-``default`` drive above 3 sigma.)
+``default`` drive above 3 sigma. On the check drives nobody tuned on, the same models scored with and without the
+stretch: ay's virtual sensor 6 % lower on ``highway`` drives, 0.7 % over all simulated drive-outputs, none worse
+by 10 %; see the README.)
 
 A one-step estimate (its own sensor working) has no band: there the measurement itself may leave the training
 drive's transients, and a band would only clip the estimate that follows it. Nor have the fit's own free runs
@@ -74,8 +76,8 @@ from .narx import narx_design
 from .regressors import RegressorSpec, Term
 
 __all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER", "output_bounds", "check_ranges",
-           "saturate", "partner_signals", "kinematic_widths", "KinematicBand", "BAND_SHORTFALL", "kinematic_bands",
-           "banded"]
+           "saturate", "partner_signals", "partner_values", "kinematic_widths", "KinematicBand", "BAND_SHORTFALL",
+           "kinematic_bands", "banded"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -103,8 +105,8 @@ class KinematicBand(NamedTuple):
     bounds the envelope's stretch toward the partner."""
 
     width: float
-    low: float = -math.inf
-    high: float = math.inf
+    low: float
+    high: float
 
 
 _MIN_SPAN = 0.01  # share of the physical range below which a training span counts as that (a constant signal)
@@ -178,6 +180,11 @@ def partner_signals(output: str) -> tuple[str, ...]:
     return tuple(sig for sig, _, _ in term.parts) if term is not None else ()
 
 
+def partner_values(signals, output: str, start: int = 0) -> np.ndarray:
+    """The kinematic partner of ``output`` on rows ``start ..`` of ``signals`` (mapping signal -> ndarray)."""
+    return narx_design(signals, RegressorSpec(output, (KINEMATIC_PARTNER[output],)), start)[:, 0]
+
+
 def kinematic_widths(drives, outputs, margin: float = RANGE_MARGIN) -> dict[str, float]:
     """The band's half-width per output with a partner: ``(1 + 2 margin)`` times the largest ``|y - partner|``
     over the rows of ``drives`` (mappings signal -> ndarray); outputs whose partner's signals are not all there
@@ -187,8 +194,7 @@ def kinematic_widths(drives, outputs, margin: float = RANGE_MARGIN) -> dict[str,
         need = {o, *partner_signals(o)}
         if o not in KINEMATIC_PARTNER or not all(need <= set(d) for d in drives):
             continue
-        spec = RegressorSpec(o, (KINEMATIC_PARTNER[o],))
-        dev = max(float(np.max(np.abs(d[o] - narx_design(d, spec, 0)[:, 0]))) for d in drives)
+        dev = max(float(np.max(np.abs(d[o] - partner_values(d, o)))) for d in drives)
         if math.isfinite(dev):
             out[o] = (1.0 + 2.0 * margin) * dev
     return out

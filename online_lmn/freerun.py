@@ -36,10 +36,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
+from .envelope import banded, partner_signals, partner_values, saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
-from .regressors import RegressorSpec, deferred_reads, evaluation_order, with_deferred_at_previous_tick
+from .regressors import deferred_reads, evaluation_order, with_deferred_at_previous_tick
 
 __all__ = ["free_run", "FreeRun", "Linearisation"]
 
@@ -129,8 +129,7 @@ def _row_bounds(o, bounds, bands, signals, free, start) -> tuple[list, list]:
     band, need = (bands or {}).get(o), set(partner_signals(o))
     if band is None or not need or need & set(free) or not need <= set(signals):
         return [lo] * (n - start), [hi] * (n - start)
-    partner = narx_design(signals, RegressorSpec(o, (KINEMATIC_PARTNER[o],)), start)[:, 0]
-    rows = [banded(lo, hi, float(p), band) for p in partner]
+    rows = [banded(lo, hi, float(p), band) for p in partner_values(signals, o, start)]
     return [r[0] for r in rows], [r[1] for r in rows]
 
 

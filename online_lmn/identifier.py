@@ -130,7 +130,7 @@ class NARXPredictions:
             raise ConfigurationError(f"mode must be one of {PREDICTION_MODES}, got {mode!r}")
         df, signals = self._signals(df, self.max_lag_ + 1 if min_rows is None else min_rows, **check)
         lag, bounds = self.max_lag_, self.bounds_
-        bands = kinematic_bands(getattr(self, "kinematic_band_", None), getattr(self, "plausible_range", None))
+        bands = self.kinematic_bands_
         est, sat = {}, {}
         if mode == "one-step":
             for name, net in self.networks_.items():
@@ -180,6 +180,12 @@ class NARXPredictions:
         if not return_predictions:
             return scores
         return scores, (tables if isinstance(df, (list, tuple)) else tables[0])
+
+    @property
+    def kinematic_bands_(self) -> dict:
+        """The kinematic bands as the estimators apply them (:func:`online_lmn.envelope.kinematic_bands`: the
+        fitted widths, ``kinematic_band_``, with the physical ranges)."""
+        return kinematic_bands(getattr(self, "kinematic_band_", None), getattr(self, "plausible_range", None))
 
     @property
     def bounds_(self) -> dict:

@@ -31,7 +31,6 @@ import math
 
 import numpy as np
 
-from .envelope import kinematic_bands
 from .exceptions import ConfigurationError, NotFittedError
 from .excitation import ExcitationMonitor
 from .flags import WARMUP_FLAGS, Flags, OutputEstimate, mode_and_flags
@@ -166,8 +165,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.stack_ = NetworkStack(ident.networks_, ident.specs_, self.lags_)
         self.bounds_ = [ident.bounds_.get(o, (-math.inf, math.inf)) for o in self.outputs]
         self.ticks_ = TickEstimator(ident.specs_, self.outputs, self.signals, self.lags_, self.stack_, self.bounds_,
-                                    kinematic_bands(getattr(ident, "kinematic_band_", None),
-                                                    getattr(ident, "plausible_range", None)))
+                                    ident.kinematic_bands_)
         self.excitation_ = ExcitationMonitor(self.stack_.term_onehot[:, self.ticks_.input_terms])
         self.leaves_ = self._seeded_leaves()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick

@@ -66,10 +66,12 @@ class TickEstimator:
     def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
                  bands: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
-        # per network: its kinematic band (online_lmn.envelope.KinematicBand) and where its partner's signals are
-        # (an output's index in the measured outputs, or an input's column in the history), or None
-        self.bands = [(bands[o], [(True, outputs.index(s)) if s in outputs else (False, signals.index(s))
-                                  for s in partner_signals(o)])
+        # per network: its kinematic band (online_lmn.envelope.KinematicBand), its partner term and where the
+        # partner's signals are (name, whether an output, its index in the measured outputs or column in the
+        # history), or None
+        self.bands = [(bands[o], KINEMATIC_PARTNER[o],
+                       [(s, True, outputs.index(s)) if s in outputs else (s, False, signals.index(s))
+                        for s in partner_signals(o)])
                       if bands and o in bands and set(partner_signals(o)) <= set(signals) else None
                       for o in outputs]
         self.n_inputs = len(signals) - len(outputs)
@@ -133,7 +135,7 @@ class TickEstimator:
         held, virtual, extra = (tuple(r) for r in (per_term.astype(float) @ st.term_onehot.T > 0))
         return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra)
 
-    def bounded(self, tick: Tick, last: list, measured: list | None = None) -> tuple[list, list]:
+    def bounded(self, tick: Tick, last: list, measured: list) -> tuple[list, list]:
         """Each network's estimate inside its envelope, and whether it had to be saturated (implausible); a held
         network gives its ``last`` estimate, which is inside already. A virtual sensor (its output missing from
         ``measured``, the outputs' measurements with NaN where missing) is held inside its kinematic band as well
@@ -142,7 +144,7 @@ class TickEstimator:
         y_hat = tick.y_hat.tolist()
         for k, (lo, hi) in enumerate(self.bounds):
             held = tick.held[k]
-            if self.bands[k] is not None and measured is not None and not math.isfinite(measured[k]):
+            if self.bands[k] is not None and not math.isfinite(measured[k]):
                 lo, hi = self._banded(k, lo, hi, tick, measured)
             v = last[k] if held else y_hat[k]
             v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
@@ -151,14 +153,14 @@ class TickEstimator:
         return values, implausible
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
-        band, where = self.bands[k]
+        band, term, where = self.bands[k]
         now = {}
-        for sig, (is_output, i) in zip(partner_signals(self.outputs[k]), where):
+        for sig, is_output, i in where:
             v = measured[i] if is_output else tick.values[0, i] if tick.measured[0, i] else math.nan
             if not math.isfinite(v):
                 return lo, hi  # the partner is not measured at this tick: the envelope alone
             now[sig] = v
-        return banded(lo, hi, term_value(KINEMATIC_PARTNER[self.outputs[k]], lambda sig, lag: now[sig]), band)
+        return banded(lo, hi, term_value(term, lambda sig, lag: now[sig]), band)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the
