@@ -36,6 +36,12 @@ Termination (``criterion``):
   2001, sec. 13.3), picks the network;
 - ``"max_leaves"``: grow to ``max_leaves`` and keep that.
 
+V.   (Not the paper's; ``refit=True``.) With a hold-out, the selected network's local models are re-estimated by
+     the same WLS on every row, the hold-out's too, with the partition kept as grown (:func:`refit_leaves`). The
+     hold-out has chosen the size; its rows are a drive's latest, and a model that never learns from them misses
+     whatever changed last. The identifier does this when it trains for free run (see
+     :class:`~online_lmn.identifier.VehicleIdentifier`).
+
 :func:`fit_hbt` holds the algorithm; :class:`online_lmn.estimator.LMNRegressor` wraps it for scikit-learn users.
 """
 
@@ -50,7 +56,7 @@ from .network import LocalModelNetwork, Split, splitting_function
 from .stability import stable_wls
 from .wls import DEFAULT_RIDGE, information_matrix, weighted_least_squares
 
-__all__ = ["fit_hbt", "HBTHistory", "validation_rows", "DIVISIONS"]
+__all__ = ["fit_hbt", "refit_leaves", "HBTHistory", "validation_rows", "DIVISIONS"]
 
 # rows whose validity for the leaf being divided is below this do not change the loss: skip them (speed only)
 ACTIVE_EPS = 1e-12
@@ -256,7 +262,8 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
             min_improvement: float = 0.005, split_features=None, min_samples_leaf: float | None = None,
             ridge: float = DEFAULT_RIDGE, feature_names=None, allow_underdetermined: bool = False,
             divisions: str = "half", ar_part=None, rho_max: float = 1.0, shrinkage: float = 0.0,
-            validation_score=None, n_validation: int | None = None) -> tuple[LocalModelNetwork, HBTHistory]:
+            validation_score=None, n_validation: int | None = None,
+            refit: bool = False) -> tuple[LocalModelNetwork, HBTHistory]:
     """Grow a local model network by the HBT algorithm (steps I-IV, see the module docstring).
 
     Parameters
@@ -300,12 +307,15 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     n_validation : int, optional
         How many rows, at the end, are the hold-out (default from ``validation_fraction``): for rows stacked from
         several drives, each drive's own last part (see :class:`~online_lmn.identifier.VehicleIdentifier`).
+    refit : bool
+        With a hold-out, re-estimate the selected network's local models on every row, the hold-out too (step V,
+        :func:`refit_leaves`). By default they stay as grown, fitted on the rows before the hold-out.
 
     Returns
     -------
     network : LocalModelNetwork
     history : HBTHistory
-        Including every size's network (``history.networks``).
+        Including every size's network as grown, before any refit (``history.networks``).
     """
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float).ravel()
@@ -350,7 +360,19 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
             break
     sel = _selected(hist, criterion, min_improvement)
     hist.selected = hist.n_leaves[sel]
-    return hist.networks[sel], hist
+    net = hist.networks[sel]
+    if refit and n_val:
+        net = refit_leaves(net, _design(z), y, local_fit)  # step V
+    return net, hist
+
+
+def refit_leaves(net: LocalModelNetwork, r: np.ndarray, y: np.ndarray, local_fit) -> LocalModelNetwork:
+    """Step V: the selected network's local models re-estimated by WLS (eq. 4, the leaf's own estimator
+    ``local_fit``) on rows ``r = [1, z]`` (scaled) with the network's validities as weights; the partition
+    (splits, scaling) is kept. With ``shrinkage`` each leaf is pulled towards its own parameters as grown."""
+    phi = net.validity_scaled(r[:, 1:])
+    theta = np.array([local_fit(r, y, phi[:, i], net.theta[i]) for i in range(net.n_leaves)])
+    return net.with_theta(theta)
 
 
 def _selected(hist: HBTHistory, criterion: str, min_improvement: float) -> int:

@@ -20,7 +20,12 @@ Training (``training``):
     validation error.
 ``simulation``
     Trained for free run: the HBT grows the tree, its size is chosen by the virtual-sensor error on the hold-out,
-    then the local parameters are refined by output error on the whole training drive (:mod:`online_lmn.noe`).
+    its local models are re-estimated on every training row, the hold-out's too (step V of :mod:`online_lmn.hbt`),
+    then the local parameters are refined by output error on the whole training drive (:mod:`online_lmn.noe`),
+    where that lowers the hold-out's virtual-sensor error. Kept or not, the model has learned from the training
+    drive's last rows: without the refit, a rejected refinement left the leaves as fitted on the rows before the
+    hold-out, and on a drive whose road turns wet half-way the hold-out holds most of the training part's wet
+    rows.
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -308,7 +313,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             report = {"leaves": net.n_leaves, "partition": [spec.names[i] for i in spec.split_terms]
                       if spec.split_terms is not None else spec.names}
             if self.training == "simulation":
-                net, noe = self._refine(spec, net, drives, lag, bounds, rho)
+                net, noe = self._refine(spec, net, hist.networks[hist.n_leaves.index(hist.selected)], drives, lag,
+                                        bounds, rho)
                 report.update(noe)
             u, y, _ = _stacked_design(drives, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
@@ -355,31 +361,32 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                 patience=self.patience, min_improvement=self.min_improvement,
                                 split_features=cand.split_terms, feature_names=cand.names, divisions=self.divisions,
                                 ar_part=ARPart.from_spec(cand), rho_max=rho, shrinkage=self.shrinkage,
-                                validation_score=score, n_validation=n_hold)
+                                validation_score=score, n_validation=n_hold, refit=self.training == "simulation")
             value = hist.validation_rmse[hist.n_leaves.index(hist.selected)]
             if best is None or (np.isfinite(value) and value < best[0]):
                 best = (value, cand, net, hist)
         return best[1], best[2], best[3]
 
-    def _refine(self, spec, net, drives, lag, bounds, rho):
-        """Output-error refinement, accepted only where it pays on data it did not see: refined on the HBT's fit
-        rows, it must lower the hold-out's virtual-sensor error; then it is refined again on every training row.
-        Otherwise the one-step network stays (e.g. vx, whose free run integrates the slips and drifts: fitting
-        the training drive's drift does not carry over)."""
+    def _refine(self, spec, net, grown, drives, lag, bounds, rho):
+        """Output-error refinement, accepted only where it pays on data it did not see: the network as grown
+        (``grown``, its leaves fitted on the HBT's fit rows), refined on those rows, must lower the hold-out's
+        virtual-sensor error; then it is refined again on every training row. Otherwise the one-step network
+        ``net`` (refitted on every training row) stays (e.g. vx, whose free run integrates the slips and drifts:
+        fitting the training drive's drift does not carry over)."""
         report = {}
         if self.criterion == "validation":
             fit_part = []
             for signals in drives:
                 n_rows = len(signals[spec.output]) - lag
                 fit_part.append({c: v[:lag + n_rows - self._n_val(n_rows)] for c, v in signals.items()})
-            trial = refine_output_error(net, spec, fit_part, lag, bounds, rho)
+            trial = refine_output_error(grown, spec, fit_part, lag, bounds, rho)
             score = self._holdout_free_run(spec, drives, lag, bounds)
-            before, after = score(net), score(net.with_theta(trial.theta))
+            before, after = score(grown), score(grown.with_theta(trial.theta))
             report.update(holdout_free_run_rmse_one_step=before, holdout_free_run_rmse_refined=after)
             if not after < before:
                 report["refined"] = False
                 return net, report
-            net = net.with_theta(trial.theta)
+            net = grown.with_theta(trial.theta)
         res = refine_output_error(net, spec, drives, lag, bounds, rho)
         report.update(refined=True, free_run_mse_start=res.cost_start, free_run_mse_end=res.cost_end, nfev=res.nfev,
                       projected_leaves=res.projected_leaves)

@@ -72,6 +72,29 @@ def test_validation_keeps_the_best_network_and_stops(rng):
     assert v[hist.selected - 1] <= v.min() / (1 - 0.005) + 1e-15
 
 
+def test_the_selected_network_is_refitted_on_every_row(rng):
+    # the process moves in the last fifth (the hold-out): a refit network has learned it, the grown one has not
+    n = 2000
+    u = rng.uniform(-1, 1, (n, 2))
+    y = np.abs(u[:, 0]) + u[:, 1] + rng.normal(0, 0.05, n)
+    y[int(0.8 * n):] += 0.5
+    net, hist = fit_hbt(u, y, max_leaves=6, refit=True)
+    grown, hist_g = fit_hbt(u, y, max_leaves=6)
+    assert hist.selected == hist_g.selected == net.n_leaves > 1
+    assert grown.to_dict() == hist.networks[hist.n_leaves.index(hist.selected)].to_dict()  # history: as grown
+    assert net.splits == grown.splits
+    np.testing.assert_array_equal(net.offset, grown.offset)  # the partition's scaling: the fit rows' as before
+    # every leaf is the WLS on all rows with the network's validities (eq. 4)
+    phi = net.validity(u)
+    r = np.column_stack([np.ones(n), net.transform(u)])
+    for i in range(net.n_leaves):
+        np.testing.assert_allclose(net.theta[i], weighted_least_squares(r, y, phi[:, i], 1e-8)[0], atol=1e-9)
+    recent = slice(int(0.8 * n), n)
+    shift = lambda m: float(np.mean(m.predict(u[recent]) - y[recent]))  # noqa: E731
+    assert shift(grown) == pytest.approx(-0.5, abs=0.03)  # fitted before the change
+    assert shift(net) == pytest.approx(-0.4, abs=0.03)  # least squares over all rows: a fifth of them moved 0.5
+
+
 def test_aicc_uses_effective_parameters(rng):
     u, y = two_regime(rng, 1500)
     net, hist = fit_hbt(u, y, max_leaves=8, criterion="aicc")
