@@ -25,7 +25,8 @@ Training (``training``):
     where that lowers the hold-out's virtual-sensor error. Kept or not, the model has learned from the training
     drive's last rows: without the refit, a rejected refinement left the leaves as fitted on the rows before the
     hold-out, and on a drive whose road turns wet half-way the hold-out holds most of the training part's wet
-    rows.
+    rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual sensors 1.5 %, the
+    friction-drop drives' ay 7.8 %; see the README for the check drives.)
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
