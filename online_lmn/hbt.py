@@ -56,7 +56,7 @@ from .network import LocalModelNetwork, Split, splitting_function
 from .stability import stable_wls
 from .wls import DEFAULT_RIDGE, information_matrix, weighted_least_squares
 
-__all__ = ["fit_hbt", "refit_leaves", "HBTHistory", "validation_rows", "DIVISIONS"]
+__all__ = ["fit_hbt", "HBTHistory", "validation_rows", "DIVISIONS"]
 
 # rows whose validity for the leaf being divided is below this do not change the loss: skip them (speed only)
 ACTIVE_EPS = 1e-12
@@ -91,6 +91,16 @@ class HBTHistory:
         self.aicc.append(_aicc(sse, n_fit, n_eff) if aicc_ridge is not None else float("nan"))
         self.split_feature.append(feature)
         self.networks.append(net)
+
+    @property
+    def selected_index(self) -> int:
+        """Position of the selected size in the per-size lists."""
+        return self.n_leaves.index(self.selected)
+
+    @property
+    def selected_network(self):
+        """The selected size's network as grown (before any refit, step V)."""
+        return self.networks[self.selected_index]
 
     def as_dict(self) -> dict:
         """Plain data for JSON; NaN (a measure the criterion did not need) becomes None."""
@@ -362,15 +372,17 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     hist.selected = hist.n_leaves[sel]
     net = hist.networks[sel]
     if refit and n_val:
-        net = refit_leaves(net, _design(z), y, local_fit)  # step V
+        net = refit_leaves(net, z, y, local_fit)  # step V
     return net, hist
 
 
-def refit_leaves(net: LocalModelNetwork, r: np.ndarray, y: np.ndarray, local_fit) -> LocalModelNetwork:
-    """Step V: the selected network's local models re-estimated by WLS (eq. 4, the leaf's own estimator
-    ``local_fit``) on rows ``r = [1, z]`` (scaled) with the network's validities as weights; the partition
-    (splits, scaling) is kept. With ``shrinkage`` each leaf is pulled towards its own parameters as grown."""
-    phi = net.validity_scaled(r[:, 1:])
+def refit_leaves(net: LocalModelNetwork, z: np.ndarray, y: np.ndarray, local_fit) -> LocalModelNetwork:
+    """Step V: the selected network's local models re-estimated by WLS (eq. 4, the leaves' own estimator
+    ``local_fit``, a ``_LocalFit``) on the scaled rows ``z`` with the network's validities as weights; the
+    partition (splits, scaling) is kept. With ``shrinkage`` each leaf is pulled towards its own parameters as
+    grown."""
+    r = _design(z)
+    phi = net.validity_scaled(z)
     theta = np.array([local_fit(r, y, phi[:, i], net.theta[i]) for i in range(net.n_leaves)])
     return net.with_theta(theta)
 

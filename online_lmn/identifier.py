@@ -26,7 +26,7 @@ Training (``training``):
     drive's last rows: without the refit, a rejected refinement left the leaves as fitted on the rows before the
     hold-out, and on a drive whose road turns wet half-way the hold-out holds most of the training part's wet
     rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual sensors 1.5 %, the
-    friction-drop drives' ay 7.8 %; see the README for the check drives.)
+    friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see the README.)
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -314,8 +314,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             report = {"leaves": net.n_leaves, "partition": [spec.names[i] for i in spec.split_terms]
                       if spec.split_terms is not None else spec.names}
             if self.training == "simulation":
-                net, noe = self._refine(spec, net, hist.networks[hist.n_leaves.index(hist.selected)], drives, lag,
-                                        bounds, rho)
+                net, noe = self._refine(spec, net, hist.selected_network, drives, lag, bounds, rho)
                 report.update(noe)
             u, y, _ = _stacked_design(drives, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
@@ -363,7 +362,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                 split_features=cand.split_terms, feature_names=cand.names, divisions=self.divisions,
                                 ar_part=ARPart.from_spec(cand), rho_max=rho, shrinkage=self.shrinkage,
                                 validation_score=score, n_validation=n_hold, refit=self.training == "simulation")
-            value = hist.validation_rmse[hist.n_leaves.index(hist.selected)]
+            value = hist.validation_rmse[hist.selected_index]
             if best is None or (np.isfinite(value) and value < best[0]):
                 best = (value, cand, net, hist)
         return best[1], best[2], best[3]

@@ -81,7 +81,7 @@ def test_the_selected_network_is_refitted_on_every_row(rng):
     net, hist = fit_hbt(u, y, max_leaves=6, refit=True)
     grown, hist_g = fit_hbt(u, y, max_leaves=6)
     assert hist.selected == hist_g.selected == net.n_leaves > 1
-    assert grown.to_dict() == hist.networks[hist.n_leaves.index(hist.selected)].to_dict()  # history: as grown
+    assert grown.to_dict() == hist.selected_network.to_dict()  # the history keeps it as grown
     assert net.splits == grown.splits
     np.testing.assert_array_equal(net.offset, grown.offset)  # the partition's scaling: the fit rows' as before
     # every leaf is the WLS on all rows with the network's validities (eq. 4)

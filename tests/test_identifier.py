@@ -152,10 +152,10 @@ def test_training_for_free_run_learns_from_the_hold_out_rows(fitted_extended, tr
     for ident, refitted in ((fitted_extended, True), (one, False)):
         for o, net in ident.networks_.items():
             hist = ident.history_[o]
-            grown = hist.networks[hist.n_leaves.index(hist.selected)]
+            grown = hist.selected_network
             assert net.splits == grown.splits and net.n_leaves == grown.n_leaves
             if not refitted:
                 np.testing.assert_array_equal(net.theta, grown.theta)
-            elif not fitted_extended.training_report_[o]["refined"]:
+            elif not ident.training_report_[o]["refined"]:
                 assert np.abs(net.theta - grown.theta).max() > 1e-6 * np.abs(grown.theta).max()
     assert not fitted_extended.training_report_["vx"]["refined"]
