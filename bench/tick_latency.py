@@ -4,10 +4,13 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
 
 1. Median and 99th percentile of one ``OnlineIdentifier.step`` (three networks, estimate + update), at the
    default model sizes (the ``extended`` and ``paper`` presets fitted on the default data's training rows), over
-   the default test rows, against a straightforward implementation measured in the same run: the same networks'
+   the default test rows: with the compiled kernels (:mod:`online_lmn.kernels`, the ``[fast]`` extra, numba), with
+   the numpy code alone (``ONLINE_LMN_COMPILED=0``), and a straightforward implementation: the same networks'
    validities per network, and a per-leaf loop over filterpy ``KalmanFilter`` objects used as RLS (x = theta,
    F = I, Q = 0, H = x', R = lambda_i / Phi_i, alpha = 1 / sqrt(lambda_i); update then predict), which is what
-   the online identifier computes.
+   the online identifier computes. The three take turns pass by pass over the test rows (each keeps its own
+   state), so that all see the same machine: this one's speed drifts by up to 2x within minutes, which the
+   printed probe (10^6 Python additions, timed before each preset) shows.
 2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
 """
 
@@ -21,7 +24,7 @@ import time
 import numpy as np
 
 import online_lmn
-from online_lmn import OnlineIdentifier
+from online_lmn import OnlineIdentifier, kernels
 from online_lmn.studies import split_train_test
 from online_lmn.narx import term_value
 from online_lmn.rls import leaf_forgetting
@@ -100,16 +103,38 @@ class FilterpyBaseline:
         return out
 
 
-def time_steps(step, rows, repeat):
-    ts = np.empty(len(rows) * repeat)
-    k = 0
-    for _ in range(repeat):
-        for r in rows:
-            t0 = time.perf_counter()
-            step(r)
-            ts[k] = time.perf_counter() - t0
-            k += 1
+def time_steps(steps, rows, repeat):
+    """Microseconds of each tick of each of ``steps``, taking turns pass by pass over ``rows``."""
+    n = len(rows)
+    ts = np.empty((len(steps), n * repeat))
+    for k in range(repeat):
+        for j, step in enumerate(steps):
+            for i, r in enumerate(rows):
+                t0 = time.perf_counter()
+                step(r)
+                ts[j, k * n + i] = time.perf_counter() - t0
     return ts * 1e6
+
+
+def learner(ident, compiled):
+    """An always-learning OnlineIdentifier (the worst case per tick), with or without the compiled kernels."""
+    old = os.environ.get("ONLINE_LMN_COMPILED")
+    os.environ["ONLINE_LMN_COMPILED"] = "1" if compiled else "0"
+    try:
+        return OnlineIdentifier(ident, min_excitation=0.0)
+    finally:
+        if old is None:
+            del os.environ["ONLINE_LMN_COMPILED"]
+        else:
+            os.environ["ONLINE_LMN_COMPILED"] = old
+
+
+def probe_ms():
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(1_000_000):
+        s += i
+    return (time.perf_counter() - t0) * 1e3
 
 
 def rss_mib():
@@ -120,36 +145,44 @@ def rss_mib():
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=1_000_000, help="ticks of the memory run (default 1,000,000)")
-    ap.add_argument("--repeat", type=int, default=5, help="passes over the test rows for the latency")
+    ap.add_argument("--repeat", type=int, default=10, help="passes over the test rows for the latency")
     args = ap.parse_args(argv)
     df = online_lmn.load_default_dataset()
     train, test = split_train_test(df)
     rows = test.to_dict("records")
+    compiled = kernels.available()
     print("1. one tick (three networks, estimate + update), default test rows, microseconds")
-    print(f"{'preset':<9} {'leaves':<34} {'median':>8} {'p99':>8} | {'filterpy loop median':>21} {'p99':>8} | "
-          f"{'speed-up':>8}")
+    if not compiled:
+        print("   numba is not installed (pip install '.[fast]'): the compiled kernels are not timed")
+    print(f"{'preset':<9} {'leaves':<34} {'compiled median':>15} {'p99':>7} | {'numpy median':>12} {'p99':>7} | "
+          f"{'filterpy median':>15} {'p99':>7} | {'speed-up':>8} {'(numpy)':>7} | probe")
     for preset in ("extended", "paper"):
         ident = online_lmn.VehicleIdentifier(preset).fit(train)
         leaves = {o: n.n_leaves for o, n in ident.networks_.items()}
-        online = OnlineIdentifier(ident, min_excitation=0.0)  # always learn: the worst case per tick
-        ours = time_steps(online.step, rows, args.repeat)
-        base = FilterpyBaseline(ident)
-        ref = time_steps(base.step, rows, max(1, args.repeat // 2))
-        # the two compute the same thing: same estimates on a fresh pass
-        a, b = OnlineIdentifier(ident, min_excitation=0.0), FilterpyBaseline(ident)
+        steps = [learner(ident, False).step, FilterpyBaseline(ident).step]
+        if compiled:
+            steps.insert(0, learner(ident, True).step)
+        probe = probe_ms()
+        ts = time_steps(steps, rows, args.repeat)
+        # they compute the same thing: the same estimates on a fresh pass
+        runs = [learner(ident, False), FilterpyBaseline(ident)] + ([learner(ident, True)] if compiled else [])
         diff = 0.0
         for r in rows:
-            ea, eb = a.step(r), b.step(r)
+            ea, eb, *ec = (run.step(r) for run in runs)
             if eb:
-                diff = max(diff, max(abs(ea[o].value - eb[o]) for o in eb))
-        assert diff < 1e-6, f"baseline and online identifier disagree by {diff}"
-        print(f"{preset:<9} {str(leaves):<34} {np.median(ours):>8.1f} {np.percentile(ours, 99):>8.1f} | "
-              f"{np.median(ref):>21.1f} {np.percentile(ref, 99):>8.1f} | {np.median(ref) / np.median(ours):>7.1f}x")
-    print("   budget: one tick is 100,000 us at 10 Hz; both implementations give the same estimates (checked)")
+                diff = max(diff, max(abs(e[o].value - eb[o]) for e in [ea] + ec for o in eb))
+        assert diff < 1e-6, f"the implementations disagree by {diff}"
+        med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
+        fast = f"{med[0]:>15.1f} {p99[0]:>7.1f}" if compiled else f"{'-':>15} {'-':>7}"
+        speed = f"{med[-1] / med[0]:>7.1f}x" if compiled else f"{'-':>8}"
+        print(f"{preset:<9} {str(leaves):<34} {fast} | {med[-2]:>12.1f} {p99[-2]:>7.1f} | {med[-1]:>15.1f} "
+              f"{p99[-1]:>7.1f} | {speed} {med[-1] / med[-2]:>6.1f}x | {probe:.0f} ms")
+    print("   budget: one tick is 100,000 us at 10 Hz; the implementations give the same estimates (checked); the "
+          "target: <= 100 us median")
 
     print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning)")
     ident = online_lmn.VehicleIdentifier("extended").fit(train)
-    online = OnlineIdentifier(ident, min_excitation=0.0)
+    online = learner(ident, compiled)
     t0 = time.perf_counter()
     marks = []
     for k in range(args.ticks):

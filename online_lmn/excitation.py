@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
+
 __all__ = ["ExcitationMonitor"]
 
 
@@ -22,6 +24,9 @@ class ExcitationMonitor:
         self.mean_ = np.zeros(n)
         self.var_ = np.zeros(n)
         self.seen_ = False  # the mean starts at the first sample, the variance at zero
+        self._group = np.argmax(self.onehot, axis=0).astype(np.intp) if n else np.zeros(0, dtype=np.intp)
+        self._compiled = kernels.enabled() and bool(((self.onehot == 0) | (self.onehot == 1)).all()
+                                                     and (self.onehot.sum(axis=0) == 1).all())
 
     def update(self, z: np.ndarray, lam: float) -> None:
         """One sample ``z`` (n,) of valid inputs."""
@@ -31,6 +36,16 @@ class ExcitationMonitor:
         d = z - self.mean_
         self.mean_ = self.mean_ + (1.0 - lam) * d
         self.var_ = lam * (self.var_ + (1.0 - lam) * d * d)
+
+    def observe(self, z: np.ndarray | None, lam: float, threshold: float) -> list:
+        """:meth:`update` with ``z`` (None: no valid sample this tick), then :meth:`excited` (one compiled call
+        when :mod:`online_lmn.kernels` is enabled and every signal belongs to one group)."""
+        if not self._compiled or not self.seen_:
+            if z is not None:
+                self.update(z, lam)
+            return self.excited(threshold)
+        return kernels.compiled().excitation(z if z is not None else self.mean_, self.mean_, self.var_, lam,
+                                             self._group, self.onehot.shape[0], threshold, z is not None).tolist()
 
     def excited(self, threshold: float) -> list:
         """Per group: is the summed variance of its signals at least ``threshold``?"""

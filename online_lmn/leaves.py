@@ -2,7 +2,8 @@
 
 Every leaf of every network (stacked by :class:`~online_lmn.stack.NetworkStack`) carries its local model's
 parameters theta_i and covariance P_i, seeded from the offline fit (:func:`~online_lmn.rls.seed_covariance`). An
-update is, for the leaves its caller marks active:
+update is, for the active leaves (validity at least the activity threshold, in a network that may learn at this
+tick):
 
 1. validity-weighted RLS (:func:`~online_lmn.rls.rls_step`, forgetting ``lambda_i = 1 - (1 - lambda) Phi_i``, the
    trace bound);
@@ -10,7 +11,9 @@ update is, for the leaves its caller marks active:
 3. a leaf whose autoregressive part the update would make unstable is projected back onto the stable disc
    (:func:`~online_lmn.stability.project_posterior`), flagged and counted.
 
-State is O(1) per leaf. Nothing here does I/O.
+With :mod:`online_lmn.kernels` enabled (numba installed) the three run as one compiled loop
+(:func:`online_lmn.kernels.rls`), with the same results to rounding. State is O(1) per leaf. Nothing here does
+I/O.
 """
 
 from __future__ import annotations
@@ -20,19 +23,20 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import kernels
 from .rls import rls_step, seed_covariance
-from .stability import is_stable, project_posterior
+from .stability import project_posterior, unstable_rows
 
 __all__ = ["LeafEstimators", "LeafUpdate"]
 
 
 class LeafUpdate(NamedTuple):
     """What one update did, per network: whether it was discarded (non-finite) and whether a leaf was projected
-    back to stability; and per leaf whether it was updated."""
+    back to stability; and how many leaves were updated."""
 
     rejected: tuple
     projected: tuple
-    updated: np.ndarray
+    n_updated: int
     n_rejected: int = 0  # leaves with a non-finite result
     n_projected: int = 0  # leaves projected back
 
@@ -61,6 +65,9 @@ class LeafEstimators:
         self._bound = (None, None, None)
         self.r = np.asarray(noise_var, dtype=float)[stack.leaf_net]  # measurement-noise variance per leaf
         self.rho_max = np.asarray(rho_max, dtype=float)  # spectral-radius bound per leaf
+        self.rho_max_list = self.rho_max.tolist()
+        self.compiled = kernels.enabled() and stack.order <= kernels.MAX_ORDER  # online_lmn.kernels
+        self._none = (False,) * stack.n_nets
         m = stack.n_leaves
         self.lambda_ = np.ones(m)
         self.innovation_ = np.full(m, np.nan)
@@ -81,49 +88,83 @@ class LeafEstimators:
             p[stack.leaf_slices[k]] = stack.covariance_to_stacked(k, seed)
         return cls(stack, theta, p, noise_var, rho_max)
 
-    def update(self, x: np.ndarray, y: np.ndarray, phi: np.ndarray, active: np.ndarray, forgetting: float,
-               trace_factor: float, prediction: np.ndarray) -> LeafUpdate:
-        """Update the ``active`` leaves from regressors ``x`` (m, q), each leaf's measured output ``y`` (m,),
-        validities ``phi`` and the prediction the error is measured against (each leaf's own output for the local
-        error, its network's for the global one).
+    def update(self, x: np.ndarray, measured: list, phi: np.ndarray, learn: list, threshold: float,
+               forgetting: float, trace_factor: float, prediction: np.ndarray) -> LeafUpdate:
+        """Update the active leaves, those with validity ``phi >= threshold`` in the networks that ``learn``, from
+        regressors ``x`` (m, q), their network's ``measured`` output and the prediction the error is measured
+        against (each leaf's own output for the local error, its network's for the global one).
 
         Every leaf goes through :func:`~online_lmn.rls.rls_step` (a fixed handful of vector operations, whatever
-        is active) and the inactive ones keep their parameters and covariances: cheaper than gathering and
-        scattering the active ones, and the same arithmetic for each leaf."""
+        is active) with the inactive ones at weight 0, which leaves them exactly as they are: cheaper than
+        gathering and scattering the active ones, and the same arithmetic for each leaf."""
         st = self.stack
-        y = np.where(active, y, prediction)  # inactive leaves: no error
-        lam = 1.0 - (1.0 - forgetting) * (phi * active)  # leaf_forgetting; 1 for inactive leaves
-        theta, p, e, ok = rls_step(self.theta_, self.P_, x, y, np.where(active, phi, 1.0), lam, self.r,
-                                   self.trace_bound(trace_factor), prediction)
+        if self.compiled:
+            return self._update_compiled(x, measured, phi, learn, threshold, forgetting, trace_factor, prediction)
+        active = phi >= threshold
+        if not all(learn):
+            active &= np.asarray(learn)[st.leaf_net]
+        if not active.any():
+            return LeafUpdate(self._none, self._none, 0)
+        y = np.asarray(measured)[st.leaf_net]
+        e = np.where(active, y - prediction, 0.0)  # inactive leaves: no error (their y may be missing)
+        if not math.isfinite(e.sum()):  # never expected (an active leaf's output is measured): not learned from
+            active = active & np.isfinite(e)
+            e = np.where(active, e, 0.0)
+        w = phi * active
+        lam = 1.0 - (1.0 - forgetting) * w  # leaf_forgetting; 1 for inactive leaves
+        theta, p, finite = rls_step(self.theta_, self.P_, x, e, w, lam, self.r, self._trace_bounds(trace_factor)[1])
         rejected = projected = (False,) * st.n_nets
         keep, n_bad, n_proj = active, 0, 0
-        if not ok.all():  # (inactive leaves have no error, so they are always ok)
-            bad = active & ~ok
-            nets = set(st.leaf_net[bad].tolist())  # one bad leaf discards its network's whole update
+        if finite is not None:  # one leaf with a non-finite result discards its network's whole update
+            bad = active & ~finite
+            nets = set(st.leaf_net[bad].tolist())
             rejected = tuple(k in nets for k in range(st.n_nets))
             n_bad = int(bad.sum())
             keep = active & ~np.asarray(rejected)[st.leaf_net]
+            theta = np.where(keep[:, None], theta, self.theta_)
+            p = np.where(keep[:, None, None], p, self.P_)
         if st.order:  # the updated leaves' AR parts: rarely unstable, then projected back
             a = st.ar_coefficients(theta)
-            unstable = np.flatnonzero(keep & ~is_stable(a, self.rho_max))
+            unstable = unstable_rows(a, self.rho_max_list, np.flatnonzero(keep).tolist())
             for leaf in unstable:
                 cols, rest, present = st.ar_split[leaf]
                 theta[leaf] = project_posterior(theta[leaf], p[leaf], cols, rest, present, st.ar_scale[leaf],
-                                                a[leaf], float(self.rho_max[leaf]))
-            if unstable.size:
+                                                a[leaf], self.rho_max_list[leaf])
+            if unstable:
                 nets = set(st.leaf_net[unstable].tolist())
-                projected, n_proj = tuple(k in nets for k in range(st.n_nets)), int(unstable.size)
-        np.copyto(self.theta_, theta, where=keep[:, None])
-        np.copyto(self.P_, p, where=keep[:, None, None])
+                projected, n_proj = tuple(k in nets for k in range(st.n_nets)), len(unstable)
+        self.theta_, self.P_ = theta, p
         np.copyto(self.lambda_, lam, where=keep)
         np.copyto(self.innovation_, e, where=keep)
         self.n_updates_ += keep
-        return LeafUpdate(rejected, projected, keep, n_bad, n_proj)
+        return LeafUpdate(rejected, projected, int(np.count_nonzero(keep)), n_bad, n_proj)
+
+    def _update_compiled(self, x, measured, phi, learn, threshold, forgetting, trace_factor,
+                         prediction) -> LeafUpdate:
+        """:meth:`update` in one compiled loop (:func:`online_lmn.kernels.rls`)."""
+        st = self.stack
+        bound = self._trace_bounds(trace_factor)[0]
+        self.theta_, self.P_, status = kernels.compiled().rls(
+            self.theta_, self.P_, x, np.array(measured, dtype=float), prediction, phi, np.array(learn, dtype=bool),
+            threshold, forgetting, self.r, bound, st.ar_inv_scale, st.ar_scale, st.used, self.rho_max, st.leaf_net,
+            st.n_nets, self.lambda_, self.innovation_, self.n_updates_)
+        status = status.tolist()
+        n_updated = status.count(1)
+        if max(status) <= 1:  # the common case: nothing discarded or projected
+            return LeafUpdate(self._none, self._none, n_updated)
+        nets = st.leaf_net.tolist()
+        rejected = tuple(any(s == 3 for s, k in zip(status, nets) if k == n) for n in range(st.n_nets))
+        projected = tuple(any(s == 2 for s, k in zip(status, nets) if k == n) for n in range(st.n_nets))
+        return LeafUpdate(rejected, projected, n_updated + status.count(2), status.count(3), status.count(2))
 
     def trace_bound(self, trace_factor: float) -> np.ndarray:
         """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""
+        return self._trace_bounds(trace_factor)[0]
+
+    def _trace_bounds(self, trace_factor: float) -> tuple[np.ndarray, list]:
         if self._bound[0] != trace_factor or self._bound[1] is not self.seed_trace_:
-            self._bound = (trace_factor, self.seed_trace_, trace_factor * self.seed_trace_)
+            bound = trace_factor * self.seed_trace_
+            self._bound = (trace_factor, self.seed_trace_, (bound, bound.tolist()))
         return self._bound[2]
 
     def parameters(self, k: int) -> np.ndarray:

@@ -204,9 +204,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
         values, implausible = self.ticks_.bounded(tick, last, measured)
-        if tick.bad_inputs == 0:
-            self.excitation_.update(tick.z[self.ticks_.input_terms], self.forgetting)
-        excited = self.excitation_.excited(self.min_excitation)
+        excited = self.excitation_.observe(tick.z[self.ticks_.input_terms] if tick.bad_inputs == 0 else None,
+                                           self.forgetting, self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
         rejected = projected = (False,) * n
         if any(update):
@@ -229,20 +228,14 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def _learn(self, tick: Tick, measured: list, update: list) -> tuple[tuple, tuple]:
         """RLS on the active leaves (validity >= ``activity_threshold``) of the networks in ``update``; returns
         per network whether its update was rejected and whether a leaf was projected back to stability."""
-        st = self.stack_
-        active = tick.phi >= self.activity_threshold
-        if not all(update):
-            active &= np.asarray(update)[st.leaf_net]
-        if not active.any():
-            return (False,) * st.n_nets, (False,) * st.n_nets
-        prediction = tick.f if self.error == "local" else tick.y_hat[st.leaf_net]
-        done = self.leaves_.update(tick.x, np.asarray(measured)[st.leaf_net], tick.phi, active, self.forgetting,
+        prediction = tick.f if self.error == "local" else tick.y_hat[self.stack_.leaf_net]
+        done = self.leaves_.update(tick.x, measured, tick.phi, update, self.activity_threshold, self.forgetting,
                                    self.trace_factor, prediction)
         c = self.counters_
         c["rejected_updates"] += done.n_rejected
         c["projected_updates"] += done.n_projected
         c["updates"] += sum(u and not r for u, r in zip(update, done.rejected))
-        c["leaf_updates"] += int(np.count_nonzero(done.updated))
+        c["leaf_updates"] += done.n_updated
         return done.rejected, done.projected
 
     def step(self, sample) -> dict[str, OutputEstimate]:

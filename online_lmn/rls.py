@@ -26,7 +26,7 @@ Anti-windup:
   then a scaling).
 
 Every function works on a batch of leaves (leading axis) and returns new arrays; nothing here does I/O.
-:func:`rls_step` is the whole step the online learner takes (error, update, trace bound, the finite check);
+:func:`rls_step` is the whole step the online learner takes (update, trace bound, the finite check);
 :func:`rls_update` is its core recursion.
 """
 
@@ -81,61 +81,52 @@ def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, p
     return theta, p_new, gamma
 
 
-_TRUE: dict[int, np.ndarray] = {}
+def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, phi: np.ndarray, lam_i: np.ndarray,
+             r: np.ndarray, trace_max: list):
+    """One whole step of local weighted RLS for a batch of leaves, of which those with ``phi_i = 0`` stay exactly
+    as they are: the update, the trace bound and the finite check, in a fixed handful of vector operations.
 
-
-def _all_true(m: int) -> np.ndarray:
-    """A read-only all-True mask of length m (made once per length: the common case of every tick)."""
-    if m not in _TRUE:
-        _TRUE[m] = np.ones(m, dtype=bool)
-        _TRUE[m].flags.writeable = False
-    return _TRUE[m]
-
-
-def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, y: np.ndarray, phi: np.ndarray, lam_i: np.ndarray,
-             r: np.ndarray, trace_max: np.ndarray, prediction: np.ndarray | None = None):
-    """One whole step of local weighted RLS for a batch of leaves.
+    The gain is written ``gamma_i = Phi_i P_i x / (Phi_i x' P_i x + r lambda_i)`` (:func:`rls_update`'s, multiplied
+    through by Phi_i), which is 0 for a leaf with no weight: its theta gains ``0 * e`` and its P loses ``0 * (P x)
+    (P x)'`` and is divided by its lambda_i = 1, so both come out bit for bit (cheaper than gathering the updated
+    leaves and scattering them back).
 
     Parameters
     ----------
-    theta, p, x, phi, lam_i, r
+    theta, p, x, lam_i, r
         As :func:`rls_update` (``r`` per leaf).
-    y : ndarray, shape (m,)
-        The measured output each leaf learns from. NaN (or inf) means *no measurement*: that leaf is not updated,
-        its theta and P stay as they are (the defined path, as filterpy's ``update(z=None)``).
-    trace_max : ndarray, shape (m,)
+    e : ndarray, shape (m,)
+        The finite error driving each leaf (any finite value where ``phi_i = 0``).
+    phi : ndarray, shape (m,)
+        Validities, 0 for a leaf that is not to learn.
+    trace_max : list of float, length m
         Trace bound of each P (:func:`bound_trace`).
-    prediction : ndarray, shape (m,), optional
-        What the error is measured against: by default each leaf's own output ``x' theta_i`` (local error; a
-        caller that has it already may pass it); the network's blended output for the global error.
 
     Returns
     -------
     theta, p : new arrays
-    e : ndarray, shape (m,)
-        The error that drove each leaf (NaN where there was no measurement).
-    accepted : ndarray of bool, shape (m,)
-        Leaves updated: a measurement was present and the result is finite (a non-finite result is discarded, so
-        no NaN can ever enter the model).
+    finite : ndarray of bool, shape (m,), or None
+        None when the whole result is finite (the common case); otherwise which leaves' results are: a caller
+        must not keep the others, so that no NaN or inf can ever enter the model.
     """
-    pred = (x * theta).sum(axis=1) if prediction is None else prediction
-    e = y - pred
-    if math.isfinite(e.sum()):  # the common case: no copies, one cheap finite check of the result
-        t_new, p_new, _ = rls_update(theta, p, x, e, phi, lam_i, r)
-        p_new = bound_trace(p_new, trace_max)
-        if math.isfinite(t_new.sum() + p_new.sum()):
-            return t_new, p_new, e, _all_true(theta.shape[0])
-    has = np.isfinite(e)
-    theta_out, p_out = theta.copy(), p.copy()
-    accepted = np.zeros(theta.shape[0], dtype=bool)
-    if has.any():
-        t_new, p_new, _ = rls_update(theta[has], p[has], x[has], e[has], phi[has], lam_i[has], r[has])
-        p_new = bound_trace(p_new, trace_max[has])
-        finite = np.isfinite(t_new).all(axis=1) & np.isfinite(p_new).all(axis=(1, 2))
-        idx = np.flatnonzero(has)[finite]
-        theta_out[idx], p_out[idx] = t_new[finite], p_new[finite]
-        accepted[idx] = True
-    return theta_out, p_out, np.where(has, e, np.nan), accepted
+    px = np.matmul(p, x[:, :, None])[:, :, 0]  # P x, (m, q)
+    g = phi / (phi * (x * px).sum(axis=1) + r * lam_i)  # gamma_i = g_i P_i x
+    theta = theta + px * (g * e)[:, None]
+    # (I - gamma x') P = P - g (P x)(P x)' since P is symmetric: each entry of the outer product is the product of
+    # the same two numbers, so the result is exactly symmetric in floating point; then the forgetting
+    p_new = px[:, :, None] * px[:, None, :]
+    p_new *= (-g)[:, None, None]
+    p_new += p
+    p_new *= (1.0 / lam_i)[:, None, None]
+    # bound_trace on the leaves that learned, with the trace at hand (per-leaf scalars as Python floats: there are
+    # few leaves, and at this size a list is cheaper than a numpy call)
+    over = [b / t if t > b and w > 0.0 else 1.0
+            for t, b, w in zip(np.einsum("mii->m", p_new).tolist(), trace_max, phi.tolist())]
+    if any(s < 1.0 for s in over):
+        p_new *= np.array(over)[:, None, None]
+    if math.isfinite(theta.sum() + p_new.sum()):
+        return theta, p_new, None
+    return theta, p_new, np.isfinite(theta).all(axis=1) & np.isfinite(p_new).all(axis=(1, 2))
 
 
 def bound_trace(p: np.ndarray, trace_max: np.ndarray) -> np.ndarray:

@@ -26,8 +26,8 @@ import numpy as np
 
 from .wls import DEFAULT_RIDGE, weighted_least_squares
 
-__all__ = ["ARPart", "spectral_radius", "is_stable", "project_stable", "project_posterior", "stable_wls",
-           "STABILITY_MARGIN", "stability_margins", "reflection_to_ar", "ar_to_reflection"]
+__all__ = ["ARPart", "spectral_radius", "is_stable", "unstable_rows", "project_stable", "project_posterior",
+           "stable_wls", "STABILITY_MARGIN", "stability_margins", "reflection_to_ar", "ar_to_reflection"]
 
 STABILITY_MARGIN = {"vx": 0.001, "ay": 0.02, "yaw_rate": 0.02}
 """Default margin per output. vx's is small on purpose: a car's speed integrates its traction force, and drag alone
@@ -127,6 +127,23 @@ def is_stable(a: np.ndarray, rho_max) -> np.ndarray:
     if a.shape[1] == 0:
         return np.ones(a.shape[0], dtype=bool)
     return spectral_radius(a) <= rho + _TOL
+
+
+def unstable_rows(a: np.ndarray, rho_max: list, rows: list) -> list:
+    """Which of ``rows`` of ``a`` (M, n) :func:`is_stable` finds unstable, for a few rows at a time (the leaves an
+    online update changed): the same tests, on Python floats for orders up to 2 (at a handful of rows a list is
+    cheaper than a numpy call), through :func:`is_stable` otherwise."""
+    n = a.shape[1]
+    if n == 0 or not rows:
+        return []
+    if n > 2:
+        idx = np.asarray(rows)
+        return idx[~is_stable(a[idx], np.asarray(rho_max)[idx])].tolist()
+    coef = a.tolist()
+    if n == 1:
+        return [i for i in rows if abs(coef[i][0]) > rho_max[i] + _TOL]
+    return [i for i in rows if abs(coef[i][1]) > rho_max[i] * rho_max[i] + _TOL
+            or abs(coef[i][0]) > rho_max[i] - coef[i][1] / rho_max[i] + _TOL]
 
 
 def project_stable(a: np.ndarray, rho_max: float) -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 from .narx import LagBuffer
 from .regressors import V_MIN
 from .network import stack_trees, validities
@@ -84,13 +85,13 @@ class NetworkStack:
         self._xfull = np.zeros(zero + 1)
         self._xfull[0] = 1.0
         self.ar_scale = np.ones((self.n_leaves, self.order))
-        self._ar_inv_scale = np.zeros((self.n_leaves, self.order))
+        self.ar_inv_scale = np.zeros((self.n_leaves, self.order))
         self.ar_split = []  # per network: AR slots present, the other used slots, which lags are present
         for k, n in enumerate(nets):
             ar_slots = self.slots[k][1:1 + self.order]
             present = ar_slots > 0
             self.ar_scale[self.leaf_slices[k]][:, present] = n.scale[ar_slots[present] - 1]
-            self._ar_inv_scale[self.leaf_slices[k], :] = np.where(present, 1.0 / self.ar_scale[self.leaf_slices[k]],
+            self.ar_inv_scale[self.leaf_slices[k], :] = np.where(present, 1.0 / self.ar_scale[self.leaf_slices[k]],
                                                                   0.0)
             cols = np.flatnonzero(present) + 1
             rest = np.array([s for s in range(self.q) if s not in set(cols.tolist()) and self.slots[k][s] >= 0])
@@ -103,6 +104,18 @@ class NetworkStack:
         self._products = [(int(i), [(int(q), int(pw)) for q, pw in zip(self.positions[i, 1:], self.powers[i, 1:])
                                     if pw != 0]) for i in extra]
         self._absolute = np.flatnonzero(self.absolute)
+        # the same as flat arrays for the compiled kernels (online_lmn.kernels), when they are enabled
+        self.used = np.array([self.slots[k] >= 0 for k in self.leaf_net], dtype=bool).reshape(self.n_leaves, self.q)
+        self.compiled = kernels.enabled()
+        if self.compiled:
+            flat = [(i, q, pw < 0) for i, factors in self._products for q, pw in factors]
+            self._kernel_regressors = (self._first.astype(np.intp), np.array([f[0] for f in flat], dtype=np.intp),
+                                       np.array([f[1] for f in flat], dtype=np.intp),
+                                       np.array([f[2] for f in flat], dtype=bool), self._absolute.astype(np.intp),
+                                       self.offset, self.scale, float(V_MIN))
+            t = self.tree
+            self._kernel_tree = (t.feature.astype(np.intp), t.center, t.steepness, t.paths.astype(np.intp))
+            self._kernels = kernels.compiled()
 
     def to_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
         """Network k's parameters (M, p + 1), natural order, in the stacked layout (M, q)."""
@@ -136,6 +149,8 @@ class NetworkStack:
     def regressors(self, flat_values: np.ndarray) -> np.ndarray:
         """Every network's scaled regressors ``z_all`` (the same values as :meth:`scaled`, without the check of
         which are measurements: the tick's common case)."""
+        if self.compiled:
+            return self._kernels.regressors(flat_values, *self._kernel_regressors)
         u = flat_values[self._first]
         for i, factors in self._products:
             for q, pw in factors:
@@ -155,6 +170,8 @@ class NetworkStack:
     def forward(self, z: np.ndarray, theta: np.ndarray):
         """Validities (eqs. 7-11, 13), regressors ``x = [1, z]`` and local outputs (eq. 2) of every leaf, and every
         network's output (eq. 1): ``phi (m,), x (m, q), f (m,), y_hat (n_nets,)``."""
+        if self.compiled:
+            return self._kernels.forward(z, *self._kernel_tree, self.leaf_x, theta, self.leaf_net, self.n_nets)
         xfull = self._xfull.copy()
         xfull[1:-1] = z
         x = xfull[self.leaf_x]
@@ -166,5 +183,5 @@ class NetworkStack:
     def ar_coefficients(self, theta: np.ndarray, leaves: np.ndarray | None = None) -> np.ndarray:
         """Physical own-lag coefficients (M, L) of stacked parameters ``theta`` (M, q) of every leaf or, with
         ``leaves``, of the rows ``theta`` holds for those leaves (0 for an absent lag)."""
-        inv = self._ar_inv_scale if leaves is None else self._ar_inv_scale[leaves]
+        inv = self.ar_inv_scale if leaves is None else self.ar_inv_scale[leaves]
         return theta[:, 1:1 + self.order] * inv

@@ -165,10 +165,14 @@ class TickEstimator:
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the
         virtual sensor; the previous value while there is none); returns the signals' last valid values."""
+        complete = tick.bad_inputs == 0
         for k, col in enumerate(self.output_columns):
             ok = math.isfinite(measured[k])
             v = measured[k] if ok else estimates[k]
             tick.values[0, col] = v if math.isfinite(v) else tick.values[1, col]
             tick.measured[0, col] = ok
+            complete = complete and ok
         self.lags.store(tick.values, tick.measured)
+        if complete:  # every signal measured at this tick (the common case)
+            return tick.values[0].copy()
         return np.where(tick.measured[0], tick.values[0], last_valid)

@@ -1,0 +1,263 @@
+"""The online tick's arithmetic as compiled loops: the same numbers as the numpy code, without its per-call cost.
+
+At the online learner's sizes (a handful of leaves, some fifteen parameters each) numpy spends its time entering
+and leaving calls, not computing: a tick is some sixty calls of about 1.5 us each. These kernels do the same
+arithmetic in three compiled loops when numba is installed (``pip install 'online-lmn[fast]'``); without it, or
+with ``ONLINE_LMN_COMPILED=0`` in the environment, the numpy code runs, so the in-vehicle runtime needs nothing
+beyond numpy. Both give the same estimates and learned parameters to rounding (``tests/test_kernels.py``).
+
+- :func:`regressors`: :meth:`NetworkStack.regressors <online_lmn.stack.NetworkStack.regressors>` (every network's
+  scaled regressors from the lag buffer, the common case where every factor is measured);
+- :func:`forward`: :meth:`NetworkStack.forward <online_lmn.stack.NetworkStack.forward>` (eqs. 1, 2, 7-13);
+- :func:`rls`: :func:`online_lmn.rls.rls_step` followed by the stability test of the updated leaves
+  (:func:`online_lmn.stability.unstable_rows`) and the projection of an unstable one
+  (:func:`online_lmn.stability.project_posterior`), for autoregressive orders up to 2 (every preset).
+
+The functions here are plain Python (they run, slowly, without numba); :func:`compiled` gives them compiled,
+once per machine and cached next to the module (numba's ``cache=True``), loaded and run once on a learner's
+construction, so that no tick waits for the compiler. Nothing here does I/O beyond that cache.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from types import SimpleNamespace
+
+import numpy as np
+
+__all__ = ["available", "enabled", "compiled", "regressors", "forward", "rls", "excitation", "MAX_ORDER"]
+
+MAX_ORDER = 2  # the AR orders :func:`rls` projects in closed form
+
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None  # imported only when a learner uses it (it is heavy)
+_COMPILED: SimpleNamespace | None = None
+
+
+def available() -> bool:
+    """numba is installed."""
+    return _HAVE_NUMBA
+
+
+def enabled() -> bool:
+    """The compiled kernels are used: numba is installed and ``ONLINE_LMN_COMPILED`` is not ``0`` (read at each
+    learner's construction, so a test or a user can compare the two implementations in one process)."""
+    return _HAVE_NUMBA and os.environ.get("ONLINE_LMN_COMPILED", "1") != "0"
+
+
+def compiled() -> SimpleNamespace:
+    """The kernels compiled (numba's ``njit``, cached on disk), loaded and warmed up on the first call: the
+    namespace's ``regressors``, ``forward``, ``rls`` and ``excitation`` are this module's functions of those
+    names, compiled."""
+    global _COMPILED
+    if _COMPILED is None:
+        from numba import njit
+        ns = SimpleNamespace(**{f.__name__: njit(cache=True)(f) for f in (regressors, forward, rls, excitation)})
+        _warm_up(ns)
+        _COMPILED = ns
+    return _COMPILED
+
+
+def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, scale, v_min):  # pragma: no cover
+    """``z_all`` of :meth:`NetworkStack.regressors`: each term's first factor, times its further factors (a
+    quotient's divisor floored at ``v_min``), absolute values where asked, scaled."""
+    z = np.empty(first.size)
+    for t in range(first.size):
+        z[t] = flat[first[t]]
+    for k in range(prod_term.size):
+        v = flat[prod_pos[k]]
+        z[prod_term[k]] *= 1.0 / max(v, v_min) if prod_neg[k] else v
+    for t in absolute:
+        z[t] = abs(z[t])
+    for t in range(first.size):
+        z[t] = (z[t] - offset[t]) / scale[t]
+    return z
+
+
+def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, n_nets):  # pragma: no cover
+    """``phi, x, f, y_hat`` of :meth:`NetworkStack.forward`: the splitting functions (eq. 13, written with tanh as
+    :func:`online_lmn.network.validities` does), each leaf's validity as the product along its path (eqs. 7-11),
+    its regressor ``[1, z]`` in the stacked layout, its local output (eq. 2) and the blend (eq. 1)."""
+    j = feature.size
+    cols = np.empty(2 * j + 1)
+    for s in range(j):
+        psi = 0.5 * (1.0 + math.tanh(0.5 * (steepness[s] * (z[feature[s]] - center[s]))))
+        cols[s] = psi
+        cols[j + s] = 1.0 - psi
+    cols[2 * j] = 1.0
+    m, q = theta.shape
+    phi = np.empty(m)
+    x = np.empty((m, q))
+    f = np.empty(m)
+    y_hat = np.zeros(n_nets)
+    n_z = z.size
+    for i in range(m):
+        v = 1.0
+        for d in range(paths.shape[1]):
+            v *= cols[paths[i, d]]
+        phi[i] = v
+        acc = 0.0
+        for s in range(q):
+            c = leaf_x[i, s]  # index into [1, z, 0]
+            xv = 1.0 if c == 0 else (z[c - 1] if c <= n_z else 0.0)
+            x[i, s] = xv
+            acc += xv * theta[i, s]
+        f[i] = acc
+        y_hat[leaf_net[i]] += v * acc
+    return phi, x, f, y_hat
+
+
+def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r, trace_max, ar_inv, ar_scale, used,
+        rho, leaf_net, n_nets, lambda_, innovation_, n_updates_):  # pragma: no cover
+    """:meth:`LeafEstimators.update <online_lmn.leaves.LeafEstimators.update>`: of the active leaves (validity
+    ``phi >= threshold``, in a network that may ``learn``), the error of their network's ``measured`` output
+    against ``prediction``, the forgetting ``1 - (1 - forgetting) Phi_i``, one RLS step
+    (:func:`online_lmn.rls.rls_step`: the update, the trace bound), the finite check (one leaf with a non-finite
+    result discards its network's update), the stability test of the AR part (orders 1 and 2, the triangle of
+    :func:`online_lmn.stability.is_stable`) and the projection of an unstable one
+    (:func:`online_lmn.stability.project_posterior`); ``lambda_``, ``innovation_`` and ``n_updates_`` of the
+    updated leaves are written in place.
+
+    Returns the new ``theta`` and ``p`` and per leaf a status: 0 not updated (inactive, or its error not finite),
+    1 updated, 2 updated and projected back to stability, 3 a non-finite result, 4 discarded with its network."""
+    m, q = theta.shape
+    order = ar_inv.shape[1]
+    th = theta.copy()
+    pn = p.copy()
+    status = np.zeros(m, dtype=np.int8)
+    lam_new = np.ones(m)
+    err = np.zeros(m)
+    bad_net = np.zeros(n_nets, dtype=np.bool_)
+    px = np.empty(q)
+    for i in range(m):
+        if not learn[leaf_net[i]] or not phi[i] >= threshold:
+            continue
+        e = measured[leaf_net[i]] - prediction[i]
+        if not math.isfinite(e):  # never expected (an active leaf's output is measured)
+            continue
+        wi = phi[i]
+        lam = 1.0 - (1.0 - forgetting) * wi
+        lam_new[i], err[i] = lam, e
+        s = 0.0
+        for a in range(q):
+            acc = 0.0
+            for b in range(q):
+                acc += p[i, a, b] * x[i, b]
+            px[a] = acc
+            s += x[i, a] * acc
+        g = wi / (wi * s + r[i] * lam)
+        ge = g * e
+        inv_lam = 1.0 / lam
+        tr = 0.0
+        for a in range(q):
+            th[i, a] = theta[i, a] + px[a] * ge
+            for b in range(q):
+                pn[i, a, b] = (px[a] * px[b] * (-g) + p[i, a, b]) * inv_lam
+            tr += pn[i, a, a]
+        if tr > trace_max[i]:
+            c = trace_max[i] / tr
+            for a in range(q):
+                for b in range(q):
+                    pn[i, a, b] *= c
+        finite = True
+        for a in range(q):
+            if not math.isfinite(th[i, a]):
+                finite = False
+            for b in range(q):
+                if not math.isfinite(pn[i, a, b]):
+                    finite = False
+        if not finite:
+            status[i] = 3
+            bad_net[leaf_net[i]] = True
+            continue
+        status[i] = 1
+        if order == 0:
+            continue
+        a1 = th[i, 1] * ar_inv[i, 0]
+        rh = rho[i]
+        if order == 1:
+            if abs(a1) <= rh + 1e-12:
+                continue
+            radius = abs(a1)
+            a2 = 0.0
+        else:
+            a2 = th[i, 2] * ar_inv[i, 1]
+            if abs(a2) <= rh * rh + 1e-12 and abs(a1) <= rh - a2 / rh + 1e-12:
+                continue
+            disc = a1 * a1 + 4.0 * a2
+            if disc >= 0.0:
+                root = math.sqrt(disc)
+                radius = max(abs(a1 + root), abs(a1 - root)) / 2.0
+            else:
+                radius = math.sqrt(abs(a2))
+        # project_posterior: the poles scaled by one factor onto the disc, the other parameters to their
+        # conditional mean under N(theta, P) given the new AR part
+        c = rh * (1.0 - 1e-6) / radius
+        has1 = ar_inv[i, 0] != 0.0
+        has2 = order == 2 and ar_inv[i, 1] != 0.0
+        t1 = a1 * c * ar_scale[i, 0]
+        t2 = a2 * c * c * ar_scale[i, 1] if has2 else 0.0
+        d1 = t1 - th[i, 1] if has1 else 0.0
+        d2 = t2 - th[i, 2] if has2 else 0.0
+        if has1 and has2:
+            p11, p12, p21, p22 = pn[i, 1, 1], pn[i, 1, 2], pn[i, 2, 1], pn[i, 2, 2]
+            det = p11 * p22 - p12 * p21
+            w1 = (p22 * d1 - p12 * d2) / det
+            w2 = (p11 * d2 - p21 * d1) / det
+        elif has1:
+            w1, w2 = d1 / pn[i, 1, 1], 0.0
+        else:
+            w1, w2 = 0.0, d2 / pn[i, 2, 2]
+        for a in range(q):
+            if used[i, a] and not ((a == 1 and has1) or (a == 2 and has2)):
+                th[i, a] += pn[i, a, 1] * w1 + (pn[i, a, 2] * w2 if order == 2 else 0.0)
+        if has1:
+            th[i, 1] = t1
+        if has2:
+            th[i, 2] = t2
+        status[i] = 2
+    for i in range(m):
+        if status[i] == 0:
+            continue
+        if bad_net[leaf_net[i]]:  # discarded: the leaf keeps its parameters and covariance
+            if status[i] != 3:
+                status[i] = 4
+            for a in range(q):
+                th[i, a] = theta[i, a]
+                for b in range(q):
+                    pn[i, a, b] = p[i, a, b]
+        else:
+            lambda_[i] = lam_new[i]
+            innovation_[i] = err[i]
+            n_updates_[i] += 1
+    return th, pn, status
+
+
+def excitation(z, mean, var, lam, group, n_groups, threshold, update):  # pragma: no cover
+    """:meth:`ExcitationMonitor.update <online_lmn.excitation.ExcitationMonitor.update>` in place (when
+    ``update``), then :meth:`~online_lmn.excitation.ExcitationMonitor.excited`, signal j counting towards group
+    ``group[j]``."""
+    if update:
+        for j in range(z.size):
+            d = z[j] - mean[j]
+            mean[j] = mean[j] + (1.0 - lam) * d
+            var[j] = lam * (var[j] + (1.0 - lam) * d * d)
+    total = np.zeros(n_groups)
+    for j in range(var.size):
+        total[group[j]] += var[j]
+    return total >= threshold
+
+
+def _warm_up(k: SimpleNamespace) -> None:
+    """Compile (or load from the cache) the kernels for the types the learner passes, so that no tick waits."""
+    ip = np.zeros(1, dtype=np.intp)
+    z = k.regressors(np.zeros(2), ip, ip[:0], ip[:0], np.zeros(0, dtype=np.bool_), ip[:0], np.zeros(1), np.ones(1),
+                   1.0)
+    k.forward(z, ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1), dtype=np.intp),
+            np.zeros((1, 1)), ip, 1)
+    one, yes = np.ones(1), np.ones(1, dtype=np.bool_)
+    k.rls(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), one, one, one, yes, 0.01, 0.995, one, one,
+          np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), one, ip, 1, np.ones(1), np.ones(1),
+          np.zeros(1, np.int64))
+    k.excitation(one, np.ones(1), np.ones(1), 0.995, ip, 1, 1e-4, True)

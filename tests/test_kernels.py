@@ -1,0 +1,131 @@
+"""The compiled tick (online_lmn.kernels, numba) against the numpy implementation it replaces: the same estimates,
+flags, counters and learned state, on ordinary drives and on the rare paths (projection, a non-finite update,
+missing outputs, held inputs)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from online_lmn import Flags, OnlineIdentifier, VehicleIdentifier, kernels
+from online_lmn.stability import is_stable, spectral_radius, unstable_rows
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba is not installed (the [fast] extra)")
+
+
+def _pair(monkeypatch, ident, **kw):
+    """The same learner twice: compiled, then numpy (ONLINE_LMN_COMPILED=0 at construction)."""
+    monkeypatch.delenv("ONLINE_LMN_COMPILED", raising=False)
+    fast = OnlineIdentifier(ident, **kw)
+    monkeypatch.setenv("ONLINE_LMN_COMPILED", "0")
+    slow = OnlineIdentifier(ident, **kw)
+    monkeypatch.delenv("ONLINE_LMN_COMPILED")
+    assert fast.stack_.compiled and fast.leaves_.compiled and fast.excitation_._compiled
+    assert not (slow.stack_.compiled or slow.leaves_.compiled or slow.excitation_._compiled)
+    return fast, slow
+
+
+def _run_both(fast, slow, rows):
+    worst = 0.0
+    for row in rows:
+        a, b = fast.step(row), slow.step(row)
+        for o in a:
+            assert (a[o].mode, a[o].flags) == (b[o].mode, b[o].flags), (o, a[o], b[o])
+            if math.isfinite(b[o].value):
+                worst = max(worst, abs(a[o].value - b[o].value) / (1.0 + abs(b[o].value)))
+            else:
+                assert not math.isfinite(a[o].value)
+    return worst
+
+
+def _same_state(fast, slow, rtol=1e-8):
+    lf, ls = fast.leaves_, slow.leaves_
+    assert fast.counters_ == slow.counters_
+    assert np.array_equal(lf.n_updates_, ls.n_updates_)
+    scale = np.abs(ls.theta_).max(axis=1, keepdims=True) + 1e-12
+    assert np.abs(lf.theta_ - ls.theta_).max() <= rtol * scale.max()
+    assert np.allclose(lf.P_, ls.P_, rtol=rtol, atol=rtol * np.abs(ls.P_).max())
+    assert np.allclose(lf.lambda_, ls.lambda_, rtol=1e-12)
+    assert np.allclose(fast.excitation_.var_, slow.excitation_.var_, rtol=1e-10, atol=1e-15)
+
+
+@pytest.mark.parametrize("preset,error", [("extended", "local"), ("paper", "local"), ("extended", "global")])
+def test_compiled_tick_equals_numpy(monkeypatch, train_test, fitted_extended, fitted_paper, preset, error):
+    """A learning run over the default test drive, with gaps: a missing output (virtual sensor), a NaN input
+    (held), and the excitation gate."""
+    _, test = train_test
+    ident = fitted_extended if preset == "extended" else fitted_paper
+    fast, slow = _pair(monkeypatch, ident, error=error)
+    rows = test.to_dict("records")
+    for i in range(200, 230):
+        rows[i] = dict(rows[i], yaw_rate=math.nan)
+    for i in range(300, 304):
+        rows[i] = dict(rows[i], steer=math.nan)
+    worst = _run_both(fast, slow, rows)
+    assert worst < 1e-9
+    assert fast.counters_["leaf_updates"] > 1000 and fast.counters_["virtual"] >= 30 and fast.counters_["held"] > 0
+    _same_state(fast, slow)
+
+
+def test_compiled_projection_equals_numpy(monkeypatch, train_test):
+    """The adversarial drive of test_virtual_sensor (ay growing 8 % a tick) projects leaves on most ticks: the
+    compiled projection gives the numpy one's parameters, and both stay inside the disc."""
+    train, test = train_test
+    ident = VehicleIdentifier("extended", training="one-step").fit(train)
+    fast, slow = _pair(monkeypatch, ident, forgetting=0.95, min_excitation=0.0)
+    rows = test.to_dict("records")
+    ay, projected = 0.5, 0
+    for i in range(400):
+        row = dict(rows[i % len(rows)])
+        ay = ay * 1.08 if abs(ay) < 12 else 0.5
+        row["ay"] = ay
+        a, b = fast.step(row), slow.step(row)
+        assert a["ay"].flags == b["ay"].flags
+        if i >= fast.max_lag:
+            assert abs(a["ay"].value - b["ay"].value) <= 1e-7 * (1.0 + abs(b["ay"].value))
+        projected += bool(a["ay"].flags & Flags.PROJECTED)
+    assert projected > 50
+    _same_state(fast, slow, rtol=1e-6)
+    st = fast.stack_
+    assert spectral_radius(st.ar_coefficients(fast.leaves_.theta_)).max() <= 0.999 + 1e-9
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+def test_compiled_update_discards_a_non_finite_network(monkeypatch, fitted_extended, train_test):
+    """An inf regressor makes one leaf's result non-finite: its whole network's update is discarded, as the numpy
+    path does, and the other networks learn."""
+    _, test = train_test
+    fast, slow = _pair(monkeypatch, fitted_extended, min_excitation=0.0)
+    rows = test.to_dict("records")
+    _run_both(fast, slow, rows[:40])
+    tick = fast._estimate(rows[40])
+    x = tick.x.copy()
+    k_ay = fast.outputs.index("ay")
+    sl = fast.stack_.leaf_slices[k_ay]
+    x[sl.start, 3] = 1e300  # x' P x overflows
+    measured = [rows[40][o] for o in fast.outputs]
+    learn = [True] * len(fast.outputs)
+    before = [(le.theta_.copy(), le.P_.copy()) for le in (fast.leaves_, slow.leaves_)]
+    da = fast.leaves_.update(x, measured, tick.phi, learn, 0.0, 0.995, 100.0, tick.f)
+    db = slow.leaves_.update(x, measured, tick.phi, learn, 0.0, 0.995, 100.0, tick.f)
+    assert da.rejected == db.rejected and da.rejected[k_ay] and sum(da.rejected) == 1
+    assert (da.n_rejected, da.n_updated) == (db.n_rejected, db.n_updated)
+    for le, (theta0, p0) in zip((fast.leaves_, slow.leaves_), before):
+        assert np.array_equal(le.theta_[sl], theta0[sl]) and np.array_equal(le.P_[sl], p0[sl])
+        assert not np.array_equal(le.theta_, theta0)  # the other networks learned
+        assert np.isfinite(le.theta_).all() and np.isfinite(le.P_).all()
+    assert np.allclose(fast.leaves_.theta_, slow.leaves_.theta_, rtol=1e-10, atol=1e-12)
+
+
+def test_unstable_rows_equals_is_stable(rng):
+    """The per-row test of the online update against the vectorised one, at and around the boundary."""
+    for order in (1, 2, 3):
+        a = rng.uniform(-2.0, 2.0, (400, order))
+        rho = rng.uniform(0.9, 1.0, 400)
+        rho[:5] = 0.98
+        a[:5] = 0.0
+        a[:5, 0] = [0.98, -0.98, 0.98 + 1e-9, 0.5, -0.98 - 1e-9]  # on, and a hair outside, the rim
+        rows = sorted(rng.choice(400, 200, replace=False).tolist()) + list(range(5))
+        expect = [i for i in rows if not is_stable(a[i:i + 1], rho[i])[0]]
+        assert unstable_rows(a, rho.tolist(), rows) == expect
+        assert 0 < len(expect) < len(rows)
