@@ -21,6 +21,7 @@ construction, so that no tick waits for the compiler. Nothing here does I/O beyo
 from __future__ import annotations
 
 import importlib.util
+import logging
 import math
 import os
 from types import SimpleNamespace
@@ -33,6 +34,8 @@ MAX_ORDER = 2  # the AR orders :func:`rls` projects in closed form
 
 _HAVE_NUMBA = importlib.util.find_spec("numba") is not None  # imported only when a learner uses it (it is heavy)
 _COMPILED: SimpleNamespace | None = None
+_FAILED: str | None = None  # why numba could not give the kernels, once it has failed
+log = logging.getLogger(__name__)
 
 
 def available() -> bool:
@@ -41,21 +44,40 @@ def available() -> bool:
 
 
 def enabled() -> bool:
-    """The compiled kernels are used: numba is installed and ``ONLINE_LMN_COMPILED`` is not ``0`` (read at each
-    learner's construction, so a test or a user can compare the two implementations in one process)."""
-    return _HAVE_NUMBA and os.environ.get("ONLINE_LMN_COMPILED", "1") != "0"
+    """The compiled kernels are used: numba is installed, ``ONLINE_LMN_COMPILED`` is not ``0`` (read at each
+    learner's construction, so a test or a user can compare the two implementations in one process) and the
+    kernels compile (or load from the cache). A numba that fails (an incompatible numpy, a broken install) is
+    logged once as a warning, and the numpy code runs."""
+    if not _HAVE_NUMBA or os.environ.get("ONLINE_LMN_COMPILED", "1") == "0":
+        return False
+    return _load() is not None
 
 
 def compiled() -> SimpleNamespace:
     """The kernels compiled (numba's ``njit``, cached on disk), loaded and warmed up on the first call: the
     namespace's ``regressors``, ``forward``, ``rls`` and ``excitation`` are this module's functions of those
-    names, compiled."""
-    global _COMPILED
-    if _COMPILED is None:
-        from numba import njit
-        ns = SimpleNamespace(**{f.__name__: njit(cache=True)(f) for f in (regressors, forward, rls, excitation)})
-        _warm_up(ns)
-        _COMPILED = ns
+    names, compiled. Only for a caller that :func:`enabled` said yes to."""
+    ns = _load()
+    if ns is None:
+        raise RuntimeError(f"the compiled kernels are not available: {_FAILED or 'numba is not installed'}")
+    return ns
+
+
+def _compile() -> SimpleNamespace:
+    from numba import njit
+    ns = SimpleNamespace(**{f.__name__: njit(cache=True)(f) for f in (regressors, forward, rls, excitation)})
+    _warm_up(ns)
+    return ns
+
+
+def _load() -> SimpleNamespace | None:
+    global _COMPILED, _FAILED
+    if _COMPILED is None and _FAILED is None and _HAVE_NUMBA:
+        try:
+            _COMPILED = _compile()
+        except Exception as err:  # noqa: BLE001 - any failure of the optional accelerator falls back to numpy
+            _FAILED = f"{type(err).__name__}: {err}"
+            log.warning("numba could not compile the online tick's kernels (%s); the numpy code runs", _FAILED)
     return _COMPILED
 
 

@@ -117,6 +117,30 @@ def test_compiled_update_discards_a_non_finite_network(monkeypatch, fitted_exten
     assert np.allclose(fast.leaves_.theta_, slow.leaves_.theta_, rtol=1e-10, atol=1e-12)
 
 
+def test_a_failing_numba_falls_back_to_numpy(monkeypatch, caplog, fitted_extended, train_test):
+    """numba installed but unable to compile (here: made to raise): one warning, and the learner runs on numpy with
+    the same estimates as one built with the kernels switched off."""
+    def broken():
+        raise ImportError("numpy.core.multiarray failed to import")
+    monkeypatch.setattr(kernels, "_COMPILED", None)
+    monkeypatch.setattr(kernels, "_FAILED", None)
+    monkeypatch.setattr(kernels, "_compile", broken)
+    with caplog.at_level("WARNING", logger="online_lmn.kernels"):
+        online = OnlineIdentifier(fitted_extended)
+        OnlineIdentifier(fitted_extended)
+    assert [r.getMessage() for r in caplog.records].count(
+        "numba could not compile the online tick's kernels (ImportError: numpy.core.multiarray failed to import); "
+        "the numpy code runs") == 1
+    assert not (kernels.enabled() or online.stack_.compiled or online.leaves_.compiled or online.excitation_._compiled)
+    with pytest.raises(RuntimeError, match="not available: ImportError"):
+        kernels.compiled()
+    monkeypatch.setenv("ONLINE_LMN_COMPILED", "0")
+    ref = OnlineIdentifier(fitted_extended)
+    for row in train_test[1].to_dict("records")[:100]:
+        a, b = online.step(row), ref.step(row)
+        assert all(a[o].value == b[o].value or not math.isfinite(b[o].value) for o in a)
+
+
 def test_unstable_rows_equals_is_stable(rng):
     """The per-row test of the online update against the vectorised one, at and around the boundary."""
     for order in (1, 2, 3):
