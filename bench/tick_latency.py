@@ -20,6 +20,7 @@ import argparse
 import math
 import os
 import time
+from functools import partial
 
 import numpy as np
 
@@ -150,27 +151,27 @@ def main(argv=None):
     df = online_lmn.load_default_dataset()
     train, test = split_train_test(df)
     rows = test.to_dict("records")
-    compiled = kernels.available()
+    compiled = kernels.enabled()
     print("1. one tick (three networks, estimate + update), default test rows, microseconds")
     if not compiled:
-        print("   numba is not installed (pip install '.[fast]'): the compiled kernels are not timed")
+        print("   the compiled kernels are off (numba not installed: pip install '.[fast]'; or ONLINE_LMN_COMPILED=0; "
+              "or numba failed, see the warning): not timed")
     print(f"{'preset':<9} {'leaves':<34} {'compiled median':>15} {'p99':>7} | {'numpy median':>12} {'p99':>7} | "
           f"{'filterpy median':>15} {'p99':>7} | {'speed-up':>8} {'(numpy)':>7} | probe")
     for preset in ("extended", "paper"):
         ident = online_lmn.VehicleIdentifier(preset).fit(train)
         leaves = {o: n.n_leaves for o, n in ident.networks_.items()}
-        steps = [learner(ident, False).step, FilterpyBaseline(ident).step]
-        if compiled:
-            steps.insert(0, learner(ident, True).step)
+        # compiled (if on), numpy, the filterpy loop: timed, then checked on fresh learners
+        makers = ([partial(learner, ident, True)] if compiled else []) + [partial(learner, ident, False),
+                                                                          partial(FilterpyBaseline, ident)]
         probe = probe_ms()
-        ts = time_steps(steps, rows, args.repeat)
-        # they compute the same thing: the same estimates on a fresh pass
-        runs = [learner(ident, False), FilterpyBaseline(ident)] + ([learner(ident, True)] if compiled else [])
+        ts = time_steps([make().step for make in makers], rows, args.repeat)
+        runs = [make() for make in makers]
         diff = 0.0
         for r in rows:
-            ea, eb, *ec = (run.step(r) for run in runs)
-            if eb:
-                diff = max(diff, max(abs(e[o].value - eb[o]) for e in [ea] + ec for o in eb))
+            *ours, base = (run.step(r) for run in runs)
+            if base:
+                diff = max(diff, max(abs(e[o].value - base[o]) for e in ours for o in base))
         assert diff < 1e-6, f"the implementations disagree by {diff}"
         med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
         fast = f"{med[0]:>15.1f} {p99[0]:>7.1f}" if compiled else f"{'-':>15} {'-':>7}"

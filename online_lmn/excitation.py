@@ -27,6 +27,7 @@ class ExcitationMonitor:
         self._group = np.argmax(self.onehot, axis=0).astype(np.intp) if n else np.zeros(0, dtype=np.intp)
         self._compiled = kernels.enabled() and bool(((self.onehot == 0) | (self.onehot == 1)).all()
                                                      and (self.onehot.sum(axis=0) == 1).all())
+        self._kernels = kernels.compiled() if self._compiled else None
 
     def update(self, z: np.ndarray, lam: float) -> None:
         """One sample ``z`` (n,) of valid inputs."""
@@ -44,8 +45,8 @@ class ExcitationMonitor:
             if z is not None:
                 self.update(z, lam)
             return self.excited(threshold)
-        return kernels.compiled().excitation(z if z is not None else self.mean_, self.mean_, self.var_, lam,
-                                             self._group, self.onehot.shape[0], threshold, z is not None).tolist()
+        return self._kernels.excitation(z if z is not None else self.mean_, self.mean_, self.var_, lam,
+                                        self._group, self.onehot.shape[0], threshold, z is not None).tolist()
 
     def excited(self, threshold: float) -> list:
         """Per group: is the summed variance of its signals at least ``threshold``?"""

@@ -2,16 +2,18 @@
 
 At the online learner's sizes (a handful of leaves, some fifteen parameters each) numpy spends its time entering
 and leaving calls, not computing: a tick is some sixty calls of about 1.5 us each. These kernels do the same
-arithmetic in three compiled loops when numba is installed (``pip install 'online-lmn[fast]'``); without it, or
-with ``ONLINE_LMN_COMPILED=0`` in the environment, the numpy code runs, so the in-vehicle runtime needs nothing
-beyond numpy. Both give the same estimates and learned parameters to rounding (``tests/test_kernels.py``).
+arithmetic in four compiled loops when numba is installed (``pip install 'online-lmn[fast]'``); without it, with
+``ONLINE_LMN_COMPILED=0`` in the environment, or with a numba that fails to compile them (:func:`enabled`), the
+numpy code runs, so the in-vehicle runtime needs nothing beyond numpy. Both give the same estimates, flags and
+learned state to rounding (``tests/test_kernels.py``).
 
 - :func:`regressors`: :meth:`NetworkStack.regressors <online_lmn.stack.NetworkStack.regressors>` (every network's
   scaled regressors from the lag buffer, the common case where every factor is measured);
 - :func:`forward`: :meth:`NetworkStack.forward <online_lmn.stack.NetworkStack.forward>` (eqs. 1, 2, 7-13);
 - :func:`rls`: :func:`online_lmn.rls.rls_step` followed by the stability test of the updated leaves
   (:func:`online_lmn.stability.unstable_rows`) and the projection of an unstable one
-  (:func:`online_lmn.stability.project_posterior`), for autoregressive orders up to 2 (every preset).
+  (:func:`online_lmn.stability.project_posterior`), for autoregressive orders up to 2 (every preset);
+- :func:`excitation`: :class:`~online_lmn.excitation.ExcitationMonitor`'s update and test.
 
 The functions here are plain Python (they run, slowly, without numba); :func:`compiled` gives them compiled,
 once per machine and cached next to the module (numba's ``cache=True``), loaded and run once on a learner's
@@ -27,6 +29,8 @@ import os
 from types import SimpleNamespace
 
 import numpy as np
+
+from .stability import _CUSHION, _TOL
 
 __all__ = ["available", "enabled", "compiled", "regressors", "forward", "rls", "excitation", "MAX_ORDER"]
 
@@ -199,13 +203,13 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
         a1 = th[i, 1] * ar_inv[i, 0]
         rh = rho[i]
         if order == 1:
-            if abs(a1) <= rh + 1e-12:
+            if abs(a1) <= rh + _TOL:
                 continue
             radius = abs(a1)
             a2 = 0.0
         else:
             a2 = th[i, 2] * ar_inv[i, 1]
-            if abs(a2) <= rh * rh + 1e-12 and abs(a1) <= rh - a2 / rh + 1e-12:
+            if abs(a2) <= rh * rh + _TOL and abs(a1) <= rh - a2 / rh + _TOL:
                 continue
             disc = a1 * a1 + 4.0 * a2
             if disc >= 0.0:
@@ -215,7 +219,7 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
                 radius = math.sqrt(abs(a2))
         # project_posterior: the poles scaled by one factor onto the disc, the other parameters to their
         # conditional mean under N(theta, P) given the new AR part
-        c = rh * (1.0 - 1e-6) / radius
+        c = rh * (1.0 - _CUSHION) / radius
         has1 = ar_inv[i, 0] != 0.0
         has2 = order == 2 and ar_inv[i, 1] != 0.0
         t1 = a1 * c * ar_scale[i, 0]

@@ -66,7 +66,8 @@ class LeafEstimators:
         self.r = np.asarray(noise_var, dtype=float)[stack.leaf_net]  # measurement-noise variance per leaf
         self.rho_max = np.asarray(rho_max, dtype=float)  # spectral-radius bound per leaf
         self.rho_max_list = self.rho_max.tolist()
-        self.compiled = kernels.enabled() and stack.order <= kernels.MAX_ORDER  # online_lmn.kernels
+        self.compiled = stack.compiled and stack.order <= kernels.MAX_ORDER  # online_lmn.kernels
+        self._kernels = kernels.compiled() if self.compiled else None
         self._none = (False,) * stack.n_nets
         m = stack.n_leaves
         self.lambda_ = np.ones(m)
@@ -113,7 +114,7 @@ class LeafEstimators:
         w = phi * active
         lam = 1.0 - (1.0 - forgetting) * w  # leaf_forgetting; 1 for inactive leaves
         theta, p, finite = rls_step(self.theta_, self.P_, x, e, w, lam, self.r, self._trace_bounds(trace_factor)[1])
-        rejected = projected = (False,) * st.n_nets
+        rejected = projected = self._none
         keep, n_bad, n_proj = active, 0, 0
         if finite is not None:  # one leaf with a non-finite result discards its network's whole update
             bad = active & ~finite
@@ -144,7 +145,7 @@ class LeafEstimators:
         """:meth:`update` in one compiled loop (:func:`online_lmn.kernels.rls`)."""
         st = self.stack
         bound = self._trace_bounds(trace_factor)[0]
-        self.theta_, self.P_, status = kernels.compiled().rls(
+        self.theta_, self.P_, status = self._kernels.rls(
             self.theta_, self.P_, x, np.array(measured, dtype=float), prediction, phi, np.array(learn, dtype=bool),
             threshold, forgetting, self.r, bound, st.ar_inv_scale, st.ar_scale, st.used, self.rho_max, st.leaf_net,
             st.n_nets, self.lambda_, self.innovation_, self.n_updates_)

@@ -174,7 +174,7 @@ def project_posterior(theta: np.ndarray, p: np.ndarray, cols: np.ndarray, rest: 
 
     ``cols`` are the AR part's columns in ``theta``, ``rest`` the leaf's other used columns, ``present`` which lags
     are present and ``ar_scale`` the scales of the AR columns (:class:`~online_lmn.stack.NetworkStack`)."""
-    c = rho_max * (1.0 - 1e-6) / float(spectral_radius(a[None, :])[0])
+    c = rho_max * (1.0 - _CUSHION) / float(spectral_radius(a[None, :])[0])
     target = (a * c ** np.arange(1, a.size + 1))[present] * ar_scale[present]
     shift = target - theta[cols]
     p_aa = p[cols][:, cols]

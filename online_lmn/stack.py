@@ -104,10 +104,11 @@ class NetworkStack:
         self._products = [(int(i), [(int(q), int(pw)) for q, pw in zip(self.positions[i, 1:], self.powers[i, 1:])
                                     if pw != 0]) for i in extra]
         self._absolute = np.flatnonzero(self.absolute)
-        # the same as flat arrays for the compiled kernels (online_lmn.kernels), when they are enabled
-        self.used = np.array([self.slots[k] >= 0 for k in self.leaf_net], dtype=bool).reshape(self.n_leaves, self.q)
+        # the same as flat arrays for the compiled kernels (online_lmn.kernels), when they are enabled; ``used``:
+        # per leaf, which slots of the layout hold a parameter
         self.compiled = kernels.enabled()
         if self.compiled:
+            self.used = np.array([self.slots[k] >= 0 for k in self.leaf_net], dtype=bool)
             flat = [(i, q, pw < 0) for i, factors in self._products for q, pw in factors]
             self._kernel_regressors = (self._first.astype(np.intp), np.array([f[0] for f in flat], dtype=np.intp),
                                        np.array([f[1] for f in flat], dtype=np.intp),
