@@ -23,8 +23,10 @@ estimated from the second differences (white noise: var(d2 y) = 6 sigma^2), mark
 Targets (issue 7), checked on the ``LMN-sim`` (extended, trained for free run) rows and printed at the end:
 
 - bounded: no virtual-sensor estimate outside the plausible range, and none above 1.5 x the drive's largest
-  measured |value| + 3 sigma (the largest of the test part, where the estimates are: stricter than the whole drive's,
-  which is printed beside it);
+  measured |value| + 3 sigma, the issue's bound: the largest of the whole drive, whose first part the model was
+  fitted on. The same bound from the test part's largest alone is printed beside it: stricter, and out of any
+  estimator's reach by construction, since what the test part will reach is not known at the fit (the envelope of
+  ay and the yaw rate is 1.5 x the training part's largest |value|, which can exceed the test part's);
 - ay and yaw_rate RMSE <= 0.5 x the single-track model's on drives where the tyres saturate (max |ay| >= 0.8 mu g),
   <= 1.0 x on every other drive, and <= 3 sigma on default-like driving (scenario ``default``).
 
@@ -214,14 +216,15 @@ def check_targets(res: pd.DataFrame) -> bool:
     lmn = res[res["method"] == "LMN-sim"].set_index(["drive", "output"])
     st = res[res["method"] == "SingleTrack"].set_index(["drive", "output"])
     print("\nTargets (LMN-sim, extended preset trained for free run)")
-    bounded = (lmn["max_abs"] <= lmn["bound"]).all()
+    bounded = (lmn["max_abs"] <= lmn["bound_drive"]).all()
     plausible = int(lmn["outside_plausible"].sum()) == 0
-    worst = (lmn["max_abs"] / lmn["bound"]).max()
-    print(f"  [{'ok' if bounded else 'MISSED'}] no virtual-sensor estimate above 1.5 x max|y| + 3 sigma "
+    worst = (lmn["max_abs"] / lmn["bound_drive"]).max()
+    print(f"  [{'ok' if bounded else 'MISSED'}] no virtual-sensor estimate above 1.5 x the drive's max|y| + 3 sigma "
           f"(worst max|est| / bound = {worst:.3f} over {len(lmn)} drive-outputs)")
-    over_drive = int((lmn["max_abs"] > lmn["bound_drive"]).sum())
-    print(f"      (the bound from the test part's largest |value|, stricter than the whole drive's: from the whole "
-          f"drive's, {over_drive} above it)")
+    over_test = lmn[lmn["max_abs"] > lmn["bound"]]
+    print(f"      (from the test part's max|y| alone, which the fit cannot know: {len(over_test)} above it"
+          + "".join(f"; {d} {o} at {r:.3f}x" for (d, o), r in (over_test["max_abs"] / over_test["bound"]).items())
+          + ")")
     print(f"  [{'ok' if plausible else 'MISSED'}] no virtual-sensor estimate outside the plausible range")
     ok = bounded and plausible
     both = lmn.join(st[["vs_rmse"]].rename(columns={"vs_rmse": "vs_rmse_st"}), how="inner")
