@@ -4,6 +4,7 @@ replay through the service. Skipped with a reason when ../shared/real is absent;
 import json
 import math
 import threading
+import time
 from pathlib import Path
 
 import can
@@ -116,10 +117,17 @@ def test_real_log_replays_through_the_service(frames, rav4, tmp_path):
     with can.Bus(**kw) as tx, can.Bus(**kw) as rx:
         service = IdentifierService(online_lmn.OnlineIdentifier(ident), smap, db, codec, bus=rx,
                                     record=tmp_path / "est.csv")
-        th = threading.Thread(target=service.serve, args=(rx,), kwargs={"max_ticks": stats["ticks"] - 1})
+        th = threading.Thread(target=service.serve, args=(rx,))
         th.start()
         ReplayDaemon(frames, tx, rate=0).run()
-        th.join(timeout=120)
+        # stop once the service has taken in every frame and ticked on them (stopping at a tick count instead
+        # raced the notifier: the frames after the last cycle's were sometimes still queued, 1 run in 25)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (service.adapter.stats["frames"] < len(frames)
+                                               or service.counters["ticks_processed"] < stats["ticks"] - 1):
+            time.sleep(0.02)
+        service.stop()
+        th.join(timeout=30)
         assert not th.is_alive()
     st = service.stats()
     assert st["frames"]["decoded"] == sum(1 for f in frames if f.arbitration_id in RELEVANT)
