@@ -28,6 +28,7 @@ class ExcitationMonitor:
         self._compiled = kernels.enabled() and bool(((self.onehot == 0) | (self.onehot == 1)).all()
                                                      and (self.onehot.sum(axis=0) == 1).all())
         self._kernels = kernels.compiled() if self._compiled else None
+        self._excited = np.zeros(self.onehot.shape[0], dtype=bool)  # written by the compiled call
 
     def update(self, z: np.ndarray, lam: float) -> None:
         """One sample ``z`` (n,) of valid inputs."""
@@ -38,15 +39,17 @@ class ExcitationMonitor:
         self.mean_ = self.mean_ + (1.0 - lam) * d
         self.var_ = lam * (self.var_ + (1.0 - lam) * d * d)
 
-    def observe(self, z: np.ndarray | None, lam: float, threshold: float) -> list:
-        """:meth:`update` with ``z`` (None: no valid sample this tick), then :meth:`excited` (one compiled call
-        when :mod:`online_lmn.kernels` is enabled and every signal belongs to one group)."""
+    def observe(self, z_all: np.ndarray, idx: np.ndarray, valid: bool, lam: float, threshold: float) -> list:
+        """:meth:`update` with the sample ``z_all[idx]`` if it is ``valid`` (else no sample this tick), then
+        :meth:`excited` (one compiled call when :mod:`online_lmn.kernels` is enabled and every signal belongs to
+        one group)."""
         if not self._compiled or not self.seen_:
-            if z is not None:
-                self.update(z, lam)
+            if valid:
+                self.update(z_all[idx], lam)
             return self.excited(threshold)
-        return self._kernels.excitation(z if z is not None else self.mean_, self.mean_, self.var_, lam,
-                                        self._group, self.onehot.shape[0], threshold, z is not None).tolist()
+        self._kernels.excitation(z_all, idx, self.mean_, self.var_, float(lam), self._group, float(threshold), valid,
+                                 self._excited)
+        return self._excited.tolist()
 
     def excited(self, threshold: float) -> list:
         """Per group: is the summed variance of its signals at least ``threshold``?"""

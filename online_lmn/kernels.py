@@ -85,10 +85,11 @@ def _load() -> SimpleNamespace | None:
     return _COMPILED
 
 
-def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, scale, v_min):  # pragma: no cover
-    """``z_all`` of :meth:`NetworkStack.regressors`: each term's first factor, times its further factors (a
-    quotient's divisor floored at ``v_min``), absolute values where asked, scaled."""
-    z = np.empty(first.size)
+def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, scale, v_min, z,
+               margin):  # pragma: no cover
+    """``z_all`` of :meth:`NetworkStack.regressors`, written into ``z``: each term's first factor, times its
+    further factors (a quotient's divisor floored at ``v_min``), absolute values where asked, scaled. Returns
+    whether every one lies inside the training range widened by ``margin`` (``-margin <= z <= 1 + margin``)."""
     for t in range(first.size):
         z[t] = flat[first[t]]
     for k in range(prod_term.size):
@@ -96,15 +97,19 @@ def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, sca
         z[prod_term[k]] *= 1.0 / max(v, v_min) if prod_neg[k] else v
     for t in absolute:
         z[t] = abs(z[t])
+    inside = True
     for t in range(first.size):
         z[t] = (z[t] - offset[t]) / scale[t]
-    return z
+        if not (-margin <= z[t] <= 1.0 + margin):
+            inside = False
+    return inside
 
 
-def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, n_nets):  # pragma: no cover
-    """``phi, x, f, y_hat`` of :meth:`NetworkStack.forward`: the splitting functions (eq. 13, written with tanh as
-    :func:`online_lmn.network.validities` does), each leaf's validity as the product along its path (eqs. 7-11),
-    its regressor ``[1, z]`` in the stacked layout, its local output (eq. 2) and the blend (eq. 1)."""
+def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, phi, x, f, y_hat):  # pragma: no cover
+    """``phi, x, f, y_hat`` of :meth:`NetworkStack.forward`, written into those arrays: the splitting functions
+    (eq. 13, written with tanh as :func:`online_lmn.network.validities` does), each leaf's validity as the product
+    along its path (eqs. 7-11), its regressor ``[1, z]`` in the stacked layout, its local output (eq. 2) and the
+    blend (eq. 1)."""
     j = feature.size
     cols = np.empty(2 * j + 1)
     for s in range(j):
@@ -113,10 +118,7 @@ def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, n_net
         cols[j + s] = 1.0 - psi
     cols[2 * j] = 1.0
     m, q = theta.shape
-    phi = np.empty(m)
-    x = np.empty((m, q))
-    f = np.empty(m)
-    y_hat = np.zeros(n_nets)
+    y_hat[:] = 0.0
     n_z = z.size
     for i in range(m):
         v = 1.0
@@ -131,11 +133,10 @@ def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, n_net
             acc += xv * theta[i, s]
         f[i] = acc
         y_hat[leaf_net[i]] += v * acc
-    return phi, x, f, y_hat
 
 
 def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r, trace_max, ar_inv, ar_scale, used,
-        rho, leaf_net, n_nets, lambda_, innovation_, n_updates_):  # pragma: no cover
+        rho, leaf_net, n_nets, lambda_, innovation_, n_updates_, status):  # pragma: no cover
     """:meth:`LeafEstimators.update <online_lmn.leaves.LeafEstimators.update>`: of the active leaves (validity
     ``phi >= threshold``, in a network that may ``learn``), the error of their network's ``measured`` output
     against ``prediction``, the forgetting ``1 - (1 - forgetting) Phi_i``, one RLS step
@@ -143,15 +144,17 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
     result discards its network's update), the stability test of the AR part (orders 1 and 2, the triangle of
     :func:`online_lmn.stability.is_stable`) and the projection of an unstable one
     (:func:`online_lmn.stability.project_posterior`); ``lambda_``, ``innovation_`` and ``n_updates_`` of the
-    updated leaves are written in place.
+    updated leaves are written in place, and so are ``theta`` and ``p`` (a discarded leaf gets its own back).
 
-    Returns the new ``theta`` and ``p`` and per leaf a status: 0 not updated (inactive, or its error not finite),
-    1 updated, 2 updated and projected back to stability, 3 a non-finite result, 4 discarded with its network."""
+    ``status`` receives per leaf: 0 not updated (inactive, or its error not finite), 1 updated, 2 updated and
+    projected back to stability, 3 a non-finite result, 4 discarded with its network. Returns the number of
+    leaves updated (status 1 or 2) and the largest status."""
     m, q = theta.shape
     order = ar_inv.shape[1]
-    th = theta.copy()
-    pn = p.copy()
-    status = np.zeros(m, dtype=np.int8)
+    th, pn = theta, p  # updated in place; the old values of each updated leaf kept until its network is known good
+    th_old = np.empty((m, q))
+    p_old = np.empty((m, q, q))
+    status[:] = 0
     lam_new = np.ones(m)
     err = np.zeros(m)
     bad_net = np.zeros(n_nets, dtype=np.bool_)
@@ -165,11 +168,15 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
         wi = phi[i]
         lam = 1.0 - (1.0 - forgetting) * wi
         lam_new[i], err[i] = lam, e
+        for a in range(q):
+            th_old[i, a] = th[i, a]
+            for b in range(q):
+                p_old[i, a, b] = pn[i, a, b]
         s = 0.0
         for a in range(q):
             acc = 0.0
             for b in range(q):
-                acc += p[i, a, b] * x[i, b]
+                acc += p_old[i, a, b] * x[i, b]
             px[a] = acc
             s += x[i, a] * acc
         g = wi / (wi * s + r[i] * lam)
@@ -177,9 +184,9 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
         inv_lam = 1.0 / lam
         tr = 0.0
         for a in range(q):
-            th[i, a] = theta[i, a] + px[a] * ge
+            th[i, a] = th_old[i, a] + px[a] * ge
             for b in range(q):
-                pn[i, a, b] = (px[a] * px[b] * (-g) + p[i, a, b]) * inv_lam
+                pn[i, a, b] = (px[a] * px[b] * (-g) + p_old[i, a, b]) * inv_lam
             tr += pn[i, a, a]
         if tr > trace_max[i]:
             c = trace_max[i] / tr
@@ -243,6 +250,7 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
         if has2:
             th[i, 2] = t2
         status[i] = 2
+    n_updated, worst = 0, 0
     for i in range(m):
         if status[i] == 0:
             continue
@@ -250,40 +258,44 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
             if status[i] != 3:
                 status[i] = 4
             for a in range(q):
-                th[i, a] = theta[i, a]
+                th[i, a] = th_old[i, a]
                 for b in range(q):
-                    pn[i, a, b] = p[i, a, b]
+                    pn[i, a, b] = p_old[i, a, b]
         else:
             lambda_[i] = lam_new[i]
             innovation_[i] = err[i]
             n_updates_[i] += 1
-    return th, pn, status
+            n_updated += 1
+        worst = max(worst, int(status[i]))
+    return n_updated, worst
 
 
-def excitation(z, mean, var, lam, group, n_groups, threshold, update):  # pragma: no cover
-    """:meth:`ExcitationMonitor.update <online_lmn.excitation.ExcitationMonitor.update>` in place (when
-    ``update``), then :meth:`~online_lmn.excitation.ExcitationMonitor.excited`, signal j counting towards group
-    ``group[j]``."""
+def excitation(z_all, idx, mean, var, lam, group, threshold, update, excited):  # pragma: no cover
+    """:meth:`ExcitationMonitor.update <online_lmn.excitation.ExcitationMonitor.update>` in place with the sample
+    ``z_all[idx]`` (when ``update``), then :meth:`~online_lmn.excitation.ExcitationMonitor.excited` into
+    ``excited`` (per group), signal j counting towards group ``group[j]``."""
     if update:
-        for j in range(z.size):
-            d = z[j] - mean[j]
+        for j in range(idx.size):
+            d = z_all[idx[j]] - mean[j]
             mean[j] = mean[j] + (1.0 - lam) * d
             var[j] = lam * (var[j] + (1.0 - lam) * d * d)
-    total = np.zeros(n_groups)
+    total = np.zeros(excited.size)
     for j in range(var.size):
         total[group[j]] += var[j]
-    return total >= threshold
+    for g in range(excited.size):
+        excited[g] = total[g] >= threshold
 
 
 def _warm_up(k: SimpleNamespace) -> None:
     """Compile (or load from the cache) the kernels for the types the learner passes, so that no tick waits."""
     ip = np.zeros(1, dtype=np.intp)
-    z = k.regressors(np.zeros(2), ip, ip[:0], ip[:0], np.zeros(0, dtype=np.bool_), ip[:0], np.zeros(1), np.ones(1),
-                   1.0)
-    k.forward(z, ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1), dtype=np.intp),
-            np.zeros((1, 1)), ip, 1)
+    z = np.zeros(1)
+    k.regressors(np.zeros(2), ip, ip[:0], ip[:0], np.zeros(0, dtype=np.bool_), ip[:0], np.zeros(1), np.ones(1), 1.0,
+                 z, 0.1)
     one, yes = np.ones(1), np.ones(1, dtype=np.bool_)
-    k.rls(np.zeros((1, 3)), np.eye(3)[None], np.ones((1, 3)), one, one, one, yes, 0.01, 0.995, one, one,
+    k.forward(z, ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1), dtype=np.intp),
+              np.zeros((1, 1)), ip, np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.zeros(1))
+    k.rls(np.zeros((1, 3)), np.eye(3)[None].copy(), np.ones((1, 3)), one, one, one, yes, 0.01, 0.995, one, one,
           np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), one, ip, 1, np.ones(1), np.ones(1),
-          np.zeros(1, np.int64))
-    k.excitation(one, np.ones(1), np.ones(1), 0.995, ip, 1, 1e-4, True)
+          np.zeros(1, np.int64), np.zeros(1, np.int8))
+    k.excitation(one, ip, np.ones(1), np.ones(1), 0.995, ip, 1e-4, True, np.zeros(1, dtype=np.bool_))

@@ -48,7 +48,8 @@ class LeafEstimators:
     ----------
     theta_ : ndarray (m, q)
         Local model parameters, stacked layout (:meth:`NetworkStack.to_stacked
-        <online_lmn.stack.NetworkStack.to_stacked>`), scaled coordinates.
+        <online_lmn.stack.NetworkStack.to_stacked>`), scaled coordinates. The compiled update changes it (and
+        ``P_``) in place, the numpy one replaces it: copy it to keep a snapshot.
     P_ : ndarray (m, q, q)
         Their covariances, in the units of a parameter covariance (:mod:`online_lmn.rls`).
     seed_trace_ : ndarray (m,)
@@ -70,6 +71,7 @@ class LeafEstimators:
         self._kernels = kernels.compiled() if self.compiled else None
         self._none = (False,) * stack.n_nets
         m = stack.n_leaves
+        self._status = np.zeros(m, dtype=np.int8)  # the compiled update's per-leaf outcome (online_lmn.kernels.rls)
         self.lambda_ = np.ones(m)
         self.innovation_ = np.full(m, np.nan)
         self.n_updates_ = np.zeros(m, dtype=np.int64)
@@ -145,18 +147,16 @@ class LeafEstimators:
         """:meth:`update` in one compiled loop (:func:`online_lmn.kernels.rls`)."""
         st = self.stack
         bound = self._trace_bounds(trace_factor)[0]
-        self.theta_, self.P_, status = self._kernels.rls(
+        n_updated, worst = self._kernels.rls(  # theta_ and P_ updated in place
             self.theta_, self.P_, x, np.array(measured, dtype=float), prediction, phi, np.array(learn, dtype=bool),
-            threshold, forgetting, self.r, bound, st.ar_inv_scale, st.ar_scale, st.used, self.rho_max, st.leaf_net,
-            st.n_nets, self.lambda_, self.innovation_, self.n_updates_)
-        status = status.tolist()
-        n_updated = status.count(1)
-        if max(status) <= 1:  # the common case: nothing discarded or projected
+            float(threshold), float(forgetting), self.r, bound, st.ar_inv_scale, st.ar_scale, st.used, self.rho_max,
+            st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_, self._status)
+        if worst <= 1:  # the common case: nothing discarded or projected
             return LeafUpdate(self._none, self._none, n_updated)
-        nets = st.leaf_net.tolist()
+        status, nets = self._status.tolist(), st.leaf_net.tolist()
         rejected = tuple(any(s == 3 for s, k in zip(status, nets) if k == n) for n in range(st.n_nets))
         projected = tuple(any(s == 2 for s, k in zip(status, nets) if k == n) for n in range(st.n_nets))
-        return LeafUpdate(rejected, projected, n_updated + status.count(2), status.count(3), status.count(2))
+        return LeafUpdate(rejected, projected, n_updated, status.count(3), status.count(2))
 
     def trace_bound(self, trace_factor: float) -> np.ndarray:
         """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""

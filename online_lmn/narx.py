@@ -71,6 +71,8 @@ class LagBuffer:
         self.values = np.zeros(shape)
         self.measured = np.zeros(shape, dtype=bool)
         self.filled = 0  #: ticks stored, saturating at max_lag (the history is full when equal)
+        self._complete = 0  # newest stored rows all measured, counted up to max_lag, for the array ``_counted``
+        self._counted = self.measured
 
     def gather(self, spec) -> tuple[np.ndarray, np.ndarray]:
         """Positions (T, K) of every term's K factors in ``values.ravel()`` (padded with the position one past
@@ -101,6 +103,17 @@ class LagBuffer:
         return out, ok
 
     @property
+    def history_measured(self) -> bool:
+        """Every signal of the ``max_lag`` newest stored ticks is a measurement: the lags a next tick reads are
+        (kept as a count by :meth:`store`, recounted when ``measured`` was replaced, e.g. by a loaded state)."""
+        if self._counted is not self.measured:
+            n = 0
+            while n < self.max_lag and self.measured[n].all():
+                n += 1
+            self._complete, self._counted = n, self.measured
+        return self._complete >= self.max_lag
+
+    @property
     def full(self) -> bool:
         """True once ``max_lag`` ticks are stored: every lag of the next tick is known."""
         return self.filled >= self.max_lag
@@ -122,8 +135,14 @@ class LagBuffer:
         self.measured = np.zeros_like(self.measured)
         self.filled = 0
 
-    def store(self, values: np.ndarray, measured: np.ndarray) -> None:
-        """Keep the arrays of an advanced tick (row 0 filled in)."""
+    def store(self, values: np.ndarray, measured: np.ndarray, complete: bool | None = None) -> None:
+        """Keep the arrays of an advanced tick (row 0 filled in); ``complete``: whether every signal of row 0 is a
+        measurement (``measured[0].all()``, found from the array when not given)."""
+        if complete is None:
+            complete = bool(measured[0].all())
+        if self._counted is self.measured:
+            self._complete = min(self._complete + 1, self.max_lag) if complete else 0
+            self._counted = measured
         self.values, self.measured = values, measured
         if self.filled < self.max_lag:
             self.filled += 1

@@ -204,13 +204,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
         values, implausible = self.ticks_.bounded(tick, last, measured)
-        excited = self.excitation_.observe(tick.z[self.ticks_.input_terms] if tick.bad_inputs == 0 else None,
-                                           self.forgetting, self.min_excitation)
+        excited = self.excitation_.observe(tick.z, self.ticks_.input_terms, tick.bad_inputs == 0, self.forgetting,
+                                           self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
         rejected = projected = (False,) * n
         if any(update):
             rejected, projected = self._learn(tick, measured, update)
-        self.validity_ = tick.phi
+        self.validity_ = tick.phi.copy()  # (compiled, the tick's arrays are the stack's, reused next tick)
         c["estimates"] += 1
         c["unexcited"] += excited.count(False)
         c["implausible"] += implausible.count(True)

@@ -117,6 +117,11 @@ class NetworkStack:
             t = self.tree
             self._kernel_tree = (t.feature.astype(np.intp), t.center, t.steepness, t.paths.astype(np.intp))
             self._kernels = kernels.compiled()
+            # the compiled calls write into these (the arrays a tick holds; allocating them per call costs more
+            # than the arithmetic at these sizes)
+            self._z = np.empty(self._first.size)
+            self._out = (np.empty(self.n_leaves), np.empty((self.n_leaves, self.q)), np.empty(self.n_leaves),
+                         np.empty(self.n_nets))
 
     def to_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
         """Network k's parameters (M, p + 1), natural order, in the stacked layout (M, q)."""
@@ -147,11 +152,13 @@ class NetworkStack:
         out[:, nat[:, None], nat[None, :]] = p[:, used[:, None], used[None, :]]
         return out
 
-    def regressors(self, flat_values: np.ndarray) -> np.ndarray:
+    def regressors(self, flat_values: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
         """Every network's scaled regressors ``z_all`` (the same values as :meth:`scaled`, without the check of
-        which are measurements: the tick's common case)."""
+        which are measurements: the tick's common case), and whether all lie inside the training range widened by
+        ``margin`` (``-margin <= z <= 1 + margin``). Compiled, ``z_all`` is the stack's own array, overwritten by
+        the next call."""
         if self.compiled:
-            return self._kernels.regressors(flat_values, *self._kernel_regressors)
+            return self._z, self._kernels.regressors(flat_values, *self._kernel_regressors, self._z, float(margin))
         u = flat_values[self._first]
         for i, factors in self._products:
             for q, pw in factors:
@@ -159,7 +166,8 @@ class NetworkStack:
                 u[i] *= v if pw > 0 else 1.0 / max(v, V_MIN)
         if self._absolute.size:
             u[self._absolute] = np.abs(u[self._absolute])
-        return (u - self.offset) / self.scale
+        z = (u - self.offset) / self.scale
+        return z, bool(z.min() >= -margin and z.max() <= 1 + margin)
 
     def scaled(self, flat_values: np.ndarray, flat_measured: np.ndarray):
         """Every network's scaled regressors ``z_all`` from the flattened lag buffer (:meth:`LagBuffer.terms
@@ -170,9 +178,11 @@ class NetworkStack:
 
     def forward(self, z: np.ndarray, theta: np.ndarray):
         """Validities (eqs. 7-11, 13), regressors ``x = [1, z]`` and local outputs (eq. 2) of every leaf, and every
-        network's output (eq. 1): ``phi (m,), x (m, q), f (m,), y_hat (n_nets,)``."""
+        network's output (eq. 1): ``phi (m,), x (m, q), f (m,), y_hat (n_nets,)``. Compiled, they are the stack's
+        own arrays, overwritten by the next call."""
         if self.compiled:
-            return self._kernels.forward(z, *self._kernel_tree, self.leaf_x, theta, self.leaf_net, self.n_nets)
+            self._kernels.forward(z, *self._kernel_tree, self.leaf_x, theta, self.leaf_net, *self._out)
+            return self._out
         xfull = self._xfull.copy()
         xfull[1:-1] = z
         x = xfull[self.leaf_x]

@@ -44,7 +44,8 @@ def as_float(v) -> float:
 
 
 class Tick(NamedTuple):
-    """What one tick computed before anything is stored."""
+    """What one tick computed before anything is stored. With the compiled kernels, ``z``, ``phi``, ``x``, ``f``
+    and ``y_hat`` are the stack's own arrays, valid until the next estimate: copy what is kept longer."""
 
     values: np.ndarray  # the advanced lag history, row 0 this tick
     measured: np.ndarray
@@ -112,8 +113,9 @@ class TickEstimator:
         if not self.lags.full:
             return Tick(values, measured, bad)
         st = self.stack
-        if bad == 0 and same_measured and measured[1:].all():  # the common case
-            z, stand_in = st.regressors(values.ravel()), None
+        inside = False
+        if bad == 0 and same_measured and self.lags.history_measured:  # the common case
+            (z, inside), stand_in = st.regressors(values.ravel(), margin), None
         else:
             z, stand_in = st.scaled(values.ravel(), measured.ravel())
         phi, x, f, y_hat = st.forward(z, theta)
@@ -124,7 +126,7 @@ class TickEstimator:
                         values[0, col] = saturate(float(y_hat[k]), *self.bounds[k])[0]
                 z, stand_in = st.scaled(values.ravel(), measured.ravel())
                 phi, x, f, y_hat = st.forward(z, theta)
-        if stand_in is None and z.min() >= -margin and z.max() <= 1 + margin:
+        if inside:  # (only ever found in the common case, where every regressor is a measurement)
             none = (False,) * st.n_nets
             return Tick(values, measured, bad, z, phi, x, f, y_hat, none, none, none)
         if stand_in is None:
@@ -172,7 +174,7 @@ class TickEstimator:
             tick.values[0, col] = v if math.isfinite(v) else tick.values[1, col]
             tick.measured[0, col] = ok
             complete = complete and ok
-        self.lags.store(tick.values, tick.measured)
+        self.lags.store(tick.values, tick.measured, complete)
         if complete:  # every signal measured at this tick (the common case)
             return tick.values[0].copy()
         return np.where(tick.measured[0], tick.values[0], last_valid)

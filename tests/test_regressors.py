@@ -134,3 +134,26 @@ def test_presets_follow_the_driven_axle():
     assert "slip_fl" not in signals_used(preset("extended", "rwd"))
     with pytest.raises(ConfigurationError, match="drive"):
         preset("extended", "4wd")
+
+
+def test_lag_buffer_knows_when_its_history_is_all_measured(rng):
+    """history_measured (kept as a count by store, the tick's shortcut to its common case) always equals the
+    newest max_lag stored rows being all measured: through gaps, a state loaded over it, and a clear."""
+    from online_lmn.narx import LagBuffer
+    buf = LagBuffer(("a", "b", "c"), 3)
+    for k in range(200):
+        values, measured = buf.advanced()
+        values[0] = rng.normal(size=3)
+        measured[0] = rng.random(3) > 0.03  # a gap in about one row in eleven
+        buf.store(values, measured, bool(measured[0].all()) if k % 2 else None)
+        assert buf.history_measured == bool(buf.measured[:3].all()), k
+        if k == 100:  # a loaded state replaces the arrays
+            buf.measured = np.ones_like(buf.measured)
+            buf.measured[2, 1] = False
+            assert not buf.history_measured
+            buf.measured[2, 1] = True
+            buf.measured = buf.measured.copy()
+            assert buf.history_measured
+        if k == 150:
+            buf.clear()
+            assert not buf.history_measured
