@@ -27,7 +27,8 @@ Targets (issue 7), checked on the ``LMN-sim`` (extended, trained for free run) r
   fitted on. The same bound from the test part's largest alone is printed beside it: stricter, and out of any
   estimator's reach by construction, since what the test part will reach is not known at the fit (the envelope of
   ay and the yaw rate is 1.5 x the training part's largest |value|, which can exceed the test part's);
-- ay and yaw_rate RMSE <= 0.5 x the single-track model's on drives where the tyres saturate (max |ay| >= 0.8 mu g),
+- ay and yaw_rate RMSE <= 0.5 x the single-track model's on drives where the tyres saturate (|ay| >= 0.8 mu g on
+  some row, with that row's friction: :func:`tyres_saturate`),
   <= 1.0 x on every other drive, and <= 3 sigma on default-like driving (scenario ``default``).
 
 The targets score against the measurements, as a user can. A simulated drive also knows its noise-free outputs
@@ -85,13 +86,23 @@ def sigma_estimate(y: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
+def tyres_saturate(df: pd.DataFrame, share: float = 0.8) -> bool:
+    """The tyres saturate on the drive: on some row ``|ay| >= share mu g``, with the road's friction of that row
+    (a simulated drive's ``mu``; 1 on a real log, which does not know it). Against the drive's lowest friction
+    instead, a drive whose road turns wet half-way counted as saturating from its dry part's ordinary turns: 34 of
+    the 40 ``drift`` check drives, whose driver keeps within 80 % of the grip, where 9 reach 0.8 of it (none of the
+    rear-wheel-drive car's: 0.67 in the median drive)."""
+    mu = df["mu"].to_numpy(float) if "mu" in df else 1.0
+    return bool(np.max(np.abs(df["ay"].to_numpy(float)) / (9.81 * mu)) >= share)
+
+
 def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, fit: dict | None = None,
              truth: dict | None = None) -> list[dict]:
     """Every method on one drive; one row per output and method (``fit``: more VehicleIdentifier settings of
     both LMNs). ``truth``: output -> the drive's noise-free values, known on a simulated drive: each estimate is
     then also scored against them (``vs_rmse_true``), on the same rows."""
     train, test = split_train_test(df)
-    saturating = float(np.abs(df["ay"]).max()) >= 0.8 * 9.81 * float(df["mu"].min() if "mu" in df else 1.0)
+    saturating = tyres_saturate(df)
     rows = []
     for method in METHODS:
         model = _model(method, drive, fit)
