@@ -104,8 +104,9 @@ class LagBuffer:
 
     @property
     def history_measured(self) -> bool:
-        """Every signal of the ``max_lag`` newest stored ticks is a measurement: the lags a next tick reads are
-        (kept as a count by :meth:`store`, recounted when ``measured`` was replaced, e.g. by a loaded state)."""
+        """Every signal of the ``max_lag`` newest stored ticks, the lags the next tick reads, is a measurement.
+        Kept as a count by :meth:`store`; recounted when ``measured`` was replaced (a loaded state, :meth:`clear`),
+        which is never written in place."""
         if self._counted is not self.measured:
             n = 0
             while n < self.max_lag and self.measured[n].all():
