@@ -115,7 +115,7 @@ class LeafEstimators:
             e = np.where(active, e, 0.0)
         w = phi * active
         lam = 1.0 - (1.0 - forgetting) * w  # leaf_forgetting; 1 for inactive leaves
-        theta, p, finite = rls_step(self.theta_, self.P_, x, e, w, lam, self.r, self._trace_bounds(trace_factor)[1])
+        theta, p, finite = rls_step(self.theta_, self.P_, x, e, w, lam, self.r, self.trace_bound(trace_factor))
         rejected = projected = self._none
         keep, n_bad, n_proj = active, 0, 0
         if finite is not None:  # one leaf with a non-finite result discards its network's whole update
@@ -146,7 +146,7 @@ class LeafEstimators:
                          prediction) -> LeafUpdate:
         """:meth:`update` in one compiled loop (:func:`online_lmn.kernels.rls`)."""
         st = self.stack
-        bound = self._trace_bounds(trace_factor)[0]
+        bound = self.trace_bound(trace_factor)
         n_updated, worst = self._kernels.rls(  # theta_ and P_ updated in place
             self.theta_, self.P_, x, np.array(measured, dtype=float), prediction, phi, np.array(learn, dtype=bool),
             float(threshold), float(forgetting), self.r, bound, st.ar_inv_scale, st.ar_scale, st.used, self.rho_max,
@@ -160,12 +160,8 @@ class LeafEstimators:
 
     def trace_bound(self, trace_factor: float) -> np.ndarray:
         """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""
-        return self._trace_bounds(trace_factor)[0]
-
-    def _trace_bounds(self, trace_factor: float) -> tuple[np.ndarray, list]:
         if self._bound[0] != trace_factor or self._bound[1] is not self.seed_trace_:
-            bound = trace_factor * self.seed_trace_
-            self._bound = (trace_factor, self.seed_trace_, (bound, bound.tolist()))
+            self._bound = (trace_factor, self.seed_trace_, trace_factor * self.seed_trace_)
         return self._bound[2]
 
     def parameters(self, k: int) -> np.ndarray:

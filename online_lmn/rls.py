@@ -27,7 +27,7 @@ Anti-windup:
 
 Every function works on a batch of leaves (leading axis) and returns new arrays; nothing here does I/O.
 :func:`rls_step` is the whole step the online learner takes (update, trace bound, the finite check);
-:func:`rls_update` is its core recursion.
+:func:`rls_update` is its core recursion (:func:`online_lmn.kernels.rls` computes the same, as compiled loops).
 """
 
 from __future__ import annotations
@@ -48,6 +48,11 @@ def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, p
                lam_i: np.ndarray, r: np.ndarray | float = 1.0):
     """One local weighted RLS step for a batch of leaves.
 
+    The gain is written ``gamma_i = Phi_i P_i x / (Phi_i x' P_i x + r lambda_i)`` (``P x / (x' P x + r lambda /
+    Phi)`` multiplied through by Phi_i), which is 0 for a leaf with no weight: its theta gains ``0 * e`` and its P
+    loses ``0 * (P x)(P x)'`` and is divided by its lambda_i = 1, so both come out bit for bit (cheaper than
+    gathering the leaves that learn and scattering them back).
+
     Parameters
     ----------
     theta : ndarray, shape (m, q)
@@ -56,9 +61,10 @@ def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, p
     x : ndarray, shape (m, q)
         Each leaf's regressor (intercept first).
     e : ndarray, shape (m,)
-        Error driving the update: local ``y - x' theta_i`` or global ``y - y_hat``.
+        Error driving the update: local ``y - x' theta_i`` or global ``y - y_hat`` (any finite value where
+        ``phi_i = 0``).
     phi : ndarray, shape (m,)
-        Validities, > 0.
+        Validities, >= 0 (0: the leaf does not learn).
     lam_i : ndarray, shape (m,)
         Forgetting factors in (0, 1].
     r : float or ndarray, shape (m,)
@@ -68,39 +74,31 @@ def rls_update(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, p
     -------
     theta, p, gamma : new arrays (the inputs are not modified)
     """
-    px = (p @ x[:, :, None])[:, :, 0]  # P x, (m, q)
-    denom = (x * px).sum(axis=1) + r * lam_i / phi  # x' P x + r lambda / Phi
-    gamma = px / denom[:, None]
+    px = np.matmul(p, x[:, :, None])[:, :, 0]  # P x, (m, q)
+    g = phi / (phi * (x * px).sum(axis=1) + r * lam_i)  # gamma_i = g_i P_i x
+    gamma = px * g[:, None]
     theta = theta + gamma * e[:, None]
-    # (I - gamma x') P = P - (P x)(P x)' / denom since P is symmetric: each entry of the outer product is the
-    # product of the same two numbers, so the result is exactly symmetric in floating point; then the forgetting
+    # (I - gamma x') P = P - g (P x)(P x)' since P is symmetric: each entry of the outer product is the product of
+    # the same two numbers, so the result is exactly symmetric in floating point; then the forgetting
     p_new = px[:, :, None] * px[:, None, :]
-    p_new *= (-1.0 / denom)[:, None, None]
+    p_new *= (-g)[:, None, None]
     p_new += p
     p_new *= (1.0 / lam_i)[:, None, None]
     return theta, p_new, gamma
 
 
 def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, phi: np.ndarray, lam_i: np.ndarray,
-             r: np.ndarray, trace_max: list):
+             r: np.ndarray, trace_max: np.ndarray):
     """One whole step of local weighted RLS for a batch of leaves, of which those with ``phi_i = 0`` stay exactly
-    as they are: the update, the trace bound and the finite check, in a fixed handful of vector operations.
-
-    The gain is written ``gamma_i = Phi_i P_i x / (Phi_i x' P_i x + r lambda_i)`` (:func:`rls_update`'s, multiplied
-    through by Phi_i), which is 0 for a leaf with no weight: its theta gains ``0 * e`` and its P loses ``0 * (P x)
-    (P x)'`` and is divided by its lambda_i = 1, so both come out bit for bit (cheaper than gathering the updated
-    leaves and scattering them back).
+    as they are: :func:`rls_update`, the trace bound (:func:`bound_trace`, on the leaves that learn) and the finite
+    check.
 
     Parameters
     ----------
-    theta, p, x, lam_i, r
+    theta, p, x, e, phi, lam_i, r
         As :func:`rls_update` (``r`` per leaf).
-    e : ndarray, shape (m,)
-        The finite error driving each leaf (any finite value where ``phi_i = 0``).
-    phi : ndarray, shape (m,)
-        Validities, 0 for a leaf that is not to learn.
-    trace_max : list of float, length m
-        Trace bound of each P (:func:`bound_trace`).
+    trace_max : ndarray, shape (m,)
+        Trace bound of each P.
 
     Returns
     -------
@@ -109,21 +107,8 @@ def rls_step(theta: np.ndarray, p: np.ndarray, x: np.ndarray, e: np.ndarray, phi
         None when the whole result is finite (the common case); otherwise which leaves' results are: a caller
         must not keep the others, so that no NaN or inf can ever enter the model.
     """
-    px = np.matmul(p, x[:, :, None])[:, :, 0]  # P x, (m, q)
-    g = phi / (phi * (x * px).sum(axis=1) + r * lam_i)  # gamma_i = g_i P_i x
-    theta = theta + px * (g * e)[:, None]
-    # (I - gamma x') P = P - g (P x)(P x)' since P is symmetric: each entry of the outer product is the product of
-    # the same two numbers, so the result is exactly symmetric in floating point; then the forgetting
-    p_new = px[:, :, None] * px[:, None, :]
-    p_new *= (-g)[:, None, None]
-    p_new += p
-    p_new *= (1.0 / lam_i)[:, None, None]
-    # bound_trace on the leaves that learned, with the trace at hand (per-leaf scalars as Python floats: there are
-    # few leaves, and at this size a list is cheaper than a numpy call)
-    over = [b / t if t > b and w > 0.0 else 1.0
-            for t, b, w in zip(np.einsum("mii->m", p_new).tolist(), trace_max, phi.tolist())]
-    if any(s < 1.0 for s in over):
-        p_new *= np.array(over)[:, None, None]
+    theta, p_new, _ = rls_update(theta, p, x, e, phi, lam_i, r)
+    p_new = bound_trace(p_new, np.where(phi > 0.0, trace_max, np.inf))
     if math.isfinite(theta.sum() + p_new.sum()):
         return theta, p_new, None
     return theta, p_new, np.isfinite(theta).all(axis=1) & np.isfinite(p_new).all(axis=(1, 2))

@@ -7,7 +7,7 @@ import pytest
 import online_lmn
 from online_lmn import Flags, ModelFileError, OnlineIdentifier
 from online_lmn.narx import term_value
-from online_lmn.rls import bound_trace, leaf_forgetting, rls_update, seed_covariance
+from online_lmn.rls import bound_trace, leaf_forgetting, rls_step, rls_update, seed_covariance
 from online_lmn.wls import weighted_least_squares
 
 
@@ -48,6 +48,21 @@ def test_rls_step_equals_filterpy_kalman_filter(rng):
         np.testing.assert_allclose(theta, kf.x.ravel(), rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(p, kf.P, rtol=1e-9, atol=1e-9 * np.abs(kf.P).max())
     assert np.linalg.norm(theta - true) < 0.1  # and it identified the parameters
+
+
+def test_a_leaf_without_weight_comes_out_of_the_step_bit_for_bit(rng):
+    """rls_step (the learner's numpy path): a leaf at phi = 0 keeps its theta and P exactly, its P is not scaled to
+    the trace bound even when over it, and the leaf with weight is updated and bounded."""
+    theta = rng.normal(size=(2, 4))
+    p = np.stack([random_spd(rng, 4) for _ in range(2)])
+    x = rng.normal(size=(2, 4))
+    tr = np.einsum("mii->m", p)
+    t_new, p_new, finite = rls_step(theta, p, x, np.array([0.7, -0.3]), np.array([0.0, 0.8]), np.array([1.0, 0.99]),
+                                    np.array([0.1, 0.1]), 0.5 * tr)
+    assert finite is None
+    assert np.array_equal(t_new[0], theta[0]) and np.array_equal(p_new[0], p[0])
+    assert not np.array_equal(t_new[1], theta[1])
+    assert np.isclose(np.trace(p_new[1]), 0.5 * tr[1]) and np.array_equal(p_new[1], p_new[1].T)
 
 
 def test_online_rls_equals_batch_weighted_least_squares(rng):
