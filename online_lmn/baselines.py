@@ -10,6 +10,9 @@
   network need not reproduce the persistence part).
 - :class:`SingleTrack` (:mod:`online_lmn.singletrack`): the linear bicycle model fitted by output error, the
   physical model a vehicle-dynamics engineer would use for ay and yaw rate.
+- :class:`SingleTrackEKF` (:mod:`online_lmn.singletrack_ekf`): the same model online, an extended Kalman filter
+  that tracks a stiffness factor and a steering gain (as openpilot's paramsd does) and, with one output's sensor
+  out, estimates it from the other.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ from .params import Hyperparameters, Interval, Options
 from .regressors import DRIVES, max_lag, resolve_regressors, signals_used
 from .schema import validate_drive
 from .singletrack import SingleTrack
+from .singletrack_ekf import SingleTrackEKF
 
-__all__ = ["linear_arx", "MLPIdentifier", "SingleTrack"]
+__all__ = ["linear_arx", "MLPIdentifier", "SingleTrack", "SingleTrackEKF"]
 
 
 def linear_arx(regressors="paper", drive: str = "fwd") -> VehicleIdentifier:

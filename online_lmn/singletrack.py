@@ -36,7 +36,7 @@ from .params import Hyperparameters
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
 
-__all__ = ["SingleTrack", "PARAMETERS", "expm_batch"]
+__all__ = ["SingleTrack", "PARAMETERS", "expm_batch", "continuous_matrices", "lateral_acceleration"]
 
 FORMAT = "online_lmn.SingleTrack"
 VERSION = 1
@@ -63,19 +63,32 @@ def expm_batch(m: np.ndarray) -> np.ndarray:
     return out
 
 
-def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: float):
-    """ay and r of a free run; ``p`` = (cf, cr, a, b, kappa, g)."""
+def continuous_matrices(p, vx: np.ndarray) -> np.ndarray:
+    """``d[vy, r, delta]/dt`` with delta held, one (3, 3) matrix per speed in ``vx`` (floored at :data:`V_MIN`);
+    ``p`` = (cf, cr, a, b, kappa, g)."""
     cf, cr, a, b, kappa, g = (float(v) for v in p)
-    v = np.maximum(vx, V_MIN)
-    n = len(v)
-    big = np.zeros((n, 3, 3))  # d[vy, r, delta]/dt, delta held
+    v = np.maximum(np.asarray(vx, float), V_MIN)
+    big = np.zeros((len(v), 3, 3))
     big[:, 0, 0] = -(cf + cr) / v
     big[:, 0, 1] = -(a * cf - b * cr) / v - v
     big[:, 0, 2] = cf * g
     big[:, 1, 0] = -kappa * (a * cf - b * cr) / v
     big[:, 1, 1] = -kappa * (a * a * cf + b * b * cr) / v
     big[:, 1, 2] = kappa * a * cf * g
-    e = expm_batch(big * ts)
+    return big
+
+
+def lateral_acceleration(p, vy, r, vx, steer):
+    """``ay = cf alpha_f + cr alpha_r`` (what an accelerometer reads) of states ``vy, r`` at inputs ``vx, steer``."""
+    cf, cr, a, b, _, g = (float(v) for v in p)
+    v = np.maximum(vx, V_MIN)
+    return cf * (g * steer - (vy + a * r) / v) - cr * (vy - b * r) / v
+
+
+def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: float):
+    """ay and r of a free run; ``p`` = (cf, cr, a, b, kappa, g)."""
+    n = len(vx)
+    e = expm_batch(continuous_matrices(p, vx) * ts)
     a11, a12, a21, a22 = (e[:, i, j].tolist() for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
     b1, b2 = e[:, 0, 2].tolist(), e[:, 1, 2].tolist()
     d = steer.tolist()
@@ -84,14 +97,31 @@ def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: f
     for k in range(n):
         vy[k], r[k] = vy_k, r_k
         vy_k, r_k = (a11[k] * vy_k + a12[k] * r_k + b1[k] * d[k], a21[k] * vy_k + a22[k] * r_k + b2[k] * d[k])
-    ay = cf * (g * steer - (vy + a * r) / v) - cr * (vy - b * r) / v
-    return ay, r
+    return lateral_acceleration(p, vy, r, vx, steer), r
+
+
+class FreeRunScores:
+    """``score`` of a single-track model (offline or its filter): ay and yaw_rate of ``predict(df, mode)`` against
+    the measurements, from row ``warmup`` on."""
+
+    warmup: int
+
+    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, return_predictions: bool = False):
+        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later; with
+        ``return_predictions`` also the run that was scored: ``(scores, predictions)``."""
+        df = validate_drive(df, min_rows=self.warmup + MIN_SCORED_ROWS, source="data", columns=COLUMNS,
+                            needed_for=f"{self.warmup} of warm-up and {MIN_SCORED_ROWS} to score")
+        pred = self.predict(df, mode)
+        rows = slice(self.warmup, None)
+        scores = score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
+                               {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
+        return (scores, pred) if return_predictions else scores
 
 
 _RES_MAX = 1e6  # largest normalised residual of a trial step (a sane fit's are of order 1)
 
 
-class SingleTrack(Hyperparameters, JSONFile):
+class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
     """Linear single-track model fitted by output error (see the module docstring).
 
     Parameters
@@ -168,17 +198,6 @@ class SingleTrack(Hyperparameters, JSONFile):
         ay, r = _simulate(np.array([self.params_[k] for k in PARAMETERS]), df["vx"].to_numpy(float),
                           df["steer"].to_numpy(float), r0, SAMPLE_PERIOD)
         return pd.DataFrame({"t": df["t"].to_numpy(), "ay": ay, "yaw_rate": r})
-
-    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, return_predictions: bool = False):
-        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later; with
-        ``return_predictions`` also the run that was scored: ``(scores, predictions)``."""
-        df = validate_drive(df, min_rows=self.warmup + MIN_SCORED_ROWS, source="data", columns=COLUMNS,
-                            needed_for=f"{self.warmup} of warm-up and {MIN_SCORED_ROWS} to score")
-        pred = self.predict(df, mode)
-        rows = slice(self.warmup, None)
-        scores = score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
-                               {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
-        return (scores, pred) if return_predictions else scores
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:

@@ -1,0 +1,340 @@
+"""The single-track model online: an extended Kalman filter that tracks cornering stiffness and steering gain.
+
+The offline :class:`~online_lmn.singletrack.SingleTrack` is fitted once and then runs free. A car's tyres, load
+and road change (a wet road halves the grip and, with it, the cornering stiffness), so a vehicle-dynamics engineer
+would run the same model in a filter that keeps re-estimating the parameters that change, as openpilot's
+``paramsd`` does with its stiffness factor and steering ratio. This is that filter, the online baseline beside the
+LMN's validity-weighted RLS.
+
+State ``x = [vy, r, ln s, ln g]``:
+
+- ``vy, r``: lateral velocity (m/s) and yaw rate (rad/s) of the single-track model (ISO 8855);
+- ``s``: one stiffness factor on both axles, ``cf = s cf0``, ``cr = s cr0`` (friction and tyre wear scale both);
+- ``g``: a steering-gain factor, ``g = g g0`` (steering ratio, angle-sensor scale);
+
+where ``cf0, cr0, g0`` (and ``a, b, kappa``, kept) are the offline fit's. The factors are random walks, estimated
+in logarithms so that they stay positive; they are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` (a clamp is
+counted).
+
+Prediction (from tick k-1 to k, steer and vx held): the exact zero-order-hold discretisation of the model
+(:func:`~online_lmn.singletrack.continuous_matrices`, the matrix exponential of the input-augmented 3x3 system, as
+the offline model integrates). Its Jacobian: ``Phi`` for ``vy, r``; for ``ln g`` the input term itself (the input
+column is linear in g); for ``ln s`` a forward difference (one more exponential, batched with the first).
+
+Measurements, whichever are there at tick k: ``ay = s cf0 alpha_f + s cr0 alpha_r`` (its Jacobian analytic, and
+``d ay / d ln s = ay``) and ``yaw_rate = r``. A missing value (NaN, an absent column, a sensor out) is simply not
+used: with the yaw-rate sensor out the filter runs on ay, and its yaw rate is a virtual sensor that uses the same
+signals as the LMN's (steer, vx and the other output), which is how it is scored (``mode="virtual-sensor"``).
+
+Noise: the measurement noise assumed per output is the offline model's own output error on its training drive
+(sensor noise plus what a linear model misses), unless given. The process noise (``q_*``, per tick) was chosen on
+development drives (seeds 1000-1002 of both simulated cars' ``drift``, ``limit`` and ``default`` scenarios, never
+the bench's check drives): with a first guess (``q_vy`` 0.05, ``q_r`` 0.005, ``q_gain`` 0.002) the virtual sensors
+were 0.84 of the offline model's RMSE in the geometric mean, with these 0.56. A yaw-rate noise well above the
+sensor's lets the filter correct r from ay; a steering gain that moves quickly (0.05 per tick) soaks up most of
+what the linear tyres miss, so read ``steer_gain`` as an effective gain, not as the steering ratio alone. The
+filter is filterpy's
+:class:`~filterpy.kalman.ExtendedKalmanFilter`, with the prediction above in place of its linear one. Nothing here
+does I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from .exceptions import ConfigurationError, ModelFileError, NotFittedError
+from .params import Hyperparameters, Interval
+from .persistence import JSONFile
+from .schema import SAMPLE_PERIOD, validate_drive
+from .singletrack import (COLUMNS, OUTPUTS, PARAMETERS, FreeRunScores, SingleTrack, continuous_matrices,
+                          expm_batch, lateral_acceleration)
+
+__all__ = ["SingleTrackEKF", "FACTOR_LIMIT"]
+
+FORMAT = "online_lmn.SingleTrackEKF"
+VERSION = 1
+FACTOR_LIMIT = 4.0
+"""The stiffness and steering-gain factors are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` of the offline
+fit's values."""
+_EPS = 1e-6  # relative step of the stiffness factor's forward difference
+MODES = ("virtual-sensor", "simulation")
+
+
+def _value(sample: dict, key: str) -> float:
+    """``sample[key]`` as a float; NaN where it is missing, None or not a number (a sensor out)."""
+    try:
+        return float(sample.get(key, math.nan))
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _filter(dim_x: int = 4):
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    class _ZOHFilter(ExtendedKalmanFilter):
+        """filterpy's EKF with the exact discretisation as its prediction: ``predict_x`` sets ``F`` too."""
+
+        step = None  # set to the prediction function, (x, u) -> (x_next, F)
+
+        def predict_x(self, u=0):
+            self.x, self.F = self.step(self.x, u)
+
+    return _ZOHFilter(dim_x=dim_x, dim_z=2)
+
+
+class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
+    """Extended Kalman filter on the linear single-track model, tracking its stiffness and steering gain (see the
+    module docstring).
+
+    Parameters
+    ----------
+    q_vy, q_r : float
+        Process noise of the lateral velocity (m/s) and yaw rate (rad/s) per tick: what the linear model misses.
+    q_stiffness, q_gain : float
+        Random-walk std of ``ln s`` and ``ln g`` per tick (0 freezes a factor at its start).
+    r_ay, r_yaw : float, optional
+        Measurement noise std of ay (m/s^2) and yaw rate (rad/s); default the offline model's output error on the
+        training drive.
+    p_factor : float
+        Initial std of ``ln s`` and ``ln g`` (how far the offline values may be off at the start).
+    warmup : int
+        Rows at the start left out of scores; in ``virtual-sensor`` mode the output's sensor is blanked after them.
+    single_track : dict, optional
+        Options of the offline :class:`~online_lmn.singletrack.SingleTrack` that :meth:`fit` fits first.
+
+    Examples
+    --------
+    >>> import online_lmn
+    >>> from online_lmn.baselines import SingleTrackEKF
+    >>> df = online_lmn.load_default_dataset()
+    >>> ekf = SingleTrackEKF().fit(df.iloc[:1750])
+    >>> out = ekf.step({"steer": 0.01, "vx": 20.0, "ay": 0.5})   # the yaw-rate sensor is out this tick
+    >>> sorted(out)
+    ['ay', 'steer_gain', 'stiffness', 'yaw_rate']
+    """
+
+    outputs = list(OUTPUTS)
+    FILE_FORMAT, FILE_READS = FORMAT, (VERSION,)
+    _parameter_constraints = {"q_vy": Interval(0, None), "q_r": Interval(0, None), "q_stiffness": Interval(0, None),
+                              "q_gain": Interval(0, None), "p_factor": Interval(0, None)}
+
+    def __init__(self, *, q_vy: float = 0.01, q_r: float = 0.05, q_stiffness: float = 0.005,
+                 q_gain: float = 0.05, r_ay: float | None = None, r_yaw: float | None = None,
+                 p_factor: float = 0.1, warmup: int = 2, single_track: dict | None = None):
+        self.q_vy = q_vy
+        self.q_r = q_r
+        self.q_stiffness = q_stiffness
+        self.q_gain = q_gain
+        self.r_ay = r_ay
+        self.r_yaw = r_yaw
+        self.p_factor = p_factor
+        self.warmup = warmup
+        self.single_track = single_track
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, df: pd.DataFrame) -> "SingleTrackEKF":
+        """Fit the offline single-track model on a drive (columns ``t, steer, vx, ay, yaw_rate``) and start the
+        filter from it (:meth:`seed`)."""
+        return self.seed(SingleTrack(**(self.single_track or {})).fit(df), df)
+
+    def seed(self, model: SingleTrack, df: pd.DataFrame | None = None) -> "SingleTrackEKF":
+        """Start from a fitted :class:`SingleTrack`; the measurement noise not given is its output error on
+        ``df`` (required then)."""
+        self._validate_params()
+        if not hasattr(model, "params_"):
+            raise NotFittedError("seed needs a fitted SingleTrack: call its fit(df) first")
+        noise = {"ay": self.r_ay, "yaw_rate": self.r_yaw}
+        if any(v is None for v in noise.values()):
+            if df is None:
+                raise ConfigurationError("give r_ay and r_yaw, or a drive to take them from the model's output error")
+            s = model.score(df, "simulation")
+            noise = {o: float(v) if v is not None else s[o]["rmse"] for o, v in noise.items()}
+        if not all(math.isfinite(v) and v > 0 for v in noise.values()):
+            raise ConfigurationError(f"measurement noise must be positive and finite, got {noise}")
+        self.params_ = dict(model.params_)
+        self.noise_ = noise
+        self.reset()
+        return self
+
+    def _check_fitted(self):
+        if not hasattr(self, "params_"):
+            raise NotFittedError("this SingleTrackEKF is not fitted yet: call fit(df), seed(model) or load(path)")
+
+    # ------------------------------------------------------------------ the filter
+    def reset(self, yaw_rate: float = 0.0) -> None:
+        """Back to the offline model: ``vy = 0``, ``r = yaw_rate``, both factors 1, the initial covariance."""
+        self._check_fitted()
+        self._validate_params()
+        kf = _filter()
+        kf.step = self._predict
+        kf.x = np.array([[0.0], [float(yaw_rate)], [0.0], [0.0]])
+        kf.P = np.diag([1.0, 0.1, self.p_factor ** 2, self.p_factor ** 2])
+        kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, self.q_stiffness ** 2, self.q_gain ** 2])
+        self._kf = kf
+        self._held = None  # (vx, steer) of the last good tick: the input held until the next
+        self.counts_ = {"ticks": 0, "bad_inputs": 0, "clamped": 0, "resets": 0}
+
+    def _p(self, ln_s: float, ln_g: float) -> list:
+        p = [self.params_[k] for k in PARAMETERS]
+        s, g = math.exp(ln_s), math.exp(ln_g)
+        return [p[0] * s, p[1] * s, p[2], p[3], p[4], p[5] * g]
+
+    def _predict(self, x: np.ndarray, u) -> tuple[np.ndarray, np.ndarray]:
+        vx, steer = u
+        ln_s, ln_g = float(x[2, 0]), float(x[3, 0])
+        mats = np.concatenate((continuous_matrices(self._p(ln_s, ln_g), [vx]),
+                               continuous_matrices(self._p(ln_s + math.log1p(_EPS), ln_g), [vx])))
+        e = expm_batch(mats * SAMPLE_PERIOD)
+        xy = x[:2, 0]
+        nxt = e[0, :2, :2] @ xy + e[0, :2, 2] * steer
+        d_s = (e[1, :2, :2] @ xy + e[1, :2, 2] * steer - nxt) / math.log1p(_EPS)
+        jac = np.eye(4)
+        jac[:2, :2] = e[0, :2, :2]
+        jac[:2, 2] = d_s
+        jac[:2, 3] = e[0, :2, 2] * steer
+        return np.array([[nxt[0]], [nxt[1]], [ln_s], [ln_g]]), jac
+
+    def _ay(self, x: np.ndarray, vx: float, steer: float) -> tuple[float, np.ndarray]:
+        vy, r, ln_s, ln_g = (float(v) for v in x[:, 0])
+        p = self._p(ln_s, ln_g)
+        v = max(vx, 1.0)
+        ay = float(lateral_acceleration(p, vy, r, vx, steer))
+        cf, cr, a, b, _, g = p
+        return ay, np.array([-(cf + cr) / v, (b * cr - a * cf) / v, ay, cf * g * steer])
+
+    def step(self, sample: dict) -> dict:
+        """One tick: predict from the last, then update on whichever of ``ay`` and ``yaw_rate`` ``sample`` has
+        (a missing key, None or NaN is a sensor out). ``steer`` and ``vx`` must be finite: a tick without them is
+        counted (``counts_["bad_inputs"]``) and returns NaN estimates, and the filter keeps its state. Returns the
+        estimates of ay and yaw_rate after the update, and the stiffness and steering-gain factors."""
+        self._check_fitted()
+        vx, steer = _value(sample, "vx"), _value(sample, "steer")
+        self.counts_["ticks"] += 1
+        if not (math.isfinite(vx) and math.isfinite(steer)):
+            self.counts_["bad_inputs"] += 1
+            return {"ay": math.nan, "yaw_rate": math.nan, **self.factors()}
+        kf = self._kf
+        if self._held is not None:
+            kf.predict(u=self._held)
+        self._held = (vx, steer)
+        z, rows, noise = [], [], []
+        ay_hat, h_ay = self._ay(kf.x, vx, steer)
+        for name, h, hx in (("ay", h_ay, ay_hat), ("yaw_rate", np.array([0.0, 1.0, 0.0, 0.0]), float(kf.x[1, 0]))):
+            value = _value(sample, name)
+            if math.isfinite(value):
+                z.append(value - hx)
+                rows.append(h)
+                noise.append(self.noise_[name] ** 2)
+        if z:
+            H = np.array(rows)
+            kf.update(np.array(z)[:, None], lambda x: H, lambda x: np.zeros((len(z), 1)), R=np.diag(noise))
+        self._keep_sane()
+        ay, _ = self._ay(kf.x, vx, steer)
+        return {"ay": ay, "yaw_rate": float(kf.x[1, 0]), **self.factors()}
+
+    def _keep_sane(self) -> None:
+        kf = self._kf
+        if not (np.isfinite(kf.x).all() and np.isfinite(kf.P).all()):
+            self.counts_["resets"] += 1  # cannot happen on finite inputs; if it does, start over, not NaN forever
+            counts, held = self.counts_, self._held
+            self.reset()
+            self.counts_, self._held = counts, held
+            return
+        lim = math.log(FACTOR_LIMIT)
+        for i in (2, 3):
+            if abs(kf.x[i, 0]) > lim:
+                kf.x[i, 0] = math.copysign(lim, kf.x[i, 0])
+                self.counts_["clamped"] += 1
+
+    def factors(self) -> dict:
+        """The current stiffness and steering-gain factors (1 = the offline fit's)."""
+        x = self._kf.x
+        return {"stiffness": math.exp(float(x[2, 0])), "steer_gain": math.exp(float(x[3, 0]))}
+
+    # ------------------------------------------------------------------ drives
+    def run(self, df: pd.DataFrame, measured=OUTPUTS, after: int = 0) -> pd.DataFrame:
+        """Run a fresh filter (from the seed) over ``df``; the outputs not in ``measured`` are blanked from row
+        ``after`` on. Returns ``t, ay, yaw_rate, stiffness, steer_gain`` per row. The filter's own state is left
+        as it was."""
+        self._check_fitted()
+        saved = (self._kf, self._held, self.counts_)
+        try:
+            first = df["yaw_rate"].iloc[0] if "yaw_rate" in df.columns else 0.0
+            self.reset(float(first) if math.isfinite(float(first)) else 0.0)
+            cols = {c: df[c].to_numpy(float) for c in ("steer", "vx", *OUTPUTS) if c in df.columns}
+            rows = []
+            for k in range(len(df)):
+                sample = {c: v[k] for c, v in cols.items() if c in ("steer", "vx") or c in measured or k < after}
+                rows.append(self.step(sample))
+        finally:
+            self._kf, self._held, self.counts_ = saved
+        out = pd.DataFrame(rows)
+        out.insert(0, "t", df["t"].to_numpy())
+        return out
+
+    def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> pd.DataFrame:
+        """``t, ay, yaw_rate`` over ``df``. ``virtual-sensor``: each output from its own run with that output's
+        sensor blanked after ``warmup`` rows and the other measured; ``simulation``: both blanked (the filter then
+        only predicts, and its factors stay where the warm-up left them)."""
+        self._check_fitted()
+        if mode not in MODES:
+            raise ConfigurationError(f"SingleTrackEKF estimates an output without its sensor: mode must be one of "
+                                     f"{list(MODES)}, got {mode!r}")
+        df = validate_drive(df, min_rows=1, source="data", columns=COLUMNS)
+        if mode == "simulation":
+            run = self.run(df, measured=(), after=self.warmup)
+            return run[["t", *OUTPUTS]]
+        out = {"t": df["t"].to_numpy()}
+        for o in OUTPUTS:
+            out[o] = self.run(df, measured=tuple(x for x in OUTPUTS if x != o), after=self.warmup)[o].to_numpy()
+        return pd.DataFrame(out)
+
+    # ------------------------------------------------------------------ persistence
+    def get_state(self) -> dict:
+        """The filter's state as plain data: ``x`` (vy, r, ln s, ln g), its covariance ``P``, the input held
+        since the last tick and the counters."""
+        self._check_fitted()
+        kf = self._kf
+        return {"x": kf.x[:, 0].tolist(), "P": kf.P.tolist(),
+                "held": list(self._held) if self._held is not None else None, "counts": dict(self.counts_)}
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a :meth:`get_state`; a state of the wrong shape or not finite is refused
+        (ConfigurationError) and the filter keeps its own."""
+        self._check_fitted()
+        try:
+            x, p = np.asarray(state["x"], float), np.asarray(state["P"], float)
+            held = tuple(float(v) for v in state["held"]) if state.get("held") is not None else None
+            counts = {k: int(v) for k, v in state.get("counts", {}).items() if k in self.counts_}
+        except (KeyError, TypeError, ValueError) as err:
+            raise ConfigurationError(f"not a filter state: {type(err).__name__}: {err}") from err
+        if x.shape != (4,) or p.shape != (4, 4) or (held is not None and len(held) != 2):
+            raise ConfigurationError(f"a filter state has x of 4 entries, P of 4x4 and a held input of 2, got "
+                                     f"{x.shape}, {p.shape} and {held}")
+        if not (np.isfinite(x).all() and np.isfinite(p).all()):
+            raise ConfigurationError("a filter state must be finite")
+        self._kf.x, self._kf.P, self._held = x[:, None].copy(), p.copy(), held
+        self.counts_.update(counts)
+
+    def to_dict(self) -> dict:
+        """The hyperparameters, the seed (the offline parameters and the noise) and the filter's state."""
+        self._check_fitted()
+        return {"format": FORMAT, "version": VERSION, "params": self.get_params(), "seed_parameters": self.params_,
+                "noise": self.noise_, "state": self.get_state()}
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<dict>") -> "SingleTrackEKF":
+        try:
+            obj = cls(**d["params"])
+            obj.params_ = {k: float(d["seed_parameters"][k]) for k in PARAMETERS}
+            obj.noise_ = {o: float(d["noise"][o]) for o in OUTPUTS}
+            if not all(math.isfinite(v) and v > 0 for v in [*obj.params_.values(), *obj.noise_.values()]):
+                raise ValueError("parameters and noise must be positive and finite")
+            obj.reset()
+            obj.set_state(d["state"])
+        except (KeyError, TypeError, ValueError, ConfigurationError) as err:
+            raise ModelFileError(f"{source}: corrupt single-track filter: {type(err).__name__}: {err}") from err
+        return obj
