@@ -1,5 +1,6 @@
-"""Virtual sensors on drives nobody tuned on: the LMN trained one-step and for free run, a linear ARX and the linear
-single-track model, over both simulated vehicles, every scenario, 20 seeds, and the real logs.
+"""Virtual sensors on drives nobody tuned on: the LMN trained one-step and for free run, a linear ARX, the linear
+single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and the
+real logs.
 
 Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 8 minutes on 2 cores with
 the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the repository for the real logs
@@ -10,7 +11,11 @@ with the defaults on the same drives: decide on the development seeds (``--seeds
 Protocol per drive: the first 70 % of the rows fit every method, the last 30 % test it. Virtual sensor: each output
 in turn blanked after the first rows (initial conditions), the others measured, the frozen model run tick by tick
 (``VehicleIdentifier.score(test, mode="virtual-sensor")``); the single-track model never reads a measured ay or yaw
-rate, so its estimates of both are virtual sensors by construction. One-step RMSE is printed beside it.
+rate, so its estimates of both are virtual sensors by construction. ``SingleTrack-EKF``
+(:class:`online_lmn.baselines.SingleTrackEKF`) is that model seeded from the same fit and run as a filter that
+tracks its stiffness and steering gain; its virtual sensor of each output reads the other output, as the LMN's
+does. It is compared with the LMN after the targets, which are the issue's (against the offline model). One-step
+RMSE is printed beside it.
 
 Drives: ``simulate(2500, seed, scenario, vehicle)`` for seeds 0-19, scenarios default, limit, drift, highway, city,
 vehicles ``v70`` (front-wheel drive, the default data's car) and ``rwd`` (another car, rear-wheel drive); the
@@ -59,13 +64,13 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 import online_lmn  # noqa: E402
-from online_lmn.baselines import SingleTrack, linear_arx  # noqa: E402
+from online_lmn.baselines import SingleTrack, SingleTrackEKF, linear_arx  # noqa: E402
 from online_lmn.envelope import PLAUSIBLE_RANGE  # noqa: E402
 from online_lmn.simulator import NOISE_STD, REVISION, SCENARIOS, VEHICLES, sensor_noise  # noqa: E402
 from online_lmn.studies import split_train_test  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
-METHODS = ("LMN-sim", "LMN-1s", "ARX", "SingleTrack")
+METHODS = ("LMN-sim", "LMN-1s", "ARX", "SingleTrack", "SingleTrack-EKF")
 OUTPUTS = ("ay", "yaw_rate", "vx")
 CACHE = Path(tempfile.gettempdir()) / "online_lmn_bench_drives"
 
@@ -104,12 +109,19 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, f
     train, test = split_train_test(df)
     saturating = tyres_saturate(df)
     rows = []
+    single_track, st_fit_s = None, 0.0  # METHODS fits SingleTrack before it seeds SingleTrack-EKF
     for method in METHODS:
-        model = _model(method, drive, fit)
         t0 = time.perf_counter()
-        model.fit(train)
-        fit_s = time.perf_counter() - t0
+        if method == "SingleTrack-EKF":  # seeded from the offline fit just made: its fit time counts too
+            model = SingleTrackEKF().seed(single_track, train)
+            fit_s = st_fit_s + time.perf_counter() - t0
+        else:
+            model = _model(method, drive, fit)
+            model.fit(train)
+            fit_s = time.perf_counter() - t0
         if method == "SingleTrack":
+            single_track, st_fit_s = model, fit_s
+        if method.startswith("SingleTrack"):
             (vs, pred), one = model.score(test, return_predictions=True), {}
         else:
             vs, pred = model.score(test, "virtual-sensor", return_predictions=True)  # one run for both
@@ -261,7 +273,25 @@ def check_targets(res: pd.DataFrame) -> bool:
               f"{default['vs_rmse_sigma'].max():.2f})")
         ok &= met == len(default)
     _against_truth(both, st)
+    _against_filter(both, res)
     return bool(ok)
+
+
+def _against_filter(both: pd.DataFrame, res: pd.DataFrame) -> None:
+    """The LMN's virtual sensors against the single-track model run online (not a target of the issue, which asks
+    for the offline model): the filter reads the other output as the LMN does, and follows a change of stiffness."""
+    ekf = res[res["method"] == "SingleTrack-EKF"].set_index(["drive", "output"])
+    if not len(ekf):
+        return
+    part = both.join(ekf[["vs_rmse"]].rename(columns={"vs_rmse": "ekf"}), how="inner")
+    part = part.assign(r=part["vs_rmse"] / part["ekf"], ekf_st=part["ekf"] / part["vs_rmse_st"])
+    print("\nBeside the single-track model online (SingleTrack-EKF; not a target)")
+    for label, sel in (("tyres saturate", part["saturating"]), ("other drives", ~part["saturating"])):
+        p = part[sel]
+        if len(p):
+            print(f"  {label}: LMN <= 1.0 x SingleTrack-EKF on {int((p['r'] <= 1.0).sum())} of {len(p)} drive-outputs "
+                  f"(median ratio {p['r'].median():.3f}, worst {p['r'].max():.3f}); the filter's RMSE is "
+                  f"{p['ekf_st'].median():.3f} x the offline model's in the median")
 
 
 def _against_truth(both: pd.DataFrame, st: pd.DataFrame) -> None:

@@ -33,7 +33,7 @@ def format_offline_table(study: dict, noise_std: dict | None = None) -> str:
             f"{'paper RMSE':>10} {'NMSE':>7}")
     lines.append(head)
     lines.append("-" * len(head))
-    st = study.get("single_track")
+    st, ekf = study.get("single_track"), study.get("single_track_ekf")
     for out in OUTPUTS:
         for preset, per_model in results.items():
             for name, r in per_model.items():
@@ -46,17 +46,20 @@ def format_offline_table(study: dict, noise_std: dict | None = None) -> str:
                 lines.append(f"{out:<9} {preset:<9} {name:<7} {leaves!s:>6} {r['fit_time_s']:>6.2f} | "
                              f"{one['rmse']:>11.5f} {one['nmse']:>8.2e} | {vs['rmse']:>11.5f} {vs['nmse']:>8.2e} "
                              f"{vs['max_abs']:>8.4g} | {sim['rmse']:>10.5f} | {paper}")
-        if st and out in st["scores"]["virtual-sensor"]:
-            vs = st["scores"]["virtual-sensor"][out]
-            lines.append(f"{out:<9} {'-':<9} {'1-track':<7} {'-':>6} {st['fit_time_s']:>6.2f} | {'-':>11} {'':>8} | "
-                         f"{vs['rmse']:>11.5f} {vs['nmse']:>8.2e} {vs['max_abs']:>8.4g} | {vs['rmse']:>10.5f} |")
+        for name, m in (("1-track", st), ("EKF", ekf)):
+            if m and out in m["scores"]["virtual-sensor"]:
+                vs = m["scores"]["virtual-sensor"][out]
+                sim = f"{vs['rmse']:>10.5f}" if name == "1-track" else f"{'-':>10}"
+                lines.append(f"{out:<9} {'-':<9} {name:<7} {'-':>6} {m['fit_time_s']:>6.2f} | {'-':>11} {'':>8} | "
+                             f"{vs['rmse']:>11.5f} {vs['nmse']:>8.2e} {vs['max_abs']:>8.4g} | {sim} |")
         if noise_std and out in noise_std:
             lines.append(f"{'':<9} noise std of {out}: {noise_std[out]:g} {UNITS[out]} "
                          f"(2x = {2 * noise_std[out]:g}, 3x = {3 * noise_std[out]:g})")
         lines.append("")
     lines.append("LMN: trained one-step (the paper's equation error); LMN-sim: trained for free run; 1-track: the "
                  "linear single-track model (output error), whose ay and yaw rate are always free-running; "
-                 "fit s: all three networks")
+                 "EKF: that model online, tracking its stiffness and steering gain, each output's virtual sensor "
+                 "reading the other output; fit s: all three networks")
     return "\n".join(lines)
 
 
@@ -64,6 +67,7 @@ def format_virtual_sensor_table(study: dict, preset: str = "extended", noise_std
     """The virtual sensors of one preset against the single-track model: RMSE, RMSE / noise std, RMSE / the
     single-track model's, one-step RMSE beside them."""
     st = study.get("single_track", {}).get("scores", {}).get("virtual-sensor", {})
+    ekf = study.get("single_track_ekf", {}).get("scores", {}).get("virtual-sensor", {})
     head = (f"{'output':<9} {'model':<8} | {'virt.sensor':>11} {'/ sigma':>8} {'/ 1-track':>9} | {'1-step RMSE':>11}")
     lines = [head, "-" * len(head)]
     for out in ("ay", "yaw_rate", "vx"):
@@ -76,6 +80,10 @@ def format_virtual_sensor_table(study: dict, preset: str = "extended", noise_std
         if out in st:
             sig = f"{st[out]['rmse'] / sd:>8.2f}" if sd else f"{'-':>8}"
             lines.append(f"{out:<9} {'1-track':<8} | {st[out]['rmse']:>11.5f} {sig} {1.0:>9.3f} | {'-':>11}")
+        if out in ekf and out in st:
+            sig = f"{ekf[out]['rmse'] / sd:>8.2f}" if sd else f"{'-':>8}"
+            lines.append(f"{out:<9} {'EKF':<8} | {ekf[out]['rmse']:>11.5f} {sig} "
+                         f"{ekf[out]['rmse'] / st[out]['rmse']:>9.3f} | {'-':>11}")
     return "\n".join(lines)
 
 
@@ -154,9 +162,10 @@ def plot_virtual_sensor(study: dict, out_dir, preset: str = "extended") -> Path:
 
     test, preds = study["test"], study["predictions"][preset]
     st = study.get("single_track", {}).get("prediction")
+    ekf = study.get("single_track_ekf", {}).get("prediction")
     series = [("LMN-sim", "tab:blue", preds.get("LMN-sim", {}).get("virtual-sensor")),
               ("LMN", "tab:green", preds.get("LMN", {}).get("virtual-sensor")),
-              ("single-track", "tab:red", st)]
+              ("single-track", "tab:red", st), ("single-track EKF", "tab:orange", ekf)]
     fig, axes = plt.subplots(4, 1, figsize=(10, 11), sharex=True)
     for i, out in enumerate(("ay", "yaw_rate")):
         top, bottom = axes[2 * i], axes[2 * i + 1]

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from .baselines import MLPIdentifier, SingleTrack, linear_arx
+from .baselines import MLPIdentifier, SingleTrack, SingleTrackEKF, linear_arx
 from .identifier import PREDICTION_MODES, VehicleIdentifier
 from .metrics import score_outputs
 from .schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD, validate_drive
@@ -123,6 +123,12 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
         st_scores, st_pred = st.score(test, return_predictions=True)
         study["single_track"] = {"model": st, "fit_time_s": fit_time, "parameters": st.params_,
                                  "scores": {"virtual-sensor": st_scores}, "prediction": st_pred}
+        t0 = time.perf_counter()
+        ekf = SingleTrackEKF().seed(st, train)
+        fit_time += time.perf_counter() - t0
+        ekf_scores, ekf_pred = ekf.score(test, return_predictions=True)
+        study["single_track_ekf"] = {"model": ekf, "fit_time_s": fit_time, "scores": {"virtual-sensor": ekf_scores},
+                                     "prediction": ekf_pred}
     return study
 
 

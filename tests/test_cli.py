@@ -119,6 +119,20 @@ def test_evaluate_virtual_sensor_json_predictions_and_compare(files, capsys, tmp
     assert "virtual-sensor" in capsys.readouterr().out
 
 
+def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):
+    ekf = tmp_path / "ekf.json"
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track-ekf", "-o", str(ekf)]) == 0
+    fitted = json.loads(capsys.readouterr().out)
+    assert set(fitted["measurement_noise"]) == {"ay", "yaw_rate"}
+    assert main(["evaluate", str(ekf), str(files / "drive.csv"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    from online_lmn.baselines import SingleTrackEKF
+    want = SingleTrackEKF.load(ekf).score(pd.read_csv(files / "drive.csv"))
+    assert report["mode"] == "virtual-sensor" and report["outputs"]["yaw_rate"]["rmse"] == want["yaw_rate"]["rmse"]
+    assert main(["evaluate", str(ekf), str(files / "drive.csv"), "--online"]) == 2
+    assert "the single-track models have none" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),
                                             (["--state", "s.json"], "--state only applies with --online"),
                                             (["--forgetting", "0.99"], "--forgetting only applies")])

@@ -187,6 +187,8 @@ def _run(args, final: Path, out: Path, t_start: float, bar) -> None:
               "offline": jsonable_results(study["results"]),
               "single_track": jsonable_results({k: v for k, v in study["single_track"].items()
                                                 if k in ("parameters", "scores", "fit_time_s")}),
+              "single_track_ekf": jsonable_results({k: v for k, v in study["single_track_ekf"].items()
+                                                    if k in ("scores", "fit_time_s")}),
               "online": jsonable_results(online_report),
               "bus": jsonable_results({k: v for k, v in trip.items()
                                        if k not in ("estimates", "status", "reference")}),
@@ -196,6 +198,7 @@ def _run(args, final: Path, out: Path, t_start: float, bar) -> None:
         models["LMN-sim"].save(out / f"model_{preset}.json")
         models["LMN"].save(out / f"model_{preset}_one_step.json")
     study["single_track"]["model"].save(out / "model_single_track.json")
+    study["single_track_ekf"]["model"].save(out / "model_single_track_ekf.json")
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     print(f"\nwrote {len(figures)} figures, models and report.json to {final}/ in "
           f"{time.perf_counter() - t_start:.1f} s")

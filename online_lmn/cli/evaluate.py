@@ -12,11 +12,11 @@ def add_subparser(subparsers) -> None:
                               description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
                                           "|estimate| and how many estimates were saturated to the plausibility "
                                           "envelope.")
-    p.add_argument("model", help="model JSON written by 'online-lmn fit' (an LMN or the single-track model)")
+    p.add_argument("model", help="model JSON written by 'online-lmn fit' (an LMN, the single-track model or its EKF)")
     p.add_argument("data", help="drive CSV in the data schema")
     p.add_argument("--mode", choices=["one-step", "virtual-sensor", "simulation"], default=None,
                    help="one-step (measured past outputs; the default for an LMN), virtual-sensor (each output's "
-                        "measurement blanked after the first rows, the others measured; the single-track model's "
+                        "measurement blanked after the first rows, the others measured; the single-track models' "
                         "only mode) or simulation (no measured output at all)")
     p.add_argument("--compare", metavar="OTHER.json",
                    help="also score this model (e.g. 'online-lmn fit --model single-track') on the same data and "
@@ -38,34 +38,41 @@ def write_predictions(pred, path) -> None:
 
 
 def load_model(path):
-    """A VehicleIdentifier or a SingleTrack, by the file's format."""
+    """A VehicleIdentifier, a SingleTrack or a SingleTrackEKF, by the file's format."""
     from ..identifier import VehicleIdentifier
     from ..persistence import load_json
     from ..singletrack import FORMAT as ST_FORMAT
     from ..singletrack import SingleTrack
+    from ..singletrack_ekf import FORMAT as EKF_FORMAT
+    from ..singletrack_ekf import SingleTrackEKF
     try:
         fmt = json.loads(open(path, encoding="utf-8").read()).get("format")
     except (OSError, ValueError, AttributeError):
         fmt = None  # let the identifier's loader name the problem
     if fmt == ST_FORMAT:
         return SingleTrack.from_dict(load_json(path, ST_FORMAT), source=str(path))
+    if fmt == EKF_FORMAT:
+        return SingleTrackEKF.from_dict(load_json(path, EKF_FORMAT), source=str(path))
     return VehicleIdentifier.load(path)
 
 
 def _check(args, model):
     from ..exceptions import ConfigurationError
     from ..singletrack import SingleTrack
+    from ..singletrack_ekf import SingleTrackEKF
+    single_track = isinstance(model, (SingleTrack, SingleTrackEKF))
     if args.online:
-        if isinstance(model, SingleTrack):
-            raise ConfigurationError("--online needs an LMN model; the single-track model has no online learner")
+        if single_track:
+            raise ConfigurationError("--online runs the LMN's RLS learner; the single-track models have none "
+                                     "(the EKF adapts within --mode virtual-sensor)")
         if args.mode is not None or args.compare:
             raise ConfigurationError("--online runs the prequential one-step learner: drop --mode / --compare")
     else:
         for flag, value in (("--state", args.state), ("--forgetting", args.forgetting)):
             if value is not None:
                 raise ConfigurationError(f"{flag} only applies with --online")
-    mode = args.mode or ("virtual-sensor" if isinstance(model, SingleTrack) else "one-step")
-    if isinstance(model, SingleTrack) and mode == "one-step":
+    mode = args.mode or ("virtual-sensor" if single_track else "one-step")
+    if single_track and mode == "one-step":
         raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
     return mode
 

@@ -1,5 +1,5 @@
 """``online-lmn fit DATA.csv -o MODEL.json``: grow the three networks by HBT on a recorded drive (or fit the
-single-track baseline)."""
+single-track baseline, offline or as its online filter)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,14 @@ def add_subparser(subparsers) -> None:
                               description="Fit one LMN per output (HBT) on 10 Hz drive CSVs; every row trains. With "
                                           "several drives no lag crosses a drive boundary and each drive's last "
                                           "part is the hold-out. With --model single-track, the linear bicycle "
-                                          "model instead.")
+                                          "model instead; with single-track-ekf, that model seeding its online "
+                                          "filter.")
     p.add_argument("data", nargs="+", help="drive CSV(s) in the data schema")
     p.add_argument("-o", "--output", required=True, help="model JSON to write")
-    p.add_argument("--model", choices=["lmn", "single-track"], default="lmn",
+    p.add_argument("--model", choices=["lmn", "single-track", "single-track-ekf"], default="lmn",
                    help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
-                        "output error, the baseline for ay and yaw rate")
+                        "output error, the baseline for ay and yaw rate; single-track-ekf: that model run online by "
+                        "an extended Kalman filter that tracks its stiffness and steering gain")
     add_fit_arguments(p)
     add_data_arguments(p)
     p.set_defaults(func=run)
@@ -97,15 +99,18 @@ def run(args) -> int:
     from .progress import Progress
     check_outputs({f"data {i + 1}": d for i, d in enumerate(args.data)} | {"--regressors": args.regressors},
                   {"-o": args.output})
-    if args.model == "single-track":
+    if args.model in ("single-track", "single-track-ekf"):
         from ..singletrack import COLUMNS, SingleTrack
+        from ..singletrack_ekf import SingleTrackEKF
         if len(args.data) != 1:
-            raise ConfigurationError(f"--model single-track fits one drive, got {len(args.data)} files")
+            raise ConfigurationError(f"--model {args.model} fits one drive, got {len(args.data)} files")
         df = read_drive_csv(args.data[0], columns=COLUMNS, allow_implausible=args.allow_implausible,
                             tolerance=args.time_tolerance)
         st = SingleTrack().fit(df)
-        st.save(args.output)
-        print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}))
+        model = st if args.model == "single-track" else SingleTrackEKF().seed(st, df)
+        model.save(args.output)
+        print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}
+                         | ({"measurement_noise": model.noise_} if model is not st else {})))
         return 0
     from ..identifier import VehicleIdentifier
     from ..regressors import resolve_regressors, signals_used
