@@ -49,7 +49,7 @@ from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .params import Hyperparameters, Interval
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
-from .singletrack import (COLUMNS, OUTPUTS, PARAMETERS, FreeRunScores, SingleTrack, continuous_matrices,
+from .singletrack import (COLUMNS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack, continuous_matrices,
                           expm_batch, lateral_acceleration)
 
 __all__ = ["SingleTrackEKF", "FACTOR_LIMIT"]
@@ -200,7 +200,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     def _ay(self, x: np.ndarray, vx: float, steer: float) -> tuple[float, np.ndarray]:
         vy, r, ln_s, ln_g = (float(v) for v in x[:, 0])
         p = self._p(ln_s, ln_g)
-        v = max(vx, 1.0)
+        v = max(vx, V_MIN)
         ay = float(lateral_acceleration(p, vy, r, vx, steer))
         cf, cr, a, b, _, g = p
         return ay, np.array([-(cf + cr) / v, (b * cr - a * cf) / v, ay, cf * g * steer])
