@@ -13,8 +13,8 @@ in turn blanked after the first rows (initial conditions), the others measured, 
 (``VehicleIdentifier.score(test, mode="virtual-sensor")``); the single-track model never reads a measured ay or yaw
 rate, so its estimates of both are virtual sensors by construction. ``SingleTrack-EKF``
 (:class:`online_lmn.baselines.SingleTrackEKF`) is that model seeded from the same fit and run as a filter that
-tracks its stiffness and steering gain; its virtual sensor of each output reads the other output, as the LMN's
-does. It is compared with the LMN after the targets, which are the issue's (against the offline model). One-step
+tracks its stiffness, steering gain and offset; its virtual sensor of each output reads the other output, as the
+LMN's does. It is compared with the LMN after the targets, which are the issue's (against the offline model). One-step
 RMSE is printed beside it.
 
 Drives: ``simulate(2500, seed, scenario, vehicle)`` for seeds 0-19, scenarios default, limit, drift, highway, city,

@@ -11,8 +11,8 @@
 - :class:`SingleTrack` (:mod:`online_lmn.singletrack`): the linear bicycle model fitted by output error, the
   physical model a vehicle-dynamics engineer would use for ay and yaw rate.
 - :class:`SingleTrackEKF` (:mod:`online_lmn.singletrack_ekf`): the same model online, an extended Kalman filter
-  that tracks a stiffness factor and a steering gain (as openpilot's paramsd does) and, with one output's sensor
-  out, estimates it from the other.
+  that tracks a stiffness factor, a steering gain and a steering offset (as openpilot's paramsd does) and, with
+  one output's sensor out, estimates it from the other.
 """
 
 from __future__ import annotations

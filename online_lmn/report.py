@@ -58,8 +58,8 @@ def format_offline_table(study: dict, noise_std: dict | None = None) -> str:
         lines.append("")
     lines.append("LMN: trained one-step (the paper's equation error); LMN-sim: trained for free run; 1-track: the "
                  "linear single-track model (output error), whose ay and yaw rate are always free-running; "
-                 "EKF: that model online, tracking its stiffness and steering gain, each output's virtual sensor "
-                 "reading the other output; fit s: all three networks")
+                 "EKF: that model online, tracking its stiffness, steering gain and offset, each output's virtual "
+                 "sensor reading the other output; fit s: all three networks")
     return "\n".join(lines)
 
 

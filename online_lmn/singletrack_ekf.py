@@ -1,16 +1,19 @@
-"""The single-track model online: an extended Kalman filter that tracks cornering stiffness and steering gain.
+"""The single-track model online: an extended Kalman filter that tracks cornering stiffness, steering gain and
+steering offset.
 
 The offline :class:`~online_lmn.singletrack.SingleTrack` is fitted once and then runs free. A car's tyres, load
 and road change (a wet road halves the grip and, with it, the cornering stiffness), so a vehicle-dynamics engineer
 would run the same model in a filter that keeps re-estimating the parameters that change, as openpilot's
-``paramsd`` does with its stiffness factor and steering ratio. This is that filter, the online baseline beside the
-LMN's validity-weighted RLS.
+``paramsd`` does with its stiffness factor, steering ratio and steering-angle offset. This is that filter, the
+online baseline beside the LMN's validity-weighted RLS.
 
-State ``x = [vy, r, ln s, ln g]``:
+State ``x = [vy, r, ln s, ln g, d0]``:
 
 - ``vy, r``: lateral velocity (m/s) and yaw rate (rad/s) of the single-track model (ISO 8855);
 - ``s``: one stiffness factor on both axles, ``cf = s cf0``, ``cr = s cr0`` (friction and tyre wear scale both);
 - ``g``: a steering-gain factor, ``g = g g0`` (steering ratio, angle-sensor scale);
+- ``d0``: a steering offset (rad), the road-wheel angle at which the car runs straight: the tyres see
+  ``delta - d0`` (an angle sensor's zero error, a pulling car, a road's camber);
 
 where ``cf0, cr0, g0`` (and ``a, b, kappa``, kept) are the offline fit's. The factors are random walks, estimated
 in logarithms so that they stay positive; they are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` (a clamp is
@@ -19,7 +22,8 @@ counted).
 Prediction (from tick k-1 to k, steer and vx held): the exact zero-order-hold discretisation of the model
 (:func:`~online_lmn.singletrack.continuous_matrices`, the matrix exponential of the input-augmented 3x3 system, as
 the offline model integrates). Its Jacobian: ``Phi`` for ``vy, r``; for ``ln g`` the input term itself (the input
-column is linear in g); for ``ln s`` a forward difference (one more exponential, batched with the first).
+column is linear in g); for ``d0`` minus the input column; for ``ln s`` a forward difference (one more exponential,
+batched with the first).
 
 Measurements, whichever are there at tick k: ``ay = s cf0 alpha_f + s cr0 alpha_r`` (its Jacobian analytic, and
 ``d ay / d ln s = ay``) and ``yaw_rate = r``. A missing value (NaN, an absent column, a sensor out) is simply not
@@ -28,12 +32,14 @@ signals as the LMN's (steer, vx and the other output), which is how it is scored
 
 Noise: the measurement noise assumed per output is the offline model's own output error on its training drive
 (sensor noise plus what a linear model misses), unless given. The process noise (``q_*``, per tick) was chosen on
-development drives (seeds 1000-1002 of both simulated cars' ``drift``, ``limit`` and ``default`` scenarios, never
-the bench's check drives): with a first guess (``q_vy`` 0.05, ``q_r`` 0.005, ``q_gain`` 0.002) the virtual sensors
-were 0.84 of the offline model's RMSE in the geometric mean, with these 0.56. A yaw-rate noise well above the
-sensor's lets the filter correct r from ay; a steering gain that moves quickly (0.05 per tick) soaks up most of
-what the linear tyres miss, so read ``steer_gain`` as an effective gain, not as the steering ratio alone. The
-filter is filterpy's
+development drives (seeds 1000-1002 of both simulated cars, every scenario, never the bench's check drives): with
+a first guess (``q_vy`` 0.05, ``q_r`` 0.005, ``q_gain`` 0.002, no offset) the virtual sensors were 0.84 of the
+offline model's RMSE in the geometric mean over ``drift``, ``limit`` and ``default``; without the offset and with
+the best gain noise (0.05 per tick) 0.61 over all five scenarios; with the offset 0.45. The simulator has no
+steering offset, but its left/right slip difference steers the car, which the bicycle model cannot express: the
+offset, moving at 0.003 rad per tick, takes that up, and the steering gain can move slowly (0.005) again. Read
+``steer_offset`` as the steering the model misses, not as a sensor's zero alone. A yaw-rate noise well above the
+sensor's (0.02 rad/s per tick) lets the filter correct r from ay. The filter is filterpy's
 :class:`~filterpy.kalman.ExtendedKalmanFilter`, with the prediction above in place of its linear one. Nothing here
 does I/O.
 """
@@ -59,6 +65,7 @@ VERSION = 1
 FACTOR_LIMIT = 4.0
 """The stiffness and steering-gain factors are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` of the offline
 fit's values."""
+DIM = 5  # vy, r, ln s, ln g, steering offset
 _EPS = 1e-6  # relative step of the stiffness factor's forward difference
 MODES = ("virtual-sensor", "simulation")
 
@@ -71,7 +78,7 @@ def _value(sample: dict, key: str) -> float:
         return math.nan
 
 
-def _filter(dim_x: int = 4):
+def _filter(dim_x: int):
     from filterpy.kalman import ExtendedKalmanFilter
 
     class _ZOHFilter(ExtendedKalmanFilter):
@@ -86,8 +93,8 @@ def _filter(dim_x: int = 4):
 
 
 class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
-    """Extended Kalman filter on the linear single-track model, tracking its stiffness and steering gain (see the
-    module docstring).
+    """Extended Kalman filter on the linear single-track model, tracking its stiffness, steering gain and offset (see
+    the module docstring).
 
     Parameters
     ----------
@@ -98,6 +105,8 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     r_ay, r_yaw : float, optional
         Measurement noise std of ay (m/s^2) and yaw rate (rad/s); default the offline model's output error on the
         training drive.
+    q_offset, p_offset : float
+        Random-walk std per tick and initial std of the steering offset ``d0`` (rad).
     p_factor : float
         Initial std of ``ln s`` and ``ln g`` (how far the offline values may be off at the start).
     warmup : int
@@ -113,21 +122,25 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     >>> ekf = SingleTrackEKF().fit(df.iloc[:1750])
     >>> out = ekf.step({"steer": 0.01, "vx": 20.0, "ay": 0.5})   # the yaw-rate sensor is out this tick
     >>> sorted(out)
-    ['ay', 'steer_gain', 'stiffness', 'yaw_rate']
+    ['ay', 'steer_gain', 'steer_offset', 'stiffness', 'yaw_rate']
     """
 
     outputs = list(OUTPUTS)
     FILE_FORMAT, FILE_READS = FORMAT, (VERSION,)
     _parameter_constraints = {"q_vy": Interval(0, None), "q_r": Interval(0, None), "q_stiffness": Interval(0, None),
-                              "q_gain": Interval(0, None), "p_factor": Interval(0, None)}
+                              "q_gain": Interval(0, None), "q_offset": Interval(0, None),
+                              "p_offset": Interval(0, None), "p_factor": Interval(0, None)}
 
-    def __init__(self, *, q_vy: float = 0.01, q_r: float = 0.05, q_stiffness: float = 0.005,
-                 q_gain: float = 0.05, r_ay: float | None = None, r_yaw: float | None = None,
-                 p_factor: float = 0.1, warmup: int = 2, single_track: dict | None = None):
+    def __init__(self, *, q_vy: float = 0.01, q_r: float = 0.02, q_stiffness: float = 0.005,
+                 q_gain: float = 0.005, q_offset: float = 0.003, p_offset: float = 0.01, r_ay: float | None = None,
+                 r_yaw: float | None = None, p_factor: float = 0.1, warmup: int = 2,
+                 single_track: dict | None = None):
         self.q_vy = q_vy
         self.q_r = q_r
         self.q_stiffness = q_stiffness
         self.q_gain = q_gain
+        self.q_offset = q_offset
+        self.p_offset = p_offset
         self.r_ay = r_ay
         self.r_yaw = r_yaw
         self.p_factor = p_factor
@@ -165,14 +178,15 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
 
     # ------------------------------------------------------------------ the filter
     def reset(self, yaw_rate: float = 0.0) -> None:
-        """Back to the offline model: ``vy = 0``, ``r = yaw_rate``, both factors 1, the initial covariance."""
+        """Back to the offline model: ``vy = 0``, ``r = yaw_rate``, both factors 1, no offset, the initial
+        covariance."""
         self._check_fitted()
         self._validate_params()
-        kf = _filter()
+        kf = _filter(DIM)
         kf.step = self._predict
-        kf.x = np.array([[0.0], [float(yaw_rate)], [0.0], [0.0]])
-        kf.P = np.diag([1.0, 0.1, self.p_factor ** 2, self.p_factor ** 2])
-        kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, self.q_stiffness ** 2, self.q_gain ** 2])
+        kf.x = np.array([[0.0], [float(yaw_rate)], [0.0], [0.0], [0.0]])
+        kf.P = np.diag([1.0, 0.1, self.p_factor ** 2, self.p_factor ** 2, self.p_offset ** 2])
+        kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, self.q_stiffness ** 2, self.q_gain ** 2, self.q_offset ** 2])
         self._kf = kf
         self._held = None  # (vx, steer) of the last good tick: the input held until the next
         self.counts_ = {"ticks": 0, "bad_inputs": 0, "clamped": 0, "resets": 0}
@@ -184,32 +198,35 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
 
     def _predict(self, x: np.ndarray, u) -> tuple[np.ndarray, np.ndarray]:
         vx, steer = u
-        ln_s, ln_g = float(x[2, 0]), float(x[3, 0])
+        ln_s, ln_g, offset = float(x[2, 0]), float(x[3, 0]), float(x[4, 0])
+        steer -= offset
         mats = np.concatenate((continuous_matrices(self._p(ln_s, ln_g), [vx]),
                                continuous_matrices(self._p(ln_s + math.log1p(_EPS), ln_g), [vx])))
         e = expm_batch(mats * SAMPLE_PERIOD)
         xy = x[:2, 0]
         nxt = e[0, :2, :2] @ xy + e[0, :2, 2] * steer
         d_s = (e[1, :2, :2] @ xy + e[1, :2, 2] * steer - nxt) / math.log1p(_EPS)
-        jac = np.eye(4)
+        jac = np.eye(DIM)
         jac[:2, :2] = e[0, :2, :2]
         jac[:2, 2] = d_s
         jac[:2, 3] = e[0, :2, 2] * steer
-        return np.array([[nxt[0]], [nxt[1]], [ln_s], [ln_g]]), jac
+        jac[:2, 4] = -e[0, :2, 2]
+        return np.array([[nxt[0]], [nxt[1]], [ln_s], [ln_g], [offset]]), jac
 
     def _ay(self, x: np.ndarray, vx: float, steer: float) -> tuple[float, np.ndarray]:
-        vy, r, ln_s, ln_g = (float(v) for v in x[:, 0])
+        vy, r, ln_s, ln_g, offset = (float(v) for v in x[:, 0])
         p = self._p(ln_s, ln_g)
-        v = max(vx, V_MIN)
+        v, steer = max(vx, V_MIN), steer - offset
         ay = float(lateral_acceleration(p, vy, r, vx, steer))
         cf, cr, a, b, _, g = p
-        return ay, np.array([-(cf + cr) / v, (b * cr - a * cf) / v, ay, cf * g * steer])
+        return ay, np.array([-(cf + cr) / v, (b * cr - a * cf) / v, ay, cf * g * steer, -cf * g])
 
     def step(self, sample: dict) -> dict:
         """One tick: predict from the last, then update on whichever of ``ay`` and ``yaw_rate`` ``sample`` has
         (a missing key, None or NaN is a sensor out). ``steer`` and ``vx`` must be finite: a tick without them is
         counted (``counts_["bad_inputs"]``) and returns NaN estimates, and the filter keeps its state. Returns the
-        estimates of ay and yaw_rate after the update, and the stiffness and steering-gain factors."""
+        estimates of ay and yaw_rate after the update, the stiffness and steering-gain factors and the steering
+        offset."""
         self._check_fitted()
         vx, steer = _value(sample, "vx"), _value(sample, "steer")
         self.counts_["ticks"] += 1
@@ -222,7 +239,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         self._held = (vx, steer)
         z, rows, noise = [], [], []
         ay_hat, h_ay = self._ay(kf.x, vx, steer)
-        for name, h, hx in (("ay", h_ay, ay_hat), ("yaw_rate", np.array([0.0, 1.0, 0.0, 0.0]), float(kf.x[1, 0]))):
+        for name, h, hx in (("ay", h_ay, ay_hat), ("yaw_rate", np.array([0.0, 1.0, 0.0, 0.0, 0.0]), float(kf.x[1, 0]))):
             value = _value(sample, name)
             if math.isfinite(value):
                 z.append(value - hx)
@@ -250,15 +267,16 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
                 self.counts_["clamped"] += 1
 
     def factors(self) -> dict:
-        """The current stiffness and steering-gain factors (1 = the offline fit's)."""
+        """The current stiffness and steering-gain factors (1 = the offline fit's) and steering offset (rad)."""
         x = self._kf.x
-        return {"stiffness": math.exp(float(x[2, 0])), "steer_gain": math.exp(float(x[3, 0]))}
+        return {"stiffness": math.exp(float(x[2, 0])), "steer_gain": math.exp(float(x[3, 0])),
+                "steer_offset": float(x[4, 0])}
 
     # ------------------------------------------------------------------ drives
     def run(self, df: pd.DataFrame, measured=OUTPUTS, after: int = 0) -> pd.DataFrame:
         """Run a fresh filter (from the seed) over ``df``; the outputs not in ``measured`` are blanked from row
-        ``after`` on. Returns ``t, ay, yaw_rate, stiffness, steer_gain`` per row. The filter's own state is left
-        as it was."""
+        ``after`` on. Returns ``t, ay, yaw_rate, stiffness, steer_gain, steer_offset`` per row. The filter's own
+        state is left as it was."""
         self._check_fitted()
         saved = (self._kf, self._held, self.counts_)
         try:
@@ -294,7 +312,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
 
     # ------------------------------------------------------------------ persistence
     def get_state(self) -> dict:
-        """The filter's state as plain data: ``x`` (vy, r, ln s, ln g), its covariance ``P``, the input held
+        """The filter's state as plain data: ``x`` (vy, r, ln s, ln g, d0), its covariance ``P``, the input held
         since the last tick and the counters."""
         self._check_fitted()
         kf = self._kf
@@ -311,9 +329,9 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
             counts = {k: int(v) for k, v in state.get("counts", {}).items() if k in self.counts_}
         except (KeyError, TypeError, ValueError) as err:
             raise ConfigurationError(f"not a filter state: {type(err).__name__}: {err}") from err
-        if x.shape != (4,) or p.shape != (4, 4) or (held is not None and len(held) != 2):
-            raise ConfigurationError(f"a filter state has x of 4 entries, P of 4x4 and a held input of 2, got "
-                                     f"{x.shape}, {p.shape} and {held}")
+        if x.shape != (DIM,) or p.shape != (DIM, DIM) or (held is not None and len(held) != 2):
+            raise ConfigurationError(f"a filter state has x of {DIM} entries, P of {DIM}x{DIM} and a held input of 2, "
+                                     f"got {x.shape}, {p.shape} and {held}")
         if not (np.isfinite(x).all() and np.isfinite(p).all()):
             raise ConfigurationError("a filter state must be finite")
         self._kf.x, self._kf.P, self._held = x[:, None].copy(), p.copy(), held

@@ -76,15 +76,15 @@ def test_the_filter_tracks_a_stiffness_drop(stiffness_drop):
 
 def test_its_virtual_sensors_follow_the_drop_where_the_offline_model_cannot(stiffness_drop):
     """Fitted on the dry part alone, the offline model keeps the dry stiffness; the filter's virtual sensors (each
-    output from the other, default settings) follow the wet road. (Measured: ay 0.29 and the yaw rate 0.51 of the
-    frozen model's RMSE; from one sensor the filter cannot tell the stiffness from the steering gain, so it gets
-    their product right rather than each.)"""
+    output from the other, default settings) follow the wet road. (Measured: ay 0.28 and the yaw rate 0.23 of the
+    frozen model's RMSE, about 3 sigma each; from one sensor the filter cannot tell the stiffness from the steering
+    gain and offset well, so it gets their joint effect right rather than each.)"""
     train, test = stiffness_drop.iloc[:1000], stiffness_drop.iloc[DROP + 50:]
     st = SingleTrack().fit(train)
     ekf = SingleTrackEKF().seed(st, train)
     frozen, online = st.score(test), ekf.score(test)
     assert online["ay"]["rmse"] < 0.4 * frozen["ay"]["rmse"], (online["ay"], frozen["ay"])
-    assert online["yaw_rate"]["rmse"] < 0.6 * frozen["yaw_rate"]["rmse"], (online["yaw_rate"], frozen["yaw_rate"])
+    assert online["yaw_rate"]["rmse"] < 0.4 * frozen["yaw_rate"]["rmse"], (online["yaw_rate"], frozen["yaw_rate"])
 
 
 def test_virtual_sensor_mode_is_the_filter_run_with_that_sensor_out(stiffness_drop):
@@ -166,6 +166,6 @@ def test_a_saved_filter_continues_where_it_stopped(stiffness_drop, tmp_path):
     with pytest.raises(ModelFileError, match="finite"):
         SingleTrackEKF.from_dict(bad, source="f.json")
     kept = ekf.get_state()
-    with pytest.raises(online_lmn.ConfigurationError, match="4x4"):
+    with pytest.raises(online_lmn.ConfigurationError, match="5x5"):
         ekf.set_state(dict(kept, P=[[1.0]]))
     assert ekf.get_state() == kept

@@ -18,7 +18,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--model", choices=["lmn", "single-track", "single-track-ekf"], default="lmn",
                    help="lmn: the local model networks (default); single-track: the linear bicycle model fitted by "
                         "output error, the baseline for ay and yaw rate; single-track-ekf: that model run online by "
-                        "an extended Kalman filter that tracks its stiffness and steering gain")
+                        "an extended Kalman filter that tracks its stiffness, steering gain and steering offset")
     add_fit_arguments(p)
     add_data_arguments(p)
     p.set_defaults(func=run)
