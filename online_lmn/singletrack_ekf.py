@@ -29,6 +29,8 @@ Measurements, whichever are there at tick k: ``ay = s cf0 alpha_f + s cr0 alpha_
 ``d ay / d ln s = ay``) and ``yaw_rate = r``. A missing value (NaN, an absent column, a sensor out) is simply not
 used: with the yaw-rate sensor out the filter runs on ay, and its yaw rate is a virtual sensor that uses the same
 signals as the LMN's (steer, vx and the other output), which is how it is scored (``mode="virtual-sensor"``).
+Below ``min_speed`` the update leaves the parameters alone (a Schmidt update: their rows of the gain are zero), as
+paramsd learns only while the car moves: at a standstill the model's forces vanish.
 
 Noise: the measurement noise assumed per output is the offline model's own output error on its training drive
 (sensor noise plus what a linear model misses), unless given. The process noise (``q_*``, per tick) was chosen on
@@ -109,6 +111,10 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         Random-walk std per tick and initial std of the steering offset ``d0`` (rad).
     p_factor : float
         Initial std of ``ln s`` and ``ln g`` (how far the offline values may be off at the start).
+    min_speed : float
+        m/s. Below it the parameters do not learn (the measurements still correct vy and r; counted as ``slow``):
+        near a standstill the model's forces vanish, and the filter would explain a still car by shrinking its
+        stiffness and steering gain, as paramsd also learns only while the car moves.
     warmup : int
         Rows at the start left out of scores; in ``virtual-sensor`` mode the output's sensor is blanked after them.
     single_track : dict, optional
@@ -129,11 +135,12 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     FILE_FORMAT, FILE_READS = FORMAT, (VERSION,)
     _parameter_constraints = {"q_vy": Interval(0, None), "q_r": Interval(0, None), "q_stiffness": Interval(0, None),
                               "q_gain": Interval(0, None), "q_offset": Interval(0, None),
-                              "p_offset": Interval(0, None), "p_factor": Interval(0, None)}
+                              "p_offset": Interval(0, None), "p_factor": Interval(0, None),
+                              "min_speed": Interval(0, None)}
 
     def __init__(self, *, q_vy: float = 0.01, q_r: float = 0.02, q_stiffness: float = 0.005,
                  q_gain: float = 0.005, q_offset: float = 0.003, p_offset: float = 0.01, r_ay: float | None = None,
-                 r_yaw: float | None = None, p_factor: float = 0.1, warmup: int = 2,
+                 r_yaw: float | None = None, p_factor: float = 0.1, min_speed: float = 3.0, warmup: int = 2,
                  single_track: dict | None = None):
         self.q_vy = q_vy
         self.q_r = q_r
@@ -144,6 +151,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         self.r_ay = r_ay
         self.r_yaw = r_yaw
         self.p_factor = p_factor
+        self.min_speed = min_speed
         self.warmup = warmup
         self.single_track = single_track
 
@@ -189,7 +197,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, self.q_stiffness ** 2, self.q_gain ** 2, self.q_offset ** 2])
         self._kf = kf
         self._held = None  # (vx, steer) of the last good tick: the input held until the next
-        self.counts_ = {"ticks": 0, "bad_inputs": 0, "clamped": 0, "resets": 0}
+        self.counts_ = {"ticks": 0, "bad_inputs": 0, "clamped": 0, "resets": 0, "slow": 0}
 
     def _p(self, ln_s: float, ln_g: float) -> list:
         p = [self.params_[k] for k in PARAMETERS]
@@ -246,11 +254,26 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
                 rows.append(h)
                 noise.append(self.noise_[name] ** 2)
         if z:
-            H = np.array(rows)
-            kf.update(np.array(z)[:, None], lambda x: H, lambda x: np.zeros((len(z), 1)), R=np.diag(noise))
+            H, innovation, R = np.array(rows), np.array(z)[:, None], np.diag(noise)
+            if vx >= self.min_speed:
+                kf.update(innovation, lambda x: H, lambda x: np.zeros((len(z), 1)), R=R)
+            else:
+                self._update_motion_only(H, innovation, R)
         self._keep_sane()
         ay, _ = self._ay(kf.x, vx, steer)
         return {"ay": ay, "yaw_rate": float(kf.x[1, 0]), **self.factors()}
+
+    def _update_motion_only(self, H: np.ndarray, innovation: np.ndarray, R: np.ndarray) -> None:
+        """The measurement update below ``min_speed``: vy and r take the measurements in, the parameters do not
+        (a Schmidt, "consider", update: their rows of the gain are zero; the Joseph form keeps P consistent for that
+        gain). filterpy's update has no such form."""
+        kf = self._kf
+        gain = kf.P @ H.T @ np.linalg.inv(H @ kf.P @ H.T + R)
+        gain[2:, :] = 0.0
+        kf.x = kf.x + gain @ innovation
+        i_kh = np.eye(DIM) - gain @ H
+        kf.P = i_kh @ kf.P @ i_kh.T + gain @ R @ gain.T
+        self.counts_["slow"] += 1
 
     def _keep_sane(self) -> None:
         kf = self._kf

@@ -71,7 +71,7 @@ def test_the_filter_tracks_a_stiffness_drop(stiffness_drop):
     assert np.median(s[300:DROP]) == pytest.approx(1.0, abs=0.03)
     assert np.median(s[DROP + 250:]) == pytest.approx(FACTOR, abs=0.04)
     assert np.abs(run["steer_gain"] - 1.0).max() < 0.03  # no random walk: only its initial uncertainty moves it
-    assert ekf.counts_ == {"ticks": 0, "bad_inputs": 0, "clamped": 0, "resets": 0}  # run leaves the filter as it was
+    assert set(ekf.counts_.values()) == {0}  # run leaves the filter as it was
 
 
 def test_its_virtual_sensors_follow_the_drop_where_the_offline_model_cannot(stiffness_drop):
@@ -169,3 +169,20 @@ def test_a_saved_filter_continues_where_it_stopped(stiffness_drop, tmp_path):
     with pytest.raises(online_lmn.ConfigurationError, match="5x5"):
         ekf.set_state(dict(kept, P=[[1.0]]))
     assert ekf.get_state() == kept
+
+
+def test_a_standing_car_teaches_the_parameters_nothing(stiffness_drop):
+    """At a standstill the model's forces vanish: below min_speed the measurements correct vy and r but leave the
+    factors and the offset as they were (without that, steering a still car drove both factors to their lower
+    limit)."""
+    ekf = SingleTrackEKF().fit(stiffness_drop.iloc[:300])
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        out = ekf.step({"steer": 0.3 * rng.standard_normal(), "vx": 0.5, "ay": 0.0, "yaw_rate": 0.0})
+    assert out["stiffness"] == out["steer_gain"] == 1.0 and out["steer_offset"] == 0.0
+    assert ekf.counts_["slow"] == 200 and ekf.counts_["clamped"] == 0
+    assert abs(out["yaw_rate"]) < 0.01  # the yaw rate still follows its sensor
+    state = ekf.get_state()
+    assert np.all(np.linalg.eigvalsh(np.array(state["P"])) > 0)  # the Joseph form keeps P positive definite
+    ekf.step({"steer": 0.05, "vx": 20.0, "ay": 3.0})  # moving: it learns again
+    assert ekf.factors()["stiffness"] != 1.0
