@@ -41,9 +41,12 @@ the best gain noise (0.05 per tick) 0.61 over all five scenarios; with the offse
 steering offset, but its left/right slip difference steers the car, which the bicycle model cannot express: the
 offset, moving at 0.003 rad per tick, takes that up, and the steering gain can move slowly (0.005) again. Read
 ``steer_offset`` as the steering the model misses, not as a sensor's zero alone. A yaw-rate noise well above the
-sensor's (0.02 rad/s per tick) lets the filter correct r from ay. The filter is filterpy's
-:class:`~filterpy.kalman.ExtendedKalmanFilter`, with the prediction above in place of its linear one. Nothing here
-does I/O.
+sensor's (0.02 rad/s per tick) lets the filter correct r from ay. How fast a car's parameters move is the car's,
+though: ``q_scale="auto"`` (the default) scales the three random walks by the one of 0.1, 0.3, 1 and 3 whose
+virtual sensors are best on the drive the filter is fitted on (on the development drives, seeds 1000-1005, it
+picked 1 on 27 of 60, 3 and 0.3 on 16 each; 0.436 of the offline model in the geometric mean, as with 1, and within
+2 % of it in every scenario). The filter is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`, with the
+prediction above in place of its linear one. Nothing here does I/O.
 """
 
 from __future__ import annotations
@@ -60,14 +63,16 @@ from .schema import SAMPLE_PERIOD, validate_drive
 from .singletrack import (COLUMNS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack, continuous_matrices,
                           expm_batch, lateral_acceleration)
 
-__all__ = ["SingleTrackEKF", "FACTOR_LIMIT"]
+__all__ = ["SingleTrackEKF", "FACTOR_LIMIT", "Q_SCALES"]
 
 FORMAT = "online_lmn.SingleTrackEKF"
-VERSION = 1
+VERSION = 2  # 2: the process-noise scale q_scale_ (a version-1 file reads as scale 1)
 FACTOR_LIMIT = 4.0
 """The stiffness and steering-gain factors are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` of the offline
 fit's values."""
 DIM = 5  # vy, r, ln s, ln g, steering offset
+Q_SCALES = (0.1, 0.3, 1.0, 3.0)
+"""The scales of the parameters' random walks that ``q_scale="auto"`` chooses from on the training drive."""
 _EPS = 1e-6  # relative step of the stiffness factor's forward difference
 MODES = ("virtual-sensor", "simulation")
 
@@ -109,6 +114,11 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         training drive.
     q_offset, p_offset : float
         Random-walk std per tick and initial std of the steering offset ``d0`` (rad).
+    q_scale : float or "auto"
+        Scale on the three parameters' random walks (``q_stiffness``, ``q_gain``, ``q_offset``). ``"auto"``: the one
+        of :data:`Q_SCALES` whose virtual sensors (the geometric mean of both outputs' RMSE) are best on the drive
+        :meth:`fit` or :meth:`seed` is given, so that how fast the parameters move is the car's, not the development
+        drives' (without a drive it is 1). The choice is ``q_scale_``, the scores ``q_scale_scores_``.
     p_factor : float
         Initial std of ``ln s`` and ``ln g`` (how far the offline values may be off at the start).
     min_speed : float
@@ -132,28 +142,34 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     """
 
     outputs = list(OUTPUTS)
-    FILE_FORMAT, FILE_READS = FORMAT, (VERSION,)
+    FILE_FORMAT, FILE_READS = FORMAT, (1, VERSION)
     _parameter_constraints = {"q_vy": Interval(0, None), "q_r": Interval(0, None), "q_stiffness": Interval(0, None),
                               "q_gain": Interval(0, None), "q_offset": Interval(0, None),
                               "p_offset": Interval(0, None), "p_factor": Interval(0, None),
                               "min_speed": Interval(0, None)}
 
     def __init__(self, *, q_vy: float = 0.01, q_r: float = 0.02, q_stiffness: float = 0.005,
-                 q_gain: float = 0.005, q_offset: float = 0.003, p_offset: float = 0.01, r_ay: float | None = None,
-                 r_yaw: float | None = None, p_factor: float = 0.1, min_speed: float = 3.0, warmup: int = 2,
-                 single_track: dict | None = None):
+                 q_gain: float = 0.005, q_offset: float = 0.003, p_offset: float = 0.01, q_scale="auto",
+                 r_ay: float | None = None, r_yaw: float | None = None, p_factor: float = 0.1, min_speed: float = 3.0,
+                 warmup: int = 2, single_track: dict | None = None):
         self.q_vy = q_vy
         self.q_r = q_r
         self.q_stiffness = q_stiffness
         self.q_gain = q_gain
         self.q_offset = q_offset
         self.p_offset = p_offset
+        self.q_scale = q_scale
         self.r_ay = r_ay
         self.r_yaw = r_yaw
         self.p_factor = p_factor
         self.min_speed = min_speed
         self.warmup = warmup
         self.single_track = single_track
+
+    def _validate_params(self) -> None:
+        super()._validate_params()
+        if self.q_scale != "auto" and self.q_scale not in Interval(0, None):
+            raise ConfigurationError(f"q_scale must be 'auto' or in [0, inf), got {self.q_scale!r}")
 
     # ------------------------------------------------------------------ fitting
     def fit(self, df: pd.DataFrame) -> "SingleTrackEKF":
@@ -163,7 +179,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
 
     def seed(self, model: SingleTrack, df: pd.DataFrame | None = None) -> "SingleTrackEKF":
         """Start from a fitted :class:`SingleTrack`; the measurement noise not given is its output error on
-        ``df`` (required then)."""
+        ``df`` (required then), and ``q_scale="auto"`` is chosen on ``df``."""
         self._validate_params()
         if not hasattr(model, "params_"):
             raise NotFittedError("seed needs a fitted SingleTrack: call its fit(df) first")
@@ -177,8 +193,24 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
             raise ConfigurationError(f"measurement noise must be positive and finite, got {noise}")
         self.params_ = dict(model.params_)
         self.noise_ = noise
+        self.q_scale_, self.q_scale_scores_ = 1.0 if self.q_scale == "auto" else float(self.q_scale), {}
         self.reset()
+        if self.q_scale == "auto" and df is not None:
+            self._choose_scale(df)
+            self.reset()
         return self
+
+    def _choose_scale(self, df: pd.DataFrame) -> None:
+        """``q_scale_``: the scale of :data:`Q_SCALES` whose virtual sensors on ``df`` are best (the geometric mean
+        of both outputs' RMSE; a scale whose run is not finite loses)."""
+        scores = {}
+        for scale in Q_SCALES:
+            self.q_scale_ = scale
+            s = self.score(df, "virtual-sensor")
+            rmse = [s[o]["rmse"] for o in OUTPUTS]
+            scores[scale] = float(np.exp(np.mean(np.log(rmse)))) if all(np.isfinite(rmse)) else math.inf
+        self.q_scale_ = min(scores, key=lambda k: (scores[k], abs(math.log(k))))
+        self.q_scale_scores_ = scores
 
     def _check_fitted(self):
         if not hasattr(self, "params_"):
@@ -194,7 +226,9 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         kf.step = self._predict
         kf.x = np.array([[0.0], [float(yaw_rate)], [0.0], [0.0], [0.0]])
         kf.P = np.diag([1.0, 0.1, self.p_factor ** 2, self.p_factor ** 2, self.p_offset ** 2])
-        kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, self.q_stiffness ** 2, self.q_gain ** 2, self.q_offset ** 2])
+        k = self.q_scale_
+        kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, (k * self.q_stiffness) ** 2, (k * self.q_gain) ** 2,
+                        (k * self.q_offset) ** 2])
         self._kf = kf
         self._held = None  # (vx, steer) of the last good tick: the input held until the next
         self.counts_ = {"ticks": 0, "bad_inputs": 0, "clamped": 0, "resets": 0, "slow": 0}
@@ -364,7 +398,9 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         """The hyperparameters, the seed (the offline parameters and the noise) and the filter's state."""
         self._check_fitted()
         return {"format": FORMAT, "version": VERSION, "params": self.get_params(), "seed_parameters": self.params_,
-                "noise": self.noise_, "state": self.get_state()}
+                "noise": self.noise_, "q_scale": self.q_scale_,
+                "q_scale_scores": [[k, v if math.isfinite(v) else None] for k, v in self.q_scale_scores_.items()],
+                "state": self.get_state()}
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "SingleTrackEKF":
@@ -372,8 +408,13 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
             obj = cls(**d["params"])
             obj.params_ = {k: float(d["seed_parameters"][k]) for k in PARAMETERS}
             obj.noise_ = {o: float(d["noise"][o]) for o in OUTPUTS}
+            obj.q_scale_ = float(d.get("q_scale", 1.0))  # version 1: the scale was 1
+            obj.q_scale_scores_ = {float(k): math.inf if v is None else float(v)
+                                   for k, v in d.get("q_scale_scores", [])}
             if not all(math.isfinite(v) and v > 0 for v in [*obj.params_.values(), *obj.noise_.values()]):
                 raise ValueError("parameters and noise must be positive and finite")
+            if not (math.isfinite(obj.q_scale_) and obj.q_scale_ >= 0):
+                raise ValueError(f"q_scale must be finite and >= 0, got {obj.q_scale_}")
             obj.reset()
             obj.set_state(d["state"])
         except (KeyError, TypeError, ValueError, ConfigurationError) as err:

@@ -10,7 +10,7 @@ import online_lmn
 from online_lmn import ModelFileError
 from online_lmn.baselines import SingleTrack, SingleTrackEKF
 from online_lmn.singletrack import PARAMETERS
-from online_lmn.singletrack_ekf import FACTOR_LIMIT
+from online_lmn.singletrack_ekf import FACTOR_LIMIT, Q_SCALES
 
 TRUE = {"cf": 70.0, "cr": 90.0, "a": 1.10, "b": 1.66, "kappa": 1700 / 2900, "g": 1.0}
 DROP, FACTOR = 1250, 0.6
@@ -186,3 +186,35 @@ def test_a_standing_car_teaches_the_parameters_nothing(stiffness_drop):
     assert np.all(np.linalg.eigvalsh(np.array(state["P"])) > 0)  # the Joseph form keeps P positive definite
     ekf.step({"steer": 0.05, "vx": 20.0, "ay": 3.0})  # moving: it learns again
     assert ekf.factors()["stiffness"] != 1.0
+
+
+def test_the_process_noise_scale_is_chosen_on_the_training_drive(stiffness_drop, tmp_path):
+    """``q_scale="auto"`` picks the scale of the parameters' random walks whose virtual sensors are best on the drive
+    it is fitted on, and that choice is what the filter runs with and saves (on this drive, whose stiffness drops
+    in the middle, 0.3 of the default's: measured scores 0.029, 0.026, 0.029, 0.030 for 0.1, 0.3, 1, 3)."""
+    df = stiffness_drop.iloc[700:1900]
+    st = SingleTrack().fit(df)
+    ekf = SingleTrackEKF().seed(st, df)
+    assert sorted(ekf.q_scale_scores_) == list(Q_SCALES)
+    assert ekf.q_scale_ == min(ekf.q_scale_scores_, key=ekf.q_scale_scores_.get)
+    assert ekf.q_scale_scores_[ekf.q_scale_] < min(v for k, v in ekf.q_scale_scores_.items() if k != ekf.q_scale_)
+    fixed = SingleTrackEKF(q_scale=ekf.q_scale_).seed(st, df)
+    assert fixed.q_scale_scores_ == {}
+    s = fixed.score(df)
+    assert math.sqrt(s["ay"]["rmse"] * s["yaw_rate"]["rmse"]) == pytest.approx(ekf.q_scale_scores_[ekf.q_scale_])
+    assert ekf.to_dict()["state"] == fixed.to_dict()["state"]  # the choice leaves the filter at its start
+    path = tmp_path / "ekf.json"
+    ekf.save(path)
+    back = SingleTrackEKF.load(path)
+    assert back.q_scale_ == ekf.q_scale_ and back.q_scale_scores_ == ekf.q_scale_scores_
+    assert back.score(df) == ekf.score(df)
+    old = ekf.to_dict()  # a version-1 file had no scale: it ran with 1
+    old["version"] = 1
+    del old["q_scale"], old["q_scale_scores"]
+    assert SingleTrackEKF.from_dict(old).q_scale_ == 1.0
+    no_drive = SingleTrackEKF(r_ay=0.05, r_yaw=0.002).seed(st)
+    assert no_drive.q_scale_ == 1.0 and no_drive.q_scale_scores_ == {}
+    with pytest.raises(online_lmn.ConfigurationError, match="q_scale"):
+        SingleTrackEKF(q_scale="fast").seed(st, df)
+    with pytest.raises(online_lmn.ConfigurationError, match="q_scale"):
+        SingleTrackEKF(q_scale=-1.0).seed(st, df)

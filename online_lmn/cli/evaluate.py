@@ -40,7 +40,6 @@ def write_predictions(pred, path) -> None:
 def load_model(path):
     """A VehicleIdentifier, a SingleTrack or a SingleTrackEKF, by the file's format."""
     from ..identifier import VehicleIdentifier
-    from ..persistence import load_json
     from ..singletrack import FORMAT as ST_FORMAT
     from ..singletrack import SingleTrack
     from ..singletrack_ekf import FORMAT as EKF_FORMAT
@@ -50,9 +49,9 @@ def load_model(path):
     except (OSError, ValueError, AttributeError):
         fmt = None  # let the identifier's loader name the problem
     if fmt == ST_FORMAT:
-        return SingleTrack.from_dict(load_json(path, ST_FORMAT), source=str(path))
+        return SingleTrack.load(path)
     if fmt == EKF_FORMAT:
-        return SingleTrackEKF.from_dict(load_json(path, EKF_FORMAT), source=str(path))
+        return SingleTrackEKF.load(path)
     return VehicleIdentifier.load(path)
 
 

@@ -110,7 +110,7 @@ def run(args) -> int:
         model = st if args.model == "single-track" else SingleTrackEKF().seed(st, df)
         model.save(args.output)
         print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}
-                         | ({"measurement_noise": model.noise_} if model is not st else {})))
+                         | ({"measurement_noise": model.noise_, "q_scale": model.q_scale_} if model is not st else {})))
         return 0
     from ..identifier import VehicleIdentifier
     from ..regressors import resolve_regressors, signals_used
