@@ -195,7 +195,7 @@ def test_the_process_noise_scale_is_chosen_on_the_training_drive(stiffness_drop,
     df = stiffness_drop.iloc[700:1900]
     st = SingleTrack().fit(df)
     ekf = SingleTrackEKF().seed(st, df)
-    assert sorted(ekf.q_scale_scores_) == list(Q_SCALES)
+    assert sorted(ekf.q_scale_scores_) == list(Q_SCALES) and ekf.q_scale_ == 0.3
     assert ekf.q_scale_ == min(ekf.q_scale_scores_, key=ekf.q_scale_scores_.get)
     assert ekf.q_scale_scores_[ekf.q_scale_] < min(v for k, v in ekf.q_scale_scores_.items() if k != ekf.q_scale_)
     fixed = SingleTrackEKF(q_scale=ekf.q_scale_).seed(st, df)
@@ -210,7 +210,7 @@ def test_the_process_noise_scale_is_chosen_on_the_training_drive(stiffness_drop,
     assert back.score(df) == ekf.score(df)
     old = ekf.to_dict()  # a version-1 file had no scale: it ran with 1
     old["version"] = 1
-    del old["q_scale"], old["q_scale_scores"]
+    del old["q_scale"], old["q_scale_scores"], old["params"]["q_scale"]
     assert SingleTrackEKF.from_dict(old).q_scale_ == 1.0
     no_drive = SingleTrackEKF(r_ay=0.05, r_yaw=0.002).seed(st)
     assert no_drive.q_scale_ == 1.0 and no_drive.q_scale_scores_ == {}
