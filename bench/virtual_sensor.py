@@ -2,7 +2,7 @@
 single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and the
 real logs.
 
-Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 8 minutes on 2 cores with
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 18 minutes on 2 cores with
 the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the repository for the real logs
 (skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs another setting, to compare it
 with the defaults on the same drives: decide on the development seeds (``--seeds 1000-1009 --no-real``, about
