@@ -212,6 +212,10 @@ def test_the_process_noise_scale_is_chosen_on_the_training_drive(stiffness_drop,
     old["version"] = 1
     del old["q_scale"], old["q_scale_scores"], old["params"]["q_scale"]
     assert SingleTrackEKF.from_dict(old).q_scale_ == 1.0
+    bad = ekf.to_dict()
+    bad["q_scale"] = -0.3
+    with pytest.raises(ModelFileError, match="q_scale"):
+        SingleTrackEKF.from_dict(bad, source="f.json")
     no_drive = SingleTrackEKF(r_ay=0.05, r_yaw=0.002).seed(st)
     assert no_drive.q_scale_ == 1.0 and no_drive.q_scale_scores_ == {}
     with pytest.raises(online_lmn.ConfigurationError, match="q_scale"):
