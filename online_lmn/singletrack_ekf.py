@@ -135,7 +135,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     >>> import online_lmn
     >>> from online_lmn.baselines import SingleTrackEKF
     >>> df = online_lmn.load_default_dataset()
-    >>> ekf = SingleTrackEKF().fit(df.iloc[:1750])
+    >>> ekf = SingleTrackEKF().fit(df.iloc[:600])   # chooses its q_scale on these rows too
     >>> out = ekf.step({"steer": 0.01, "vx": 20.0, "ay": 0.5})   # the yaw-rate sensor is out this tick
     >>> sorted(out)
     ['ay', 'steer_gain', 'steer_offset', 'stiffness', 'yaw_rate']
