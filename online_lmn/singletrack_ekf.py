@@ -44,9 +44,13 @@ offset, moving at 0.003 rad per tick, takes that up, and the steering gain can m
 sensor's (0.02 rad/s per tick) lets the filter correct r from ay. How fast a car's parameters move is the car's,
 though: ``q_scale="auto"`` (the default) scales the three random walks by the one of 0.1, 0.3, 1 and 3 whose
 virtual sensors are best on the drive the filter is fitted on (on the development drives, seeds 1000-1005, it
-picked 1 on 27 of 60, 3 and 0.3 on 16 each; 0.436 of the offline model in the geometric mean, as with 1, and within
-2 % of it in every scenario). The filter is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`, with the
-prediction above in place of its linear one. Nothing here does I/O.
+picked 1 on 27 of 60, 3 and 0.3 on 16 each, 0.1 on one; 0.436 of the offline model in the geometric mean, as with 1,
+and within 2.1 % of it in every scenario). On drives nobody tuned on (``bench/virtual_sensor.py``: seeds 0-19 of
+both cars, every scenario, and the real logs) its virtual sensors are 0.47 of the offline model's RMSE in the
+median, within 3 sigma on 78 of the 80 ``default`` drive-outputs; on the race car's oval 0.12 (ay) and 0.53 (yaw
+rate) of it, on the RAV4 log 1.72 and 1.76 times it. The filter is filterpy's
+:class:`~filterpy.kalman.ExtendedKalmanFilter`, with the prediction above in place of its linear one. Nothing here
+does I/O.
 """
 
 from __future__ import annotations
