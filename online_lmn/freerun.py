@@ -14,7 +14,9 @@ estimated first reads the other's previous value (:func:`online_lmn.regressors.d
 learner does. An estimate outside its output's bounds (the plausibility envelope, see
 :mod:`online_lmn.envelope`, narrowed to the kinematic band where its partner's signals are measured) is saturated
 to them before it is fed back and reported as saturated: a runaway estimate can then neither grow without limit nor
-poison the estimates that follow.
+poison the estimates that follow. A free output with a correction (:mod:`online_lmn.observer`: the yaw rate, whose
+reader ay stays measured) is reported corrected by its reader's residual and held inside its bounds again; its
+uncorrected estimate is what is fed back.
 
 Two ways to compute the same run:
 
@@ -39,6 +41,7 @@ import numpy as np
 from .envelope import banded, partner_signals, partner_values, saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, validities, validity_gradient
+from .observer import EPS, corrected
 from .regressors import deferred_reads, evaluation_order, with_deferred_at_previous_tick
 
 __all__ = ["free_run", "FreeRun", "Linearisation"]
@@ -74,7 +77,8 @@ def _plan(spec, signals, free, start):
 
 
 def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bounds: dict | None = None,
-             linearise: str | None = None, vectorise: bool = True, bands: dict | None = None) -> FreeRun:
+             linearise: str | None = None, vectorise: bool = True, bands: dict | None = None,
+             corrections: dict | None = None) -> FreeRun:
     """Run the networks of the ``free`` outputs with their own estimates fed back.
 
     Parameters
@@ -97,6 +101,9 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     bands : mapping output -> KinematicBand, optional
         The kinematic bands (:func:`online_lmn.envelope.kinematic_bands`): a free output whose partner's signals
         are all measured (none of them free) is held to its band as well (:func:`online_lmn.envelope.banded`).
+    corrections : mapping output -> Correction, optional
+        Virtual-sensor corrections (:func:`online_lmn.observer.corrections`): each applies to its free output while
+        its reader is modelled (in ``networks``) and not free; such a run takes the step loop.
     """
     modelled = {o: specs[o] for o in networks}
     free = tuple(o for o in evaluation_order(modelled) if o in set(free))
@@ -111,13 +118,17 @@ def free_run(networks: dict, specs: dict, signals: dict, free, start: int, bound
     plans = {o: _plan(with_deferred_at_previous_tick(specs[o], deferred[o] & set(free)), signals, free, start)
              for o in free}
     limits = {o: _row_bounds(o, bounds, bands, signals, free, start) for o in free}
+    readers = {o: (c, networks[c.reader], specs[c.reader]) for o, c in (corrections or {}).items()
+               if o in free and c.reader in networks and c.reader not in free}
+    if readers and linearise is not None:
+        raise ValueError("a corrected free run cannot be linearised")
     lmn = all(isinstance(networks[o], LocalModelNetwork) for o in free)
-    linear = lmn and all(t.plain and j not in set(networks[o].tree.feature.tolist())
-                         for o in free for j, t in plans[o][1])
+    linear = lmn and not readers and all(t.plain and j not in set(networks[o].tree.feature.tolist())
+                                         for o in free for j, t in plans[o][1])
     if vectorise and linear:
         lin = _linear_recursion(networks, plans, sim, est, sat, limits, start, n, linearise)
     else:
-        lin = _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise)
+        lin = _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise, readers)
     return FreeRun(est, sat, lin)
 
 
@@ -133,8 +144,9 @@ def _row_bounds(o, bounds, bands, signals, free, start) -> tuple[list, list]:
     return [r[0] for r in rows], [r[1] for r in rows]
 
 
-def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise):
+def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise, readers=None):
     rows = []
+    readers = readers or {}
     split_axes = set(networks[linearise].tree.feature.tolist()) if linearise else set()
     for k in range(start, n):
         r = k - start
@@ -147,7 +159,11 @@ def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linear
             for j, t in fb:
                 u[j] = term_value(t, value_of)
             v, clipped = saturate(net.predict_one(u), limits[o][0][r], limits[o][1][r])  # eqs. 1, 2, 7-13
-            est[o][k] = sim[o][k] = v
+            shown = v
+            if o in readers:  # published corrected; the uncorrected estimate stays the run's state
+                shown, clipped = saturate(_corrected(o, v, readers[o], sim, value_of, signals, k), limits[o][0][r],
+                                          limits[o][1][r])
+            sim[o][k], est[o][k] = v, shown
             sat[o][k] = clipped
             if o == linearise:
                 z = net.transform(u)
@@ -167,6 +183,17 @@ def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linear
     m = networks[linearise].n_leaves
     return _linearisation(np.array(phi).reshape(-1, m), np.array(z).reshape(len(phi), -1),
                           np.array(feed).reshape(len(phi), -1), plans[linearise][1], sat[linearise][start:])
+
+
+def _corrected(o, v, reader, sim, value_of, signals, k) -> float:
+    """Row ``k``'s estimate ``v`` of ``o`` corrected by its reader's residual
+    (:func:`online_lmn.observer.corrected`)."""
+    correction, net, spec = reader
+    at = []
+    for value in (v + EPS, v - EPS):
+        sim[o][k] = value
+        at.append(net.predict_one(np.array([term_value(t, value_of) for t in spec.terms])))
+    return corrected(v, at[0], at[1], float(signals[correction.reader][k]), correction)
 
 
 def _linear_recursion(networks, plans, sim, est, sat, limits, start, n, linearise):

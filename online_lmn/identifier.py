@@ -32,7 +32,8 @@ Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.sta
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
 published as valid, when it leaves it; a virtual sensor of ay or the yaw rate also inside its kinematic band
 around the measured partner (``kinematic_band_``, fitted from the training rows), its envelope stretched toward
-that partner where the partner lies beyond it (:func:`online_lmn.envelope.banded`).
+that partner where the partner lies beyond it (:func:`online_lmn.envelope.banded`). With ``observer`` (the default)
+the yaw rate's virtual sensor is corrected by the residual of the measured ay's network (:mod:`online_lmn.observer`).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from .metrics import MIN_SCORED_ROWS, score_outputs
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
+from .observer import corrections
 from .params import Hyperparameters, Interval, Options
 from .persistence import MODEL_FORMAT, MODEL_READS, JSONFile, identifier_from_dict, identifier_to_dict
 from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
@@ -148,8 +150,10 @@ class NARXPredictions:
             run = free_run(self.networks_, self.specs_, signals, self.networks_, lag, bounds, bands=bands)
             est, sat = run.estimate, run.saturated
         else:
+            fixes = self.corrections_
             for name in self.networks_:
-                run = free_run(self.networks_, self.specs_, signals, (name,), lag, bounds, bands=bands)
+                run = free_run(self.networks_, self.specs_, signals, (name,), lag, bounds, bands=bands,
+                               corrections=fixes)
                 est[name], sat[name] = run.estimate[name], run.saturated[name]
         return df, {o: est[o] for o in self.networks_}, {o: sat[o] for o in self.networks_}
 
@@ -194,6 +198,14 @@ class NARXPredictions:
         return kinematic_bands(getattr(self, "kinematic_band_", None), getattr(self, "plausible_range", None))
 
     @property
+    def corrections_(self) -> dict:
+        """The virtual-sensor corrections that apply (:func:`online_lmn.observer.corrections`): none with
+        ``observer=False`` or for a model file written before them."""
+        if not getattr(self, "observer", True):
+            return {}
+        return corrections(self.specs_, getattr(self, "virtual_sensor_var_", {}), getattr(self, "noise_var_", {}))
+
+    @property
     def bounds_(self) -> dict:
         """The plausibility envelope ``output -> (low, high)`` (:func:`online_lmn.envelope.output_bounds`)."""
         if not hasattr(self, "output_range_"):
@@ -231,12 +243,20 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     range_margin : float
         Widening of the training range (share of its span per side) in the plausibility envelope; the kinematic
         band is ``1 + 2 range_margin`` times the training rows' largest deviation from the partner.
+    observer : bool
+        Correct the yaw rate's virtual sensor by the measured ay's network residual (:mod:`online_lmn.observer`;
+        applies where ay's regressors read the same-tick yaw rate, as the ``extended`` preset's do).
 
     Attributes
     ----------
     kinematic_band_ : dict
         Half-width of the kinematic band per output that has a partner (:func:`online_lmn.envelope.kinematic_widths`;
         empty for a model file written before it).
+    noise_var_ : dict
+        Per output, the mean square of its network's one-step residual on the training rows.
+    virtual_sensor_var_ : dict
+        Per output, the mean square of its (uncorrected) virtual sensor's error on the training rows: the prior of
+        :mod:`online_lmn.observer` (empty for a model file written before it).
 
     Examples
     --------
@@ -251,13 +271,13 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
 
     _parameter_constraints = {"drive": Options(tuple(DRIVES)), "training": Options(TRAININGS),
                               "partition": Options(PARTITIONS), "divisions": Options(DIVISIONS),
-                              "shrinkage": Interval(0.0)}
+                              "shrinkage": Interval(0.0), "observer": Options((True, False))}
 
     def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
                  partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
                  smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
                  patience: int = 3, min_improvement: float = 0.005, shrinkage: float = 0.0, stability_margin=None,
-                 plausible_range=None, range_margin: float = RANGE_MARGIN):
+                 plausible_range=None, range_margin: float = RANGE_MARGIN, observer: bool = True):
         self.regressors = regressors
         self.drive = drive
         self.training = training
@@ -273,6 +293,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.stability_margin = stability_margin
         self.plausible_range = plausible_range
         self.range_margin = range_margin
+        self.observer = observer
 
     # ------------------------------------------------------------------ fitting
     def _validate_params(self) -> None:
@@ -323,9 +344,19 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             self.training_report_[name] = report
             if progress is not None:
                 progress(name)
+        self.virtual_sensor_var_ = self._virtual_sensor_var(drives, lag)
         self.n_train_ = int(sum(len(d) for d in frames))
         self.n_drives_ = len(drives)
         return self
+
+    def _virtual_sensor_var(self, drives, lag) -> dict:
+        """Per output, the mean square error of its uncorrected virtual sensor over the training drives' rows."""
+        bounds, bands, out = self.bounds_, self.kinematic_bands_, {}
+        for name in self.networks_:
+            e = np.concatenate([free_run(self.networks_, self.specs_, d, (name,), lag, bounds, bands=bands)
+                                .estimate[name][lag:] - d[name][lag:] for d in drives])
+            out[name] = float(np.mean(e ** 2))
+        return out
 
     def _n_val(self, n: int) -> int:
         return validation_rows(n, self.criterion, self.validation_fraction)

@@ -165,7 +165,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.stack_ = NetworkStack(ident.networks_, ident.specs_, self.lags_)
         self.bounds_ = [ident.bounds_.get(o, (-math.inf, math.inf)) for o in self.outputs]
         self.ticks_ = TickEstimator(ident.specs_, self.outputs, self.signals, self.lags_, self.stack_, self.bounds_,
-                                    ident.kinematic_bands_)
+                                    ident.kinematic_bands_, ident.corrections_)
         self.excitation_ = ExcitationMonitor(self.stack_.term_onehot[:, self.ticks_.input_terms])
         self.leaves_ = self._seeded_leaves()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
@@ -196,14 +196,14 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             result = {o: OutputEstimate(math.nan, "warmup", WARMUP_FLAGS | (_MISSING if missing[k] else 0), math.nan)
                       for k, o in enumerate(self.outputs)}
         else:
-            result, values = self._estimate_and_learn(tick, measured, missing)
+            result, values = self._estimate_and_learn(tick, measured, missing)  # values: what the history stores
         self.last_valid_ = self.ticks_.store(tick, measured, values, self.last_valid_)
         return result
 
     def _estimate_and_learn(self, tick: Tick, measured: list, missing: list):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
-        values, implausible = self.ticks_.bounded(tick, last, measured)
+        values, implausible, state = self.ticks_.bounded(tick, last, measured, self.leaves_.theta_)
         excited = self.excitation_.observe(tick.z, self.ticks_.input_terms, tick.bad_inputs == 0, self.forgetting,
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
@@ -223,7 +223,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
                 c["held" if mode == "held" else "virtual"] += 1
             result[name] = OutputEstimate(values[k], mode, fl, math.nan if missing[k] else measured[k] - values[k])
         self.last_estimate_ = np.array([v if math.isfinite(v) else lv for v, lv in zip(values, last)])
-        return result, values
+        return result, state
 
     def _learn(self, tick: Tick, measured: list, update: list) -> tuple[tuple, tuple]:
         """RLS on the active leaves (validity >= ``activity_threshold``) of the networks in ``update``; returns
@@ -251,7 +251,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
         measured = [as_float(x.get(o)) for o in self.outputs]
-        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured)[0]))
+        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured,
+                                                          self.leaves_.theta_)[0]))
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""

@@ -158,10 +158,12 @@ def _owner(online, key: str):
 
 
 MODEL_FORMAT = "online_lmn.VehicleIdentifier"
-MODEL_VERSION = 3
-MODEL_READS = (1, 2, 3)  # version 1 files (no envelope, no training record) load with the physical envelope;
+MODEL_VERSION = 4
+MODEL_READS = (1, 2, 3, 4)  # version 1 files (no envelope, no training record) load with the physical envelope;
 # version 3 may hold absolute-value regressors ("|ay(k)|") and outputs reading each other's same-tick value, which
-# a reader of version 2 would misread: it refuses them by the version
+# a reader of version 2 would misread: it refuses them by the version; version 4 adds the ``observer`` parameter and
+# each output's virtual-sensor error variance (online_lmn.observer), which a reader of version 3 would refuse as
+# an unknown parameter; files before it have none and run uncorrected
 
 
 def identifier_to_dict(ident) -> dict:
@@ -180,6 +182,7 @@ def identifier_to_dict(ident) -> dict:
                                "history": ident.history_[name].as_dict() if name in ident.history_ else None,
                                "training": ident.training_report_.get(name),
                                "noise_var": ident.noise_var_.get(name),
+                               "virtual_sensor_var": getattr(ident, "virtual_sensor_var_", {}).get(name),
                                "leaf_information": ident.leaf_information_[name].tolist()
                                if name in ident.leaf_information_ else None}
                         for name, net in ident.networks_.items()}}
@@ -207,6 +210,8 @@ def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
         # a file written before the kinematic band has none: its estimates keep the envelope alone
         obj.kinematic_band_ = {o: float(w) for o, w in (d.get("kinematic_band") or {}).items()}
         obj.noise_var_ = {name: float(o["noise_var"]) for name, o in outputs.items() if o.get("noise_var") is not None}
+        obj.virtual_sensor_var_ = {name: float(o["virtual_sensor_var"]) for name, o in outputs.items()
+                                   if o.get("virtual_sensor_var") is not None}
         obj.leaf_information_ = {}
         for name, o in outputs.items():
             if o.get("leaf_information") is not None:

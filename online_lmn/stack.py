@@ -191,6 +191,15 @@ class NetworkStack:
         y_hat = np.bincount(self.leaf_net, weights=phi * f, minlength=self.n_nets)
         return phi, x, f, y_hat
 
+    def output_of(self, k: int, z: np.ndarray, theta: np.ndarray) -> float:
+        """Network k's output (eq. 1) at scaled regressors ``z`` (all networks', as :meth:`scaled` gives them), by
+        numpy alone: unlike :meth:`forward`, it leaves the stack's own arrays as they are."""
+        xfull = self._xfull.copy()
+        xfull[1:-1] = z
+        leaves = self.leaf_slices[k]
+        phi = validities(z, self.tree)[leaves]
+        return float(phi @ (xfull[self.leaf_x[leaves]] * theta[leaves]).sum(axis=1))
+
     def ar_coefficients(self, theta: np.ndarray, leaves: np.ndarray | None = None) -> np.ndarray:
         """Physical own-lag coefficients (M, L) of stacked parameters ``theta`` (M, q) of every leaf or, with
         ``leaves``, of the rows ``theta`` holds for those leaves (0 for an absent lag)."""

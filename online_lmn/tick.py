@@ -12,7 +12,8 @@
 3. The estimates held inside their plausibility envelope (:mod:`online_lmn.envelope`: saturated, flagged
    implausible, never valid; :meth:`TickEstimator.bounded`); a virtual sensor's narrowed to the kinematic band
    where the tick measured the output's partner (``ay`` and ``vx`` for the yaw rate, ``vx`` and the yaw rate for
-   ay).
+   ay). The yaw rate's virtual sensor, where the tick measured ay, is reported corrected by the ay network's
+   residual (:mod:`online_lmn.observer`) and held inside them again; its uncorrected estimate is the one stored.
 4. Per network, what its estimate rests on: a substituted input (``held``), an output regressor that is not a
    measurement (``virtual``), a regressor outside the training range by more than the margin (``extrapolating``).
 
@@ -30,6 +31,7 @@ import numpy as np
 
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import term_value
+from .observer import EPS, corrected
 from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
@@ -65,7 +67,7 @@ class TickEstimator:
     :class:`~online_lmn.narx.LagBuffer` over ``signals``: the inputs first, then ``outputs``)."""
 
     def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
-                 bands: dict | None = None):
+                 bands: dict | None = None, corrections: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
         # per network: its kinematic band (online_lmn.envelope.KinematicBand), its partner term and where the
         # partner's signals are (name, whether an output, its index in the measured outputs or column in the
@@ -90,6 +92,11 @@ class TickEstimator:
             depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
+        # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index), or
+        # None
+        self.corrections = [(corrections[o], outputs.index(corrections[o].reader))
+                            if corrections and o in corrections and corrections[o].reader in outputs else None
+                            for o in outputs]
 
     def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
@@ -137,12 +144,14 @@ class TickEstimator:
         held, virtual, extra = (tuple(r) for r in (per_term.astype(float) @ st.term_onehot.T > 0))
         return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra)
 
-    def bounded(self, tick: Tick, last: list, measured: list) -> tuple[list, list]:
-        """Each network's estimate inside its envelope, and whether it had to be saturated (implausible); a held
-        network gives its ``last`` estimate, which is inside already. A virtual sensor (its output missing from
-        ``measured``, the outputs' measurements with NaN where missing) is held inside its kinematic band as well
-        where the tick measured the partner."""
-        values, implausible = [], []
+    def bounded(self, tick: Tick, last: list, measured: list, theta: np.ndarray) -> tuple[list, list, list]:
+        """Each network's estimate inside its envelope, whether it had to be saturated (implausible), and what enters
+        the history where the output is missing (:meth:`store`); a held network gives its ``last`` estimate, which
+        is inside already. A virtual sensor (its output missing from ``measured``, the outputs' measurements with
+        NaN where missing) is held inside its kinematic band as well where the tick measured the partner, and,
+        where the tick measured its reader, reported corrected (:mod:`online_lmn.observer`; ``theta``: the leaves'
+        parameters) while its uncorrected estimate enters the history."""
+        values, implausible, state = [], [], []
         y_hat = tick.y_hat.tolist()
         for k, (lo, hi) in enumerate(self.bounds):
             held = tick.held[k]
@@ -150,9 +159,28 @@ class TickEstimator:
                 lo, hi = self._banded(k, lo, hi, tick, measured)
             v = last[k] if held else y_hat[k]
             v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
+            state.append(v)
+            fix = self.corrections[k]
+            if fix is not None and not held and not math.isfinite(measured[k]) and math.isfinite(measured[fix[1]]) \
+                    and not tick.held[fix[1]]:
+                v, out = saturate(self._corrected(k, v, fix, tick, measured, theta), lo, hi)  # what is published
             values.append(v)
             implausible.append(out)
-        return values, implausible
+        return values, implausible, state
+
+    def _corrected(self, k: int, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
+        """Network k's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
+        the reader's network evaluated at ``v +- EPS`` on copies of the tick's history (the tick's own arrays,
+        which the learner uses after this, stay as they are)."""
+        correction, reader = fix
+        values, measured_flat = tick.values.copy(), tick.measured.ravel()
+        col = self.output_columns[k]
+        at = []
+        for value in (v + EPS, v - EPS):
+            values[0, col] = value
+            z, _ = self.stack.scaled(values.ravel(), measured_flat)
+            at.append(self.stack.output_of(reader, z, theta))
+        return corrected(v, at[0], at[1], measured[reader], correction)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
         band, term, where = self.bands[k]
@@ -166,7 +194,8 @@ class TickEstimator:
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the
-        virtual sensor; the previous value while there is none); returns the signals' last valid values."""
+        virtual sensor, uncorrected: :meth:`bounded`'s third list; the previous value while there is none);
+        returns the signals' last valid values."""
         complete = tick.bad_inputs == 0
         for k, col in enumerate(self.output_columns):
             ok = math.isfinite(measured[k])

@@ -275,8 +275,9 @@ def test_the_kinematic_band_is_the_training_drives_largest_lateral_velocity_tran
 def test_a_narrow_kinematic_band_binds_alike_offline_and_online_and_is_never_valid(trained, limit_drive):
     """With a band of 0.01 rad/s (this drive's spins make the fitted one 0.45), the yaw rate's virtual sensor is
     saturated to ``ay/vx +- width`` on many rows: the offline virtual-sensor mode and the online identifier (yaw-rate
-    column blanked) give the same estimates, and every saturated one is flagged implausible, never valid."""
-    narrow = VehicleIdentifier.from_dict(trained.to_dict())
+    column blanked) give the same estimates, and every saturated one is flagged implausible, never valid. (Without
+    the correction of online_lmn.observer, which would pull most of these estimates back inside the band itself.)"""
+    narrow = VehicleIdentifier.from_dict(trained.to_dict()).set_params(observer=False)
     narrow.kinematic_band_ = {"yaw_rate": 0.01}
     test = limit_drive[1].iloc[:400].reset_index(drop=True)
     lag = narrow.max_lag_

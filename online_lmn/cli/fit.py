@@ -65,6 +65,9 @@ def add_fit_arguments(p) -> None:
     p.add_argument("--shrinkage", type=float, default=0.0,
                    help="relative ridge that pulls each new leaf's slopes towards its parent's (default 0: the "
                         "paper's plain WLS)")
+    p.add_argument("--no-observer", dest="observer", action="store_false",
+                   help="do not correct the yaw rate's virtual sensor by the measured ay's network residual "
+                        "(online_lmn.observer; on by default where ay's regressors read the same-tick yaw rate)")
 
 
 def fit_options(args) -> dict:
@@ -73,7 +76,7 @@ def fit_options(args) -> dict:
     return {"regressors": load_regressors(args.regressors), "drive": args.drive, "training": args.training,
             "partition": args.partition, "divisions": args.divisions, "max_leaves": args.max_leaves,
             "criterion": args.criterion, "smoothness": args.smoothness, "patience": args.patience,
-            "validation_fraction": args.validation_fraction, "shrinkage": args.shrinkage}
+            "validation_fraction": args.validation_fraction, "shrinkage": args.shrinkage, "observer": args.observer}
 
 
 def load_regressors(value: str):
