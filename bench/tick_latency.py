@@ -11,6 +11,8 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    the online identifier computes. The three take turns pass by pass over the test rows (each keeps its own
    state), so that all see the same machine: this one's speed drifts by up to 2x within minutes, which the
    printed probe (10^6 Python additions, timed before each preset) shows.
+   Then a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay measured), with the
+   correction of :mod:`online_lmn.observer` and without it, taking turns the same way.
 2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
 """
 
@@ -181,8 +183,19 @@ def main(argv=None):
     print("   budget: one tick is 100,000 us at 10 Hz; the implementations give the same estimates (checked); the "
           "target: <= 100 us median")
 
-    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning)")
     ident = online_lmn.VehicleIdentifier("extended").fit(train)
+    print("\n   a virtual-sensor tick (extended preset, the yaw-rate sensor out, ay measured): the correction by the "
+          "ay network's residual (online_lmn.observer) against none")
+    blank = [dict(r, yaw_rate=math.nan) for r in rows]
+    plain = online_lmn.VehicleIdentifier.from_dict(ident.to_dict()).set_params(observer=False)
+    makers = [partial(learner, ident, compiled), partial(learner, plain, compiled)]
+    probe = probe_ms()
+    ts = time_steps([make().step for make in makers], blank, args.repeat)
+    med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
+    print(f"   {'compiled' if compiled else 'numpy'}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected "
+          f"{med[1]:.1f} us (p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | {probe:.0f} ms")
+
+    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning)")
     online = learner(ident, compiled)
     t0 = time.perf_counter()
     marks = []

@@ -61,6 +61,7 @@ class NetworkStack:
         self.term_onehot = (np.arange(len(nets))[:, None] == self.term_net[None, :]).astype(float)
         bases = np.cumsum([0] + [n.n_features for n in nets])[:-1]
         self.tree = stack_trees([n.tree for n in nets], list(bases))
+        self.trees = [(int(b), n.tree) for b, n in zip(bases, nets)]  # each network's own tree, where its z starts
         self.leaf_net = np.concatenate([np.full(n.n_leaves, k) for k, n in enumerate(nets)]).astype(np.intp)
         starts = np.cumsum([0] + [n.n_leaves for n in nets])
         self.leaf_slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
@@ -191,14 +192,16 @@ class NetworkStack:
         y_hat = np.bincount(self.leaf_net, weights=phi * f, minlength=self.n_nets)
         return phi, x, f, y_hat
 
-    def output_of(self, k: int, z: np.ndarray, theta: np.ndarray) -> float:
-        """Network k's output (eq. 1) at scaled regressors ``z`` (all networks', as :meth:`scaled` gives them), by
-        numpy alone: unlike :meth:`forward`, it leaves the stack's own arrays as they are."""
-        xfull = self._xfull.copy()
-        xfull[1:-1] = z
-        leaves = self.leaf_slices[k]
-        phi = validities(z, self.tree)[leaves]
-        return float(phi @ (xfull[self.leaf_x[leaves]] * theta[leaves]).sum(axis=1))
+    def outputs_of(self, k: int, z_rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Network k's output (eq. 1) at each row of ``z_rows`` (n, all networks' scaled regressors, as
+        :meth:`scaled` gives them), by numpy alone: unlike :meth:`forward`, it leaves the stack's own arrays as
+        they are."""
+        leaves, (first, tree) = self.leaf_slices[k], self.trees[k]
+        xfull = np.zeros((len(z_rows), self._xfull.size))
+        xfull[:, 0] = 1.0
+        xfull[:, 1:-1] = z_rows
+        phi = validities(z_rows[:, first:], tree)  # its own tree on its own regressors, which start at ``first``
+        return (phi * (xfull[:, self.leaf_x[leaves]] * theta[leaves]).sum(axis=2)).sum(axis=1)
 
     def ar_coefficients(self, theta: np.ndarray, leaves: np.ndarray | None = None) -> np.ndarray:
         """Physical own-lag coefficients (M, L) of stacked parameters ``theta`` (M, q) of every leaf or, with

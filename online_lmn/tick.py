@@ -32,7 +32,7 @@ import numpy as np
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import term_value
 from .observer import EPS, corrected
-from .regressors import deferred_reads, evaluation_order, same_tick_outputs
+from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
 
@@ -92,11 +92,21 @@ class TickEstimator:
             depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
-        # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index), or
-        # None
-        self.corrections = [(corrections[o], outputs.index(corrections[o].reader))
-                            if corrections and o in corrections and corrections[o].reader in outputs else None
-                            for o in outputs]
+        # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index, the
+        # reader's terms that read this output at the same tick and their positions, powers, absolute marks), or None
+        self.corrections = []
+        for k, o in enumerate(outputs):
+            fix = (corrections or {}).get(o)
+            if fix is None or fix.reader not in outputs:
+                self.corrections.append(None)
+                continue
+            reader = outputs.index(fix.reader)
+            reads = ((stack.positions == self.output_columns[k]) & (stack.powers != 0)).any(axis=1)
+            terms = np.flatnonzero((stack.term_net == reader) & reads)
+            factors = [[(int(q), int(pw)) for q, pw in zip(stack.positions[i], stack.powers[i]) if pw != 0]
+                       for i in terms]
+            self.corrections.append((fix, reader, terms.tolist(), factors, stack.absolute[terms].tolist(),
+                                     stack.offset[terms], stack.scale[terms]))
 
     def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
@@ -170,17 +180,23 @@ class TickEstimator:
 
     def _corrected(self, k: int, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
         """Network k's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
-        the reader's network evaluated at ``v +- EPS`` on copies of the tick's history (the tick's own arrays,
-        which the learner uses after this, stay as they are)."""
-        correction, reader = fix
-        values, measured_flat = tick.values.copy(), tick.measured.ravel()
+        the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from a
+        copy of the tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
+        correction, reader, terms, factors, absolute, offset, scale = fix
+        flat = tick.values.ravel().tolist()
         col = self.output_columns[k]
-        at = []
-        for value in (v + EPS, v - EPS):
-            values[0, col] = value
-            z, _ = self.stack.scaled(values.ravel(), measured_flat)
-            at.append(self.stack.output_of(reader, z, theta))
-        return corrected(v, at[0], at[1], measured[reader], correction)
+        z = np.tile(tick.z, (2, 1))
+        for row, value in enumerate((v + EPS, v - EPS)):
+            flat[col] = value
+            u = []
+            for parts, absolute_value in zip(factors, absolute):  # as LagBuffer.terms computes a term
+                t = 1.0
+                for q, pw in parts:
+                    t *= flat[q] if pw > 0 else 1.0 / max(flat[q], V_MIN)
+                u.append(abs(t) if absolute_value else t)
+            z[row, terms] = (np.array(u) - offset) / scale
+        plus, minus = self.stack.outputs_of(reader, z, theta).tolist()
+        return corrected(v, plus, minus, measured[reader], correction)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
         band, term, where = self.bands[k]
