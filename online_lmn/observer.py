@@ -42,7 +42,7 @@ On the development drives (seeds 1000-1009 of both cars and every scenario, 100 
 
 - the yaw rate corrected: its virtual sensor 1.9 % lower in the geometric mean, 88 of 100 within half the
   single-track model's error against 80 uncorrected; friction-drop (``drift``) drives 6 % (rear-wheel drive) and
-  4 % (front) lower, ``highway`` and ``default`` 1-4 %, the rear-wheel-drive car's ``limit`` 1.9 % higher. Scaling
+  4 % (front) lower, ``highway`` and ``default`` 0-4 %, the rear-wheel-drive car's ``limit`` 1.9 % higher. Scaling
   ``P`` by 0.5 or 2 gave -1.5 and -0.8 %;
 - ay corrected so (fed back), with ``P`` scaled by 0.1, 0.3 and 1: +0.5, +2.5 and +8.3 %.
 

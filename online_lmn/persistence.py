@@ -222,6 +222,9 @@ def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
         obj.training_report_ = {name: o["training"] for name, o in outputs.items() if o.get("training")}
         obj.n_train_ = int(d.get("n_train", 0))
         obj.n_drives_ = int(d.get("n_drives", 1))
+        # a file of an older version: what an online state learned on it names it by (model_fingerprint of the
+        # model as that version wrote it), so that a state outlives the format's upgrades of its model
+        old_version = d.get("version") != MODEL_VERSION
     except ModelFileError:
         raise
     except (KeyError, TypeError, ValueError) as err:
@@ -232,12 +235,21 @@ def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
                                  f"{len(obj.specs_[name].terms)} regressors")
     obj.history_ = {name: HBTHistory.from_dict(o["history"]) for name, o in outputs.items() if o.get("history")}
     obj.fit_time_ = {}
+    if old_version:  # with this model's own fingerprint now, to tell whether it was changed since
+        obj.file_fingerprint_ = (_fingerprint(d), model_fingerprint(obj))
     return obj
 
 
 def model_fingerprint(identifier) -> str:
     """sha256 of the model's canonical JSON: what an online state file names as the model it belongs to."""
-    text = json.dumps(identifier.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return _fingerprint(identifier.to_dict())
+
+
+def _fingerprint(d: dict) -> str | None:
+    try:
+        text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    except (TypeError, ValueError):
+        return None
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
@@ -306,9 +318,11 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
             want = d["model_sha256"]
         if identifier is None:
             raise ModelFileError(f"{source}: an online state needs its model: OnlineIdentifier.load(path, model)")
-        if want is not None and model_fingerprint(identifier) != want:
+        now = model_fingerprint(identifier)
+        as_written, as_loaded = getattr(identifier, "file_fingerprint_", (None, None))
+        if want is not None and want != now and not (want == as_written and now == as_loaded):
             raise ModelFileError(f"{source}: this online state was learned on another model (sha256 {want[:12]}..., "
-                                 f"the given model is {model_fingerprint(identifier)[:12]}...)")
+                                 f"the given model is {now[:12]}...)")
         obj = cls(identifier, **params)
         st = d["state"]
 

@@ -121,3 +121,33 @@ def test_the_virtual_sensor_variance_is_saved_and_an_older_file_runs_uncorrected
         del o["virtual_sensor_var"]
     legacy = VehicleIdentifier.from_dict(old_d)
     assert legacy.virtual_sensor_var_ == {} and legacy.corrections_ == {}
+
+
+def test_an_online_state_learned_on_a_version_3_model_resumes_on_it(model, drive, tmp_path):
+    """The upgrade adds fields to the model's JSON, and so changes its fingerprint: a state saved beside a version-3
+    model by the release before still resumes on that model file as loaded, and on no other model."""
+    import json
+
+    from online_lmn import ModelFileError
+    old_d = model.to_dict()
+    old_d["version"] = 3
+    del old_d["params"]["observer"]
+    for o in old_d["outputs"].values():
+        del o["virtual_sensor_var"]
+    (tmp_path / "model.json").write_text(json.dumps(old_d))
+    legacy = VehicleIdentifier.load(tmp_path / "model.json")
+    online = OnlineIdentifier(legacy)
+    for row in drive[1].iloc[:20].to_dict("records"):
+        online.step(row)
+    online.save(tmp_path / "state.json")
+    state = json.loads((tmp_path / "state.json").read_text())
+    from online_lmn.persistence import _fingerprint
+    state["model_sha256"] = _fingerprint(old_d)  # as the release before named its model
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    back = OnlineIdentifier.load(tmp_path / "state.json", VehicleIdentifier.load(tmp_path / "model.json"))
+    np.testing.assert_array_equal(back.leaves_.theta_, online.leaves_.theta_)
+    changed = VehicleIdentifier.load(tmp_path / "model.json")
+    changed.networks_["ay"] = changed.networks_["ay"].with_theta(changed.networks_["ay"].theta * 1.01)
+    for other in (changed, model):  # changed since it was loaded; the same fit, not loaded from that file
+        with pytest.raises(ModelFileError, match="another model"):
+            OnlineIdentifier.load(tmp_path / "state.json", other)
