@@ -123,6 +123,7 @@ class NetworkStack:
             self._z = np.empty(self._first.size)
             self._out = (np.empty(self.n_leaves), np.empty((self.n_leaves, self.q)), np.empty(self.n_leaves),
                          np.empty(self.n_nets))
+            self._spare = tuple(np.empty_like(a) for a in self._out)  # for outputs_of
 
     def to_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
         """Network k's parameters (M, p + 1), natural order, in the stacked layout (M, q)."""
@@ -196,6 +197,14 @@ class NetworkStack:
         """Network k's output (eq. 1) at each row of ``z_rows`` (n, all networks' scaled regressors, as
         :meth:`scaled` gives them), by numpy alone: unlike :meth:`forward`, it leaves the stack's own arrays as
         they are."""
+        if self.compiled:  # the compiled forward pass into arrays of its own
+            out = self._spare
+            y = []
+            for z in z_rows:
+                self._kernels.forward(np.ascontiguousarray(z), *self._kernel_tree, self.leaf_x, theta, self.leaf_net,
+                                      *out)
+                y.append(float(out[3][k]))
+            return np.array(y)
         leaves, (first, tree) = self.leaf_slices[k], self.trees[k]
         xfull = np.zeros((len(z_rows), self._xfull.size))
         xfull[:, 0] = 1.0

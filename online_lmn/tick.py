@@ -183,18 +183,20 @@ class TickEstimator:
         the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from a
         copy of the tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
         correction, reader, terms, factors, absolute, offset, scale = fix
-        flat = tick.values.ravel().tolist()
-        col = self.output_columns[k]
-        z = np.tile(tick.z, (2, 1))
-        for row, value in enumerate((v + EPS, v - EPS)):
-            flat[col] = value
-            u = []
+        flat, col = tick.values.ravel(), self.output_columns[k]
+        u = []
+        for value in (v + EPS, v - EPS):
+            row = []
             for parts, absolute_value in zip(factors, absolute):  # as LagBuffer.terms computes a term
                 t = 1.0
                 for q, pw in parts:
-                    t *= flat[q] if pw > 0 else 1.0 / max(flat[q], V_MIN)
-                u.append(abs(t) if absolute_value else t)
-            z[row, terms] = (np.array(u) - offset) / scale
+                    x = value if q == col else float(flat[q])
+                    t *= x if pw > 0 else 1.0 / max(x, V_MIN)
+                row.append(abs(t) if absolute_value else t)
+            u.append(row)
+        z = np.empty((2, tick.z.size))
+        z[:] = tick.z
+        z[:, terms] = (np.array(u) - offset) / scale
         plus, minus = self.stack.outputs_of(reader, z, theta).tolist()
         return corrected(v, plus, minus, measured[reader], correction)
 
