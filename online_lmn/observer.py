@@ -15,9 +15,11 @@ with a fixed prior:
   mean of the two, exact to ``O(EPS^2)``), so that the offline free run (:mod:`online_lmn.freerun`) and the online
   tick (:mod:`online_lmn.tick`) compute the same value from the same formula.
 
-Nothing is tuned: ``P`` and ``R`` are the two error variances the fit measures. At 20 m/s ``h`` is about ``vx``, so
-``h^2 P`` is some 10 times ``R`` and the update takes most of what the ay residual implies; at walking pace ``h``
-is small and the correction fades, where ``ay / vx`` is mostly the ay sensor's noise. The correction is evaluated at
+Nothing is tuned: ``P`` and ``R`` are the two error variances the fit measures. The update takes the share
+``K h = h^2 P / (h^2 P + R)`` of what the ay residual implies; on development drives of seed 1000 (front-wheel-drive
+car) its median was 0.04 on ``default``, 0.05 on ``city`` and 0.11 on ``limit`` (10-90 %: 0.03-0.05, 0.01-0.10,
+0-0.14): a well-fitted virtual sensor (small ``P``) is corrected a little, one whose training error was large more,
+and where ay hardly depends on the yaw rate (``h`` small) not at all. The correction is evaluated at
 the estimate already held inside the envelope and kinematic band (:mod:`online_lmn.envelope`), and the corrected
 value is held inside them again: it is flagged implausible (and not valid) where that second saturation binds, since
 that is the value published; an uncorrected estimate saturated but pulled back inside by the working sensor is not.

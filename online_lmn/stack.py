@@ -195,8 +195,8 @@ class NetworkStack:
 
     def outputs_of(self, k: int, z_rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Network k's output (eq. 1) at each row of ``z_rows`` (n, all networks' scaled regressors, as
-        :meth:`scaled` gives them), by numpy alone: unlike :meth:`forward`, it leaves the stack's own arrays as
-        they are."""
+        :meth:`scaled` gives them). Unlike :meth:`forward`, it leaves the stack's own arrays as they are: compiled,
+        it writes into arrays of its own; with numpy alone, it evaluates network k's own tree."""
         if self.compiled:  # the compiled forward pass into arrays of its own
             out = self._spare
             y = []

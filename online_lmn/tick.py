@@ -32,7 +32,7 @@ import numpy as np
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import term_value
 from .observer import EPS, corrected
-from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
+from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
 
@@ -92,21 +92,21 @@ class TickEstimator:
             depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
-        # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index, the
-        # reader's terms that read this output at the same tick and their positions, powers, absolute marks), or None
+        # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index, its
+        # terms that read this output at the same tick: their indices in the stack's regressors and the terms), or
+        # None
+        self.columns = {sig: i for i, sig in enumerate(signals)}
         self.corrections = []
-        for k, o in enumerate(outputs):
+        for o in outputs:
             fix = (corrections or {}).get(o)
             if fix is None or fix.reader not in outputs:
                 self.corrections.append(None)
                 continue
             reader = outputs.index(fix.reader)
-            reads = ((stack.positions == self.output_columns[k]) & (stack.powers != 0)).any(axis=1)
-            terms = np.flatnonzero((stack.term_net == reader) & reads)
-            factors = [[(int(q), int(pw)) for q, pw in zip(stack.positions[i], stack.powers[i]) if pw != 0]
-                       for i in terms]
-            self.corrections.append((fix, reader, terms.tolist(), factors, stack.absolute[terms].tolist(),
-                                     stack.offset[terms], stack.scale[terms]))
+            base = int(np.flatnonzero(stack.term_net == reader)[0])
+            reads = [(base + j, t) for j, t in enumerate(specs[fix.reader].terms)
+                     if any(sig == o and lag == 0 for sig, lag, _ in t.parts)]
+            self.corrections.append((fix, reader, [i for i, _ in reads], [t for _, t in reads]))
 
     def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
@@ -180,24 +180,19 @@ class TickEstimator:
 
     def _corrected(self, k: int, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
         """Network k's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
-        the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from a
-        copy of the tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
-        correction, reader, terms, factors, absolute, offset, scale = fix
-        flat, col = tick.values.ravel(), self.output_columns[k]
-        u = []
-        for value in (v + EPS, v - EPS):
-            row = []
-            for parts, absolute_value in zip(factors, absolute):  # as LagBuffer.terms computes a term
-                t = 1.0
-                for q, pw in parts:
-                    x = value if q == col else float(flat[q])
-                    t *= x if pw > 0 else 1.0 / max(x, V_MIN)
-                row.append(abs(t) if absolute_value else t)
-            u.append(row)
+        the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from the
+        tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
+        correction, reader, indices, terms = fix
+        o, values, col = self.outputs[k], tick.values, self.columns
+        st = self.stack
         z = np.empty((2, tick.z.size))
         z[:] = tick.z
-        z[:, terms] = (np.array(u) - offset) / scale
-        plus, minus = self.stack.outputs_of(reader, z, theta).tolist()
+        for row, value in enumerate((v + EPS, v - EPS)):
+            def value_of(sig, lag, value=value):
+                return value if sig == o and lag == 0 else float(values[lag, col[sig]])
+            z[row, indices] = [term_value(t, value_of) for t in terms]
+        z[:, indices] = (z[:, indices] - st.offset[indices]) / st.scale[indices]
+        plus, minus = st.outputs_of(reader, z, theta).tolist()
         return corrected(v, plus, minus, measured[reader], correction)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
