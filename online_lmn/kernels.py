@@ -8,7 +8,7 @@ numpy code runs, so the in-vehicle runtime needs nothing beyond numpy. Both give
 learned state to rounding (``tests/test_kernels.py``).
 
 - :func:`regressors`: :meth:`NetworkStack.regressors <online_lmn.stack.NetworkStack.regressors>` (every network's
-  scaled regressors from the lag buffer, the common case where every factor is measured);
+  scaled regressors from the lag buffer);
 - :func:`forward`: :meth:`NetworkStack.forward <online_lmn.stack.NetworkStack.forward>` (eqs. 1, 2, 7-13);
 - :func:`rls`: :func:`online_lmn.rls.rls_step` followed by the stability test of the updated leaves
   (:func:`online_lmn.stability.unstable_rows`) and the projection of an unstable one

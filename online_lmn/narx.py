@@ -76,7 +76,7 @@ class LagBuffer:
 
     def gather(self, spec) -> tuple[np.ndarray, np.ndarray]:
         """Positions (T, K) of every term's K factors in ``values.ravel()`` (padded with the position one past
-        the end, where :meth:`terms` puts a constant 1) and their powers (T, K; 0 for padding)."""
+        the end, where the reader appends a constant 1) and their powers (T, K; 0 for padding)."""
         n_sig = len(self.signals)
         k = max(len(t.parts) for t in spec.terms)
         pos = np.full((len(spec.terms), k), self.values.size, dtype=np.intp)
@@ -86,21 +86,6 @@ class LagBuffer:
                 pos[i, j] = lag * n_sig + self.signals.index(sig)
                 powers[i, j] = power
         return pos, powers
-
-    @staticmethod
-    def terms(flat: np.ndarray, measured_flat: np.ndarray, pos: np.ndarray, powers: np.ndarray,
-              absolute: np.ndarray | None = None):
-        """Term values (T,) and whether each is made of measurements only, from a flattened buffer (``absolute``:
-        per term, whether its absolute value is taken)."""
-        vals = np.append(flat, 1.0)[pos]
-        ok = np.append(measured_flat, True)[pos].all(axis=1)
-        if pos.shape[1] == 1:
-            out = vals[:, 0]
-        else:
-            out = np.where(powers < 0, 1.0 / np.maximum(vals, V_MIN), vals).prod(axis=1)
-        if absolute is not None and absolute.any():
-            out = np.where(absolute, np.abs(out), out)
-        return out, ok
 
     @property
     def history_measured(self) -> bool:

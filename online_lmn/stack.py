@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 
 from . import kernels
-from .narx import LagBuffer
 from .regressors import V_MIN
 from .network import stack_trees, validities
 from .stability import ARPart
@@ -155,10 +154,11 @@ class NetworkStack:
         return out
 
     def regressors(self, flat_values: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
-        """Every network's scaled regressors ``z_all`` (the same values as :meth:`scaled`, without the check of
-        which are measurements: the tick's common case), and whether all lie inside the training range widened by
-        ``margin`` (``-margin <= z <= 1 + margin``). Compiled, ``z_all`` is the stack's own array, overwritten by
-        the next call."""
+        """Every network's scaled regressors ``z_all`` from the flattened lag buffer (each term's factors
+        multiplied, a quotient's divisor floored at ``V_MIN``, absolute values where asked, scaled by the
+        network's offset and scale), and whether all lie inside the training range widened by ``margin``
+        (``-margin <= z <= 1 + margin``). Compiled, ``z_all`` is the stack's own array, overwritten by the next
+        call."""
         if self.compiled:
             return self._z, self._kernels.regressors(flat_values, *self._kernel_regressors, self._z, float(margin))
         u = flat_values[self._first]
@@ -171,12 +171,15 @@ class NetworkStack:
         z = (u - self.offset) / self.scale
         return z, bool(z.min() >= -margin and z.max() <= 1 + margin)
 
-    def scaled(self, flat_values: np.ndarray, flat_measured: np.ndarray):
-        """Every network's scaled regressors ``z_all`` from the flattened lag buffer (:meth:`LagBuffer.terms
-        <online_lmn.narx.LagBuffer.terms>`), and per factor whether it is a stand-in (not a measurement)."""
-        u, _ = LagBuffer.terms(flat_values, flat_measured, self.positions, self.powers, self.absolute)
+    def stand_ins(self, flat_measured: np.ndarray) -> tuple[tuple, tuple]:
+        """Per network, from which entries of the flattened lag buffer are measurements: whether one of its terms
+        has an input factor that is not (a substituted input: ``held``), and whether one has an output factor that
+        is not (``virtual``)."""
         stand_in = ~np.append(flat_measured, True)[self.positions]
-        return (u - self.offset) / self.scale, stand_in
+        held = (stand_in & ~self.factor_is_output & (self.powers != 0)).any(axis=1)
+        virtual = (stand_in & self.factor_is_output).any(axis=1)
+        per_net = np.stack((held, virtual)).astype(float) @ self.term_onehot.T > 0
+        return tuple(per_net[0].tolist()), tuple(per_net[1].tolist())
 
     def forward(self, z: np.ndarray, theta: np.ndarray):
         """Validities (eqs. 7-11, 13), regressors ``x = [1, z]`` and local outputs (eq. 2) of every leaf, and every
@@ -195,7 +198,7 @@ class NetworkStack:
 
     def outputs_of(self, k: int, z_rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Network k's output (eq. 1) at each row of ``z_rows`` (n, all networks' scaled regressors, as
-        :meth:`scaled` gives them). Unlike :meth:`forward`, it leaves the stack's own arrays as they are: compiled,
+        :meth:`regressors` gives them). Unlike :meth:`forward`, it leaves the stack's own arrays as they are: compiled,
         it writes into arrays of its own; with numpy alone, it evaluates network k's own tree."""
         if self.compiled:  # the compiled forward pass into arrays of its own
             out = self._spare

@@ -96,6 +96,7 @@ class TickEstimator:
         # terms that read this output at the same tick: their indices in the stack's regressors and the terms), or
         # None
         self.columns = {sig: i for i, sig in enumerate(signals)}
+        self._stand_ins = {}  # measured pattern of the history (bytes) -> NetworkStack.stand_ins
         self.corrections = []
         for o in outputs:
             fix = (corrections or {}).get(o)
@@ -130,28 +131,31 @@ class TickEstimator:
         if not self.lags.full:
             return Tick(values, measured, bad)
         st = self.stack
-        inside = False
-        if bad == 0 and same_measured and self.lags.history_measured:  # the common case
-            (z, inside), stand_in = st.regressors(values.ravel(), margin), None
-        else:
-            z, stand_in = st.scaled(values.ravel(), measured.ravel())
+        z, inside = st.regressors(values.ravel(), margin)
+        common = bad == 0 and same_measured and self.lags.history_measured  # every regressor is a measurement
         phi, x, f, y_hat = st.forward(z, theta)
         if refill:  # a same-tick output read after it is estimated is missing: its estimate stands in, in order
             for _ in range(self.passes):
                 for k, col in self.estimated_first:
                     if not measured[0, col]:
                         values[0, col] = saturate(float(y_hat[k]), *self.bounds[k])[0]
-                z, stand_in = st.scaled(values.ravel(), measured.ravel())
+                z, inside = st.regressors(values.ravel(), margin)
                 phi, x, f, y_hat = st.forward(z, theta)
-        if inside:  # (only ever found in the common case, where every regressor is a measurement)
-            none = (False,) * st.n_nets
-            return Tick(values, measured, bad, z, phi, x, f, y_hat, none, none, none)
-        if stand_in is None:
-            stand_in = np.zeros(st.positions.shape, dtype=bool)
-        held_t = (stand_in & ~st.factor_is_output & (st.powers != 0)).any(axis=1)
-        virtual_t = (stand_in & st.factor_is_output).any(axis=1)
-        per_term = np.stack((held_t, virtual_t, (z < -margin) | (z > 1 + margin)))
-        held, virtual, extra = (tuple(r) for r in (per_term.astype(float) @ st.term_onehot.T > 0))
+        none = (False,) * st.n_nets
+        if common:
+            held = virtual = none
+        else:  # from which signals are measured: one pattern per dropout, met tick after tick
+            key = measured.tobytes()
+            flags = self._stand_ins.get(key)
+            if flags is None:
+                if len(self._stand_ins) >= 64:
+                    self._stand_ins.clear()
+                flags = self._stand_ins[key] = st.stand_ins(measured.ravel())
+            held, virtual = flags
+        if inside:
+            extra = none
+        else:
+            extra = tuple((((z < -margin) | (z > 1 + margin)).astype(float) @ st.term_onehot.T > 0).tolist())
         return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra)
 
     def bounded(self, tick: Tick, last: list, measured: list, theta: np.ndarray) -> tuple[list, list, list]:

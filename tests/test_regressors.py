@@ -77,29 +77,39 @@ def test_same_tick_outputs_are_evaluated_in_order_and_a_cycle_is_broken_where_li
                             "yaw_rate": ["yaw_rate(k-1)", "ay(k)"]})
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("output", ["ay", "yaw_rate"])
-def test_kinematic_terms_batch_and_tick_by_tick_agree(rng, output):
-    """narx_design (whole drive) and LagBuffer (tick by tick, the online learner) compute every term, products,
-    the floored quotient and absolute values included, identically."""
+def test_kinematic_terms_batch_and_tick_by_tick_agree(monkeypatch, rng, fitted_extended, output, compiled):
+    """narx_design (whole drive) and the online tick's regressors (NetworkStack.regressors over the LagBuffer,
+    compiled and numpy) compute every term, products, the floored quotient and absolute values included,
+    identically."""
+    from online_lmn import kernels
     from online_lmn.narx import LagBuffer
-    spec = PRESETS["extended"][output]
+    from online_lmn.stack import NetworkStack
+    if compiled and not kernels.available():
+        pytest.skip("numba is not installed")
+    monkeypatch.setenv("ONLINE_LMN_COMPILED", "1" if compiled else "0")
+    ident = fitted_extended
+    spec = ident.specs_[output]
+    assert spec.names == PRESETS["extended"][output].names
     n = 50
     sig = {c: rng.normal(size=n) for c in ("slip_fl", "slip_fr", "steer", "ay", "yaw_rate")}
     sig["vx"] = rng.uniform(-0.5, 30.0, n)  # also below the 1 m/s floor of the divisor
     batch = narx_design(sig, spec, start=2)
     names = ("slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate")
     buf = LagBuffer(names, 2)
-    pos, powers = buf.gather(spec)
+    stack = NetworkStack(ident.networks_, ident.specs_, buf)
+    assert stack.compiled == compiled
+    mine = stack.term_net == list(ident.networks_).index(output)
     absolute = np.array([t.absolute for t in spec.terms])
-    assert absolute.sum() == 1
+    assert absolute.sum() == 1 and np.array_equal(stack.absolute[mine], absolute)
     for k in range(n):
         values, measured = buf.advanced()
         values[0] = [sig[c][k] for c in names]
         measured[0] = True
         if k >= 2:
-            u, ok = LagBuffer.terms(values.ravel(), measured.ravel(), pos, powers, absolute)
-            np.testing.assert_array_equal(u, batch[k - 2])
-            assert ok.all()
+            z, _ = stack.regressors(values.ravel(), 0.0)
+            np.testing.assert_array_equal(z[mine], (batch[k - 2] - stack.offset[mine]) / stack.scale[mine])
         buf.store(values, measured)
     assert np.all(np.isfinite(batch))
     j = int(np.flatnonzero(absolute)[0])
