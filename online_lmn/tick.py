@@ -93,8 +93,8 @@ class TickEstimator:
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
         # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index, its
-        # terms that read this output at the same tick: their indices in the stack's regressors and the terms), or
-        # None
+        # terms that read this output at the same tick: their indices in the stack's regressors, the terms, their
+        # offsets and scales; the two rows of regressors the correction evaluates), or None
         self.columns = {sig: i for i, sig in enumerate(signals)}
         self._stand_ins = {}  # measured pattern of the history (bytes) -> NetworkStack.stand_ins
         self.corrections = []
@@ -107,7 +107,9 @@ class TickEstimator:
             base = int(np.flatnonzero(stack.term_net == reader)[0])
             reads = [(base + j, t) for j, t in enumerate(specs[fix.reader].terms)
                      if any(sig == o and lag == 0 for sig, lag, _ in t.parts)]
-            self.corrections.append((fix, reader, [i for i, _ in reads], [t for _, t in reads]))
+            idx = np.array([i for i, _ in reads], dtype=np.intp)
+            self.corrections.append((fix, reader, idx, [t for _, t in reads], stack.offset[idx], stack.scale[idx],
+                                     np.empty((2, stack.offset.size))))
 
     def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
@@ -186,17 +188,16 @@ class TickEstimator:
         """Network k's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
         the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from the
         tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
-        correction, reader, indices, terms = fix
+        correction, reader, indices, terms, offset, scale, z = fix  # z: this correction's own two rows
         o, values, col = self.outputs[k], tick.values, self.columns
-        st = self.stack
-        z = np.empty((2, tick.z.size))
         z[:] = tick.z
-        for row, value in enumerate((v + EPS, v - EPS)):
+        rows = []
+        for value in (v + EPS, v - EPS):
             def value_of(sig, lag, value=value):
                 return value if sig == o and lag == 0 else float(values[lag, col[sig]])
-            z[row, indices] = [term_value(t, value_of) for t in terms]
-        z[:, indices] = (z[:, indices] - st.offset[indices]) / st.scale[indices]
-        plus, minus = st.outputs_of(reader, z, theta).tolist()
+            rows.append([term_value(t, value_of) for t in terms])
+        z[:, indices] = (np.array(rows) - offset) / scale
+        plus, minus = self.stack.outputs_of(reader, z, theta).tolist()
         return corrected(v, plus, minus, measured[reader], correction)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
