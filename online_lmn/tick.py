@@ -31,7 +31,7 @@ import numpy as np
 
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import term_value
-from .observer import EPS, corrected
+from .observer import EPS, Correction, corrected
 from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
@@ -60,6 +60,18 @@ class Tick(NamedTuple):
     held: tuple = ()  # per network: an input regressor was substituted
     virtual: tuple = ()  # an output regressor is not a measurement
     extrapolating: tuple = ()  # a regressor lies outside the training range by more than the margin
+
+
+class _TickCorrection(NamedTuple):
+    """A network's virtual-sensor correction (:mod:`online_lmn.observer`) as the tick evaluates it."""
+
+    correction: Correction
+    reader: int  # the reader's index among the outputs
+    indices: np.ndarray  # the reader's terms that read the corrected output at the same tick, in the stack's z
+    terms: list  # those terms
+    offset: np.ndarray  # their offsets and scales
+    scale: np.ndarray
+    z: np.ndarray  # (2, all regressors): the two rows the correction evaluates, its own buffer
 
 
 class TickEstimator:
@@ -92,9 +104,7 @@ class TickEstimator:
             depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
-        # per network: its virtual-sensor correction (online_lmn.observer) as (Correction, the reader's index, its
-        # terms that read this output at the same tick: their indices in the stack's regressors, the terms, their
-        # offsets and scales; the two rows of regressors the correction evaluates), or None
+        # per network: its virtual-sensor correction (online_lmn.observer), or None
         self.columns = {sig: i for i, sig in enumerate(signals)}
         self._stand_ins = {}  # measured pattern of the history (bytes) -> NetworkStack.stand_ins
         self.corrections = []
@@ -108,8 +118,8 @@ class TickEstimator:
             reads = [(base + j, t) for j, t in enumerate(specs[fix.reader].terms)
                      if any(sig == o and lag == 0 for sig, lag, _ in t.parts)]
             idx = np.array([i for i, _ in reads], dtype=np.intp)
-            self.corrections.append((fix, reader, idx, [t for _, t in reads], stack.offset[idx], stack.scale[idx],
-                                     np.empty((2, stack.offset.size))))
+            self.corrections.append(_TickCorrection(fix, reader, idx, [t for _, t in reads], stack.offset[idx],
+                                                    stack.scale[idx], np.empty((2, stack.offset.size))))
 
     def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
@@ -177,8 +187,8 @@ class TickEstimator:
             v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
             state.append(v)
             fix = self.corrections[k]
-            if fix is not None and not held and not math.isfinite(measured[k]) and math.isfinite(measured[fix[1]]) \
-                    and not tick.held[fix[1]]:
+            if fix is not None and not held and not math.isfinite(measured[k]) and math.isfinite(measured[fix.reader]) \
+                    and not tick.held[fix.reader]:
                 v, out = saturate(self._corrected(k, v, fix, tick, measured, theta), lo, hi)  # what is published
             values.append(v)
             implausible.append(out)
@@ -188,17 +198,16 @@ class TickEstimator:
         """Network k's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
         the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from the
         tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
-        correction, reader, indices, terms, offset, scale, z = fix  # z: this correction's own two rows
-        o, values, col = self.outputs[k], tick.values, self.columns
+        o, values, col, z = self.outputs[k], tick.values, self.columns, fix.z
         z[:] = tick.z
         rows = []
         for value in (v + EPS, v - EPS):
             def value_of(sig, lag, value=value):
                 return value if sig == o and lag == 0 else float(values[lag, col[sig]])
-            rows.append([term_value(t, value_of) for t in terms])
-        z[:, indices] = (np.array(rows) - offset) / scale
-        plus, minus = self.stack.outputs_of(reader, z, theta).tolist()
-        return corrected(v, plus, minus, measured[reader], correction)
+            rows.append([term_value(t, value_of) for t in fix.terms])
+        z[:, fix.indices] = (np.array(rows) - fix.offset) / fix.scale
+        plus, minus = self.stack.outputs_of(fix.reader, z, theta).tolist()
+        return corrected(v, plus, minus, measured[fix.reader], fix.correction)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
         band, term, where = self.bands[k]
