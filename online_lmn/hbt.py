@@ -11,9 +11,9 @@ Candidate positions (``divisions``): ``"half"`` is the paper's, the centre of th
 axis; ``"quantiles"`` adds the validity-weighted quartiles of the leaf's data on the axis, so that a split can
 follow where the data and the nonlinearity are (a tyre saturates at the edge of the data, not half-way through
 an empty range). A division is admissible when both new leaves carry a validity sum of at least
-``min_samples_leaf`` (default 2 (p + 1)): a local model needs data. When the worst leaf has no admissible
-division, the next worst is divided (the paper does not say what to do then; stopping would waste the rest of the
-model).
+``min_samples_leaf`` (default :data:`MIN_SAMPLES_PER_PARAMETER` times the p + 1 parameters of a local model): a local
+model needs data. When the worst leaf has no admissible division, the next worst is divided (the paper does not say
+what to do then; stopping would waste the rest of the model).
 
 Steepness (eq. 13): the sigmoid's transition width is ``smoothness`` times the smaller new hyper-rectangle's length
 on the split axis (half the parent's when halving), ``s = 1 / (smoothness * length)``: wide regions get soft
@@ -63,6 +63,23 @@ ACTIVE_EPS = 1e-12
 DIVISIONS = ("half", "quantiles")
 QUANTILES = (0.25, 0.5, 0.75)
 CRITERIA = ("validation", "aicc", "max_leaves")
+
+MIN_SAMPLES_PER_PARAMETER = 5.0
+"""A new leaf's least validity sum, per parameter of its local model (``min_samples_leaf``'s default).
+
+A leaf fitted on a couple of rows per parameter matches its own data and little else: the outer leaves, where the
+tyres work hardest and the data thins out, then extrapolate with slopes of no meaning, which a virtual sensor
+integrates. With 2 per parameter (the previous default), on the development drives (seeds 1000-1009 of
+``bench/virtual_sensor.py``), the worst two virtual sensors were ``rwd/city/1007`` ay at 2.29 x the single-track
+model's error (its outer leaf, fitted on the training part's few hard turns, met a test part that turns harder) and
+``v70/limit/1009`` yaw rate at 1.46 x (the high-ay leaf had learned the training part's slides at the limit). With 5
+they are 0.85 and 0.58 x, no saturating drive's virtual sensor is worse than 0.93 x the single-track model's, and
+the geometric means of the virtual sensors fall 1.0 % (ay), 1.0 % (yaw rate) and 0.6 % (vx); 65 of 82
+saturating drive-outputs are within half the single-track model against 66. (8 per parameter: 67 of 82, but one
+``city`` yaw rate 3.6 times worse.) On the check drives nobody tuned on (seeds 0-19 and the real logs): ay 0.6 % and
+the yaw rate 1.3 % lower, vx 2.4 % higher (a virtual sensor that drifts by tens of sigma either way), 136 of 162
+saturating drive-outputs within half the single-track model against 135, the tables of ``online-lmn demo``
+unchanged; see the README."""
 
 
 @dataclass
@@ -298,7 +315,7 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     split_features : sequence of int, optional
         Axes that may be divided (the partition space); all by default. Local models always use every input.
     min_samples_leaf : float, optional
-        Least sum of validities a new leaf needs; default ``2 (p + 1)``.
+        Least sum of validities a new leaf needs; default :data:`MIN_SAMPLES_PER_PARAMETER` ``(p + 1)``.
     ridge : float
         Relative ridge of the local WLS (see :mod:`online_lmn.wls`).
     allow_underdetermined : bool
@@ -331,7 +348,7 @@ def fit_hbt(u: np.ndarray, y: np.ndarray, *, max_leaves: int = 10, smoothness: f
     y = np.asarray(y, dtype=float).ravel()
     axes = _check(u, y, max_leaves, smoothness, criterion, validation_fraction, split_features, divisions)
     n, p = u.shape
-    min_w = 2.0 * (p + 1) if min_samples_leaf is None else float(min_samples_leaf)
+    min_w = MIN_SAMPLES_PER_PARAMETER * (p + 1) if min_samples_leaf is None else float(min_samples_leaf)
     n_val = validation_rows(n, criterion, validation_fraction) if n_validation is None or criterion != "validation" \
         else int(n_validation)
     n_fit = n - n_val
