@@ -104,9 +104,9 @@ class TickEstimator:
             depth[o] = 1 + max((depth[d] for d in ahead[o]), default=-1)
         self.passes = max(depth.values(), default=0)  # further passes a missing same-tick output needs
         self.input_terms = np.flatnonzero(~stack.term_is_output)
-        # per network: its virtual-sensor correction (online_lmn.observer), or None
         self.columns = {sig: i for i, sig in enumerate(signals)}
         self._stand_ins = {}  # measured pattern of the history (bytes) -> NetworkStack.stand_ins
+        # per network: its virtual-sensor correction (online_lmn.observer), or None
         self.corrections = []
         for o in outputs:
             fix = (corrections or {}).get(o)
