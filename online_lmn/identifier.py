@@ -19,7 +19,8 @@ Training (``training``):
     The HBT (:mod:`online_lmn.hbt`) alone: equation error, the paper's method; its size chosen by one-step
     validation error.
 ``simulation``
-    Trained for free run: the HBT grows the tree, its size is chosen by the virtual-sensor error on the hold-out,
+    Trained for free run: the HBT grows the tree, its size is chosen by the virtual-sensor error on the hold-out
+    (runs of 10 s, :data:`HOLDOUT_WINDOW`),
     its local models are re-estimated on every training row, the hold-out's too (step V of :mod:`online_lmn.hbt`),
     then the local parameters are refined by output error on the whole training drive (:mod:`online_lmn.noe`),
     where that lowers the hold-out's virtual-sensor error. Kept or not, the model has learned from the training
@@ -60,11 +61,37 @@ from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
 from .wls import information_matrix
 
-__all__ = ["VehicleIdentifier", "NARXPredictions", "as_drives", "PREDICTION_MODES", "TRAININGS", "PARTITIONS"]
+__all__ = ["VehicleIdentifier", "NARXPredictions", "as_drives", "holdout_windows", "PREDICTION_MODES", "TRAININGS",
+           "PARTITIONS", "HOLDOUT_WINDOW"]
 
 PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
 TRAININGS = ("one-step", "simulation")
 PARTITIONS = ("preset", "auto")
+
+HOLDOUT_WINDOW = 100
+"""Rows (10 s at 10 Hz) of one virtual-sensor run on the hold-out when training for free run.
+
+The hold-out chooses the tree's size and whether the output-error refinement is kept. It is scored as consecutive
+runs of this length (:func:`holdout_windows`), each started from the measured values before it, not as one run
+over the whole hold-out: one run's error is one realisation of how the estimate wanders, and where a free run
+drifts (vx integrates the slips) its last seconds decide. On 35 s of hold-out the choice between two models then
+turns on noise: on the development drives the refinement of vx that the single run kept or dropped changed its
+test part's virtual sensor by 0.65-2.0x either way (10-90 %). Over windows of 10 s, several times the settling time
+of the lateral dynamics, the score is a mean over several starts of what a sensor dropout of that length costs.
+(On the development drives, seeds 1000-1009 of ``bench/virtual_sensor.py``: 68 of 82 saturating drive-outputs
+within half the single-track model's error against 65; ay's and the yaw rate's virtual sensors 0.4 % and 0.1 %
+lower, vx's 2.5 %. On the check drives nobody tuned on: see the README.)"""
+
+
+def holdout_windows(first: int, end: int, width: int = HOLDOUT_WINDOW) -> list[tuple[int, int]]:
+    """Rows ``[first, end)`` cut into consecutive ``(start, stop)`` windows of ``width`` rows; a last piece shorter
+    than half a window joins the one before it (a run of a few rows scores little but its initial conditions)."""
+    if end - first <= 0:
+        return []
+    cuts = list(range(first, end, width)) + [end]
+    if len(cuts) > 2 and cuts[-1] - cuts[-2] < width / 2:
+        del cuts[-2]
+    return list(zip(cuts[:-1], cuts[1:]))
 
 
 def as_drives(data) -> list:
@@ -424,14 +451,16 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         return net.with_theta(res.theta), report
 
     def _holdout_free_run(self, spec, drives, lag, bounds):
-        """The virtual-sensor RMSE of a candidate network on the HBT's hold-out rows, pooled over the drives
-        (each drive's hold-out run from its own first ``lag`` rows as measured initial conditions)."""
+        """The virtual-sensor RMSE of a candidate network on the HBT's hold-out rows, pooled over the drives and
+        over windows of :data:`HOLDOUT_WINDOW` rows (each window run from the ``lag`` measured rows before it as
+        initial conditions)."""
         out = spec.output
         parts = []
         for signals in drives:
             n_rows = len(signals[out]) - lag
             first = lag + n_rows - self._n_val(n_rows)
-            parts.append({c: v[first - lag:] for c, v in signals.items()})
+            parts.extend({c: v[start - lag:stop] for c, v in signals.items()}
+                         for start, stop in holdout_windows(first, len(signals[out])))
         y = np.concatenate([p[out][lag:] for p in parts])
 
         def score(net) -> float:

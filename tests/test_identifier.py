@@ -159,3 +159,38 @@ def test_training_for_free_run_learns_from_the_hold_out_rows(fitted_extended, tr
             elif not ident.training_report_[o]["refined"]:
                 assert np.abs(net.theta - grown.theta).max() > 1e-6 * np.abs(grown.theta).max()
     assert not fitted_extended.training_report_["vx"]["refined"]
+
+
+def test_the_hold_out_is_cut_into_windows_that_cover_it():
+    from online_lmn.identifier import holdout_windows
+    assert holdout_windows(2, 352, 100) == [(2, 102), (102, 202), (202, 302), (302, 352)]
+    assert holdout_windows(2, 351, 100) == [(2, 102), (102, 202), (202, 351)]  # a stub of 49 rows joins the last
+    assert holdout_windows(0, 40, 100) == [(0, 40)]  # a hold-out shorter than a window is one run
+    assert holdout_windows(5, 5, 100) == []
+
+
+def test_the_hold_out_score_is_the_pooled_error_of_runs_restarted_from_measured_values(fitted_extended, train_test):
+    # training for free run scores a candidate network on the hold-out as runs of HOLDOUT_WINDOW rows, each from
+    # the measured rows before it: the score is the RMSE of those runs' rows, pooled, and differs from one run
+    from online_lmn.freerun import free_run
+    from online_lmn.identifier import holdout_windows
+    ident, lag = fitted_extended, fitted_extended.max_lag_
+    signals = {c: train_test[0][c].to_numpy(float) for c in train_test[0].columns if c != "t"}
+    n_rows = len(signals["vx"]) - lag
+    first = lag + n_rows - ident._n_val(n_rows)
+    windows = holdout_windows(first, len(signals["vx"]))
+    assert len(windows) >= 3
+    for o in ("vx", "yaw_rate"):
+        spec, net = ident.specs_[o], ident.networks_[o]
+        score = ident._holdout_free_run(spec, [signals], lag, ident.bounds_)
+        err = []
+        for start, stop in windows:
+            part = {c: v[start - lag:stop] for c, v in signals.items()}
+            run = free_run({o: net}, {o: spec}, part, (o,), lag, ident.bounds_)
+            err.append(run.estimate[o][lag:] - part[o][lag:])
+        err = np.concatenate(err)
+        assert len(err) == len(signals[o]) - first
+        assert score(net) == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-12)
+        whole = {c: v[first - lag:] for c, v in signals.items()}
+        one_run = free_run({o: net}, {o: spec}, whole, (o,), lag, ident.bounds_).estimate[o][lag:] - whole[o][lag:]
+        assert abs(score(net) - float(np.sqrt(np.mean(one_run ** 2)))) > 1e-9  # the restarts matter
