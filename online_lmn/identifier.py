@@ -20,14 +20,14 @@ Training (``training``):
     validation error.
 ``simulation``
     Trained for free run: the HBT grows the tree, its size is chosen by the virtual-sensor error on the hold-out
-    (runs of 10 s, :data:`HOLDOUT_WINDOW`),
-    its local models are re-estimated on every training row, the hold-out's too (step V of :mod:`online_lmn.hbt`),
-    then the local parameters are refined by output error on the whole training drive (:mod:`online_lmn.noe`),
-    where that lowers the hold-out's virtual-sensor error. Kept or not, the model has learned from the training
-    drive's last rows: without the refit, a rejected refinement left the leaves as fitted on the rows before the
-    hold-out, and on a drive whose road turns wet half-way the hold-out holds most of the training part's wet
-    rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual sensors 1.5 %, the
-    friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see the README.)
+    (runs of 10 s, :data:`HOLDOUT_WINDOW`), its local models are re-estimated on every training row, the hold-out's
+    too (step V of :mod:`online_lmn.hbt`), then the local parameters are refined by output error on the whole
+    training drive (:mod:`online_lmn.noe`), where that lowers the hold-out's virtual-sensor error. Kept or not, the
+    model has learned from the training drive's last rows: without the refit, a rejected refinement left the leaves
+    as fitted on the rows before the hold-out, and on a drive whose road turns wet half-way the hold-out holds most
+    of the training part's wet rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual
+    sensors 1.5 %, the friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see the
+    README.)
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -72,15 +72,16 @@ HOLDOUT_WINDOW = 100
 """Rows (10 s at 10 Hz) of one virtual-sensor run on the hold-out when training for free run.
 
 The hold-out chooses the tree's size and whether the output-error refinement is kept. It is scored as consecutive
-runs of this length (:func:`holdout_windows`), each started from the measured values before it, not as one run
-over the whole hold-out: one run's error is one realisation of how the estimate wanders, and where a free run
-drifts (vx integrates the slips) its last seconds decide. On 35 s of hold-out the choice between two models then
-turns on noise: on the development drives the refinement of vx that the single run kept or dropped changed its
-test part's virtual sensor by 0.65-2.0x either way (10-90 %). Over windows of 10 s, several times the settling time
-of the lateral dynamics, the score is a mean over several starts of what a sensor dropout of that length costs.
-(On the development drives, seeds 1000-1009 of ``bench/virtual_sensor.py``: 68 of 82 saturating drive-outputs
-within half the single-track model's error against 65; ay's and the yaw rate's virtual sensors 0.4 % and 0.1 %
-lower, vx's 2.5 %. On the check drives nobody tuned on: see the README.)"""
+runs of this length (:func:`holdout_windows`), each started from the measured values before it, not as one run over
+the whole hold-out: one run's error is one realisation of how the estimate wanders, and where a free run drifts (vx
+integrates the slips) its last seconds decide. On 35 s of hold-out the choices then turn on noise: on the
+development drives vx's virtual sensor trained so was 0.65-2.0x (10-90 %) that of vx trained one step ahead, either
+way, and on one check drive a refinement kept for 3 % on the hold-out doubled the test part's one-step error. Over
+windows of 10 s, several times the settling time of the lateral dynamics, the score is a mean over several starts of
+what a sensor dropout of that length costs. (On the development drives, seeds 1000-1009 of
+``bench/virtual_sensor.py``: 68 of 82 saturating drive-outputs within half the single-track model's error against
+65; ay's and the yaw rate's virtual sensors 0.4 % and 0.1 % lower, vx's 2.5 %. On the check drives nobody tuned on:
+see the README.)"""
 
 
 def holdout_windows(first: int, end: int, width: int = HOLDOUT_WINDOW) -> list[tuple[int, int]]:
