@@ -80,8 +80,10 @@ way, and on one check drive a refinement kept for 3 % on the hold-out doubled th
 windows of 10 s, several times the settling time of the lateral dynamics, the score is a mean over several starts of
 what a sensor dropout of that length costs. (On the development drives, seeds 1000-1009 of
 ``bench/virtual_sensor.py``: 68 of 82 saturating drive-outputs within half the single-track model's error against
-65; ay's and the yaw rate's virtual sensors 0.4 % and 0.1 % lower, vx's 2.5 %. On the check drives nobody tuned on:
-see the README.)"""
+65; ay's and the yaw rate's virtual sensors 0.4 % and 0.1 % lower, vx's 2.5 %. On the check drives nobody tuned on,
+seeds 0-19 and the real logs: 136 of 162 as before; ay 0.2 %, the yaw rate 0.1 % and vx 3.2 % lower, the real
+logs unchanged; there vx trained for free run had been 0.62-1.78x vx trained one step ahead, 10-90 %. See the
+README.)"""
 
 
 def holdout_windows(first: int, end: int, width: int = HOLDOUT_WINDOW) -> list[tuple[int, int]]:
@@ -389,6 +391,10 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     def _n_val(self, n: int) -> int:
         return validation_rows(n, self.criterion, self.validation_fraction)
 
+    def _holdout_start(self, n: int, lag: int) -> int:
+        """The first hold-out row of a drive of ``n`` rows (its first ``lag`` rows initial conditions only)."""
+        return n - self._n_val(n - lag)
+
     def _candidate_partitions(self, spec: RegressorSpec) -> list[RegressorSpec]:
         """The preset's partition and, with ``partition="auto"``, a wider one: the other outputs' first lags and
         the steering at its smallest lag as well. Never the output's own lag: a network scheduled by its own
@@ -436,8 +442,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         if self.criterion == "validation":
             fit_part = []
             for signals in drives:
-                n_rows = len(signals[spec.output]) - lag
-                fit_part.append({c: v[:lag + n_rows - self._n_val(n_rows)] for c, v in signals.items()})
+                first = self._holdout_start(len(signals[spec.output]), lag)
+                fit_part.append({c: v[:first] for c, v in signals.items()})
             trial = refine_output_error(grown, spec, fit_part, lag, bounds, rho)
             score = self._holdout_free_run(spec, drives, lag, bounds)
             before, after = score(grown), score(grown.with_theta(trial.theta))
@@ -458,10 +464,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         out = spec.output
         parts = []
         for signals in drives:
-            n_rows = len(signals[out]) - lag
-            first = lag + n_rows - self._n_val(n_rows)
+            n = len(signals[out])
             parts.extend({c: v[start - lag:stop] for c, v in signals.items()}
-                         for start, stop in holdout_windows(first, len(signals[out])))
+                         for start, stop in holdout_windows(self._holdout_start(n, lag), n))
         y = np.concatenate([p[out][lag:] for p in parts])
 
         def score(net) -> float:
