@@ -2,7 +2,7 @@
 
 At the online learner's sizes (a handful of leaves, some fifteen parameters each) numpy spends its time entering
 and leaving calls, not computing: a tick is some sixty calls of about 1.5 us each. These kernels do the same
-arithmetic in four compiled loops when numba is installed (``pip install 'online-lmn[fast]'``); without it, with
+arithmetic in five compiled loops when numba is installed (``pip install 'online-lmn[fast]'``); without it, with
 ``ONLINE_LMN_COMPILED=0`` in the environment, or with a numba that fails to compile them (:func:`enabled`), the
 numpy code runs, so the in-vehicle runtime needs nothing beyond numpy. Both give the same estimates, flags and
 learned state to rounding (``tests/test_kernels.py``).
@@ -10,6 +10,8 @@ learned state to rounding (``tests/test_kernels.py``).
 - :func:`regressors`: :meth:`NetworkStack.regressors <online_lmn.stack.NetworkStack.regressors>` (every network's
   scaled regressors from the lag buffer);
 - :func:`forward`: :meth:`NetworkStack.forward <online_lmn.stack.NetworkStack.forward>` (eqs. 1, 2, 7-13);
+- :func:`network_outputs`: :meth:`NetworkStack.outputs_of <online_lmn.stack.NetworkStack.outputs_of>` (one
+  network's output at a few rows: the virtual-sensor correction's two evaluations, :mod:`online_lmn.observer`);
 - :func:`rls`: :func:`online_lmn.rls.rls_step` followed by the stability test of the updated leaves
   (:func:`online_lmn.stability.unstable_rows`) and the projection of an unstable one
   (:func:`online_lmn.stability.project_posterior`), for autoregressive orders up to 2 (every preset);
@@ -32,7 +34,8 @@ import numpy as np
 
 from .stability import _CUSHION, _TOL
 
-__all__ = ["available", "enabled", "compiled", "regressors", "forward", "rls", "excitation", "MAX_ORDER"]
+__all__ = ["available", "enabled", "compiled", "regressors", "forward", "network_outputs", "rls", "excitation",
+           "MAX_ORDER"]
 
 MAX_ORDER = 2  # the AR orders :func:`rls` projects in closed form
 
@@ -59,8 +62,8 @@ def enabled() -> bool:
 
 def compiled() -> SimpleNamespace:
     """The kernels compiled (numba's ``njit``, cached on disk), loaded and warmed up on the first call: the
-    namespace's ``regressors``, ``forward``, ``rls`` and ``excitation`` are this module's functions of those
-    names, compiled. Only for a caller that :func:`enabled` said yes to."""
+    namespace's ``regressors``, ``forward``, ``network_outputs``, ``rls`` and ``excitation`` are this module's
+    functions of those names, compiled. Only for a caller that :func:`enabled` said yes to."""
     ns = _load()
     if ns is None:
         raise RuntimeError(f"the compiled kernels are not available: {_FAILED or 'numba is not installed'}")
@@ -69,7 +72,8 @@ def compiled() -> SimpleNamespace:
 
 def _compile() -> SimpleNamespace:
     from numba import njit
-    ns = SimpleNamespace(**{f.__name__: njit(cache=True)(f) for f in (regressors, forward, rls, excitation)})
+    ns = SimpleNamespace(**{f.__name__: njit(cache=True)(f)
+                            for f in (regressors, forward, network_outputs, rls, excitation)})
     _warm_up(ns)
     return ns
 
@@ -133,6 +137,36 @@ def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, phi, 
             acc += xv * theta[i, s]
         f[i] = acc
         y_hat[leaf_net[i]] += v * acc
+
+
+def network_outputs(z_rows, feature, center, steepness, paths, leaf_x, theta, leaf_net, net,
+                    out):  # pragma: no cover
+    """Network ``net``'s output (eq. 1) at each row of ``z_rows`` (n, all networks' scaled regressors), written
+    into ``out`` (n,): :func:`forward`'s arithmetic for that network's leaves alone, in one call for every row."""
+    j = feature.size
+    cols = np.empty(2 * j + 1)
+    m, q = theta.shape
+    n_z = z_rows.shape[1]
+    for r in range(z_rows.shape[0]):
+        for s in range(j):
+            psi = 0.5 * (1.0 + math.tanh(0.5 * (steepness[s] * (z_rows[r, feature[s]] - center[s]))))
+            cols[s] = psi
+            cols[j + s] = 1.0 - psi
+        cols[2 * j] = 1.0
+        y = 0.0
+        for i in range(m):
+            if leaf_net[i] != net:
+                continue
+            v = 1.0
+            for d in range(paths.shape[1]):
+                v *= cols[paths[i, d]]
+            acc = 0.0
+            for s in range(q):
+                c = leaf_x[i, s]  # index into [1, z, 0]
+                xv = 1.0 if c == 0 else (z_rows[r, c - 1] if c <= n_z else 0.0)
+                acc += xv * theta[i, s]
+            y += v * acc
+        out[r] = y
 
 
 def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r, trace_max, ar_inv, ar_scale, used,
@@ -295,6 +329,8 @@ def _warm_up(k: SimpleNamespace) -> None:
     one, yes = np.ones(1), np.ones(1, dtype=np.bool_)
     k.forward(z, ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1), dtype=np.intp),
               np.zeros((1, 1)), ip, np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.zeros(1))
+    k.network_outputs(np.zeros((2, 1)), ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp),
+                      np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1)), ip, 0, np.zeros(2))
     k.rls(np.zeros((1, 3)), np.eye(3)[None].copy(), np.ones((1, 3)), one, one, one, yes, 0.01, 0.995, one, one,
           np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), one, ip, 1, np.ones(1), np.ones(1),
           np.zeros(1, np.int64), np.zeros(1, np.int8))

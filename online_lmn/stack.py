@@ -122,7 +122,6 @@ class NetworkStack:
             self._z = np.empty(self._first.size)
             self._out = (np.empty(self.n_leaves), np.empty((self.n_leaves, self.q)), np.empty(self.n_leaves),
                          np.empty(self.n_nets))
-            self._spare = tuple(np.empty_like(a) for a in self._out)  # for outputs_of
 
     def to_stacked(self, k: int, theta: np.ndarray) -> np.ndarray:
         """Network k's parameters (M, p + 1), natural order, in the stacked layout (M, q)."""
@@ -199,15 +198,13 @@ class NetworkStack:
     def outputs_of(self, k: int, z_rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Network k's output (eq. 1) at each row of ``z_rows`` (n, all networks' scaled regressors, as
         :meth:`regressors` gives them). Unlike :meth:`forward`, it leaves the stack's own arrays as they are: compiled,
-        it writes into arrays of its own; with numpy alone, it evaluates network k's own tree."""
-        if self.compiled:  # the compiled forward pass into arrays of its own
-            out = self._spare
-            y = []
-            for z in z_rows:
-                self._kernels.forward(np.ascontiguousarray(z), *self._kernel_tree, self.leaf_x, theta, self.leaf_net,
-                                      *out)
-                y.append(float(out[3][k]))
-            return np.array(y)
+        it runs network k's leaves alone (:func:`online_lmn.kernels.network_outputs`); with numpy alone, it
+        evaluates network k's own tree."""
+        if self.compiled:  # network k's leaves alone, every row in one call
+            y = np.empty(len(z_rows))
+            self._kernels.network_outputs(np.ascontiguousarray(z_rows), *self._kernel_tree, self.leaf_x, theta,
+                                          self.leaf_net, k, y)
+            return y
         leaves, (first, tree) = self.leaf_slices[k], self.trees[k]
         xfull = np.zeros((len(z_rows), self._xfull.size))
         xfull[:, 0] = 1.0

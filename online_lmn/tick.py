@@ -32,7 +32,7 @@ import numpy as np
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import term_value
 from .observer import EPS, Correction, corrected
-from .regressors import deferred_reads, evaluation_order, same_tick_outputs
+from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
 
@@ -67,11 +67,19 @@ class _TickCorrection(NamedTuple):
 
     correction: Correction
     reader: int  # the reader's index among the outputs
-    indices: np.ndarray  # the reader's terms that read the corrected output at the same tick, in the stack's z
-    terms: list  # those terms
-    offset: np.ndarray  # their offsets and scales
-    scale: np.ndarray
+    plan: tuple  # per reader term that reads the corrected output at the same tick: _CorrectedTerm
     z: np.ndarray  # (2, all regressors): the two rows the correction evaluates, its own buffer
+
+
+class _CorrectedTerm(NamedTuple):
+    """A reader's term that reads the corrected output at the same tick, as :meth:`TickEstimator._corrected`
+    recomputes it: :func:`~online_lmn.narx.term_value`'s arithmetic, factor by factor in the term's order."""
+
+    index: int  # in the stack's z
+    parts: tuple  # per factor: (is the corrected output at lag 0, lag, column in the history, power)
+    absolute: bool
+    offset: float
+    scale: float
 
 
 class TickEstimator:
@@ -117,9 +125,11 @@ class TickEstimator:
             base = int(np.flatnonzero(stack.term_net == reader)[0])
             reads = [(base + j, t) for j, t in enumerate(specs[fix.reader].terms)
                      if any(sig == o and lag == 0 for sig, lag, _ in t.parts)]
-            idx = np.array([i for i, _ in reads], dtype=np.intp)
-            self.corrections.append(_TickCorrection(fix, reader, idx, [t for _, t in reads], stack.offset[idx],
-                                                    stack.scale[idx], np.empty((2, stack.offset.size))))
+            plan = tuple(_CorrectedTerm(i, tuple((sig == o and lag == 0, lag, self.columns[sig], power)
+                                                 for sig, lag, power in t.parts),
+                                            t.absolute, float(stack.offset[i]), float(stack.scale[i]))
+                         for i, t in reads)
+            self.corrections.append(_TickCorrection(fix, reader, plan, np.empty((2, stack.offset.size))))
 
     def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
         """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
@@ -189,23 +199,33 @@ class TickEstimator:
             fix = self.corrections[k]
             if fix is not None and not held and not math.isfinite(measured[k]) and math.isfinite(measured[fix.reader]) \
                     and not tick.held[fix.reader]:
-                v, out = saturate(self._corrected(k, v, fix, tick, measured, theta), lo, hi)  # what is published
+                v, out = saturate(self._corrected(v, fix, tick, measured, theta), lo, hi)  # what is published
             values.append(v)
             implausible.append(out)
         return values, implausible, state
 
-    def _corrected(self, k: int, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
-        """Network k's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
+    def _corrected(self, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
+        """A network's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
         the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from the
         tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
-        o, values, col, z = self.outputs[k], tick.values, self.columns, fix.z
+        values, z = tick.values, fix.z
         z[:] = tick.z
-        rows = []
-        for value in (v + EPS, v - EPS):
-            def value_of(sig, lag, value=value):
-                return value if sig == o and lag == 0 else float(values[lag, col[sig]])
-            rows.append([term_value(t, value_of) for t in fix.terms])
-        z[:, fix.indices] = (np.array(rows) - fix.offset) / fix.scale
+        z_plus, z_minus = z
+        at_plus, at_minus = v + EPS, v - EPS
+        for term in fix.plan:  # scalar arithmetic: at three terms, numpy's per-call cost is most of a tick's
+            plus = minus = 1.0
+            for is_corrected, lag, column, power in term.parts:
+                a = b = float(values[lag, column])
+                if is_corrected:
+                    a, b = at_plus, at_minus
+                if power > 0:
+                    plus, minus = plus * a, minus * b
+                else:
+                    plus, minus = plus * (1.0 / max(a, V_MIN)), minus * (1.0 / max(b, V_MIN))
+            if term.absolute:
+                plus, minus = abs(plus), abs(minus)
+            z_plus[term.index] = (plus - term.offset) / term.scale
+            z_minus[term.index] = (minus - term.offset) / term.scale
         plus, minus = self.stack.outputs_of(fix.reader, z, theta).tolist()
         return corrected(v, plus, minus, measured[fix.reader], fix.correction)
 

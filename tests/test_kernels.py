@@ -67,6 +67,20 @@ def test_compiled_tick_equals_numpy(monkeypatch, train_test, fitted_extended, fi
     _same_state(fast, slow)
 
 
+
+def test_compiled_network_outputs_equal_numpy(monkeypatch, fitted_extended, rng):
+    """One network's output at a few rows (the virtual-sensor correction's two evaluations), compiled against the
+    numpy tree of that network alone, at rows inside the training range and beyond it."""
+    fast, slow = _pair(monkeypatch, fitted_extended)
+    theta = fast.leaves_.theta_
+    z_rows = rng.uniform(-0.5, 1.5, size=(5, fast.stack_.offset.size))
+    for k in range(fast.stack_.n_nets):
+        got, want = fast.stack_.outputs_of(k, z_rows, theta), slow.stack_.outputs_of(k, z_rows, theta)
+        assert got.shape == (5,)
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+        one = fast.stack_.forward(z_rows[0], theta)[3][k]  # the full forward pass at the first row
+        assert got[0] == pytest.approx(one, rel=1e-12, abs=1e-12)
+
 def test_compiled_projection_equals_numpy(monkeypatch, train_test):
     """The adversarial drive of test_virtual_sensor (ay growing 8 % a tick) projects leaves on most ticks: the
     compiled projection gives the numpy one's parameters, and both stay inside the disc."""
