@@ -27,7 +27,8 @@ Training (``training``):
     as fitted on the rows before the hold-out, and on a drive whose road turns wet half-way the hold-out holds most
     of the training part's wet rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual
     sensors 1.5 %, the friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see the
-    README.)
+    README.) The networks of ay and the yaw rate are fitted on each drive alone and on the drive with its mirror
+    image (``mirror``, :mod:`online_lmn.mirror`), and the one better on the hold-out stays.
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -40,6 +41,7 @@ the yaw rate's virtual sensor is corrected by the residual of the measured ay's 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -50,6 +52,7 @@ from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, fit_hbt, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
+from .mirror import ODD_OUTPUTS, mirrored, partners
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
@@ -67,6 +70,7 @@ __all__ = ["VehicleIdentifier", "NARXPredictions", "as_drives", "holdout_windows
 PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
 TRAININGS = ("one-step", "simulation")
 PARTITIONS = ("preset", "auto")
+MIRRORS = ("auto", True, False)
 
 HOLDOUT_WINDOW = 100
 """Rows (10 s at 10 Hz) of one virtual-sensor run on the hold-out when training for free run.
@@ -276,6 +280,13 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     observer : bool
         Correct the yaw rate's virtual sensor by the measured ay's network residual (:mod:`online_lmn.observer`;
         applies where ay's regressors read the same-tick yaw rate, as the ``extended`` preset's do).
+    mirror : {"auto", True, False}
+        Train the networks of ay and the yaw rate on each drive and on its mirror image as well (left and right
+        exchanged, :mod:`online_lmn.mirror`), for a car symmetric left to right with sensors zeroed to
+        straight-ahead. ``"auto"`` (the default): with ``training="simulation"`` each of the two networks is fitted
+        both ways, and the one whose virtual sensor does better on the measured hold-out stays (the training
+        report's ``mirrored`` and ``holdout_free_run_rmse_by_mirror``); with the paper's ``"one-step"`` (whose
+        figures the demo reproduces) there is no mirror. ``True``: always. Measured in the README.
 
     Attributes
     ----------
@@ -301,13 +312,15 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
 
     _parameter_constraints = {"drive": Options(tuple(DRIVES)), "training": Options(TRAININGS),
                               "partition": Options(PARTITIONS), "divisions": Options(DIVISIONS),
-                              "shrinkage": Interval(0.0), "observer": Options((True, False))}
+                              "shrinkage": Interval(0.0), "observer": Options((True, False)),
+                              "mirror": Options(MIRRORS)}
 
     def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
                  partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
                  smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
                  patience: int = 3, min_improvement: float = 0.005, shrinkage: float = 0.0, stability_margin=None,
-                 plausible_range=None, range_margin: float = RANGE_MARGIN, observer: bool = True):
+                 plausible_range=None, range_margin: float = RANGE_MARGIN, observer: bool = True,
+                 mirror="auto"):
         self.regressors = regressors
         self.drive = drive
         self.training = training
@@ -324,6 +337,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.plausible_range = plausible_range
         self.range_margin = range_margin
         self.observer = observer
+        self.mirror = mirror
 
     # ------------------------------------------------------------------ fitting
     def _validate_params(self) -> None:
@@ -343,17 +357,24 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         specs = resolve_regressors(self.regressors, self.drive)
         lag = max_lag(specs)
         columns = ("t",) + signals_used(specs)
+        mirror = self._mirrors()
+        if mirror:
+            columns += tuple(sorted(partners(columns)))
         frames = as_drives(df)
         drives = []
         for i, d in enumerate(frames):
             source = "training data" if len(frames) == 1 else f"training drive {i}"
             d = validate_drive(d, min_rows=lag + 20, source=source, columns=columns,
-                               needed_for=f"{lag} of initial conditions and 20 to fit")
+                               needed_for=f"{lag} of initial conditions and 20 to fit"
+                               + (" (the mirror image needs both wheels of an axle)" if mirror else ""))
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
+        # with the mirror, the odd outputs' networks may see each drive and its image, and the envelope and the
+        # bands do (for ay and the yaw rate both are symmetric about zero anyway)
+        both = [x for d in drives for x in (d, mirrored(d))] if mirror else drives
         self.max_lag_ = lag
-        self.output_range_ = {o: (float(min(d[o].min() for d in drives)), float(max(d[o].max() for d in drives)))
+        self.output_range_ = {o: (float(min(d[o].min() for d in both)), float(max(d[o].max() for d in both)))
                               for o in specs}
-        self.kinematic_band_ = kinematic_widths(drives, specs, self.range_margin)
+        self.kinematic_band_ = kinematic_widths(both, specs, self.range_margin)
         bounds = self.bounds_
         margins = stability_margins(self.stability_margin, list(specs))
         self.specs_, self.networks_, self.history_, self.fit_time_ = {}, {}, {}, {}
@@ -361,23 +382,45 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         for name, spec in specs.items():
             t0 = time.perf_counter()
             rho = 1.0 - margins[name]
-            spec, net, hist = self._grow(spec, drives, lag, bounds, rho)
-            report = {"leaves": net.n_leaves, "partition": [spec.names[i] for i in spec.split_terms]
-                      if spec.split_terms is not None else spec.names}
-            if self.training == "simulation":
-                net, noe = self._refine(spec, net, hist.selected_network, drives, lag, bounds, rho)
-                report.update(noe)
-            u, y, _ = _stacked_design(drives, spec, lag, lambda n: 0)
+            variants = [drives]
+            if mirror and name in ODD_OUTPUTS:
+                variants = [both] if self.mirror is True else [drives, both]
+            best, scores = None, {}
+            for own in variants:  # with mirror="auto", the drives alone and with their images: the better one stays
+                cand, net, hist = self._grow(spec, own, lag, bounds, rho)
+                report = {"leaves": net.n_leaves, "partition": [cand.names[i] for i in cand.split_terms]
+                          if cand.split_terms is not None else cand.names, "mirrored": own is not drives}
+                if self.training == "simulation":
+                    net, noe = self._refine(cand, net, hist.selected_network, own, lag, bounds, rho, judge=drives)
+                    report.update(noe)
+                score = report.pop("holdout_score", math.nan)
+                scores["mirrored" if own is not drives else "drive"] = score
+                if best is None or score < best[0]:
+                    best = (score, own, cand, net, hist, report)
+            _, own, spec, net, hist, report = best
+            if len(variants) > 1:
+                report["holdout_free_run_rmse_by_mirror"] = scores
+            u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
             self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)
             self.fit_time_[name] = time.perf_counter() - t0
             self.training_report_[name] = report
             if progress is not None:
                 progress(name)
+        # on the measured drives: a network fitted on them alone is no virtual sensor of their images, and a
+        # mirrored one errs on an image as on its drive
         self.virtual_sensor_var_ = self._virtual_sensor_var(drives, lag)
         self.n_train_ = int(sum(len(d) for d in frames))
         self.n_drives_ = len(drives)
         return self
+
+    def _mirrors(self) -> bool:
+        """Whether the fit trains on the mirror images too (``mirror``). ``"auto"``: with free-run training and a
+        hold-out to judge by, where each odd output's network is fitted both ways and the one with the lower
+        virtual-sensor error on the (measured) hold-out stays."""
+        if self.mirror == "auto":
+            return self.training == "simulation" and self.criterion == "validation"
+        return bool(self.mirror)
 
     def _virtual_sensor_var(self, drives, lag) -> dict:
         """Per output, the mean square error of its uncorrected virtual sensor over the training drives' rows."""
@@ -432,12 +475,14 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                 best = (value, cand, net, hist)
         return best[1], best[2], best[3]
 
-    def _refine(self, spec, net, grown, drives, lag, bounds, rho):
+    def _refine(self, spec, net, grown, drives, lag, bounds, rho, judge=None):
         """Output-error refinement, accepted only where it pays on data it did not see: the network as grown
         (``grown``, its leaves fitted on the HBT's fit rows), refined on those rows, must lower the hold-out's
         virtual-sensor error; then it is refined again on every training row. Otherwise the one-step network
         ``net`` (refitted on every training row) stays (e.g. vx, whose free run integrates the slips and drifts:
-        fitting the training drive's drift does not carry over)."""
+        fitting the training drive's drift does not carry over). The report's ``holdout_score`` is the hold-out
+        virtual-sensor error, on the drives ``judge`` (default ``drives``; the measured ones where ``drives`` hold
+        their mirror images too), of the network kept, before it saw the hold-out."""
         report = {}
         if self.criterion == "validation":
             fit_part = []
@@ -446,12 +491,15 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                 fit_part.append({c: v[:first] for c, v in signals.items()})
             trial = refine_output_error(grown, spec, fit_part, lag, bounds, rho)
             score = self._holdout_free_run(spec, drives, lag, bounds)
-            before, after = score(grown), score(grown.with_theta(trial.theta))
+            judged = score if judge is None or judge is drives else self._holdout_free_run(spec, judge, lag, bounds)
+            refined = grown.with_theta(trial.theta)
+            before, after = score(grown), score(refined)
             report.update(holdout_free_run_rmse_one_step=before, holdout_free_run_rmse_refined=after)
             if not after < before:
-                report["refined"] = False
+                report.update(refined=False, holdout_score=judged(grown))
                 return net, report
-            net = grown.with_theta(trial.theta)
+            report["holdout_score"] = judged(refined)
+            net = refined
         res = refine_output_error(net, spec, drives, lag, bounds, rho)
         report.update(refined=True, free_run_mse_start=res.cost_start, free_run_mse_end=res.cost_end, nfev=res.nfev,
                       projected_leaves=res.projected_leaves)

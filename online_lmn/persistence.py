@@ -158,12 +158,14 @@ def _owner(online, key: str):
 
 
 MODEL_FORMAT = "online_lmn.VehicleIdentifier"
-MODEL_VERSION = 4
-MODEL_READS = (1, 2, 3, 4)  # version 1 files (no envelope, no training record) load with the physical envelope;
+MODEL_VERSION = 5
+MODEL_READS = (1, 2, 3, 4, 5)  # version 1 files (no envelope, no training record) load with the physical envelope;
 # version 3 may hold absolute-value regressors ("|ay(k)|") and outputs reading each other's same-tick value, which
 # a reader of version 2 would misread: it refuses them by the version; version 4 adds the ``observer`` parameter and
 # each output's virtual-sensor error variance (online_lmn.observer), which a reader of version 3 would refuse as
-# an unknown parameter; files before it have none and run uncorrected
+# an unknown parameter; files before it have none and run uncorrected; version 5 adds the ``mirror`` parameter
+# (online_lmn.mirror), which a reader of version 4 would refuse as unknown; files before it were fitted without
+# the mirror image and load with ``mirror=False``
 
 
 def identifier_to_dict(ident) -> dict:
@@ -197,6 +199,7 @@ def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
     from .regressors import RegressorSpec
     try:
         params = dict(d["params"])
+        params.setdefault("mirror", False)  # a file before version 5 was fitted on its drives alone
         if isinstance(params["regressors"], dict):
             params["regressors"] = {k: RegressorSpec.from_dict(v) for k, v in params["regressors"].items()}
         obj = cls(**params)

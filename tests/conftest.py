@@ -25,6 +25,12 @@ def fitted_extended(train_test):
     return online_lmn.VehicleIdentifier("extended").fit(train_test[0])
 
 
+@pytest.fixture(scope="session")
+def fitted_extended_unmirrored(train_test):
+    """The default fit on the drive alone (no mirror image, online_lmn.mirror)."""
+    return online_lmn.VehicleIdentifier("extended", mirror=False).fit(train_test[0])
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -111,12 +111,16 @@ def test_virtual_sensor_mode_equals_the_online_identifier_with_that_column_blank
         assert all(e.mode == "virtual-sensor" for e in got[lag:])
 
 
-def test_where_the_tyres_saturate_the_tree_schedules_on_their_utilisation(trained, fitted_extended):
+def test_where_the_tyres_saturate_the_tree_schedules_on_their_utilisation(trained, fitted_extended,
+                                                                          fitted_extended_unmirrored):
     """The extended preset offers a speed axis and a tyre-utilisation axis (|ay(k)|, |vx(k) yaw_rate(k)|): the
-    HBT divides a tyre-saturation drive first by utilisation, the default drive (below 0.6 g) by speed only."""
+    HBT divides a tyre-saturation drive first by utilisation, the default drive (below 0.6 g) first by speed, and
+    on the default drive alone (not mirrored, half the rows) by speed only."""
+    plain = fitted_extended_unmirrored
     for out, axis in (("ay", "|vx(k)*yaw_rate(k)|"), ("yaw_rate", "|ay(k)|")):
         assert trained.summary()[out]["splits"][0]["name"] == axis
-        assert {s["name"] for s in fitted_extended.summary()[out]["splits"]} == {"vx(k-1)"}
+        assert fitted_extended.summary()[out]["splits"][0]["name"] == "vx(k-1)"
+        assert {s["name"] for s in plain.summary()[out]["splits"]} == {"vx(k-1)"}
 
 
 @pytest.mark.parametrize("free", [("ay", "yaw_rate"), OUTPUTS])
@@ -316,7 +320,10 @@ def test_a_virtual_sensor_follows_its_measured_partner_beyond_the_training_range
     np.testing.assert_allclose([e.value for e in got[lag:]], pred[lag:], rtol=0, atol=1e-9)
     beyond = [e for e in got[lag:] if abs(e.value) > hi + 1e-9]
     assert len(beyond) >= 5 and sum(e.valid for e in beyond) >= 3
-    assert all(e.valid == (not e.flags & Flags.IMPLAUSIBLE) and e.flags & Flags.EXTRAPOLATION for e in beyond)
+    assert all(e.valid == (not e.flags & Flags.IMPLAUSIBLE) for e in beyond)
+    # valid out there, and flagged as extrapolating: its regressors lie beyond the training range (one saturated to
+    # the envelope may not, since with the mirror image the ranges hold both directions of turn)
+    assert all(e.flags & Flags.EXTRAPOLATION for e in beyond if e.valid)
 
 
 def test_the_kinematic_band_catches_the_yaw_rate_virtual_sensor_in_a_spin():

@@ -68,6 +68,10 @@ def add_fit_arguments(p) -> None:
     p.add_argument("--no-observer", dest="observer", action="store_false",
                    help="do not correct the yaw rate's virtual sensor by the measured ay's network residual "
                         "(online_lmn.observer; on by default where ay's regressors read the same-tick yaw rate)")
+    p.add_argument("--mirror", choices=["auto", "on", "off"], default="auto",
+                   help="train ay's and the yaw rate's networks on each drive's mirror image too (left and right "
+                        "exchanged, online_lmn.mirror; for a symmetric car with sensors zeroed to straight-ahead). "
+                        "auto (default): with --training simulation")
 
 
 def fit_options(args) -> dict:
@@ -76,7 +80,8 @@ def fit_options(args) -> dict:
     return {"regressors": load_regressors(args.regressors), "drive": args.drive, "training": args.training,
             "partition": args.partition, "divisions": args.divisions, "max_leaves": args.max_leaves,
             "criterion": args.criterion, "smoothness": args.smoothness, "patience": args.patience,
-            "validation_fraction": args.validation_fraction, "shrinkage": args.shrinkage, "observer": args.observer}
+            "validation_fraction": args.validation_fraction, "shrinkage": args.shrinkage, "observer": args.observer,
+            "mirror": {"auto": "auto", "on": True, "off": False}[args.mirror]}
 
 
 def load_regressors(value: str):

@@ -1,0 +1,108 @@
+"""Training on the mirror image of a drive (online_lmn.mirror): the image itself, the fit that uses it, and what a
+model file says about it."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from online_lmn import VehicleIdentifier
+from online_lmn.mirror import ODD_OUTPUTS, mirrored, partners
+
+
+@pytest.fixture(scope="module")
+def plain(fitted_extended_unmirrored):
+    """The default fit without the mirror image."""
+    return fitted_extended_unmirrored
+
+
+@pytest.fixture(scope="module")
+def mirror(train_test):
+    """The default fit with the mirror image, whatever the hold-out says."""
+    return VehicleIdentifier("extended", mirror=True).fit(train_test[0])
+
+
+def _image(df: pd.DataFrame) -> pd.DataFrame:
+    return pd.DataFrame(mirrored({c: df[c].to_numpy() for c in df.columns}), index=df.index)[list(df.columns)]
+
+
+def test_the_image_exchanges_left_and_right_and_is_its_own_inverse():
+    d = {"t": np.arange(3.0), "slip_fl": np.array([0.01, 0.02, 0.03]), "slip_fr": np.array([0.04, 0.05, 0.06]),
+         "steer": np.array([0.1, -0.2, 0.0]), "vx": np.array([10.0, 11.0, 12.0]), "ay": np.array([1.0, -2.0, 3.0]),
+         "yaw_rate": np.array([0.1, -0.2, 0.3])}
+    m = mirrored(d)
+    assert np.array_equal(m["slip_fl"], d["slip_fr"]) and np.array_equal(m["slip_fr"], d["slip_fl"])
+    for c in ("steer", "ay", "yaw_rate"):
+        assert np.array_equal(m[c], -d[c])
+    assert np.array_equal(m["vx"], d["vx"]) and np.array_equal(m["t"], d["t"])
+    back = mirrored(m)
+    assert all(np.array_equal(back[c], d[c]) for c in d)
+    assert d["ay"][1] == -2.0  # the input is left as it was
+
+
+def test_a_wheel_without_its_partner_is_named():
+    assert partners(("vx", "slip_rl")) == {"slip_rr"}
+    assert partners(("slip_fl", "slip_fr", "steer")) == set()
+    with pytest.raises(KeyError, match="slip_rr"):
+        mirrored({"slip_rl": np.zeros(3), "ay": np.zeros(3)})
+
+
+def test_auto_keeps_for_each_odd_output_the_better_on_the_hold_out(fitted_extended, mirror, plain, train_test):
+    """With free-run training, ``"auto"`` fits ay's and the yaw rate's networks on the drive alone and with its image
+    and keeps the one whose virtual sensor did better on the measured hold-out; vx's trains on the drive alone, and
+    one-step training (the paper's method) never mirrors."""
+    assert fitted_extended.get_params()["mirror"] == "auto" and fitted_extended.training == "simulation"
+    report = fitted_extended.training_report_
+    assert not report["vx"]["mirrored"] and "holdout_free_run_rmse_by_mirror" not in report["vx"]
+    for o in ODD_OUTPUTS:
+        scores = report[o]["holdout_free_run_rmse_by_mirror"]
+        assert set(scores) == {"drive", "mirrored"} and all(np.isfinite(v) for v in scores.values())
+        assert report[o]["mirrored"] == (scores["mirrored"] < scores["drive"])
+        kept = mirror if report[o]["mirrored"] else plain  # the same network as the fit that knew its choice
+        np.testing.assert_array_equal(fitted_extended.networks_[o].theta, kept.networks_[o].theta)
+    assert all(mirror.training_report_[o]["mirrored"] for o in ODD_OUTPUTS)
+    assert not any(r["mirrored"] for r in plain.training_report_.values())
+    one_step = VehicleIdentifier("extended", training="one-step").fit(train_test[0])
+    assert not any(r["mirrored"] for r in one_step.training_report_.values())
+    forced = VehicleIdentifier("paper", training="one-step", mirror=True).fit(train_test[0])
+    assert forced.training_report_["ay"]["mirrored"] and not forced.training_report_["vx"]["mirrored"]
+    assert forced.n_train_ == len(train_test[0]) and forced.n_drives_ == 1  # the image is not counted as data
+    # the envelope covers the image: the training range of an odd output is symmetric about zero
+    lo, hi = forced.output_range_["ay"]
+    assert lo == -hi
+
+
+@pytest.mark.parametrize("mode", ["one-step", "virtual-sensor"])
+def test_a_mirrored_fit_answers_the_mirror_image_of_a_drive_with_the_mirror_image(mirror, plain, train_test, mode):
+    """The car is symmetric, and so is a network trained on each drive and its image: driven through the image of
+    the test drive, ay's and the yaw rate's estimates are the original ones with the sign changed (to rounding).
+    A missed sign or an unswapped wheel anywhere in the image, the partition or the envelope breaks this."""
+    test = train_test[1]
+    got = mirror.predict(_image(test), mode=mode)
+    want = mirror.predict(test, mode=mode)
+    for o in ODD_OUTPUTS:
+        a, b = got[o].to_numpy(), -want[o].to_numpy()
+        ok = np.isfinite(b)
+        assert ok.sum() > len(test) - 10
+        scale = np.abs(b[ok]).max()
+        # the output-error refinement stops at its tolerance, not at the exact optimum: 1e-5 of the largest value
+        # on the default drive
+        assert np.abs(a[ok] - b[ok]).max() <= 1e-4 * scale, o
+    for o in ODD_OUTPUTS:  # not mirrored: 3e-3 to 7e-3 of the largest value off
+        p, q = plain.predict(_image(test), mode=mode)[o].to_numpy(), -plain.predict(test, mode=mode)[o].to_numpy()
+        ok = np.isfinite(q)
+        assert np.abs(p[ok] - q[ok]).max() > 1e-3 * np.abs(q[ok]).max(), o
+
+
+def test_the_setting_is_saved_and_an_older_file_says_it_was_fitted_without(fitted_extended):
+    d = fitted_extended.to_dict()
+    assert d["version"] == 5 and d["params"]["mirror"] == "auto"
+    assert VehicleIdentifier.from_dict(d).get_params()["mirror"] == "auto"
+    d["version"] = 4
+    del d["params"]["mirror"]
+    assert VehicleIdentifier.from_dict(d).get_params()["mirror"] is False
+
+
+def test_a_bad_setting_is_refused(train_test):
+    from online_lmn import ConfigurationError
+    with pytest.raises(ConfigurationError, match="mirror"):
+        VehicleIdentifier("paper", mirror="yes").fit(train_test[0])
