@@ -21,7 +21,10 @@ It assumes what the mirror needs:
   their mean, zero, instead of the offset.
 
 Where they fail, the hold-out can say so (``"auto"``); ``mirror=True`` trusts them, ``mirror=False`` turns the
-mirror off. Nothing here does I/O.
+mirror off. (Mirroring always, on the check drives of ``bench/virtual_sensor.py``: ay's and the yaw rate's virtual
+sensors 3.8 % and 9.2 % lower, but the RAV4 log's 8-9 % higher, its rows of near-zero steering reading ay 0.088 m/s²
+and yaw rate -0.006 rad/s. Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. See the README.)
+Nothing here does I/O.
 """
 
 from __future__ import annotations

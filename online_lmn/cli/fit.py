@@ -71,7 +71,8 @@ def add_fit_arguments(p) -> None:
     p.add_argument("--mirror", choices=["auto", "on", "off"], default="auto",
                    help="train ay's and the yaw rate's networks on each drive's mirror image too (left and right "
                         "exchanged, online_lmn.mirror; for a symmetric car with sensors zeroed to straight-ahead). "
-                        "auto (default): with --training simulation")
+                        "auto (default): with --training simulation, fitted with and without it, the one better on the "
+                        "hold-out kept; on: always; off: never")
 
 
 def fit_options(args) -> dict:
