@@ -368,13 +368,14 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                needed_for=f"{lag} of initial conditions and 20 to fit"
                                + (" (the mirror image needs both wheels of an axle)" if mirror else ""))
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
-        # with the mirror, the odd outputs' networks may see each drive and its image, and the envelope and the
-        # bands do (for ay and the yaw rate both are symmetric about zero anyway)
+        # with the mirror, the odd outputs' networks may see each drive and its image, and the training range
+        # holds both (the envelope of ay and the yaw rate is symmetric about zero anyway); the bands come from the
+        # drives alone, the images' deviations from the partner being theirs with the sign changed
         both = [x for d in drives for x in (d, mirrored(d))] if mirror else drives
         self.max_lag_ = lag
         self.output_range_ = {o: (float(min(d[o].min() for d in both)), float(max(d[o].max() for d in both)))
                               for o in specs}
-        self.kinematic_band_ = kinematic_widths(both, specs, self.range_margin)
+        self.kinematic_band_ = kinematic_widths(drives, specs, self.range_margin)
         bounds = self.bounds_
         margins = stability_margins(self.stability_margin, list(specs))
         self.specs_, self.networks_, self.history_, self.fit_time_ = {}, {}, {}, {}
