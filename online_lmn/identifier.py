@@ -52,7 +52,7 @@ from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, fit_hbt, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
-from .mirror import ODD_OUTPUTS, mirrored, partners
+from .mirror import ODD_OUTPUTS, mirrored, partners, sensor_zero
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
@@ -282,8 +282,10 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         applies where ay's regressors read the same-tick yaw rate, as the ``extended`` preset's do).
     mirror : {"auto", True, False}
         Train the networks of ay and the yaw rate on each drive and on its mirror image as well (left and right
-        exchanged, :mod:`online_lmn.mirror`), for a car symmetric left to right with sensors zeroed to
-        straight-ahead. ``"auto"`` (the default): with ``training="simulation"`` each of the two networks is fitted
+        exchanged, :mod:`online_lmn.mirror`), for a car symmetric left to right. Each drive is mirrored about
+        what its ay and yaw rate sensors read driving straight ahead: zero, unless the two sensors disagree, when
+        :func:`online_lmn.mirror.sensor_zero` estimates their offsets (the training report's ``mirror_zero``, per
+        drive). ``"auto"`` (the default): with ``training="simulation"`` each of the two networks is fitted
         both ways, and the one whose virtual sensor does better on the measured hold-out stays (the training
         report's ``mirrored`` and ``holdout_free_run_rmse_by_mirror``); with the paper's ``"one-step"`` (whose
         figures the demo reproduces) there is no mirror. ``True``: always. Measured in the README.
@@ -368,10 +370,12 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                needed_for=f"{lag} of initial conditions and 20 to fit"
                                + (" (the mirror image needs both wheels of an axle)" if mirror else ""))
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
-        # with the mirror, the odd outputs' networks may see each drive and its image, and the training range
-        # holds both (the envelope of ay and the yaw rate is symmetric about zero anyway); the bands come from the
-        # drives alone, the images' deviations from the partner being theirs with the sign changed
-        both = [x for d in drives for x in (d, mirrored(d))] if mirror else drives
+        # with the mirror, the odd outputs' networks may see each drive and its image (mirrored about its own
+        # sensors' zero, online_lmn.mirror.sensor_zero), and the training range holds both (the envelope of ay and
+        # the yaw rate is symmetric about zero anyway); the bands come from the drives alone, the images'
+        # deviations from the partner being theirs with the sign changed (and, about a zero, shifted)
+        zeros = [sensor_zero(d) for d in drives] if mirror else []
+        both = [x for d, z in zip(drives, zeros) for x in (d, mirrored(d, z))] if mirror else drives
         self.max_lag_ = lag
         self.output_range_ = {o: (float(min(d[o].min() for d in both)), float(max(d[o].max() for d in both)))
                               for o in specs}
@@ -401,6 +405,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             _, own, spec, net, hist, report = best
             if len(variants) > 1:
                 report["holdout_free_run_rmse_by_mirror"] = scores
+            if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
+                report["mirror_zero"] = zeros
             u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
             self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)

@@ -17,19 +17,27 @@ and right slips swap), so it trains on the drive alone.
 It assumes what the mirror needs:
 
 - a car symmetric left to right. A race car set up for an oval (stagger, cross weight, asymmetric camber) is not;
-- sensors zeroed to straight-ahead driving. An offset changes sign in the mirror image, and the network learns
-  their mean, zero, instead of the offset.
+- the image of what the sensors read driving straight. Mirrored about zero, an offset changes sign in the image,
+  and the network learns the mean of the two, zero, instead of the offset. So a drive whose ay and yaw rate
+  disagree (a mean of ``ay - vx * yaw_rate``, the mean rate of change of the lateral velocity, which vanishes over a
+  drive, clearly away from zero) is mirrored about the readings of straight driving that :func:`sensor_zero`
+  estimates, not about zero. A steering offset is not estimated: the steering angle is mirrored about zero.
 
 Where they fail, the hold-out can say so (``"auto"``); ``mirror=True`` trusts them, ``mirror=False`` turns the
-mirror off. (Mirroring always, on the check drives of ``bench/virtual_sensor.py``: ay's and the yaw rate's virtual
-sensors 3.8 % and 9.2 % lower, but the RAV4 log's 8-9 % higher, its rows of near-zero steering reading ay 0.088 m/s²
-and yaw rate -0.006 rad/s. Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. See the README.)
+mirror off. (Mirroring always about zero, on the check drives of ``bench/virtual_sensor.py``: ay's and the yaw
+rate's virtual sensors 3.8 % and 9.2 % lower, but the RAV4 log's 8-9 % higher, its rows of near-zero steering
+reading ay 0.088 m/s² and yaw rate -0.006 rad/s; about the zero :func:`sensor_zero` finds there, -1 % and +2 %.
+Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. On simulated drives given the RAV4's offsets,
+mirroring about zero makes ay's virtual sensor 2.7 times as bad as not mirroring; about the estimated zero it is
+better, as without offsets. See the README.)
 Nothing here does I/O.
 """
 
 from __future__ import annotations
 
-__all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "mirrored", "partners"]
+import numpy as np
+
+__all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "mirrored", "partners", "sensor_zero"]
 
 NEGATED = ("steer", "ay", "yaw_rate")
 """Signals that change sign in the mirror image (ISO 8855: positive to the left, or counter-clockwise)."""
@@ -50,13 +58,16 @@ def partners(signals) -> set[str]:
     return need - set(signals)
 
 
-def mirrored(signals: dict) -> dict:
-    """The mirror image of a drive given as signal name -> array (:data:`NEGATED` negated, :data:`SWAPPED`
-    exchanged, everything else as it is). Raises ``KeyError`` naming a wheel whose partner is missing."""
+def mirrored(signals: dict, zero: dict | None = None) -> dict:
+    """The mirror image of a drive given as signal name -> array (:data:`NEGATED` reflected about ``zero``'s
+    reading of that signal, 0 where it has none: ``2 * zero - x``; :data:`SWAPPED` exchanged; everything else as it
+    is). Raises ``KeyError`` naming a wheel whose partner is missing."""
     out = dict(signals)
+    zero = zero or {}
     for name in NEGATED:
         if name in signals:
-            out[name] = -signals[name]
+            z = float(zero.get(name, 0.0))
+            out[name] = 2.0 * z - signals[name] if z else -signals[name]
     for left, right in SWAPPED:
         if left in signals or right in signals:
             missing = [w for w in (left, right) if w not in signals]
@@ -64,3 +75,42 @@ def mirrored(signals: dict) -> dict:
                 raise KeyError(f"the mirror image needs {missing[0]} to exchange it with its other wheel")
             out[left], out[right] = signals[right], signals[left]
     return out
+
+
+def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_ay: float = 2.0) -> dict:
+    """What ay and the yaw rate read when the car drives straight ahead, estimated from a drive (name -> array, with
+    ``vx``, ``ay``, ``yaw_rate`` and ``steer``): ``{"ay": a0, "yaw_rate": r0}``, both 0 where the drive shows no
+    offset.
+
+    The lateral velocity's rate of change, ``ay - vx * yaw_rate`` of the true signals, averages out over a drive
+    (its mean is the change of vy over the drive's duration). Measured with offsets it averages
+    ``c = a0 - r0 * mean(vx)``. Where ``|c|`` is within ``threshold`` standard errors of zero (from the means of
+    ``block``-row blocks, which the slow dynamics leave nearly independent) the sensors agree and the zero is
+    taken as 0. Otherwise ``r0`` is the intercept of the linear tyres' steady yaw response, the yaw rate regressed
+    on ``steer * vx^j`` (j = 1..3) over the rows with ``|ay| < linear_ay`` (m/s^2), and ``a0 = c + r0 * mean(vx)``.
+    A steering offset would read as a yaw rate offset on the line; it is not told apart.
+
+    (On the 60 simulated development drives of seeds 1000-1005, whose sensors have no offset, ``|c|`` stayed within
+    1.5 standard errors; the RAV4 log's is 42 of them away: ``c = 0.20`` m/s^2, its near-straight rows reading
+    ay 0.09 m/s^2 and yaw rate -0.0066 rad/s.)
+    """
+    none = {"ay": 0.0, "yaw_rate": 0.0}
+    if any(k not in signals for k in ("vx", "ay", "yaw_rate", "steer")):
+        return none
+    vx, ay, r, steer = (np.asarray(signals[k], dtype=float) for k in ("vx", "ay", "yaw_rate", "steer"))
+    ok = np.isfinite(vx) & np.isfinite(ay) & np.isfinite(r) & np.isfinite(steer)
+    vx, ay, r, steer = vx[ok], ay[ok], r[ok], steer[ok]
+    e = ay - vx * r
+    nb = len(e) // block
+    if nb < 4:  # too short to tell an offset from the dynamics
+        return none
+    means = e[:nb * block].reshape(nb, block).mean(axis=1)
+    c, se = float(e.mean()), float(means.std(ddof=1) / np.sqrt(nb))
+    if abs(c) <= threshold * se:
+        return none
+    lin = np.abs(ay) < linear_ay
+    if lin.sum() < 20:
+        return none
+    A = np.column_stack([np.ones(lin.sum())] + [steer[lin] * vx[lin] ** j for j in (1, 2, 3)])
+    r0 = float(np.linalg.lstsq(A, r[lin], rcond=None)[0][0])
+    return {"ay": c + r0 * float(vx.mean()), "yaw_rate": r0}

@@ -6,7 +6,8 @@ import pandas as pd
 import pytest
 
 from online_lmn import VehicleIdentifier
-from online_lmn.mirror import ODD_OUTPUTS, mirrored, partners
+from online_lmn.mirror import ODD_OUTPUTS, mirrored, partners, sensor_zero
+from online_lmn.simulator import simulate
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +40,51 @@ def test_the_image_exchanges_left_and_right_and_is_its_own_inverse():
     assert d["ay"][1] == -2.0  # the input is left as it was
 
 
+def test_an_image_about_a_zero_reflects_about_it_and_is_its_own_inverse():
+    d = {"steer": np.array([0.1, -0.2]), "ay": np.array([1.0, -2.0]), "yaw_rate": np.array([0.1, -0.2]),
+         "vx": np.array([10.0, 11.0])}
+    zero = {"ay": 0.1, "yaw_rate": -0.01}
+    m = mirrored(d, zero)
+    np.testing.assert_allclose(m["ay"], [-0.8, 2.2])
+    np.testing.assert_allclose(m["yaw_rate"], [-0.12, 0.18])
+    np.testing.assert_array_equal(m["steer"], -d["steer"])  # no steering offset: about zero
+    back = mirrored(m, zero)
+    assert all(np.allclose(back[c], d[c], rtol=0, atol=1e-15) for c in d)
+
+
+def _offset(df: pd.DataFrame, a0: float, r0: float) -> dict:
+    d = {c: df[c].to_numpy(dtype=float) for c in df.columns}
+    d["ay"], d["yaw_rate"] = d["ay"] + a0, d["yaw_rate"] + r0
+    return d
+
+
+@pytest.mark.parametrize("scenario, seed", [("default", 3), ("limit", 7), ("city", 11), ("highway", 5)])
+def test_the_zero_of_sensors_that_agree_is_zero_and_an_offset_is_found(scenario, seed):
+    """Sensors without an offset (the simulator's) read zero exactly: ``ay - vx * yaw_rate`` averages out, and
+    nothing is estimated. With ay and the yaw rate offset (the size of the RAV4 log's), the zero is found to
+    within 0.04 m/s^2 and 0.002 rad/s (0.036 and 0.0017 the largest errors over the 60 development drives of
+    seeds 1000-1005; they lie along the line ``a0 = r0 * mean(vx)``, which the mean leaves open), and the mirror
+    image about it keeps the drive's offsets instead of changing their sign."""
+    df = simulate(1750, seed=seed, scenario=scenario, params="rwd" if seed % 2 else "v70")
+    assert sensor_zero(_offset(df, 0.0, 0.0)) == {"ay": 0.0, "yaw_rate": 0.0}
+    for a0, r0 in ((0.1, -0.006), (-0.1, 0.006)):
+        d = _offset(df, a0, r0)
+        z = sensor_zero(d)
+        assert abs(z["ay"] - a0) < 0.04 and abs(z["yaw_rate"] - r0) < 0.002, z
+        c = np.mean(d["ay"] - d["vx"] * d["yaw_rate"])
+        m, flipped = mirrored(d, z), mirrored(d)
+        # the image's sensors disagree as the drive's do; about zero, the other way
+        assert np.mean(m["ay"] - m["vx"] * m["yaw_rate"]) == pytest.approx(c)
+        assert np.mean(flipped["ay"] - flipped["vx"] * flipped["yaw_rate"]) == pytest.approx(-c)
+
+
+def test_the_zero_of_a_drive_too_short_or_without_the_signals_is_zero():
+    assert sensor_zero(_offset(simulate(300, seed=2), 0.5, 0.0)) == {"ay": 0.0, "yaw_rate": 0.0}  # 3 10-s blocks
+    d = _offset(simulate(1000, seed=2), 0.5, 0.0)
+    del d["steer"]
+    assert sensor_zero(d) == {"ay": 0.0, "yaw_rate": 0.0}
+
+
 def test_a_wheel_without_its_partner_is_named():
     assert partners(("vx", "slip_rl")) == {"slip_rr"}
     assert partners(("slip_fl", "slip_fr", "steer")) == set()
@@ -57,6 +103,7 @@ def test_auto_keeps_for_each_odd_output_the_better_on_the_hold_out(fitted_extend
         scores = report[o]["holdout_free_run_rmse_by_mirror"]
         assert set(scores) == {"drive", "mirrored"} and all(np.isfinite(v) for v in scores.values())
         assert report[o]["mirrored"] == (scores["mirrored"] < scores["drive"])
+        assert report[o]["mirror_zero"] == [{"ay": 0.0, "yaw_rate": 0.0}]  # the simulator's sensors agree
         kept = mirror if report[o]["mirrored"] else plain  # the same network as the fit that knew its choice
         np.testing.assert_array_equal(fitted_extended.networks_[o].theta, kept.networks_[o].theta)
     assert all(mirror.training_report_[o]["mirrored"] for o in ODD_OUTPUTS)
@@ -106,3 +153,30 @@ def test_a_bad_setting_is_refused(train_test):
     from online_lmn import ConfigurationError
     with pytest.raises(ConfigurationError, match="mirror"):
         VehicleIdentifier("paper", mirror="yes").fit(train_test[0])
+
+
+def test_a_drive_whose_sensors_are_offset_is_mirrored_about_their_zero(train_test, monkeypatch):
+    """ay and the yaw rate offset by 0.1 m/s^2 and -0.006 rad/s (the RAV4 log's size) on the default drive: mirrored
+    about the estimated zero, the virtual sensor of ay is nearly as good as on the drive without offsets (0.055
+    m/s^2 against 0.053, a bias of -0.008) and the report says which zero; mirrored about zero, the image teaches
+    the opposite offset and ay's virtual sensor errs by 0.26 m/s^2 (a bias of -0.18)."""
+    import online_lmn.identifier as identifier
+
+    def shifted(df):
+        df = df.copy()
+        df["ay"] += 0.1
+        df["yaw_rate"] -= 0.006
+        return df
+
+    train, test = (shifted(d) for d in train_test)
+    fit = VehicleIdentifier("extended", mirror=True).fit(train)
+    zero = fit.training_report_["ay"]["mirror_zero"]
+    assert len(zero) == 1 and abs(zero[0]["ay"] - 0.1) < 0.04 and abs(zero[0]["yaw_rate"] + 0.006) < 0.002
+    assert "mirror_zero" not in fit.training_report_["vx"]
+    monkeypatch.setattr(identifier, "sensor_zero", lambda d: {})
+    about_zero = VehicleIdentifier("extended", mirror=True).fit(train)
+    for model, (most, bias) in ((fit, (0.07, 0.02)), (about_zero, (np.inf, np.inf))):
+        e = (model.predict(test, mode="virtual-sensor")["ay"] - test["ay"]).to_numpy()
+        rmse = model.score(test, mode="virtual-sensor")["ay"]["rmse"]
+        assert rmse <= most and abs(np.nanmean(e)) <= bias
+    assert rmse > 0.15 and abs(np.nanmean(e)) > 0.1  # the offset learned with the wrong sign

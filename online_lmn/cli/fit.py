@@ -70,9 +70,9 @@ def add_fit_arguments(p) -> None:
                         "(online_lmn.observer; on by default where ay's regressors read the same-tick yaw rate)")
     p.add_argument("--mirror", choices=["auto", "on", "off"], default="auto",
                    help="train ay's and the yaw rate's networks on each drive's mirror image too (left and right "
-                        "exchanged, online_lmn.mirror; for a symmetric car with sensors zeroed to straight-ahead). "
-                        "auto (default): with --training simulation, fitted with and without it, the one better on the "
-                        "hold-out kept; on: always; off: never")
+                        "exchanged, online_lmn.mirror; for a symmetric car; about the sensors' estimated offsets "
+                        "where ay and the yaw rate disagree). auto (default): with --training simulation, fitted "
+                        "with and without it, the one better on the hold-out kept; on: always; off: never")
 
 
 def fit_options(args) -> dict:
