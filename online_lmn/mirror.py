@@ -17,8 +17,8 @@ and right slips swap), so it trains on the drive alone.
 It assumes what the mirror needs:
 
 - a car symmetric left to right. A race car set up for an oval (stagger, cross weight, asymmetric camber) is not;
-- the image of what the sensors read driving straight. Mirrored about zero, an offset changes sign in the image,
-  and the network learns the mean of the two, zero, instead of the offset. So a drive whose ay and yaw rate
+- a reflection about what the sensors read driving straight. Reflected about zero, an offset changes sign in the
+  image, and the network learns the mean of the two, zero, instead of the offset. So a drive whose ay and yaw rate
   disagree (a mean of ``ay - vx * yaw_rate``, the mean rate of change of the lateral velocity, which vanishes over a
   drive, clearly away from zero) is mirrored about the readings of straight driving that :func:`sensor_zero`
   estimates, not about zero. A steering offset is not estimated: the steering angle is mirrored about zero.
@@ -26,10 +26,11 @@ It assumes what the mirror needs:
 Where they fail, the hold-out can say so (``"auto"``); ``mirror=True`` trusts them, ``mirror=False`` turns the
 mirror off. (Mirroring always about zero, on the check drives of ``bench/virtual_sensor.py``: ay's and the yaw
 rate's virtual sensors 3.8 % and 9.2 % lower, but the RAV4 log's 8-9 % higher, its rows of near-zero steering
-reading ay 0.088 m/s² and yaw rate -0.006 rad/s; about the zero :func:`sensor_zero` finds there, -1 % and +2 %.
-Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. On simulated drives given the RAV4's offsets,
-mirroring about zero makes ay's virtual sensor 2.7 times as bad as not mirroring; about the estimated zero it is
-better, as without offsets. See the README.)
+reading ay 0.088 m/s² and yaw rate -0.006 rad/s; about the zero :func:`sensor_zero` finds there, -0.5 % and +1 %.
+Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. On development drives given the RAV4's
+offsets, mirroring always about zero makes ay's virtual sensor 2.7 times as bad as not mirroring; chosen by the
+hold-out, about the estimated zero, it is 7.5 % better than about zero and within 0.5 % of the same drives without
+offsets. See the README.)
 Nothing here does I/O.
 """
 
@@ -86,13 +87,19 @@ def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_
     (its mean is the change of vy over the drive's duration). Measured with offsets it averages
     ``c = a0 - r0 * mean(vx)``. Where ``|c|`` is within ``threshold`` standard errors of zero (from the means of
     ``block``-row blocks, which the slow dynamics leave nearly independent) the sensors agree and the zero is
-    taken as 0. Otherwise ``r0`` is the intercept of the linear tyres' steady yaw response, the yaw rate regressed
-    on ``steer * vx^j`` (j = 1..3) over the rows with ``|ay| < linear_ay`` (m/s^2), and ``a0 = c + r0 * mean(vx)``.
-    A steering offset would read as a yaw rate offset on the line; it is not told apart.
+    taken as 0. Otherwise ``r0`` is the intercept of the linear tyres' steady yaw response: the yaw rate regressed
+    on ``steer * vx^j`` (j = 1..3) and, for each axle in the drive, the left-right slip difference (the yaw moment of
+    unequal traction) times ``vx^j`` (j = 0..2), over the rows with ``|ay| < linear_ay`` (m/s^2) and the yaw rate's
+    rate of change below its median (near steady). Then ``a0 = c + r0 * mean(vx)``. With fewer than 20 such rows,
+    ``r0 = 0`` and ``a0 = c``: the image then disagrees as the drive does. A steering offset would read as a yaw rate
+    offset on the response; it is not told apart.
 
-    (On the 60 simulated development drives of seeds 1000-1005, whose sensors have no offset, ``|c|`` stayed within
-    1.5 standard errors; the RAV4 log's is 42 of them away: ``c = 0.20`` m/s^2, its near-straight rows reading
-    ay 0.09 m/s^2 and yaw rate -0.0066 rad/s.)
+    (Over the 300 simulated drives of ``bench/virtual_sensor.py``, development and check, whose sensors have no
+    offset, ``|c|`` stayed within 1.5 standard errors; the RAV4 log's is 42 of them away: ``c = 0.20`` m/s^2, its
+    near-straight rows reading ay 0.09 m/s^2 and yaw rate -0.0066 rad/s. With offsets of 0.1 m/s^2 and 0.006 rad/s
+    added to the 100 development drives (seeds 1000-1009), the estimates were within 0.022 m/s^2 and 0.0009 rad/s
+    (0.103 and 0.0036 from the steering alone over all rows; 0.057 and 0.0031 with the slips), their errors along
+    ``a0 = r0 * mean(vx)``, which ``c`` leaves open.)
     """
     none = {"ay": 0.0, "yaw_rate": 0.0}
     if any(k not in signals for k in ("vx", "ay", "yaw_rate", "steer")):
@@ -108,9 +115,14 @@ def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_
     c, se = float(e.mean()), float(means.std(ddof=1) / np.sqrt(nb))
     if abs(c) <= threshold * se:
         return none
-    lin = np.abs(ay) < linear_ay
-    if lin.sum() < 20:
-        return none
-    A = np.column_stack([np.ones(lin.sum())] + [steer[lin] * vx[lin] ** j for j in (1, 2, 3)])
-    r0 = float(np.linalg.lstsq(A, r[lin], rcond=None)[0][0])
+    rate = np.abs(np.gradient(r)) if len(r) > 1 else np.zeros(len(r))
+    lin = (np.abs(ay) < linear_ay) & (rate < np.median(rate))
+    if lin.sum() < 20:  # no linear, steady range to find the yaw rate's zero on
+        return {"ay": c, "yaw_rate": 0.0}
+    cols = [np.ones(lin.sum())] + [steer[lin] * vx[lin] ** j for j in (1, 2, 3)]
+    for left, right in SWAPPED:
+        if left in signals and right in signals:
+            diff = (np.asarray(signals[left], dtype=float) - np.asarray(signals[right], dtype=float))[ok][lin]
+            cols += [diff * vx[lin] ** j for j in (0, 1, 2)]
+    r0 = float(np.linalg.lstsq(np.column_stack(cols), r[lin], rcond=None)[0][0])
     return {"ay": c + r0 * float(vx.mean()), "yaw_rate": r0}

@@ -62,15 +62,15 @@ def _offset(df: pd.DataFrame, a0: float, r0: float) -> dict:
 def test_the_zero_of_sensors_that_agree_is_zero_and_an_offset_is_found(scenario, seed):
     """Sensors without an offset (the simulator's) read zero exactly: ``ay - vx * yaw_rate`` averages out, and
     nothing is estimated. With ay and the yaw rate offset (the size of the RAV4 log's), the zero is found to
-    within 0.04 m/s^2 and 0.002 rad/s (0.036 and 0.0017 the largest errors over the 60 development drives of
-    seeds 1000-1005; they lie along the line ``a0 = r0 * mean(vx)``, which the mean leaves open), and the mirror
+    within 0.03 m/s^2 and 0.0012 rad/s (0.022 and 0.0009 the largest errors over the 100 development drives of
+    seeds 1000-1009; they lie along the line ``a0 = r0 * mean(vx)``, which the mean leaves open), and the mirror
     image about it keeps the drive's offsets instead of changing their sign."""
     df = simulate(1750, seed=seed, scenario=scenario, params="rwd" if seed % 2 else "v70")
     assert sensor_zero(_offset(df, 0.0, 0.0)) == {"ay": 0.0, "yaw_rate": 0.0}
     for a0, r0 in ((0.1, -0.006), (-0.1, 0.006)):
         d = _offset(df, a0, r0)
         z = sensor_zero(d)
-        assert abs(z["ay"] - a0) < 0.04 and abs(z["yaw_rate"] - r0) < 0.002, z
+        assert abs(z["ay"] - a0) < 0.03 and abs(z["yaw_rate"] - r0) < 0.0012, z
         c = np.mean(d["ay"] - d["vx"] * d["yaw_rate"])
         m, flipped = mirrored(d, z), mirrored(d)
         # the image's sensors disagree as the drive's do; about zero, the other way
@@ -83,6 +83,18 @@ def test_the_zero_of_a_drive_too_short_or_without_the_signals_is_zero():
     d = _offset(simulate(1000, seed=2), 0.5, 0.0)
     del d["steer"]
     assert sensor_zero(d) == {"ay": 0.0, "yaw_rate": 0.0}
+
+
+def test_without_a_linear_range_the_disagreement_goes_to_ay():
+    """A steady circle at 3 m/s^2 (no row in the linear range) with ay reading 0.2 m/s^2 high: the yaw rate's zero
+    cannot be found, so it is taken as 0 and ay's as the whole disagreement, which the image then keeps."""
+    rng = np.random.default_rng(0)
+    n = 1000
+    vx = 10.0 + 0.1 * rng.standard_normal(n)
+    r = 0.3 + 0.002 * rng.standard_normal(n)
+    d = {"vx": vx, "yaw_rate": r, "ay": vx * r + 0.2 + 0.05 * rng.standard_normal(n), "steer": np.full(n, 0.05)}
+    z = sensor_zero(d)
+    assert z["yaw_rate"] == 0.0 and z["ay"] == pytest.approx(0.2, abs=0.01)
 
 
 def test_a_wheel_without_its_partner_is_named():
@@ -157,8 +169,8 @@ def test_a_bad_setting_is_refused(train_test):
 
 def test_a_drive_whose_sensors_are_offset_is_mirrored_about_their_zero(train_test, monkeypatch):
     """ay and the yaw rate offset by 0.1 m/s^2 and -0.006 rad/s (the RAV4 log's size) on the default drive: mirrored
-    about the estimated zero, the virtual sensor of ay is nearly as good as on the drive without offsets (0.055
-    m/s^2 against 0.053, a bias of -0.008) and the report says which zero; mirrored about zero, the image teaches
+    about the estimated zero, the virtual sensor of ay is nearly as good as on the drive without offsets (0.054
+    m/s^2 against 0.053, a bias of -0.006) and the report says which zero; mirrored about zero, the image teaches
     the opposite offset and ay's virtual sensor errs by 0.26 m/s^2 (a bias of -0.18)."""
     import online_lmn.identifier as identifier
 
@@ -171,7 +183,7 @@ def test_a_drive_whose_sensors_are_offset_is_mirrored_about_their_zero(train_tes
     train, test = (shifted(d) for d in train_test)
     fit = VehicleIdentifier("extended", mirror=True).fit(train)
     zero = fit.training_report_["ay"]["mirror_zero"]
-    assert len(zero) == 1 and abs(zero[0]["ay"] - 0.1) < 0.04 and abs(zero[0]["yaw_rate"] + 0.006) < 0.002
+    assert len(zero) == 1 and abs(zero[0]["ay"] - 0.1) < 0.03 and abs(zero[0]["yaw_rate"] + 0.006) < 0.0012
     assert "mirror_zero" not in fit.training_report_["vx"]
     monkeypatch.setattr(identifier, "sensor_zero", lambda d: {})
     about_zero = VehicleIdentifier("extended", mirror=True).fit(train)
