@@ -29,8 +29,8 @@ rate's virtual sensors 3.8 % and 9.2 % lower, but the RAV4 log's 8-9 % higher, i
 reading ay 0.088 m/s² and yaw rate -0.006 rad/s; about the zero :func:`sensor_zero` finds there, -0.5 % and +1 %.
 Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. On development drives given the RAV4's
 offsets, mirroring always about zero makes ay's virtual sensor 2.7 times as bad as not mirroring; chosen by the
-hold-out, about the estimated zero, it is 7.5 % better than about zero and within 0.5 % of the same drives without
-offsets. See the README.)
+hold-out, about the estimated zero, it is 7.7 % better than about zero and as good as on the same drives without
+offsets, 0.0827 m/s² against 0.0833. See the README.)
 Nothing here does I/O.
 """
 
@@ -115,7 +115,7 @@ def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_
     c, se = float(e.mean()), float(means.std(ddof=1) / np.sqrt(nb))
     if abs(c) <= threshold * se:
         return none
-    rate = np.abs(np.gradient(r)) if len(r) > 1 else np.zeros(len(r))
+    rate = np.abs(np.gradient(r))
     lin = (np.abs(ay) < linear_ay) & (rate < np.median(rate))
     if lin.sum() < 20:  # no linear, steady range to find the yaw rate's zero on
         return {"ay": c, "yaw_rate": 0.0}
@@ -123,6 +123,7 @@ def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_
     for left, right in SWAPPED:
         if left in signals and right in signals:
             diff = (np.asarray(signals[left], dtype=float) - np.asarray(signals[right], dtype=float))[ok][lin]
-            cols += [diff * vx[lin] ** j for j in (0, 1, 2)]
+            if np.all(np.isfinite(diff)):  # an axle with a gap in its slips is left out, not fitted as NaN
+                cols += [diff * vx[lin] ** j for j in (0, 1, 2)]
     r0 = float(np.linalg.lstsq(np.column_stack(cols), r[lin], rcond=None)[0][0])
     return {"ay": c + r0 * float(vx.mean()), "yaw_rate": r0}

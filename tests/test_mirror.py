@@ -97,6 +97,14 @@ def test_without_a_linear_range_the_disagreement_goes_to_ay():
     assert z["yaw_rate"] == 0.0 and z["ay"] == pytest.approx(0.2, abs=0.01)
 
 
+def test_a_gap_in_a_slip_leaves_that_axle_out_of_the_zero():
+    d = _offset(simulate(1750, seed=3), 0.1, -0.006)
+    d["slip_fl"] = d["slip_fl"].copy()
+    d["slip_fl"][100] = np.nan
+    z = sensor_zero(d)  # from the steering alone: within 0.103 and 0.0036 on the development drives
+    assert abs(z["ay"] - 0.1) < 0.11 and abs(z["yaw_rate"] + 0.006) < 0.004
+
+
 def test_a_wheel_without_its_partner_is_named():
     assert partners(("vx", "slip_rl")) == {"slip_rr"}
     assert partners(("slip_fl", "slip_fr", "steer")) == set()
