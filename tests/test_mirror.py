@@ -58,14 +58,14 @@ def _offset(df: pd.DataFrame, a0: float, r0: float) -> dict:
     return d
 
 
-@pytest.mark.parametrize("scenario, seed", [("default", 3), ("limit", 7), ("city", 11), ("highway", 5)])
+@pytest.mark.parametrize("scenario, seed", [("default", 3), ("limit", 8), ("city", 11), ("highway", 4)])
 def test_the_zero_of_sensors_that_agree_is_zero_and_an_offset_is_found(scenario, seed):
     """Sensors without an offset (the simulator's) read zero exactly: ``ay - vx * yaw_rate`` averages out, and
     nothing is estimated. With ay and the yaw rate offset (the size of the RAV4 log's), the zero is found to
     within 0.03 m/s^2 and 0.0012 rad/s (0.022 and 0.0009 the largest errors over the 100 development drives of
     seeds 1000-1009; they lie along the line ``a0 = r0 * mean(vx)``, which the mean leaves open), and the mirror
     image about it keeps the drive's offsets instead of changing their sign."""
-    df = simulate(1750, seed=seed, scenario=scenario, params="rwd" if seed % 2 else "v70")
+    df = simulate(1750, seed=seed, scenario=scenario, params="rwd" if seed % 2 else "v70")  # both cars
     assert sensor_zero(_offset(df, 0.0, 0.0)) == {"ay": 0.0, "yaw_rate": 0.0}
     for a0, r0 in ((0.1, -0.006), (-0.1, 0.006)):
         d = _offset(df, a0, r0)
@@ -101,7 +101,7 @@ def test_a_gap_in_a_slip_leaves_that_axle_out_of_the_zero():
     d = _offset(simulate(1750, seed=3), 0.1, -0.006)
     d["slip_fl"] = d["slip_fl"].copy()
     d["slip_fl"][100] = np.nan
-    z = sensor_zero(d)  # from the steering alone: within 0.103 and 0.0036 on the development drives
+    z = sensor_zero(d)  # from the steering and the rear slips; the steering alone: within 0.103 and 0.0036
     assert abs(z["ay"] - 0.1) < 0.11 and abs(z["yaw_rate"] + 0.006) < 0.004
 
 
