@@ -406,7 +406,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             if len(variants) > 1:
                 report["holdout_free_run_rmse_by_mirror"] = scores
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
-                report["mirror_zero"] = zeros
+                report["mirror_zero"] = [dict(z) for z in zeros]
             u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
             self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)

@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .envelope import partner_values
+
 __all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "mirrored", "partners", "sensor_zero"]
 
 NEGATED = ("steer", "ay", "yaw_rate")
@@ -99,15 +101,17 @@ def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_
     near-straight rows reading ay 0.09 m/s^2 and yaw rate -0.0066 rad/s. With offsets of 0.1 m/s^2 and 0.006 rad/s
     added to the 100 development drives (seeds 1000-1009), the estimates were within 0.022 m/s^2 and 0.0009 rad/s
     (0.103 and 0.0036 from the steering alone over all rows; 0.057 and 0.0031 with the slips), their errors along
-    ``a0 = r0 * mean(vx)``, which ``c`` leaves open.)
+    ``a0 = r0 * mean(vx)``, which ``c`` leaves open. On the 200 check drives, seeds 0-19, nobody tuned on: within
+    0.024 and 0.0009 on 199, and on ``v70/limit/15`` the offsets were not found, its slides leaving ``c`` 3.5
+    standard errors out, short of 4; the image is then reflected about zero and the hold-out judges it.)
     """
     none = {"ay": 0.0, "yaw_rate": 0.0}
     if any(k not in signals for k in ("vx", "ay", "yaw_rate", "steer")):
         return none
     vx, ay, r, steer = (np.asarray(signals[k], dtype=float) for k in ("vx", "ay", "yaw_rate", "steer"))
-    ok = np.isfinite(vx) & np.isfinite(ay) & np.isfinite(r) & np.isfinite(steer)
-    vx, ay, r, steer = vx[ok], ay[ok], r[ok], steer[ok]
-    e = ay - vx * r
+    e = ay - partner_values({"vx": vx, "yaw_rate": r}, "ay")  # ay's kinematic partner, vx * yaw_rate, as the band's
+    ok = np.isfinite(e) & np.isfinite(steer)
+    vx, ay, r, steer, e = vx[ok], ay[ok], r[ok], steer[ok], e[ok]
     nb = len(e) // block
     if nb < 4:  # too short to tell an offset from the dynamics
         return none

@@ -195,8 +195,12 @@ def test_a_drive_whose_sensors_are_offset_is_mirrored_about_their_zero(train_tes
     assert "mirror_zero" not in fit.training_report_["vx"]
     monkeypatch.setattr(identifier, "sensor_zero", lambda d: {})
     about_zero = VehicleIdentifier("extended", mirror=True).fit(train)
-    for model, (most, bias) in ((fit, (0.07, 0.02)), (about_zero, (np.inf, np.inf))):
+
+    def ay_error(model):  # the virtual sensor's RMSE and mean error on the test part
         e = (model.predict(test, mode="virtual-sensor")["ay"] - test["ay"]).to_numpy()
-        rmse = model.score(test, mode="virtual-sensor")["ay"]["rmse"]
-        assert rmse <= most and abs(np.nanmean(e)) <= bias
-    assert rmse > 0.15 and abs(np.nanmean(e)) > 0.1  # the offset learned with the wrong sign
+        return model.score(test, mode="virtual-sensor")["ay"]["rmse"], abs(np.nanmean(e))
+
+    rmse, bias = ay_error(fit)
+    assert rmse <= 0.07 and bias <= 0.02
+    rmse, bias = ay_error(about_zero)
+    assert rmse > 0.15 and bias > 0.1  # the offset learned with the wrong sign
