@@ -70,7 +70,7 @@ def mirrored(signals: dict, zero: dict | None = None) -> dict:
     for name in NEGATED:
         if name in signals:
             z = float(zero.get(name, 0.0))
-            out[name] = 2.0 * z - signals[name] if z else -signals[name]
+            out[name] = 2.0 * z - signals[name]
     for left, right in SWAPPED:
         if left in signals or right in signals:
             missing = [w for w in (left, right) if w not in signals]

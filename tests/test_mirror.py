@@ -197,8 +197,8 @@ def test_a_drive_whose_sensors_are_offset_is_mirrored_about_their_zero(train_tes
     about_zero = VehicleIdentifier("extended", mirror=True).fit(train)
 
     def ay_error(model):  # the virtual sensor's RMSE and mean error on the test part
-        e = (model.predict(test, mode="virtual-sensor")["ay"] - test["ay"]).to_numpy()
-        return model.score(test, mode="virtual-sensor")["ay"]["rmse"], abs(np.nanmean(e))
+        scores, pred = model.score(test, mode="virtual-sensor", return_predictions=True)  # one run for both
+        return scores["ay"]["rmse"], abs(np.nanmean((pred["ay"] - test["ay"]).to_numpy()))
 
     rmse, bias = ay_error(fit)
     assert rmse <= 0.07 and bias <= 0.02
