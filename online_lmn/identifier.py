@@ -28,7 +28,8 @@ Training (``training``):
     of the training part's wet rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual
     sensors 1.5 %, the friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see the
     README.) The networks of ay and the yaw rate are fitted on each drive alone and on the drive with its mirror
-    image (``mirror``, :mod:`online_lmn.mirror`), and the one better on the hold-out stays.
+    image (``mirror``, :mod:`online_lmn.mirror`), and the one with the image stays unless the drive alone's does
+    clearly better on the hold-out (:data:`~online_lmn.mirror.IMAGE_MARGIN`).
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -52,7 +53,7 @@ from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .freerun import free_run
 from .hbt import DIVISIONS, fit_hbt, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
-from .mirror import ODD_OUTPUTS, mirrored, partners, sensor_zero
+from .mirror import ODD_OUTPUTS, keeps_image, mirrored, partners, sensor_zero
 from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
@@ -286,8 +287,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         what its ay and yaw rate sensors read driving straight ahead: zero, unless the two sensors disagree, when
         :func:`online_lmn.mirror.sensor_zero` estimates their offsets (the training report's ``mirror_zero``, per
         drive). ``"auto"`` (the default): with ``training="simulation"`` each of the two networks is fitted
-        both ways, and the one whose virtual sensor does better on the measured hold-out stays (the training
-        report's ``mirrored`` and ``holdout_free_run_rmse_by_mirror``); with the paper's ``"one-step"`` (whose
+        both ways, and the one with the image stays unless its virtual sensor does worse on the measured hold-out
+        by :data:`~online_lmn.mirror.IMAGE_MARGIN` (2 %) or more (the training report's ``mirrored`` and
+        ``holdout_free_run_rmse_by_mirror``); with the paper's ``"one-step"`` (whose
         figures the demo reproduces) there is no mirror. ``True``: always. Measured in the README.
 
     Attributes
@@ -390,19 +392,20 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             variants = [drives]
             if mirror and name in ODD_OUTPUTS:
                 variants = [both] if self.mirror is True else [drives, both]
-            best, scores = None, {}
-            for own in variants:  # with mirror="auto", the drives alone and with their images: the better one stays
+            fitted, scores = {}, {}
+            for own in variants:  # with mirror="auto", the drives alone, then with their images
                 cand, net, hist = self._grow(spec, own, lag, bounds, rho)
+                kind = "mirrored" if own is not drives else "drive"
                 report = {"leaves": net.n_leaves, "partition": [cand.names[i] for i in cand.split_terms]
-                          if cand.split_terms is not None else cand.names, "mirrored": own is not drives}
+                          if cand.split_terms is not None else cand.names, "mirrored": kind == "mirrored"}
                 if self.training == "simulation":
                     net, noe = self._refine(cand, net, hist.selected_network, own, lag, bounds, rho, judge=drives)
                     report.update(noe)
-                score = report.pop("holdout_score", math.nan)
-                scores["mirrored" if own is not drives else "drive"] = score
-                if best is None or score < best[0]:
-                    best = (score, own, cand, net, hist, report)
-            _, own, spec, net, hist, report = best
+                scores[kind] = report.pop("holdout_score", math.nan)
+                fitted[kind] = (own, cand, net, hist, report)
+            if len(fitted) > 1:
+                kind = "mirrored" if keeps_image(scores["drive"], scores["mirrored"]) else "drive"
+            own, spec, net, hist, report = fitted[kind]
             if len(variants) > 1:
                 report["holdout_free_run_rmse_by_mirror"] = scores
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
@@ -423,8 +426,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
 
     def _mirrors(self) -> bool:
         """Whether the fit trains on the mirror images too (``mirror``). ``"auto"``: with free-run training and a
-        hold-out to judge by, where each odd output's network is fitted both ways and the one with the lower
-        virtual-sensor error on the (measured) hold-out stays."""
+        hold-out to judge by, where each odd output's network is fitted both ways and the one with the image stays
+        unless its virtual-sensor error on the (measured) hold-out is higher by ``IMAGE_MARGIN`` or more
+        (:func:`online_lmn.mirror.keeps_image`)."""
         if self.mirror == "auto":
             return self.training == "simulation" and self.criterion == "validation"
         return bool(self.mirror)

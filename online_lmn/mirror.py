@@ -10,7 +10,8 @@ train on each drive and on its mirror image. Every turn of the training drive th
 too, and where the car slid one way only, the network has seen a slide both ways: the virtual sensor meets fewer
 regressors outside its training range. The physics stays exact: the mirror image is a drive the same car could
 make. With ``mirror="auto"`` (the default, with free-run training) each of those networks is fitted both ways and
-the one whose virtual sensor does better on the measured hold-out stays. vx's network does not change sign
+the one trained with the image stays unless its virtual sensor does worse on the measured hold-out by
+:data:`IMAGE_MARGIN` or more. vx's network does not change sign
 under the mirror and meets no new operating point in it (it is partitioned on vx and the slips; only the left
 and right slips swap), so it trains on the drive alone.
 
@@ -40,7 +41,8 @@ import numpy as np
 
 from .envelope import partner_values
 
-__all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "mirrored", "partners", "sensor_zero"]
+__all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "IMAGE_MARGIN", "keeps_image", "mirrored", "partners",
+           "sensor_zero"]
 
 NEGATED = ("steer", "ay", "yaw_rate")
 """Signals that change sign in the mirror image (ISO 8855: positive to the left, or counter-clockwise)."""
@@ -50,6 +52,27 @@ SWAPPED = (("slip_fl", "slip_fr"), ("slip_rl", "slip_rr"))
 
 ODD_OUTPUTS = ("ay", "yaw_rate")
 """The outputs whose networks train on the mirror image as well."""
+
+IMAGE_MARGIN = 0.02
+"""With ``mirror="auto"``, the network trained with the image stays unless its hold-out virtual-sensor error exceeds
+the drive alone's by this share or more.
+
+The symmetry is the car's physics; a hold-out of the training part's last fifth is a few hundred rows of whatever
+turns it holds, and a network that has never seen the other direction's hard turns does not show it there. Kept for
+the lower hold-out error alone, ``v70/city/1006`` ay (development seed) kept the drive alone, 0.5 % ahead, whose
+right turns reach -4.6 m/s² against left ones of 9.8; the test part turned right at -5.9, and the virtual sensor
+read -4.6 there (0.76 x the single-track model's error; with the image, 0.35 x). Asymmetry the image cannot
+express (an oval racer's set-up, sensor offsets :func:`sensor_zero` misses) shows as a larger gap. Measured in
+the README."""
+
+
+def keeps_image(drive_score: float, image_score: float, margin: float = IMAGE_MARGIN) -> bool:
+    """Whether ``mirror="auto"`` keeps the network trained with the image: its hold-out virtual-sensor error
+    ``image_score`` below ``(1 + margin)`` times the drive alone's ``drive_score``. Not where the image's is not a
+    number (no hold-out, or a run that failed): nothing then says the image does no harm."""
+    if not np.isfinite(image_score):
+        return False
+    return not np.isfinite(drive_score) or image_score < drive_score * (1.0 + margin)
 
 
 def partners(signals) -> set[str]:

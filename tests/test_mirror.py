@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from online_lmn import VehicleIdentifier
-from online_lmn.mirror import ODD_OUTPUTS, mirrored, partners, sensor_zero
+from online_lmn.mirror import IMAGE_MARGIN, ODD_OUTPUTS, keeps_image, mirrored, partners, sensor_zero
 from online_lmn.simulator import simulate
 
 
@@ -112,17 +112,28 @@ def test_a_wheel_without_its_partner_is_named():
         mirrored({"slip_rl": np.zeros(3), "ay": np.zeros(3)})
 
 
+def test_the_image_stays_unless_the_drive_alone_does_clearly_better():
+    """The car's symmetry is the default: a hold-out error within IMAGE_MARGIN of the drive alone's keeps the image,
+    one beyond it does not, and a failed or missing score never decides for the image."""
+    assert IMAGE_MARGIN == 0.02
+    assert keeps_image(1.0, 0.9) and keeps_image(1.0, 1.0) and keeps_image(1.0, 1.019)
+    assert not keeps_image(1.0, 1.021) and not keeps_image(1.0, 2.0)
+    assert keeps_image(1.0, 1.04, margin=0.05) and not keeps_image(1.0, 1.0, margin=-0.01)
+    assert not keeps_image(1.0, float("nan")) and not keeps_image(float("nan"), float("nan"))
+    assert keeps_image(float("nan"), 1.0)  # the drive alone's free run failed: the image is all there is
+
+
 def test_auto_keeps_for_each_odd_output_the_better_on_the_hold_out(fitted_extended, mirror, plain, train_test):
     """With free-run training, ``"auto"`` fits ay's and the yaw rate's networks on the drive alone and with its image
-    and keeps the one whose virtual sensor did better on the measured hold-out; vx's trains on the drive alone, and
-    one-step training (the paper's method) never mirrors."""
+    and keeps the one with the image unless its virtual sensor did worse on the measured hold-out by IMAGE_MARGIN or
+    more; vx's trains on the drive alone, and one-step training (the paper's method) never mirrors."""
     assert fitted_extended.get_params()["mirror"] == "auto" and fitted_extended.training == "simulation"
     report = fitted_extended.training_report_
     assert not report["vx"]["mirrored"] and "holdout_free_run_rmse_by_mirror" not in report["vx"]
     for o in ODD_OUTPUTS:
         scores = report[o]["holdout_free_run_rmse_by_mirror"]
         assert set(scores) == {"drive", "mirrored"} and all(np.isfinite(v) for v in scores.values())
-        assert report[o]["mirrored"] == (scores["mirrored"] < scores["drive"])
+        assert report[o]["mirrored"] == keeps_image(scores["drive"], scores["mirrored"])
         assert report[o]["mirror_zero"] == [{"ay": 0.0, "yaw_rate": 0.0}]  # the simulator's sensors agree
         kept = mirror if report[o]["mirrored"] else plain  # the same network as the fit that knew its choice
         np.testing.assert_array_equal(fitted_extended.networks_[o].theta, kept.networks_[o].theta)
