@@ -57,19 +57,23 @@ IMAGE_MARGIN = 0.02
 """With ``mirror="auto"``, the network trained with the image stays unless its hold-out virtual-sensor error exceeds
 the drive alone's by this share or more.
 
-The symmetry is the car's physics; a hold-out of the training part's last fifth is a few hundred rows of whatever
-turns it holds, and a network that has never seen the other direction's hard turns does not show it there. Kept for
-the lower hold-out error alone, ``v70/city/1006`` ay (development seed) kept the drive alone, 0.5 % ahead, whose
-right turns reach -4.6 m/s² against left ones of 9.8; the test part turned right at -5.9, and the virtual sensor
-read -4.6 there (0.76 x the single-track model's error; with the image, 0.35 x). Asymmetry the image cannot
-express (an oval racer's set-up, sensor offsets :func:`sensor_zero` misses) shows as a larger gap. Measured in
-the README."""
+The symmetry is the car's physics; the hold-out, the training part's last fifth, is a few hundred rows of whatever
+turns they hold, and a network that has never seen the other direction's hard turns does not show it there. When
+the lower hold-out error alone decided, the ay network of ``v70/city/1006`` (a development drive) was fitted on the
+drive alone, 0.5 % ahead on the hold-out: its training part turned left at up to 9.8 m/s² but right only to -4.6,
+its test part turned right at -5.9, and the virtual sensor read -4.6 there (0.76 x the single-track model's error;
+with the image, 0.35 x). Asymmetry the image cannot express (an oval racer's set-up, sensor offsets
+:func:`sensor_zero` misses) shows as a larger gap. On the development seeds 1000-1019 of ``bench/virtual_sensor.py``
+the margin lowered ay's and the yaw rate's virtual sensors 1.2 % (137 of 158 saturating drive-outputs within half
+the single-track model's error, against 136); on the check drives nobody tuned on, 0.2 % (139 -> 140 of 162), the
+real logs unchanged. See the README."""
 
 
 def keeps_image(drive_score: float, image_score: float, margin: float = IMAGE_MARGIN) -> bool:
     """Whether ``mirror="auto"`` keeps the network trained with the image: its hold-out virtual-sensor error
     ``image_score`` below ``(1 + margin)`` times the drive alone's ``drive_score``. Not where the image's is not a
-    number (no hold-out, or a run that failed): nothing then says the image does no harm."""
+    number (no hold-out, or a run that failed): nothing then says the image does no harm; but where only the drive
+    alone's is not a number, the image is the one that ran."""
     if not np.isfinite(image_score):
         return False
     return not np.isfinite(drive_score) or image_score < drive_score * (1.0 + margin)

@@ -123,7 +123,8 @@ def test_the_image_stays_unless_the_drive_alone_does_clearly_better():
     assert keeps_image(float("nan"), 1.0)  # the drive alone's free run failed: the image is all there is
 
 
-def test_auto_keeps_for_each_odd_output_the_better_on_the_hold_out(fitted_extended, mirror, plain, train_test):
+def test_auto_keeps_for_each_odd_output_the_image_unless_the_hold_out_says_otherwise(fitted_extended, mirror, plain,
+                                                                                     train_test):
     """With free-run training, ``"auto"`` fits ay's and the yaw rate's networks on the drive alone and with its image
     and keeps the one with the image unless its virtual sensor did worse on the measured hold-out by IMAGE_MARGIN or
     more; vx's trains on the drive alone, and one-step training (the paper's method) never mirrors."""
