@@ -403,10 +403,11 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                     report.update(noe)
                 scores[kind] = report.pop("holdout_score", math.nan)
                 fitted[kind] = (own, cand, net, hist, report)
-            if len(fitted) > 1:
-                kind = "mirrored" if keeps_image(scores["drive"], scores["mirrored"]) else "drive"
-            own, spec, net, hist, report = fitted[kind]
-            if len(variants) > 1:
+            if len(fitted) == 1:
+                (own, spec, net, hist, report), = fitted.values()
+            else:
+                own, spec, net, hist, report = fitted["mirrored" if keeps_image(scores["drive"], scores["mirrored"])
+                                                      else "drive"]
                 report["holdout_free_run_rmse_by_mirror"] = scores
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
                 report["mirror_zero"] = [dict(z) for z in zeros]

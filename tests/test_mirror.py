@@ -123,6 +123,27 @@ def test_the_image_stays_unless_the_drive_alone_does_clearly_better():
     assert keeps_image(float("nan"), 1.0)  # the drive alone's free run failed: the image is all there is
 
 
+def test_the_fit_decides_by_keeps_image(monkeypatch):
+    """The fit's choice goes through keeps_image with the hold-out scores it reports: forced to keep the image, it
+    does so even where the image is far behind (a short limit drive, where the rule itself would not)."""
+    import online_lmn.identifier as identifier
+
+    calls = []
+
+    def always(drive_score, image_score):
+        calls.append((drive_score, image_score))
+        return True
+
+    monkeypatch.setattr(identifier, "keeps_image", always)
+    report = VehicleIdentifier("paper").fit(simulate(600, seed=3, scenario="limit")).training_report_
+    assert not report["vx"]["mirrored"]
+    for o in ODD_OUTPUTS:
+        scores = report[o]["holdout_free_run_rmse_by_mirror"]
+        assert report[o]["mirrored"] and (scores["drive"], scores["mirrored"]) in calls
+        assert not keeps_image(scores["drive"], scores["mirrored"])  # the image is behind: only the patch kept it
+    assert len(calls) == len(ODD_OUTPUTS)
+
+
 def test_auto_keeps_for_each_odd_output_the_image_unless_the_hold_out_says_otherwise(fitted_extended, mirror, plain,
                                                                                      train_test):
     """With free-run training, ``"auto"`` fits ay's and the yaw rate's networks on the drive alone and with its image
