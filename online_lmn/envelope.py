@@ -48,7 +48,7 @@ and ``drift``, the yaw rate 1 % higher on ``limit``, from one drive, 0.038 -> 0.
 of 0) doubled that ``limit`` drive's error and took it past the bench's bound; a shortfall of 0.5 or 1 left a
 ``default`` drive above 3 sigma. On the check drives nobody tuned on, the same models scored with and without the
 stretch: ay's virtual sensor 6 % lower on ``highway`` drives, 0.7 % over all simulated drive-outputs, none worse
-by 10 %; see the README.)
+by 10 %; see ``bench/virtual_sensor_history.md``.)
 
 A one-step estimate (its own sensor working) has no band: there the measurement itself may leave the training
 drive's transients, and a band would only clip the estimate that follows it. Nor have the fit's own free runs
@@ -60,8 +60,8 @@ counter-steers left, and the virtual sensor said +0.6 rad/s; with the band its R
 0.111. Over the development drives, seeds 1000-1009 of both cars and every scenario, the yaw rate's virtual sensor
 is 7.5 % lower in the geometric mean on ``limit`` drives and within 1.3 % elsewhere (either way), ay's within 1 %:
 its band is as wide as the drives' lateral-velocity transients (8.4 m/s^2 on a ``limit`` drive) and rarely binds.
-(On the check drives, see the README: the spins cut to a third, and a cost on some ``default`` drives, whose mild
-training part makes the band narrow.) Nothing here does I/O.
+(On the check drives, see ``bench/virtual_sensor_history.md``: the spins cut to a third, and a cost on some
+``default`` drives, whose mild training part makes the band narrow.) Nothing here does I/O.
 """
 
 from __future__ import annotations

@@ -79,7 +79,7 @@ saturating drive-outputs are within half the single-track model against 66. (8 p
 ``city`` yaw rate 3.6 times worse.) On the check drives nobody tuned on (seeds 0-19 and the real logs): ay 0.6 % and
 the yaw rate 1.3 % lower, vx 2.4 % higher (a virtual sensor that drifts by tens of sigma either way), 136 of 162
 saturating drive-outputs within half the single-track model against 135, the tables of ``online-lmn demo``
-unchanged; see the README."""
+unchanged; see ``bench/virtual_sensor_history.md``."""
 
 
 @dataclass

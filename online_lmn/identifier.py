@@ -26,10 +26,10 @@ Training (``training``):
     model has learned from the training drive's last rows: without the refit, a rejected refinement left the leaves
     as fitted on the rows before the hold-out, and on a drive whose road turns wet half-way the hold-out holds most
     of the training part's wet rows. (On 220 development drives the refit lowered ay's and the yaw rate's virtual
-    sensors 1.5 %, the friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see the
-    README.) The networks of ay and the yaw rate are fitted on each drive alone and on the drive with its mirror
-    image (``mirror``, :mod:`online_lmn.mirror`), and the one with the image stays unless the drive alone's does
-    clearly better on the hold-out (:data:`~online_lmn.mirror.IMAGE_MARGIN`).
+    sensors 1.5 %, the friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see
+    ``bench/virtual_sensor_history.md``.) The networks of ay and the yaw rate are fitted on each drive alone and
+    on the drive with its mirror image (``mirror``, :mod:`online_lmn.mirror`), and the one with the image stays
+    unless the drive alone's does clearly better on the hold-out (:data:`~online_lmn.mirror.IMAGE_MARGIN`).
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -87,8 +87,8 @@ what a sensor dropout of that length costs. (On the development drives, seeds 10
 ``bench/virtual_sensor.py``: 68 of 82 saturating drive-outputs within half the single-track model's error against
 65; ay's and the yaw rate's virtual sensors 0.4 % and 0.1 % lower, vx's 2.5 %. On the check drives nobody tuned on,
 seeds 0-19 and the real logs: 136 of 162 as before; ay 0.2 %, the yaw rate 0.1 % and vx 3.2 % lower, the real
-logs unchanged; there vx trained for free run had been 0.62-1.78x vx trained one step ahead, 10-90 %. See the
-README.)"""
+logs unchanged; there vx trained for free run had been 0.62-1.78x vx trained one step ahead, 10-90 %. See
+``bench/virtual_sensor_history.md``.)"""
 
 
 def holdout_windows(first: int, end: int, width: int = HOLDOUT_WINDOW) -> list[tuple[int, int]]:
@@ -290,7 +290,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         both ways, and the one with the image stays unless its virtual sensor does worse on the measured hold-out
         by :data:`~online_lmn.mirror.IMAGE_MARGIN` (2 %) or more (the training report's ``mirrored`` and
         ``holdout_free_run_rmse_by_mirror``); with the paper's ``"one-step"`` (whose
-        figures the demo reproduces) there is no mirror. ``True``: always. Measured in the README.
+        figures the demo reproduces) there is no mirror. ``True``: always. Measured in
+        ``bench/virtual_sensor_history.md``.
 
     Attributes
     ----------

@@ -31,7 +31,7 @@ reading ay 0.088 m/s² and yaw rate -0.006 rad/s; about the zero :func:`sensor_z
 Chosen by the hold-out: 3.4 % and 6.7 % lower, the RAV4 unchanged. On development drives given the RAV4's
 offsets, mirroring always about zero makes ay's virtual sensor 2.7 times as bad as not mirroring; chosen by the
 hold-out, about the estimated zero, it is 7.7 % better than about zero and as good as on the same drives without
-offsets, 0.0827 m/s² against 0.0833. See the README.)
+offsets, 0.0827 m/s² against 0.0833. See ``bench/virtual_sensor_history.md``.)
 Nothing here does I/O.
 """
 
@@ -66,7 +66,7 @@ with the image, 0.35 x). Asymmetry the image cannot express (an oval racer's set
 :func:`sensor_zero` misses) shows as a larger gap. On the development seeds 1000-1019 of ``bench/virtual_sensor.py``
 the margin lowered ay's and the yaw rate's virtual sensors 1.2 % (137 of 158 saturating drive-outputs within half
 the single-track model's error, against 136); on the check drives nobody tuned on, 0.2 % (139 -> 140 of 162), the
-real logs unchanged. See the README."""
+real logs unchanged. See ``bench/virtual_sensor_history.md``."""
 
 
 def keeps_image(drive_score: float, image_score: float, margin: float = IMAGE_MARGIN) -> bool:

@@ -38,7 +38,7 @@ Presets
       ``steer(k)`` alone can follow the ``vx`` factor only piecewise. (On the development drives, seeds 1000-1009 of
       both cars: the yaw-rate virtual sensor 31 % lower on ``city`` drives in the geometric mean, 3 % on ``default``,
       the same on ``drift``, 1 % higher on ``highway``, 9 % on ``limit``, where the steering runs past the grip and the
-      term extrapolates; 6 % lower over all. On the check drives, see the README.)
+      term extrapolates; 6 % lower over all. On the check drives, see ``bench/virtual_sensor_history.md``.)
     - two partition (scheduling) inputs for ay and yaw_rate: vx(k-1), since the bicycle model's coefficients
       scale with 1 / vx, which a local linear model per speed band captures; and how hard the tyres work, in
       either direction of turn: ``|ay(k)|`` for the yaw rate, ``|vx(k)*yaw_rate(k)|`` (the steady-state ay) for
@@ -48,8 +48,8 @@ Presets
       the development drives, the virtual sensors of ay and the yaw rate were 4.6 % and 3.8 % better in the
       geometric mean, 14-37 % on ``limit`` drives. Both changes together, on the check drives nobody tuned on,
       seeds 0-19 and the real logs of ``bench/virtual_sensor.py``: ay's virtual sensor 14 % lower, the yaw rate's
-      3 %; see the README.) The other regressors act linearly in each band. vx's own network is partitioned on
-      vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
+      3 %; see ``bench/virtual_sensor_history.md``.) The other regressors act linearly in each band. vx's own
+      network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
 
 Both presets take the driven wheels' slips (:data:`DRIVES`: front for ``fwd``, the paper's car; rear for ``rwd``;
 all four for ``awd``).
