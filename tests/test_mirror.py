@@ -115,9 +115,10 @@ def test_a_wheel_without_its_partner_is_named():
 def test_the_image_stays_unless_the_drive_alone_does_clearly_better():
     """The car's symmetry is the default: a hold-out error within IMAGE_MARGIN of the drive alone's keeps the image,
     one beyond it does not, and a failed or missing score never decides for the image."""
-    assert IMAGE_MARGIN == 0.02
-    assert keeps_image(1.0, 0.9) and keeps_image(1.0, 1.0) and keeps_image(1.0, 1.019)
-    assert not keeps_image(1.0, 1.021) and not keeps_image(1.0, 2.0)
+    assert 0.0 < IMAGE_MARGIN < 0.5
+    m = IMAGE_MARGIN
+    assert keeps_image(1.0, 0.9) and keeps_image(1.0, 1.0) and keeps_image(1.0, 1.0 + 0.95 * m)
+    assert not keeps_image(1.0, 1.0 + 1.05 * m) and not keeps_image(1.0, 2.0)
     assert keeps_image(1.0, 1.04, margin=0.05) and not keeps_image(1.0, 1.0, margin=-0.01)
     assert not keeps_image(1.0, float("nan")) and not keeps_image(float("nan"), float("nan"))
     assert keeps_image(float("nan"), 1.0)  # the drive alone's free run failed: the image is all there is

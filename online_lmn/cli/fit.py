@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+from ..mirror import IMAGE_MARGIN
+
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("fit", help="fit a model on one or more drive CSVs",
@@ -72,8 +74,8 @@ def add_fit_arguments(p) -> None:
                    help="train ay's and the yaw rate's networks on each drive's mirror image too (left and right "
                         "exchanged, online_lmn.mirror; for a symmetric car; about the sensors' estimated offsets "
                         "where ay and the yaw rate disagree). auto (default): with --training simulation, fitted "
-                        "with and without it, the one with it kept unless the hold-out's virtual-sensor error is 2 %% "
-                        "or more higher with it; on: always; off: never")
+                        "with and without it, the one with it kept unless the hold-out's virtual-sensor error is "
+                        f"{100 * IMAGE_MARGIN:g} %% or more higher with it; on: always; off: never")
 
 
 def fit_options(args) -> dict:
