@@ -70,6 +70,7 @@ class LeafEstimators:
         self.compiled = stack.compiled and stack.order <= kernels.MAX_ORDER  # online_lmn.kernels
         self._kernels = kernels.compiled() if self.compiled else None
         self._none = (False,) * stack.n_nets
+        self._leaf_net = stack.leaf_net.tolist()
         m = stack.n_leaves
         self._status = np.zeros(m, dtype=np.int8)  # the compiled update's per-leaf outcome (online_lmn.kernels.rls)
         self.lambda_ = np.ones(m)
@@ -153,10 +154,14 @@ class LeafEstimators:
             st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_, self._status)
         if worst <= 1:  # the common case: nothing discarded or projected
             return LeafUpdate(self._none, self._none, n_updated)
-        status, nets = self._status.tolist(), st.leaf_net.tolist()
-        rejected = tuple(any(s == 3 for s, k in zip(status, nets) if k == n) for n in range(st.n_nets))
-        projected = tuple(any(s == 2 for s, k in zip(status, nets) if k == n) for n in range(st.n_nets))
-        return LeafUpdate(rejected, projected, n_updated, status.count(3), status.count(2))
+        status = self._status.tolist()  # (a projection is common: on the default data every other tick)
+        rejected, projected = [False] * st.n_nets, [False] * st.n_nets
+        for s, k in zip(status, self._leaf_net):
+            if s == 3:
+                rejected[k] = True
+            elif s == 2:
+                projected[k] = True
+        return LeafUpdate(tuple(rejected), tuple(projected), n_updated, status.count(3), status.count(2))
 
     def trace_bound(self, trace_factor: float) -> np.ndarray:
         """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""

@@ -73,6 +73,7 @@ class LagBuffer:
         self.filled = 0  #: ticks stored, saturating at max_lag (the history is full when equal)
         self._complete = 0  # newest stored rows all measured, counted up to max_lag, for the array ``_counted``
         self._counted = self.measured
+        self._shift = np.arange(-1, self.max_lag).clip(0)  # row l of an advanced buffer: the stored row l - 1
 
     def gather(self, spec) -> tuple[np.ndarray, np.ndarray]:
         """Positions (T, K) of every term's K factors in ``values.ravel()`` (padded with the position one past
@@ -107,11 +108,8 @@ class LagBuffer:
     def advanced(self) -> tuple[np.ndarray, np.ndarray]:
         """New arrays for the next tick: every row moved one lag older, row 0 a copy of the old row 0 and marked
         not measured (to be filled by the caller)."""
-        values = np.empty_like(self.values)
-        measured = np.empty_like(self.measured)
-        values[1:] = self.values[:-1]
-        measured[1:] = self.measured[:-1]
-        values[0] = self.values[0]
+        values = self.values.take(self._shift, axis=0)  # one call: at these sizes numpy's per-call cost is the cost
+        measured = self.measured.take(self._shift, axis=0)
         measured[0] = False
         return values, measured
 
