@@ -154,7 +154,7 @@ class LeafEstimators:
             st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_, self._status)
         if worst <= 1:  # the common case: nothing discarded or projected
             return LeafUpdate(self._none, self._none, n_updated)
-        status = self._status.tolist()  # (a projection is common: on the default data every other tick)
+        status = self._status.tolist()  # (common where leaves learn toward their margin, as vx's toward the integrator)
         rejected, projected = [False] * st.n_nets, [False] * st.n_nets
         for s, k in zip(status, self._leaf_net):
             if s == 3:
