@@ -30,6 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
+from .narx import term_value
 from .observer import EPS, Correction, corrected
 from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
 
@@ -89,12 +90,12 @@ class TickEstimator:
     def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
                  bands: dict | None = None, corrections: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
-        # per network: its kinematic band (online_lmn.envelope.KinematicBand), its partner term and, per factor of
-        # the term, where its signal is (whether an output, its index in the measured outputs or column in the
-        # history) and its power; or None
+        # per network: its kinematic band (online_lmn.envelope.KinematicBand), its partner term and where the
+        # partner's signals are (name, whether an output, its index in the measured outputs or column in the
+        # history), or None
         self.bands = [(bands[o], KINEMATIC_PARTNER[o],
-                       [(True, outputs.index(sig), power) if sig in outputs else (False, signals.index(sig), power)
-                        for sig, _, power in KINEMATIC_PARTNER[o].parts])
+                       [(s, True, outputs.index(s)) if s in outputs else (s, False, signals.index(s))
+                        for s in partner_signals(o)])
                       if bands and o in bands and set(partner_signals(o)) <= set(signals) else None
                       for o in outputs]
         self.n_inputs = len(signals) - len(outputs)
@@ -232,13 +233,13 @@ class TickEstimator:
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
         band, term, where = self.bands[k]
-        partner = 1.0  # online_lmn.narx.term_value's arithmetic, factor by factor in the term's order
-        for is_output, i, power in where:
-            v = measured[i] if is_output else float(tick.values[0, i]) if tick.measured[0, i] else math.nan
+        now = {}
+        for sig, is_output, i in where:
+            v = measured[i] if is_output else tick.values[0, i] if tick.measured[0, i] else math.nan
             if not math.isfinite(v):
                 return lo, hi  # the partner is not measured at this tick: the envelope alone
-            partner *= v if power > 0 else 1.0 / max(v, V_MIN)
-        return banded(lo, hi, abs(partner) if term.absolute else partner, band)
+            now[sig] = v
+        return banded(lo, hi, term_value(term, lambda sig, lag: now[sig]), band)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the
