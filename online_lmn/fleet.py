@@ -407,7 +407,7 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
         print(f"fleet: {f['vehicle']}: {f['stage']} failed: {f['reason']}", file=sys.stderr)  # reasons name files
     scores = pd.DataFrame(rows, columns=SCORE_COLUMNS)
     tmp = out / ".scores.csv.tmp"
-    scores.to_csv(tmp, index=False, float_format="%.17g")
+    scores.to_csv(tmp, index=False)
     os.replace(tmp, out / "scores.csv")
     peak = {}
     for s in vehicles.values():

@@ -142,5 +142,6 @@ def read_drive_csv(path, allow_implausible: bool = False, **kwargs) -> pd.DataFr
 
 
 def write_drive_csv(df: pd.DataFrame, path) -> None:
-    """Write a drive table as CSV with exact (round-trip) floats."""
-    df.to_csv(path, index=False, float_format="%.17g")
+    """Write a drive table as CSV with exact floats: each the shortest text that reads back as the same number
+    (``0.1``, not ``%.17g``'s ``0.10000000000000001``)."""
+    df.to_csv(path, index=False)

@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from online_lmn import DataValidationError, read_drive_csv, validate_drive
+from online_lmn import DataValidationError, read_drive_csv, validate_drive, write_drive_csv
 
 
 @pytest.fixture
@@ -63,3 +63,16 @@ def test_csv_errors_name_the_file(tmp_path):
         read_drive_csv(p)
     with pytest.raises(DataValidationError, match=r"nope\.csv: cannot read"):
         read_drive_csv(tmp_path / "nope.csv")
+
+
+def test_drive_csv_round_trips_exactly_in_short_text(tmp_path):
+    """Every float reads back bit for bit, each written as the shortest text that does (0.1, not
+    0.10000000000000001), so a drive file stays readable."""
+    df = pd.DataFrame({"t": np.arange(200) * 0.1, "slip_fl": np.random.default_rng(3).normal(0, 0.02, 200)})
+    for c in ("slip_fr", "steer", "vx", "ay", "yaw_rate"):
+        df[c] = np.random.default_rng(len(c)).normal(0, 1e-3, 200) + (10.0 if c == "vx" else 0.0)
+    p = tmp_path / "drive.csv"
+    write_drive_csv(df, p)
+    back = read_drive_csv(p)
+    assert np.array_equal(back[list(df.columns)].to_numpy(), df.to_numpy())
+    assert p.read_text().splitlines()[2].startswith("0.1,")
