@@ -137,7 +137,7 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
         raise ModelFileError(f"{path}: expected a JSON object, found {type(obj).__name__}")
     fmt = obj.get("format")
     if fmt != expected_format:
-        raise ModelFileError(f"{path}: this is not a {expected_format} file (format {fmt!r})")
+        raise ModelFileError(f"{path}: this is not an {expected_format} file (its \"format\" field is {fmt!r})")
     if obj.get("version") not in supported_versions:
         raise ModelFileError(f"{path}: {expected_format} version {obj.get('version')!r} is not supported "
                              f"(this online_lmn reads version(s) {list(supported_versions)})")

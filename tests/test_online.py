@@ -338,7 +338,7 @@ def test_corrupt_state_file_gives_clear_error(ident, test_rows, tmp_path):
     with pytest.raises(ModelFileError, match="non-finite values in \\['theta'\\]"):
         OnlineIdentifier.load(path, ident)
     ident.save(path)
-    with pytest.raises(ModelFileError, match="not a online_lmn.OnlineIdentifier file"):
+    with pytest.raises(ModelFileError, match="not an online_lmn.OnlineIdentifier file"):
         OnlineIdentifier.load(path, ident)
 
 
