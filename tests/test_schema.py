@@ -68,9 +68,10 @@ def test_csv_errors_name_the_file(tmp_path):
 def test_drive_csv_round_trips_exactly_in_short_text(tmp_path):
     """Every float reads back bit for bit, each written as the shortest text that does (0.1, not
     0.10000000000000001), so a drive file stays readable."""
-    df = pd.DataFrame({"t": np.arange(200) * 0.1, "slip_fl": np.random.default_rng(3).normal(0, 0.02, 200)})
-    for c in ("slip_fr", "steer", "vx", "ay", "yaw_rate"):
-        df[c] = np.random.default_rng(len(c)).normal(0, 1e-3, 200) + (10.0 if c == "vx" else 0.0)
+    rng = np.random.default_rng(3)
+    df = pd.DataFrame({"t": np.arange(200) * 0.1})
+    for c in ("slip_fl", "slip_fr", "steer", "vx", "ay", "yaw_rate"):
+        df[c] = rng.normal(0, 1e-2, 200) + (10.0 if c == "vx" else 0.0)
     p = tmp_path / "drive.csv"
     write_drive_csv(df, p)
     back = read_drive_csv(p)
