@@ -28,7 +28,7 @@ import numpy as np
 from .exceptions import ModelFileError
 
 __all__ = ["LocalModelNetwork", "Split", "Tree", "sigmoid", "splitting_function", "validities",
-           "validity_gradient", "stack_trees"]
+           "validity_gradient", "stack_trees", "split_columns"]
 
 FORMAT = "online_lmn.LocalModelNetwork"
 VERSION = 1
@@ -112,8 +112,9 @@ class Tree:
                    np.array([s.steepness for s in splits], dtype=float), arr)
 
 
-def _columns(tree: Tree, z: np.ndarray) -> np.ndarray:
-    """``[psi, 1 - psi, 1]`` of every split (eq. 13) for one sample (p,) or a batch (n, p)."""
+def split_columns(tree: Tree, z: np.ndarray) -> np.ndarray:
+    """``[psi, 1 - psi, 1]`` of every split (eq. 13) for one sample (p,) or a batch (n, p): the columns
+    ``Tree.paths`` index."""
     psi = splitting_function(z[..., tree.feature], tree.center, tree.steepness)
     return np.concatenate((psi, 1.0 - psi, np.ones(psi.shape[:-1] + (1,))), axis=-1)
 
@@ -138,10 +139,10 @@ def validities(z: np.ndarray, tree: Tree) -> np.ndarray:
     """
     if tree.n_splits == 0:
         return np.ones(z.shape[:-1] + (tree.n_leaves,))
-    if z.ndim == 1:  # one sample (the 10 Hz tick): the same arithmetic as _columns, with fewer calls
+    if z.ndim == 1:  # one sample (the 10 Hz tick): the same arithmetic as split_columns, with fewer calls
         psi = 0.5 * (1.0 + np.tanh(0.5 * (tree.steepness * (z[tree.feature] - tree.center))))
         return np.concatenate((psi, 1.0 - psi, _ONE))[tree.paths].prod(axis=1)
-    cols = _columns(tree, z)
+    cols = split_columns(tree, z)
     n = cols.shape[0]
     rows = max(1, _BLOCK_ELEMENTS // tree.paths.size)
     if n <= rows:
@@ -153,7 +154,7 @@ def validities(z: np.ndarray, tree: Tree) -> np.ndarray:
 
 
 def validity_gradient(z: np.ndarray, tree: Tree, axis: int, phi: np.ndarray | None = None) -> np.ndarray:
-    """``d Phi_i / d z_axis`` of one sample (p,), shape (M,).
+    """``d Phi_i / d z_axis`` of one sample (p,), shape (M,), or of a batch (n, p), shape (n, M).
 
     From eqs. 7-11 and 13: ``d ln psi / dz = s (1 - psi)`` and ``d ln (1 - psi) / dz = -s psi``, summed over the
     splits on the leaf's path that divide ``axis``, times Phi_i. Used by output-error training when an output's
@@ -162,12 +163,12 @@ def validity_gradient(z: np.ndarray, tree: Tree, axis: int, phi: np.ndarray | No
     if phi is None:
         phi = validities(z, tree)
     if tree.n_splits == 0:
-        return np.zeros(tree.n_leaves)
-    psi = splitting_function(z[tree.feature], tree.center, tree.steepness)
+        return np.zeros(z.shape[:-1] + (tree.n_leaves,))
+    psi = splitting_function(z[..., tree.feature], tree.center, tree.steepness)
     on_axis = tree.feature == axis
     dlog = np.concatenate((np.where(on_axis, tree.steepness * (1.0 - psi), 0.0),
-                           np.where(on_axis, -tree.steepness * psi, 0.0), [0.0]))
-    return phi * dlog[tree.paths].sum(axis=1)
+                           np.where(on_axis, -tree.steepness * psi, 0.0), np.zeros(psi.shape[:-1] + (1,))), axis=-1)
+    return phi * dlog[..., tree.paths].sum(axis=-1)
 
 
 def stack_trees(trees: list[Tree], feature_offsets: list[int]) -> Tree:

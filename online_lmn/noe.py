@@ -55,18 +55,30 @@ class RefineResult:
 
 
 def sensitivities(lin) -> np.ndarray:
-    """``S(k) = d y_hat(k) / d Theta`` (N, M (p + 1)) of a :class:`~online_lmn.freerun.Linearisation`."""
+    """``S(k) = d y_hat(k) / d Theta`` (N, M (p + 1)) of a :class:`~online_lmn.freerun.Linearisation`.
+
+    The recursion ``S(k) - sum_l d_l(k) S(k - l) = D(k)`` (``D`` the direct term) is the lower triangular,
+    banded system ``(I - F) S = D`` with ``F[k, k - l] = d_l(k)``, solved by forward substitution for every
+    parameter at once (LAPACK's ``dtbtrs``, band width the largest own lag) instead of row by row in Python.
+    """
     n, m = lin.phi.shape
     q = lin.x.shape[1]
     s = (lin.phi[:, :, None] * lin.x[:, None, :]).reshape(n, m * q)
     s[lin.saturated] = 0.0
-    for k in range(n):
-        row = s[k]
-        for i, lag in enumerate(lin.lags):
-            d = lin.feedback[k, i]
-            if d != 0.0 and k >= lag:
-                row += d * s[k - lag]
-    return s
+    if not lin.lags or n == 0 or not np.any(lin.feedback):
+        return s
+    from scipy.linalg.lapack import dtbtrs
+
+    width = max(lin.lags)
+    band = np.zeros((width + 1, n))  # LAPACK's lower band storage: band[d, j] = A[j + d, j]
+    band[0] = 1.0
+    for i, lag in enumerate(lin.lags):
+        if lag < n:
+            band[lag, :n - lag] -= lin.feedback[lag:, i]
+    out, info = dtbtrs(band, s, uplo="L", diag="U")
+    if info != 0:  # pragma: no cover - a unit diagonal is never singular
+        raise RuntimeError(f"the sensitivity recursion's solve failed (LAPACK info {info})")
+    return out
 
 
 class _Parameterisation:
