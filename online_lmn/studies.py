@@ -10,6 +10,7 @@ make even persistence look good one step ahead.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -154,6 +155,15 @@ def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: di
     return scores, offline, online
 
 
+@functools.lru_cache(maxsize=2)
+def _drift_drive(n_samples: int, seed: int) -> pd.DataFrame:
+    """The drift study's drive, simulated once per process: the demo studies it with both presets (its 4000 rows
+    take the simulator about 7 s here). Callers take a copy."""
+    from .simulator import simulate
+
+    return simulate(n_samples, seed=seed, scenario="drift")
+
+
 def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_samples"],
                 seed: int = DRIFT_SETTINGS["seed"], training: str = "one-step", **online_kw) -> dict:
     """The ``drift`` scenario: fit offline on the first 70 % of the rows before the friction drop, then run the
@@ -162,9 +172,7 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     Scored separately before the drop (rows after the fit, before the ramp starts) and after it (from the end
     of the 2 s ramp on).
     """
-    from .simulator import simulate
-
-    df = simulate(n_samples, seed=seed, scenario="drift")
+    df = _drift_drive(int(n_samples), int(seed)).copy()
     k_drop = df.attrs["drop_index"]
     n_fit = int(DRIFT_SETTINGS["fit_fraction"] * k_drop)
     fit, run = df.iloc[:n_fit], df.iloc[n_fit:].reset_index(drop=True)
