@@ -2,11 +2,12 @@
 single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and the
 real logs.
 
-Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (about 18 minutes on 2 cores with
-the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the repository for the real logs
-(skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs another setting, to compare it
-with the defaults on the same drives: decide on the development seeds (``--seeds 1000-1009 --no-real``, half the
-simulated drives of the default run), then check on these.
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (39 minutes on this 2-core machine
+with the defaults, the drives simulated afresh: most of it is the single-track filter's fit, which tries four
+process-noise scales on each drive; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
+repository for the real logs (skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs
+another setting, to compare it with the defaults on the same drives: decide on the development seeds (``--seeds
+1000-1009 --no-real``, half the simulated drives of the default run), then check on these.
 
 Protocol per drive: the first 70 % of the rows fit every method, the last 30 % test it. Virtual sensor: each output
 in turn blanked after the first rows (initial conditions), the others measured, the frozen model run tick by tick
