@@ -16,8 +16,8 @@ Run: ``python bench/fit_speed.py`` (needs the ``report`` extra for the MLP).
    its fed-back lags, the scheduled recursion of one they schedule) against the general step loop
    (``vectorise=False``), and the sensitivity recursion as one banded solve against the row-by-row loop it
    replaced (kept here as the baseline), per output; then the whole fit (extended preset, trained for free run)
-   with the free run forced onto the step loop and the sensitivities onto the row loop, against the fit as it
-   ships. Best of ``--repeat`` each, measured in the same run.
+   with output-error training's free run forced onto the step loop and its sensitivities onto the row loop,
+   against the fit as it ships. Best of ``--repeat`` each, measured in the same run.
 """
 
 from __future__ import annotations
