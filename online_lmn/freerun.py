@@ -332,7 +332,8 @@ def _solve_unsaturated(o, coef, y, limits, start, n) -> int:
     for i, (_, lag) in enumerate(fb):
         known = min(lag, rows)  # rows whose value lag back is a measured initial condition
         rhs[:known] += b[:known, i] * y[start - lag:start - lag + known]
-        band[lag, :rows - lag] -= b[lag:, i]
+        if lag < rows:
+            band[lag, :rows - lag] -= b[lag:, i]
     x, info = dtbtrs(band, rhs[:, None], uplo="L", diag="U")
     x = x[:, 0]
     lo, hi = np.asarray(limits[0], dtype=float), np.asarray(limits[1], dtype=float)

@@ -9,7 +9,10 @@ import pytest
 import online_lmn
 from online_lmn import VehicleIdentifier
 from online_lmn.freerun import free_run
+from online_lmn.hbt import fit_hbt
+from online_lmn.narx import narx_design
 from online_lmn.noe import sensitivities
+from online_lmn.regressors import RegressorSpec, Term
 from online_lmn.studies import split_train_test
 
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -68,3 +71,21 @@ def test_vx_is_scheduled_by_its_own_fed_back_lag(fitted):
         spec, net = ident.specs_[o], ident.networks_[o]
         own = {j for j, t in enumerate(spec.terms) if t.signal == o and t.plain}
         assert bool(own & set(net.tree.feature.tolist())) is scheduled, o
+
+
+
+@pytest.mark.parametrize("rows", [1, 2, 3, 4])
+def test_a_run_no_longer_than_the_lags_equals_the_step_loop(fitted, rows):
+    """A free run of one to four rows, as short as or shorter than the longest lag (the banded system is then
+    narrower than its band): the presets' networks, and one that reads its own output three ticks back."""
+    ident, sig = fitted
+    short = {c: v[:START + rows] for c, v in sig.items()}
+    for o in OUTPUTS:
+        runs = [free_run(ident.networks_, ident.specs_, short, (o,), START, ident.bounds_, vectorise=v)
+                for v in (True, False)]
+        _assert_same_run(*runs, (o,))
+    spec = RegressorSpec("ay", (Term("ay", 1), Term("ay", 3), Term("steer", 0), Term("vx", 1)), (3,))
+    net, _ = fit_hbt(narx_design(sig, spec, 3), sig["ay"][3:], max_leaves=2, criterion="max_leaves",
+                     split_features=spec.split_terms)
+    runs = [free_run({"ay": net}, {"ay": spec}, short, ("ay",), START, None, vectorise=v) for v in (True, False)]
+    _assert_same_run(*runs, ("ay",))
