@@ -1,7 +1,7 @@
 """The free run's fast paths against its general step loop: the same estimates, saturation flags and linearisation
 (what output-error training differentiates) to rounding, for a network scheduled by its own fed-back lag (vx), for
-ones that are not (ay, the yaw rate), every output free at once, and with bounds tight enough that the banded
-solve has to hand over to the row-by-row recursion part way through."""
+ones that are not (ay, the yaw rate), every output free at once, with bounds tight enough that the banded solve
+has to hand over to the row-by-row recursion part way through, and on runs no longer than the lags."""
 
 import numpy as np
 import pytest
