@@ -18,6 +18,11 @@ Run: ``python bench/fit_speed.py`` (needs the ``report`` extra for the MLP).
    replaced (kept here as the baseline), per output; then the whole fit (extended preset, trained for free run)
    with output-error training's free run forced onto the step loop and its sensitivities onto the row loop,
    against the fit as it ships. Best of ``--repeat`` each, measured in the same run.
+4. The single-track baselines' discretisation: the closed form (``online_lmn.singletrack.zoh_exponential``) against
+   the scaling and squaring of a Taylor series it replaced (``expm_batch``, still its fallback), for the training
+   rows at once (the offline model's free run, at every evaluation of its fit) and for the filter's two matrices of
+   a tick; then the offline model's fit and the filter's seeding (``q_scale="auto"``: the training drive under four
+   scales) with the Taylor series patched back in, against both as they ship. Best of ``--repeat`` each.
 """
 
 from __future__ import annotations
@@ -33,9 +38,12 @@ import pandas as pd
 
 import online_lmn
 import online_lmn.noe
-from online_lmn.baselines import MLPIdentifier
+import online_lmn.singletrack
+import online_lmn.singletrack_ekf
+from online_lmn.baselines import MLPIdentifier, SingleTrack, SingleTrackEKF
 from online_lmn.freerun import free_run
 from online_lmn.studies import split_train_test
+from online_lmn.schema import SAMPLE_PERIOD
 from online_lmn.simulator import NOISE_STD
 
 
@@ -107,6 +115,32 @@ def free_run_section(train, repeat):
           f"({t_before / t_now:.1f}x)")
 
 
+def single_track_section(train, repeat):
+    print(f"\n4. The single-track baselines' discretisation, the training rows of the default data; best of {repeat}")
+    st_mod, ekf_mod = online_lmn.singletrack, online_lmn.singletrack_ekf
+    st = SingleTrack().fit(train)
+    p = [st.params_[k] for k in st_mod.PARAMETERS]
+    rows = st_mod.continuous_matrices(p, train["vx"].to_numpy(float)) * SAMPLE_PERIOD
+    print(f"{'matrices':<28} {'Taylor series ms':>17} {'closed form ms':>15} {'ratio':>6}")
+    for label, m in ((f"{len(rows)} rows (offline model)", rows), ("2 (the filter's tick)", rows[:2])):
+        t_old = best_time(lambda m=m: st_mod.expm_batch(m), 20 * repeat)
+        t_new = best_time(lambda m=m: st_mod.zoh_exponential(m), 20 * repeat)
+        print(f"{label:<28} {t_old * 1e3:>17.3f} {t_new * 1e3:>15.3f} {t_old / t_new:>5.1f}x")
+
+    def fits():
+        model = SingleTrack().fit(train)
+        t0 = time.perf_counter()
+        SingleTrackEKF().seed(model, train)
+        return time.perf_counter() - t0
+    for label, patched in (("Taylor series", True), ("closed form (as it ships)", False)):
+        with mock.patch.object(st_mod, "zoh_exponential", st_mod.expm_batch if patched else st_mod.zoh_exponential), \
+                mock.patch.object(ekf_mod, "zoh_exponential",
+                                  st_mod.expm_batch if patched else ekf_mod.zoh_exponential):
+            t_fit = best_time(lambda: SingleTrack().fit(train), repeat)
+            t_seed = min(fits() for _ in range(repeat))
+        print(f"   {label:<26} SingleTrack.fit {t_fit:.2f} s, SingleTrackEKF.seed {t_seed:.2f} s")
+
+
 def lmn_vs_mlp(train, repeat):
     print(f"1. LMN vs MLP fit, {len(train)} training rows of the default data, three networks, best of {repeat}")
     print(f"{'preset':<9} {'HBT s':>8} {'+NOE s':>8} {'MLP s':>8} {'MLP/HBT':>8} {'MLP/+NOE':>9}   leaves (+NOE)")
@@ -148,7 +182,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sizes", default="2500,25000,250000")
-    ap.add_argument("--sections", default="1,2,3", help="which sections to run, e.g. 3")
+    ap.add_argument("--sections", default="1,2,3,4", help="which sections to run, e.g. 3,4")
     args = ap.parse_args(argv)
     sections = {int(x) for x in args.sections.split(",")}
 
@@ -160,6 +194,8 @@ def main(argv=None):
         scaling([int(x) for x in args.sizes.split(",")], args.repeat)
     if 3 in sections:
         free_run_section(train, args.repeat)
+    if 4 in sections:
+        single_track_section(train, args.repeat)
 
 
 if __name__ == "__main__":

@@ -15,9 +15,11 @@ over the training drive and ``scipy.optimize.least_squares`` minimises the ay an
 its signal's standard deviation, over log-parameters (positivity without bounds).
 
 Discretisation: between samples vx and delta are held (zero-order hold) and the 2-state system is integrated
-exactly: ``exp(A(vx_k) Ts)`` of the input-augmented 3x3 matrix, batched over samples by scaling and squaring of a
-degree-10 Taylor series (the matrices' norms are small; accurate to ~1e-12, checked against
-``scipy.linalg.expm`` in the tests). vx is floored at 1 m/s, where the model's 1/vx terms are meaningless.
+exactly: ``exp(M(vx_k) Ts)`` of the input-augmented 3x3 matrix ``M = [[A, b], [0, 0]]``, in closed form for all
+samples at once (:func:`zoh_exponential`: Cayley-Hamilton on the 2x2 ``A``). Where ``A``'s determinant nearly
+vanishes (an oversteering car near its critical speed), the closed form's input column loses digits and those
+samples take scaling and squaring of a degree-10 Taylor series instead (:func:`expm_batch`). Both agree with
+``scipy.linalg.expm`` to ~1e-12 (tested). vx is floored at 1 m/s, where the model's 1/vx terms are meaningless.
 
 The model uses no measured ay or yaw rate after the first row: its estimates of both are virtual sensors by
 construction, which is how it is scored against the LMN's virtual sensors.
@@ -36,7 +38,8 @@ from .params import Hyperparameters
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
 
-__all__ = ["SingleTrack", "PARAMETERS", "expm_batch", "continuous_matrices", "lateral_acceleration"]
+__all__ = ["SingleTrack", "PARAMETERS", "expm_batch", "zoh_exponential", "continuous_matrices",
+           "lateral_acceleration"]
 
 FORMAT = "online_lmn.SingleTrack"
 VERSION = 1
@@ -46,6 +49,7 @@ COLUMNS = ("t", "steer", "vx", "ay", "yaw_rate")
 # a compact car: 1500 kg, C_f = C_r = 90 kN/rad, a = 1.2 m, b = 1.5 m, J_z = 2500 kg m^2
 INITIAL = {"cf": 60.0, "cr": 60.0, "a": 1.2, "b": 1.5, "kappa": 0.6, "g": 1.0}
 V_MIN = 1.0
+_DET_MIN = 1e-2  # |det(A Ts)| below which zoh_exponential's closed form hands a sample to expm_batch
 
 
 def expm_batch(m: np.ndarray) -> np.ndarray:
@@ -60,6 +64,43 @@ def expm_batch(m: np.ndarray) -> np.ndarray:
         out = out + term
     for _ in range(s):
         out = out @ out
+    return out
+
+
+def zoh_exponential(m: np.ndarray) -> np.ndarray:
+    """``exp(m)`` of a batch (n, 3, 3) of input-augmented matrices ``[[A, b], [0, 0]]`` (``A`` 2x2), in closed form.
+
+    With ``mu = tr(A) / 2`` and ``N = A - mu I``, ``N^2 = z I`` (``z = mu^2 - det A``), so (Cayley-Hamilton)
+    ``exp(A) = e^mu (C I + S N)`` with ``C = cosh(sqrt z)``, ``S = sinh(sqrt z) / sqrt z`` (``cos``, ``sin`` for
+    ``z < 0``), and the input column ``int_0^1 exp(A s) ds b = (g1 I + g2 N) b``, where integrating ``e^(mu s) C(s)``
+    and ``e^(mu s) S(s)`` by parts gives ``g2 = (1 + e^mu (mu S - C)) / det A`` and ``g1 = e^mu S - mu g2``. The
+    division by ``det A`` costs digits where it is small: those samples (``|det A| <= 1e-2``) and any that are not
+    finite are computed by :func:`expm_batch`."""
+    a11, a12, a21, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
+    b1, b2 = m[:, 0, 2], m[:, 1, 2]
+    mu = 0.5 * (a11 + a22)
+    n11 = a11 - mu  # N = [[n11, a12], [a21, -n11]]
+    z = n11 * n11 + a12 * a21
+    det = mu * mu - z
+    r = np.sqrt(np.abs(z))
+    small = r < 1e-4  # sinh(r) / r = 1 + z / 6 + O(z^2): exact to rounding there
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        c = np.where(z >= 0, np.cosh(r), np.cos(r))
+        s = np.where(small, 1.0 + z / 6.0, np.where(z >= 0, np.sinh(r), np.sin(r)) / np.where(small, 1.0, r))
+        em = np.exp(mu)
+        g2 = (1.0 + em * (mu * s - c)) / det
+        g1 = em * s - mu * g2
+        out = np.zeros(m.shape)
+        out[:, 0, 0] = em * (c + s * n11)
+        out[:, 0, 1] = em * s * a12
+        out[:, 1, 0] = em * s * a21
+        out[:, 1, 1] = em * (c - s * n11)
+        out[:, 0, 2] = g1 * b1 + g2 * (n11 * b1 + a12 * b2)
+        out[:, 1, 2] = g1 * b2 + g2 * (a21 * b1 - n11 * b2)
+    out[:, 2, 2] = 1.0
+    hard = ~(np.abs(det) > _DET_MIN) | ~np.isfinite(out).all(axis=(1, 2))
+    if hard.any():
+        out[hard] = expm_batch(m[hard])
     return out
 
 
@@ -88,7 +129,7 @@ def lateral_acceleration(p, vy, r, vx, steer):
 def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: float):
     """ay and r of a free run; ``p`` = (cf, cr, a, b, kappa, g)."""
     n = len(vx)
-    e = expm_batch(continuous_matrices(p, vx) * ts)
+    e = zoh_exponential(continuous_matrices(p, vx) * ts)
     a11, a12, a21, a22 = (e[:, i, j].tolist() for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
     b1, b2 = e[:, 0, 2].tolist(), e[:, 1, 2].tolist()
     d = steer.tolist()

@@ -65,7 +65,7 @@ from .params import Hyperparameters, Interval
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
 from .singletrack import (COLUMNS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack, continuous_matrices,
-                          expm_batch, lateral_acceleration)
+                          lateral_acceleration, zoh_exponential)
 
 __all__ = ["SingleTrackEKF", "FACTOR_LIMIT", "Q_SCALES"]
 
@@ -248,7 +248,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         steer -= offset
         mats = np.concatenate((continuous_matrices(self._p(ln_s, ln_g), [vx]),
                                continuous_matrices(self._p(ln_s + math.log1p(_EPS), ln_g), [vx])))
-        e = expm_batch(mats * SAMPLE_PERIOD)
+        e = zoh_exponential(mats * SAMPLE_PERIOD)
         xy = x[:2, 0]
         nxt = e[0, :2, :2] @ xy + e[0, :2, 2] * steer
         d_s = (e[1, :2, :2] @ xy + e[1, :2, 2] * steer - nxt) / math.log1p(_EPS)

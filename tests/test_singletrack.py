@@ -6,13 +6,33 @@ import pytest
 import online_lmn
 from online_lmn import ConfigurationError, ModelFileError, NotFittedError
 from online_lmn.baselines import SingleTrack
-from online_lmn.singletrack import PARAMETERS, _simulate, expm_batch
+from online_lmn.singletrack import PARAMETERS, _simulate, continuous_matrices, expm_batch, zoh_exponential
 
 
 def test_batched_matrix_exponential_equals_scipy(rng):
     from scipy.linalg import expm
     m = rng.normal(size=(200, 3, 3)) * rng.uniform(0.01, 3.0, (200, 1, 1))
     got = expm_batch(m)
+    want = np.stack([expm(a) for a in m])
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_closed_form_discretisation_equals_scipy(rng):
+    """The closed form over the parameters' and speeds' whole range: understeering and oversteering cars, complex
+    and real poles, through an oversteering car's critical speed (``det A = 0``, the fallback's rows), a standstill
+    (the 1 m/s floor) and any augmented 2x2 system at all."""
+    from scipy.linalg import expm
+    base = np.array([60.0, 60.0, 1.2, 1.5, 0.6, 1.0])
+    mats = [continuous_matrices(base * rng.uniform(0.25, 4.0, 6), rng.uniform(0.0, 90.0, 8)) for _ in range(300)]
+    oversteer = np.array([60.0, 60.0, 1.5, 1.2, 0.6, 1.0])  # a cf > b cr: critical speed sqrt(cf cr L^2 / 18) = 38 m/s
+    mats.append(continuous_matrices(oversteer, np.linspace(30.0, 50.0, 2001)))
+    generic = rng.normal(size=(500, 3, 3)) * rng.uniform(0.01, 30.0, (500, 1, 1))
+    generic[:, 2, :] = 0.0
+    singular = np.array([[[-1.0, 2.0, 0.3], [-0.5, 1.0, 0.2], [0, 0, 0]], [[0, 0, 1.0], [0, 0, 0.5], [0, 0, 0]]])
+    m = np.concatenate(mats + [generic / 10.0, singular * 10.0]) * 0.1  # det A = 0 exactly: 0 / 0 without the series
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    assert (np.abs(det) <= 1e-2).sum() > 10  # some rows do take the Taylor series
+    got = zoh_exponential(m)
     want = np.stack([expm(a) for a in m])
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
 
