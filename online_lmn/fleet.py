@@ -154,15 +154,24 @@ def vehicle_task(vehicle: str, entries: list[dict], options: dict, online_option
     JSON dict, score rows, failures, timings, the worker's peak memory. Failures of single drives are reported
     and the rest go on; a vehicle with no readable train drive is reported failed, without a model. BLAS runs on
     one thread (threadpoolctl), so the result is the same bits in any process."""
-    try:  # one BLAS thread, wherever the task runs: a worker holds one core, and the bits do not depend on it
-        from threadpoolctl import threadpool_limits
-        one_thread = threadpool_limits(limits=1)
-    except ImportError:  # pragma: no cover - threadpoolctl comes with the fleet extra
-        one_thread = contextlib.nullcontext()
-    with one_thread:
+    with one_blas_thread():
         result = _vehicle_task(vehicle, entries, options, online_options)
     result["peak_rss_mib"] = _peak_rss_mib()
     return result
+
+
+def one_blas_thread():
+    """A context in which every BLAS a fit uses runs on one thread, wherever the task runs: a worker holds one core,
+    and the bits must not depend on it. numpy and scipy bring their own OpenBLAS each, and threadpoolctl limits
+    only the libraries already loaded, so scipy's is loaded first: without that, the first vehicle of a fresh
+    process (the sequential loop's, in ``bench/fleet.py``) was fitted with scipy's BLAS on every core, and its
+    scores differed from the cluster's in the last bits."""
+    try:
+        import scipy.linalg  # noqa: F401 - loads scipy's BLAS, so that the limit reaches it
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with the fleet extra
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1)
 
 
 def _vehicle_task(vehicle, entries, options, online_options) -> dict:

@@ -81,6 +81,19 @@ def test_fleet_on_a_cluster_equals_a_sequential_run_bit_for_bit(client, fleet_da
     assert model["format"] == "online_lmn.VehicleIdentifier" and model["n_drives"] == 2
 
 
+def test_a_fresh_process_fits_on_one_blas_thread_from_its_first_vehicle():
+    """numpy and scipy load an OpenBLAS each; the limit must reach scipy's even where nothing has imported scipy
+    yet (the first vehicle of a fresh process; this test process has long imported it)."""
+    code = ("import online_lmn.fleet as f\nfrom threadpoolctl import threadpool_info\n"
+            "with f.one_blas_thread():\n    import scipy.optimize\n"
+            "    print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}),"
+            " len([i for i in threadpool_info() if i['user_api'] == 'blas']))\n")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120, check=True)
+    threads, libraries = out.stdout.split("] ")
+    assert threads + "]" == "[1]" and int(libraries) >= 2, out.stdout
+
+
 def test_a_corrupt_log_and_a_missing_file_are_reported_and_the_rest_is_scored(client, fleet_data, tmp_path,
                                                                             capsys):
     folder = fleet_data.parent
