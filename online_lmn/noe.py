@@ -131,15 +131,31 @@ class _Parameterisation:
         return s[:, self.free.ravel()]
 
 
-def _segments(n: int, start: int, max_rows: int, segment_rows: int) -> list[tuple[int, int]]:
-    """Row ranges [a, b) of the free runs: the whole drive, or, beyond ``max_rows`` estimated rows, evenly spaced
-    segments of ``segment_rows`` (each with its own ``start`` rows of measured initial conditions before it)."""
-    if n - start <= max_rows:
-        return [(0, n)]
-    segment_rows = min(segment_rows, n - start)
-    k = max(1, max_rows // segment_rows)
-    firsts = np.linspace(0, n - segment_rows - start, k).astype(int)
-    return [(int(a), int(a) + segment_rows + start) for a in firsts]
+def _segments(lengths, start: int, max_rows: int, segment_rows: int) -> list[tuple[int, int, int]]:
+    """Free runs ``(drive, a, b)``, rows [a, b) of drive ``drive``, for drives of ``lengths`` rows (an int: one
+    drive). While the drives' estimated rows (each drive's beyond its first ``start``) total at most ``max_rows``,
+    every drive whole. Beyond, free runs of ``segment_rows`` estimated rows (a drive shorter than that: whole),
+    evenly spaced over the drives laid end to end, each inside one drive with its own ``start`` rows of measured
+    initial conditions before it: as many as fit in ``max_rows`` (``max_rows // segment_rows`` of full length),
+    however many drives."""
+    lengths = [int(lengths)] if np.ndim(lengths) == 0 else [int(n) for n in lengths]
+    est = np.array([max(n - start, 0) for n in lengths])
+    total = int(est.sum())
+    if total <= max_rows:
+        return [(i, 0, n) for i, n in enumerate(lengths)]
+    ends = np.cumsum(est)
+    last = int(np.flatnonzero(est)[-1])
+    for k in range(max(1, int(max_rows // np.mean(np.minimum(est[est > 0], segment_rows)))), 0, -1):
+        runs = []
+        for q in np.linspace(0, total - min(segment_rows, int(est[last])), k):
+            d = int(np.searchsorted(ends, q, side="right"))
+            rows = min(segment_rows, int(est[d]))
+            a = min(int(q - (ends[d] - est[d])), int(est[d]) - rows)
+            if (d, a, a + rows + start) not in runs:
+                runs.append((d, a, a + rows + start))
+        if sum(b - a - start for _, a, b in runs) <= max_rows:
+            break
+    return runs
 
 
 def refine_output_error(net, spec, signals, start: int, bounds: dict | None, rho_max: float, *,
@@ -163,23 +179,18 @@ def refine_output_error(net, spec, signals, start: int, bounds: dict | None, rho
     prior_weight : float
         Weight of the prior ``(theta - theta_start) / std(y)`` against the residuals ``(y - y_hat) / std(y)``.
     max_rows, segment_rows : int
-        Longer drives are trained on evenly spaced free runs of ``segment_rows`` rows, ``max_rows`` in all (shared by
-        the drives in proportion to their length; each segment starts from measured initial conditions): the cost
-        and memory of a Jacobian stay bounded (a 250k-row drive would otherwise need a 250k x M (p + 1) matrix and
-        its SVD at every iteration), and 150 s free runs
-        are what a virtual sensor must hold after a dropout anyway.
+        Longer drives are trained on evenly spaced free runs of ``segment_rows`` rows, ``max_rows`` in all, spread
+        over the drives laid end to end (each segment starts from measured initial conditions; :func:`_segments`):
+        the cost and memory of a Jacobian stay bounded (a 250k-row drive, or a hundred drives of 2,500 rows, would
+        otherwise need a 250k x M (p + 1) matrix and its SVD at every iteration), and 150 s free runs are what a
+        virtual sensor must hold after a dropout anyway.
     """
     from scipy.optimize import least_squares
 
     out = spec.output
     drives = list(signals) if isinstance(signals, (list, tuple)) else [signals]
-    total = sum(len(d[out]) - start for d in drives)
-    parts = []
-    for d in drives:  # the row budget shared by the drives in proportion to their length
-        n = len(d[out])
-        budget = max_rows if len(drives) == 1 else max(1, int(max_rows * (n - start) / total))
-        parts += [{c: np.asarray(v)[a:b] for c, v in d.items()} for a, b in _segments(n, start, budget,
-                                                                                      segment_rows)]
+    parts = [{c: np.asarray(v)[a:b] for c, v in drives[i].items()}
+             for i, a, b in _segments([len(d[out]) for d in drives], start, max_rows, segment_rows)]
     y = np.concatenate([np.asarray(p[out], dtype=float)[start:] for p in parts])
     sy = float(np.std(y)) or 1.0
     part = ARPart.from_spec(spec)

@@ -190,8 +190,23 @@ def test_output_error_training_improves_the_free_run_and_is_never_worse(limit_dr
                               max_rows=600, segment_rows=200)
     assert seg.cost_end <= seg.cost_start
     from online_lmn.noe import _segments
-    assert _segments(1750, 2, 600, 200) == [(0, 202), (774, 976), (1548, 1750)]  # 3 x 200 estimated rows
-    assert _segments(500, 2, 600, 200) == [(0, 500)]
+    assert _segments(1750, 2, 600, 200) == [(0, 0, 202), (0, 774, 976), (0, 1548, 1750)]  # 3 x 200 estimated rows
+    assert _segments(500, 2, 600, 200) == [(0, 0, 500)]
+
+
+def test_output_error_training_keeps_its_row_budget_however_many_drives():
+    """Several drives share ``max_rows``: whole while they fit, evenly spaced segments beyond. (It used to be one
+    segment per drive at least: a hundred drives took 100 x 1500 rows, a 150k-row Jacobian and its SVD at every
+    iteration.)"""
+    from online_lmn.noe import _segments
+    assert _segments([1400, 1400], 2, 6000, 1500) == [(0, 0, 1400), (1, 0, 1400)]
+    assert _segments([1750], 2, 600, 200) == _segments(1750, 2, 600, 200)  # a list of one drive is the drive
+    for lengths in ([2500] * 100, [2500] * 6, [800] * 20, [2, 5000, 1, 900] * 5):
+        runs = _segments(lengths, 2, 6000, 1500)
+        rows = [b - a - 2 for _, a, b in runs]
+        assert 0.85 * 6000 <= sum(rows) <= 6000 and max(rows) <= 1500, (lengths[:4], runs)
+        assert all(0 <= a < b <= lengths[d] for d, a, b in runs) and len(set(runs)) == len(runs)
+    assert [d for d, _, _ in _segments([2500] * 100, 2, 6000, 1500)] == [0, 33, 66, 99]  # spread over them all
 
 
 def test_estimates_stay_in_the_envelope_and_are_flagged(limit_drive):
