@@ -1,7 +1,8 @@
 """The fleet on Dask: speed-up with workers, Dask's overhead against a plain loop, memory per worker, and what a
 big fleet would take.
 
-Run: ``python bench/fleet.py`` (needs the ``fleet`` extra; about 25 minutes on 2 cores with the defaults).
+Run: ``python bench/fleet.py`` (needs the ``fleet`` extra; about half an hour on 2 cores with the defaults, the
+drives simulated once beforehand; ``--vehicles 16``: 10 minutes).
 
 - A simulated fleet: ``--vehicles`` (64) variants of the V70 (mass, inertia, weight distribution and tyres within
   +-10 %, :func:`online_lmn.simulator.vehicle_variant`), ``--drives`` (4) drives of ``--rows`` (2,500) rows each;

@@ -2,9 +2,10 @@
 single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and the
 real logs.
 
-Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (39 minutes on this 2-core machine
-with the defaults, the drives simulated afresh: most of it is the single-track filter's fit, which tries four
-process-noise scales on each drive; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (20-39 minutes on this 2-core
+machine with the defaults, the drives simulated afresh, depending on the day: 20 on 2026-12-23. Half of the CPU time
+is the single-track filter's fit, which tries four process-noise scales on each drive, and most of the rest the LMN
+trained for free run; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
 repository for the real logs (skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs
 another setting, to compare it with the defaults on the same drives: decide on the development seeds (``--seeds
 1000-1009 --no-real``, half the simulated drives of the default run), then check on these.

@@ -266,7 +266,7 @@ WORKER_CONFIG = {
 }
 """Dask settings for the workers of :func:`local_cluster`. Dask's overhead against a plain loop, 6 vehicles on one
 worker: 33 % with Dask's defaults, 9 % with these; ``bench/fleet.py`` (``--dask-defaults`` for the other case) measured
--3 % with these on 16 vehicles. For a cluster of your own, give its workers the
++0.4 % with these on 16 vehicles (2026-12-23). For a cluster of your own, give its workers the
 same: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` and no ``MALLOC_TRIM_THRESHOLD_``."""
 
 
