@@ -128,16 +128,13 @@ def single_track_section(train, repeat):
         print(f"{label:<28} {t_old * 1e3:>17.3f} {t_new * 1e3:>15.3f} {t_old / t_new:>5.1f}x")
 
     def fits():
+        t_fit = best_time(lambda: SingleTrack().fit(train), repeat)
         model = SingleTrack().fit(train)
-        t0 = time.perf_counter()
-        SingleTrackEKF().seed(model, train)
-        return time.perf_counter() - t0
-    for label, patched in (("Taylor series", True), ("closed form (as it ships)", False)):
-        with mock.patch.object(st_mod, "zoh_exponential", st_mod.expm_batch if patched else st_mod.zoh_exponential), \
-                mock.patch.object(ekf_mod, "zoh_exponential",
-                                  st_mod.expm_batch if patched else ekf_mod.zoh_exponential):
-            t_fit = best_time(lambda: SingleTrack().fit(train), repeat)
-            t_seed = min(fits() for _ in range(repeat))
+        return t_fit, best_time(lambda: SingleTrackEKF().seed(model, train), repeat)
+    with mock.patch.object(st_mod, "zoh_exponential", st_mod.expm_batch), \
+            mock.patch.object(ekf_mod, "zoh_exponential", st_mod.expm_batch):
+        taylor = fits()
+    for label, (t_fit, t_seed) in (("Taylor series", taylor), ("closed form (as it ships)", fits())):
         print(f"   {label:<26} SingleTrack.fit {t_fit:.2f} s, SingleTrackEKF.seed {t_seed:.2f} s")
 
 
