@@ -10,9 +10,48 @@ the measured longitudinal velocity vx (a scheduling input, not a state); linear 
 
 Six parameters, all positive: ``cf = C_f / m``, ``cr = C_r / m`` (cornering stiffness per unit mass, 1/s^2),
 ``a``, ``b`` (CG to front and rear axle, m), ``kappa = m / J_z`` (1/m^2) and the steering gain ``g`` (a steering
-ratio or angle-sensor scale error). They are fitted by output error: the model runs free (vy(0) = 0, r(0) measured)
-over the training drive and ``scipy.optimize.least_squares`` minimises the ay and yaw-rate errors, each divided by
-its signal's standard deviation, over log-parameters (positivity without bounds).
+ratio or angle-sensor scale error). They are fitted by output error: the model runs free (vy(0) = 0, r(0)
+measured) over the training drive and ``scipy.optimize.least_squares`` minimises the ay and yaw-rate errors, each
+divided by its signal's standard deviation, over log-parameters (positivity without bounds).
+
+Zero errors (``offsets=True``, the default), as a vehicle engineer allows for them on a real car: the sensors read
+``ay + ay0`` and ``r + r0``, and the tyres see ``delta - d0``. The steering's ``d0`` (an angle sensor's zero, a
+pulling car, a road's camber) is always fitted with the six parameters. The sensors' ``ay0`` and ``r0`` are fitted
+too where the drive shows that its ay and yaw rate disagree, by the test of :func:`online_lmn.mirror.sensor_zero`
+(the one the LMN's mirror image uses: ``ay - vx * yaw_rate`` averages 4 standard errors away from zero), starting
+from that function's estimate; elsewhere they are 0. Each offset is solved in units of its signal's standard
+deviation. Fitted everywhere, the sensors' zeros took up the linear tyres' mean misfit on drives whose sensors
+have none (over the 100 development drives of seeds 1000-1009, both simulated cars, every scenario: the virtual
+sensors' RMSE 1.012 of the fit without zero errors in the geometric mean, up to 1.09x; on the check drives 1.016,
+up to 1.34x); behind the test no simulated drive fits them, and the steering offset alone costs 1.004 (up to 1.08x).
+Taken from ``sensor_zero`` instead of fitted, they would be wrong where the steering has an offset: that function
+reads it as the yaw-rate sensor's (a test drive's 0.004 rad came out as -0.024 rad/s). Measured on the real logs
+(``bench/virtual_sensor.py``, 2026-12-23), RMSE of ay and the yaw rate without and with zero errors: the RAV4's
+0.110 -> 0.081 m/s^2 and 0.0062 -> 0.0022 rad/s (its yaw-rate sensor reads -0.006 rad/s on a straight road, as large
+as the six-parameter fit's whole error there); the race car's oval 0.398 -> 0.171 and 0.021 -> 0.0086 (there
+``sensor_zero`` finds none and the gain is the steering offset's, -0.005 rad).
+
+A drive seldom tells all six parameters apart: a highway drive's small steering shows the steady-state gains and
+little of the dynamics, and a pure output-error fit wanders along the flat valley to wherever its budget ends, with
+the same estimates of ay and the yaw rate as anywhere else along it (on the RAV4 log ``a = 0.02 m``, ``b = 0.33 m``;
+on the race car's oval ``b = 0.0001 m``; over the 100 development drives ``a`` from 1e-6 to 8.5e6 m). A weak prior
+pins those directions (a maximum a posteriori fit): each log-parameter's distance from its starting value
+(``initial``, a compact car unless given; give the car's own where known), divided by ``prior_std``, is one more
+residual. At the default 3, a factor of 20 at one standard deviation, measured on 2026-12-23:
+
+- over the 100 development drives (seeds 1000-1009, both simulated cars, every scenario) ``a`` came out 0.76-3.5 m
+  and ``b`` 0.31-6.6 m, the virtual sensors' RMSE 0.998 of the pure fit's in the geometric mean (0.92-1.07 per
+  drive-output), in an eighth of the solver's evaluations (11 against 89 in the mean);
+- the filter seeded from it (:class:`~online_lmn.singletrack_ekf.SingleTrackEKF`) is steadier: on the same drives
+  its virtual sensors 0.982 of those seeded from the pure fit (0.66-1.14; 12 better by more than 10 %, 4 worse). A
+  seed far along the valley (``cr`` in the thousands, as the pure fit found on the check drive ``rwd/city/7``) makes
+  the filter's ay hang on a tiny lateral velocity's error: its ay virtual sensor there read up to 10.8 m/s^2;
+- on the RAV4 ``a = 1.8 m``, ``b = 0.51 m``, on the oval ``b = 0.04 m`` still, the RMSE within 0.5 % of the pure
+  fit's.
+
+What it costs: it biases what a drive does tell apart. On a noise-free drive of a known linear model (``limit``)
+four of the six parameters come out 2-7 % off, where the pure fit is exact, and about as far as the default data's
+sensor noise moves the pure fit's (2-4.5 %). ``prior_std=None`` is the pure output-error fit.
 
 Discretisation: between samples vx and delta are held (zero-order hold) and the 2-state system is integrated
 exactly: ``exp(M(vx_k) Ts)`` of the input-augmented 3x3 matrix ``M = [[A, b], [0, 0]]``, in closed form for all
@@ -34,16 +73,21 @@ import pandas as pd
 
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .metrics import MIN_SCORED_ROWS, score_outputs
-from .params import Hyperparameters
+from .mirror import SWAPPED, sensor_zero
+from .params import Hyperparameters, Interval, Options
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
 
-__all__ = ["SingleTrack", "PARAMETERS", "expm_batch", "zoh_exponential", "continuous_matrices",
+__all__ = ["SingleTrack", "PARAMETERS", "OFFSETS", "expm_batch", "zoh_exponential", "continuous_matrices",
            "lateral_acceleration"]
 
 FORMAT = "online_lmn.SingleTrack"
-VERSION = 1
+VERSION = 2  # 2: the sensors' zero errors (offsets); a version-1 file reads as none
 PARAMETERS = ("cf", "cr", "a", "b", "kappa", "g")
+OFFSETS = ("ay", "yaw_rate", "steer")
+"""The zero errors ``offsets_`` holds: what the ay and yaw-rate sensors read at zero, and the steering angle at
+which the car runs straight."""
+NO_OFFSETS = dict.fromkeys(OFFSETS, 0.0)
 OUTPUTS = ("ay", "yaw_rate")
 COLUMNS = ("t", "steer", "vx", "ay", "yaw_rate")
 # a compact car: 1500 kg, C_f = C_r = 90 kN/rad, a = 1.2 m, b = 1.5 m, J_z = 2500 kg m^2
@@ -141,6 +185,13 @@ def _simulate(p: np.ndarray, vx: np.ndarray, steer: np.ndarray, r0: float, ts: f
     return lateral_acceleration(p, vy, r, vx, steer), r
 
 
+def _measured_run(p: np.ndarray, offsets: dict, vx: np.ndarray, steer: np.ndarray, r_first: float, ts: float):
+    """What the sensors read on a free run: :func:`_simulate` of the tyres' steering ``steer - d0`` from the first
+    measured yaw rate less its zero error, plus each sensor's zero error."""
+    ay, r = _simulate(p, vx, steer - offsets["steer"], r_first - offsets["yaw_rate"], ts)
+    return ay + offsets["ay"], r + offsets["yaw_rate"]
+
+
 class FreeRunScores:
     """``score`` of a single-track model (offline or its filter): ay and yaw_rate of ``predict(df, mode)`` against
     the measurements, from row ``warmup`` on."""
@@ -169,6 +220,12 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
     ----------
     initial : dict, optional
         Starting values of the parameters (default: a compact car).
+    offsets : bool
+        Allow for zero errors (``offsets_``: ay, yaw rate, steering; see the module docstring). False: the six
+        parameters alone, zero errors taken as none.
+    prior_std : float or None
+        Standard deviation of the weak prior on each log-parameter about ``initial`` (see the module docstring);
+        None: no prior, a pure output-error fit.
     warmup : int
         Rows at the start of a drive left out of scores (2: the same rows the NARX presets cannot estimate).
     max_nfev : int
@@ -186,12 +243,22 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
 
     outputs = list(OUTPUTS)
 
-    FILE_FORMAT, FILE_READS = FORMAT, (VERSION,)
+    FILE_FORMAT, FILE_READS = FORMAT, (1, VERSION)
 
-    def __init__(self, *, initial: dict | None = None, warmup: int = 2, max_nfev: int = 200):
+    _parameter_constraints = {"offsets": Options((True, False))}
+
+    def __init__(self, *, initial: dict | None = None, offsets: bool = True, prior_std: float | None = 3.0,
+                 warmup: int = 2, max_nfev: int = 200):
         self.initial = initial
+        self.offsets = offsets
+        self.prior_std = prior_std
         self.warmup = warmup
         self.max_nfev = max_nfev
+
+    def _validate_params(self) -> None:
+        super()._validate_params()
+        if self.prior_std is not None and self.prior_std not in Interval(0, None, closed="neither"):
+            raise ConfigurationError(f"prior_std must be None or in (0, inf), got {self.prior_std!r}")
 
     def _drive(self, df, source):
         df = validate_drive(df, min_rows=self.warmup + 2, source=source, columns=COLUMNS)
@@ -199,26 +266,47 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
                 df["yaw_rate"].to_numpy(float))
 
     def fit(self, df: pd.DataFrame) -> "SingleTrack":
-        """Fit the six parameters on a drive (columns ``t, steer, vx, ay, yaw_rate``)."""
+        """Fit the six parameters and the zero errors on a drive (columns ``t, steer, vx, ay, yaw_rate``; the
+        slips, where present, help ``sensor_zero`` find the sensors' zeros)."""
         from scipy.optimize import least_squares
 
+        self._validate_params()
         start = dict(INITIAL, **(self.initial or {}))
         if set(start) != set(PARAMETERS) or not all(float(v) > 0 for v in start.values()):
             raise ConfigurationError(f"initial must give positive values of {list(PARAMETERS)}, got {start}")
         df, vx, steer, ay, r = self._drive(df, "training data")
         sa, sr = float(np.std(ay)) or 1.0, float(np.std(r)) or 1.0
+        unit = float(np.std(steer)) or 1.0  # the steering offset's in the solver
+        n = len(PARAMETERS)
+        read = {"vx", "ay", "yaw_rate", "steer", *(w for pair in SWAPPED for w in pair)}  # what sensor_zero reads
+        zero = sensor_zero({c: df[c].to_numpy(float) for c in df.columns if c in read}) if self.offsets else NO_OFFSETS
+        disagree = any(v != 0.0 for v in zero.values())  # the sensors' zeros are fitted only then
+        units = np.array([unit, sa, sr][:1 + 2 * disagree])
 
-        def residuals(eta):
+        def unpack(x):
+            if not self.offsets:
+                return np.exp(x[:n]), dict(NO_OFFSETS)
+            off = (x[n:] * units).tolist() + [0.0, 0.0]  # d0, then ay0 and r0 where fitted
+            return np.exp(x[:n]), {"ay": off[1], "yaw_rate": off[2], "steer": off[0]}
+
+        x0 = np.log([float(start[k]) for k in PARAMETERS])
+        prior = () if self.prior_std is None else (x0.copy(), float(self.prior_std))
+
+        def residuals(x):
             with np.errstate(over="ignore", invalid="ignore"):  # a trial step whose model diverges
-                ay_hat, r_hat = _simulate(np.exp(eta), vx, steer, r[0], SAMPLE_PERIOD)
+                ay_hat, r_hat = _measured_run(*unpack(x), vx, steer, r[0], SAMPLE_PERIOD)
                 res = np.concatenate(((ay_hat - ay) / sa, (r_hat - r) / sr))
             # ... gets a huge but finite cost (not a NaN, nor an overflow inside the solver) and is rejected
-            return np.where(np.isfinite(res), np.clip(res, -_RES_MAX, _RES_MAX), _RES_MAX)
+            res = np.where(np.isfinite(res), np.clip(res, -_RES_MAX, _RES_MAX), _RES_MAX)
+            return np.concatenate((res, (x[:n] - prior[0]) / prior[1])) if prior else res
 
-        sol = least_squares(residuals, np.log([float(start[k]) for k in PARAMETERS]), method="trf",
-                            max_nfev=self.max_nfev)
-        self.params_ = {k: float(v) for k, v in zip(PARAMETERS, np.exp(sol.x))}
-        self.fit_report_ = {"nfev": int(sol.nfev), "cost": float(sol.cost), "status": str(sol.message)}
+        if self.offsets:
+            x0 = np.concatenate((x0, [0.0], [zero["ay"] / sa, zero["yaw_rate"] / sr][:2 * disagree]))
+        sol = least_squares(residuals, x0, method="trf", max_nfev=self.max_nfev)
+        p, self.offsets_ = unpack(sol.x)
+        self.params_ = {k: float(v) for k, v in zip(PARAMETERS, p)}
+        self.fit_report_ = {"nfev": int(sol.nfev), "cost": float(sol.cost), "status": str(sol.message),
+                            "sensor_zeros_fitted": disagree}
         return self
 
     def _check_fitted(self):
@@ -227,34 +315,41 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
 
     def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> pd.DataFrame:
         """``t, ay, yaw_rate`` of the model's free run over ``df`` (which needs ``steer`` and ``vx``; ``yaw_rate``
-        only for the initial condition, taken as 0 when absent). ``virtual-sensor`` and ``simulation`` are the same
-        run: the model never reads a measured ay or yaw rate. It has no one-step mode."""
+        only for the initial condition, taken as straight ahead when absent). ``virtual-sensor`` and ``simulation``
+        are the same run: the model never reads a measured ay or yaw rate. It has no one-step mode."""
         self._check_fitted()
         if mode not in ("virtual-sensor", "simulation"):
             raise ConfigurationError(f"SingleTrack runs free only: mode must be 'virtual-sensor' or 'simulation', "
                                      f"got {mode!r}")
         cols = ("t", "steer", "vx") + (("yaw_rate",) if "yaw_rate" in df.columns else ())
         df = validate_drive(df, min_rows=1, source="data", columns=cols)
-        r0 = float(df["yaw_rate"].iloc[0]) if "yaw_rate" in df.columns else 0.0
-        ay, r = _simulate(np.array([self.params_[k] for k in PARAMETERS]), df["vx"].to_numpy(float),
-                          df["steer"].to_numpy(float), r0, SAMPLE_PERIOD)
+        offsets = getattr(self, "offsets_", NO_OFFSETS)
+        r_first = float(df["yaw_rate"].iloc[0]) if "yaw_rate" in df.columns else offsets["yaw_rate"]
+        ay, r = _measured_run(np.array([self.params_[k] for k in PARAMETERS]), offsets, df["vx"].to_numpy(float),
+                              df["steer"].to_numpy(float), r_first, SAMPLE_PERIOD)
         return pd.DataFrame({"t": df["t"].to_numpy(), "ay": ay, "yaw_rate": r})
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:
         self._check_fitted()
-        return {"format": FORMAT, "version": VERSION, "params": self.get_params(), "parameters": self.params_,
-                "fit": getattr(self, "fit_report_", None)}
+        return {"format": FORMAT, "version": VERSION, "params": self.get_params(), "parameters": dict(self.params_),
+                "offsets": dict(getattr(self, "offsets_", NO_OFFSETS)), "fit": getattr(self, "fit_report_", None)}
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "SingleTrack":
         try:
-            obj = cls(**d["params"])
+            params = dict(d["params"])
+            if d.get("version") == 1:  # fitted without zero errors or prior
+                params.update(offsets=False, prior_std=None)
+            obj = cls(**params)
             obj.params_ = {k: float(d["parameters"][k]) for k in PARAMETERS}
+            obj.offsets_ = {k: float(d.get("offsets", NO_OFFSETS)[k]) for k in OFFSETS}
         except (KeyError, TypeError, ValueError) as err:
             raise ModelFileError(f"{source}: corrupt single-track model: {type(err).__name__}: {err}") from err
         if not all(math.isfinite(v) and v > 0 for v in obj.params_.values()):
             raise ModelFileError(f"{source}: corrupt single-track model: parameters must be positive and finite")
+        if not all(math.isfinite(v) for v in obj.offsets_.values()):
+            raise ModelFileError(f"{source}: corrupt single-track model: offsets must be finite")
         if d.get("fit"):
             obj.fit_report_ = d["fit"]
         return obj

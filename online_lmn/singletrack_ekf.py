@@ -15,8 +15,10 @@ State ``x = [vy, r, ln s, ln g, d0]``:
 - ``d0``: a steering offset (rad), the road-wheel angle at which the car runs straight: the tyres see
   ``delta - d0`` (an angle sensor's zero error, a pulling car, a road's camber);
 
-where ``cf0, cr0, g0`` (and ``a, b, kappa``, kept) are the offline fit's. The factors are random walks, estimated
-in logarithms so that they stay positive; they are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` (a clamp is
+where ``cf0, cr0, g0`` (and ``a, b, kappa``, kept) are the offline fit's. The steering offset starts from the
+offline fit's ``d0``. The sensors' zero errors ``ay0, r0`` are the offline fit's, kept: a virtual sensor runs with
+its own sensor out, where that sensor's zero cannot be followed. The factors are random walks, estimated in
+logarithms so that they stay positive; they are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` (a clamp is
 counted).
 
 Prediction (from tick k-1 to k, steer and vx held): the exact zero-order-hold discretisation of the model
@@ -25,10 +27,11 @@ the offline model integrates). Its Jacobian: ``Phi`` for ``vy, r``; for ``ln g``
 column is linear in g); for ``d0`` minus the input column; for ``ln s`` a forward difference (one more exponential,
 batched with the first).
 
-Measurements, whichever are there at tick k: ``ay = s cf0 alpha_f + s cr0 alpha_r`` (its Jacobian analytic, and
-``d ay / d ln s = ay``) and ``yaw_rate = r``. A missing value (NaN, an absent column, a sensor out) is simply not
-used: with the yaw-rate sensor out the filter runs on ay, and its yaw rate is a virtual sensor that uses the same
-signals as the LMN's (steer, vx and the other output), which is how it is scored (``mode="virtual-sensor"``).
+Measurements, whichever are there at tick k: ``ay = s cf0 alpha_f + s cr0 alpha_r + ay0`` (its Jacobian analytic,
+and ``d ay / d ln s = ay - ay0``) and ``yaw_rate = r + r0``. A missing value (NaN, an absent column, a sensor
+out) is simply not used: with the yaw-rate sensor out the filter runs on ay, and its yaw rate is a virtual sensor
+that uses the same signals as the LMN's (steer, vx and the other output), which is how it is scored
+(``mode="virtual-sensor"``).
 Below ``min_speed`` the update leaves the parameters alone (a Schmidt update: their rows of the gain are zero), as
 paramsd learns only while the car moves: at a standstill the model's forces vanish.
 
@@ -46,9 +49,13 @@ though: ``q_scale="auto"`` (the default) scales the three random walks by the on
 virtual sensors are best on the drive the filter is fitted on (on the development drives, seeds 1000-1005, it
 picked 1 on 27 of 60, 3 and 0.3 on 16 each, 0.1 on one; 0.436 of the offline model in the geometric mean, as with 1,
 and within 2.1 % of it in every scenario). On drives nobody tuned on (``bench/virtual_sensor.py``: seeds 0-19 of
-both cars, every scenario, and the real logs) its virtual sensors are 0.47 of the offline model's RMSE in the
-median, within 3 sigma on 78 of the 80 ``default`` drive-outputs; on the race car's oval 0.12 (ay) and 0.53 (yaw
-rate) of it, on the RAV4 log 1.72 and 1.76 times it. The filter is filterpy's
+both cars, every scenario, and the real logs; 2026-12-23, seeded from the offline model with zero errors and its
+weak prior) its virtual sensors are 0.46 of the offline model's RMSE in the median, within 3 sigma on 79 of the 80
+``default`` drive-outputs; on the race car's oval 0.44 (ay) and 0.27 (yaw rate) of it, on the RAV4 log 1.04 and
+1.61 times it. (Seeded from the six-parameter fit without a prior, as until then: 0.47, 78 of 80, the oval 0.12
+and 0.58, the RAV4 1.72 and 1.76; in absolute terms the zero errors brought the RAV4's filter from 0.189 m/s^2 and
+0.0109 rad/s to 0.084 and 0.0035, the oval's yaw rate from 0.0122 to 0.0023 rad/s, and its ay from 0.047 to
+0.075 m/s^2.) The filter is filterpy's
 :class:`~filterpy.kalman.ExtendedKalmanFilter`, with the prediction above in place of its linear one. Nothing here
 does I/O.
 """
@@ -64,13 +71,13 @@ from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .params import Hyperparameters, Interval
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
-from .singletrack import (COLUMNS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack, continuous_matrices,
-                          lateral_acceleration, zoh_exponential)
+from .singletrack import (COLUMNS, NO_OFFSETS, OFFSETS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack,
+                          continuous_matrices, lateral_acceleration, zoh_exponential)
 
 __all__ = ["SingleTrackEKF", "FACTOR_LIMIT", "Q_SCALES"]
 
 FORMAT = "online_lmn.SingleTrackEKF"
-VERSION = 2  # 2: the process-noise scale q_scale_ (a version-1 file reads as scale 1)
+VERSION = 3  # 2: the process-noise scale q_scale_ (a version-1 file reads as scale 1); 3: the seed's zero errors
 FACTOR_LIMIT = 4.0
 """The stiffness and steering-gain factors are kept within ``[1 / FACTOR_LIMIT, FACTOR_LIMIT]`` of the offline
 fit's values."""
@@ -146,7 +153,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
     """
 
     outputs = list(OUTPUTS)
-    FILE_FORMAT, FILE_READS = FORMAT, (1, VERSION)
+    FILE_FORMAT, FILE_READS = FORMAT, (1, 2, VERSION)
     _parameter_constraints = {"q_vy": Interval(0, None), "q_r": Interval(0, None), "q_stiffness": Interval(0, None),
                               "q_gain": Interval(0, None), "q_offset": Interval(0, None),
                               "p_offset": Interval(0, None), "p_factor": Interval(0, None),
@@ -196,6 +203,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         if not all(math.isfinite(v) and v > 0 for v in noise.values()):
             raise ConfigurationError(f"measurement noise must be positive and finite, got {noise}")
         self.params_ = dict(model.params_)
+        self.offsets_ = dict(getattr(model, "offsets_", NO_OFFSETS))
         self.noise_ = noise
         self.q_scale_, self.q_scale_scores_ = 1.0 if self.q_scale == "auto" else float(self.q_scale), {}
         self.reset()
@@ -222,13 +230,14 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
 
     # ------------------------------------------------------------------ the filter
     def reset(self, yaw_rate: float = 0.0) -> None:
-        """Back to the offline model: ``vy = 0``, ``r = yaw_rate``, both factors 1, no offset, the initial
-        covariance."""
+        """Back to the offline model: ``vy = 0``, ``r`` from the measured ``yaw_rate`` (less the sensor's zero
+        error), both factors 1, the offline fit's steering offset, the initial covariance."""
         self._check_fitted()
         self._validate_params()
         kf = _filter(DIM)
         kf.step = self._predict
-        kf.x = np.array([[0.0], [float(yaw_rate)], [0.0], [0.0], [0.0]])
+        off = self.offsets_
+        kf.x = np.array([[0.0], [float(yaw_rate) - off["yaw_rate"]], [0.0], [0.0], [off["steer"]]])
         kf.P = np.diag([1.0, 0.1, self.p_factor ** 2, self.p_factor ** 2, self.p_offset ** 2])
         k = self.q_scale_
         kf.Q = np.diag([self.q_vy ** 2, self.q_r ** 2, (k * self.q_stiffness) ** 2, (k * self.q_gain) ** 2,
@@ -265,7 +274,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         v, steer = max(vx, V_MIN), steer - offset
         ay = float(lateral_acceleration(p, vy, r, vx, steer))
         cf, cr, a, b, _, g = p
-        return ay, np.array([-(cf + cr) / v, (b * cr - a * cf) / v, ay, cf * g * steer, -cf * g])
+        return ay, np.array([-(cf + cr) / v, (b * cr - a * cf) / v, ay, cf * g * steer, -cf * g])  # ay0 left out
 
     def step(self, sample: dict) -> dict:
         """One tick: predict from the last, then update on whichever of ``ay`` and ``yaw_rate`` ``sample`` has
@@ -285,10 +294,11 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         self._held = (vx, steer)
         z, rows, noise = [], [], []
         ay_hat, h_ay = self._ay(kf.x, vx, steer)
+        zero = self.offsets_
         for name, h, hx in (("ay", h_ay, ay_hat), ("yaw_rate", np.array([0.0, 1.0, 0.0, 0.0, 0.0]), float(kf.x[1, 0]))):
             value = _value(sample, name)
             if math.isfinite(value):
-                z.append(value - hx)
+                z.append(value - zero[name] - hx)
                 rows.append(h)
                 noise.append(self.noise_[name] ** 2)
         if z:
@@ -299,7 +309,7 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
                 self._update_motion_only(H, innovation, R)
         self._keep_sane()
         ay, _ = self._ay(kf.x, vx, steer)
-        return {"ay": ay, "yaw_rate": float(kf.x[1, 0]), **self.factors()}
+        return {"ay": ay + zero["ay"], "yaw_rate": float(kf.x[1, 0]) + zero["yaw_rate"], **self.factors()}
 
     def _update_motion_only(self, H: np.ndarray, innovation: np.ndarray, R: np.ndarray) -> None:
         """The measurement update below ``min_speed``: vy and r take the measurements in, the parameters do not
@@ -341,8 +351,8 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         self._check_fitted()
         saved = (self._kf, self._held, self.counts_)
         try:
-            first = df["yaw_rate"].iloc[0] if "yaw_rate" in df.columns else 0.0
-            self.reset(float(first) if math.isfinite(float(first)) else 0.0)
+            first = float(df["yaw_rate"].iloc[0]) if "yaw_rate" in df.columns else math.nan
+            self.reset(first if math.isfinite(first) else self.offsets_["yaw_rate"])  # unknown: straight ahead
             cols = {c: df[c].to_numpy(float) for c in ("steer", "vx", *OUTPUTS) if c in df.columns}
             rows = []
             for k in range(len(df)):
@@ -399,10 +409,11 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         self.counts_.update(counts)
 
     def to_dict(self) -> dict:
-        """The hyperparameters, the seed (the offline parameters and the noise) and the filter's state."""
+        """The hyperparameters, the seed (the offline parameters, zero errors and noise) and the filter's state."""
         self._check_fitted()
-        return {"format": FORMAT, "version": VERSION, "params": self.get_params(), "seed_parameters": self.params_,
-                "noise": self.noise_, "q_scale": self.q_scale_,
+        return {"format": FORMAT, "version": VERSION, "params": self.get_params(),
+                "seed_parameters": dict(self.params_), "seed_offsets": dict(self.offsets_), "noise": dict(self.noise_),
+                "q_scale": self.q_scale_,
                 "q_scale_scores": [[k, v if math.isfinite(v) else None] for k, v in self.q_scale_scores_.items()],
                 "state": self.get_state()}
 
@@ -411,12 +422,15 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         try:
             obj = cls(**d["params"])
             obj.params_ = {k: float(d["seed_parameters"][k]) for k in PARAMETERS}
+            obj.offsets_ = {k: float(d.get("seed_offsets", NO_OFFSETS)[k]) for k in OFFSETS}  # versions 1, 2: none
             obj.noise_ = {o: float(d["noise"][o]) for o in OUTPUTS}
             obj.q_scale_ = float(d.get("q_scale", 1.0))  # version 1: the scale was 1
             obj.q_scale_scores_ = {float(k): math.inf if v is None else float(v)
                                    for k, v in d.get("q_scale_scores", [])}
             if not all(math.isfinite(v) and v > 0 for v in [*obj.params_.values(), *obj.noise_.values()]):
                 raise ValueError("parameters and noise must be positive and finite")
+            if not all(math.isfinite(v) for v in obj.offsets_.values()):
+                raise ValueError("offsets must be finite")
             if not (math.isfinite(obj.q_scale_) and obj.q_scale_ >= 0):
                 raise ValueError(f"q_scale must be finite and >= 0, got {obj.q_scale_}")
             obj.reset()

@@ -122,7 +122,7 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
         st = SingleTrack().fit(train)
         fit_time = time.perf_counter() - t0
         st_scores, st_pred = st.score(test, return_predictions=True)
-        study["single_track"] = {"model": st, "fit_time_s": fit_time, "parameters": st.params_,
+        study["single_track"] = {"model": st, "fit_time_s": fit_time, "parameters": st.params_, "offsets": st.offsets_,
                                  "scores": {"virtual-sensor": st_scores}, "prediction": st_pred}
         t0 = time.perf_counter()
         ekf = SingleTrackEKF().seed(st, train)

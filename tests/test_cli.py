@@ -124,6 +124,7 @@ def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):
     assert main(["fit", str(files / "drive.csv"), "--model", "single-track-ekf", "-o", str(ekf)]) == 0
     fitted = json.loads(capsys.readouterr().out)
     assert set(fitted["measurement_noise"]) == {"ay", "yaw_rate"}
+    assert set(fitted["zero_errors"]) == {"ay", "yaw_rate", "steer"}
     assert main(["evaluate", str(ekf), str(files / "drive.csv"), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     from online_lmn.baselines import SingleTrackEKF

@@ -96,6 +96,23 @@ def test_virtual_sensors_on_the_real_drives_are_bounded(rav4):
         assert scores["yaw_rate"]["nmse"] < 0.8, (name, scores["yaw_rate"])
 
 
+def test_the_single_track_fit_finds_the_yaw_rate_sensors_zero(rav4):
+    """The RAV4's yaw-rate sensor reads about -0.006 rad/s on a straight road: ``mirror.sensor_zero`` finds it from
+    the lateral velocity's balance and the steady steering response. The single-track model's output-error fit
+    finds the same zero its own way, and without it misses by about that much: its yaw-rate virtual sensor is then
+    three times the error (bench/virtual_sensor.py: 0.0062 against 0.0022 rad/s)."""
+    from online_lmn.baselines import SingleTrack
+    from online_lmn.mirror import sensor_zero
+    df = rav4[0]
+    n = int(0.7 * len(df))
+    train, test = df.iloc[:n], df.iloc[n:]
+    st = SingleTrack().fit(train)
+    zero = sensor_zero({c: train[c].to_numpy(float) for c in ("vx", "ay", "yaw_rate", "steer")})
+    assert zero["yaw_rate"] < -0.004 and st.offsets_["yaw_rate"] == pytest.approx(zero["yaw_rate"], abs=0.001)
+    six = SingleTrack(offsets=False).fit(train)
+    assert six.score(test)["yaw_rate"]["rmse"] > 2.0 * st.score(test)["yaw_rate"]["rmse"]
+
+
 def test_out_of_range_frame_is_rejected(rav4):
     _, _, smap, db = rav4
     ticks = []

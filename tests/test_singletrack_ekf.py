@@ -179,7 +179,7 @@ def test_a_standing_car_teaches_the_parameters_nothing(stiffness_drop):
     rng = np.random.default_rng(4)
     for _ in range(200):
         out = ekf.step({"steer": 0.3 * rng.standard_normal(), "vx": 0.5, "ay": 0.0, "yaw_rate": 0.0})
-    assert out["stiffness"] == out["steer_gain"] == 1.0 and out["steer_offset"] == 0.0
+    assert out["stiffness"] == out["steer_gain"] == 1.0 and out["steer_offset"] == ekf.offsets_["steer"]
     assert ekf.counts_["slow"] == 200 and ekf.counts_["clamped"] == 0
     assert abs(out["yaw_rate"]) < 0.01  # the yaw rate still follows its sensor
     state = ekf.get_state()
@@ -222,3 +222,40 @@ def test_the_process_noise_scale_is_chosen_on_the_training_drive(stiffness_drop,
         SingleTrackEKF(q_scale="fast").seed(st, df)
     with pytest.raises(online_lmn.ConfigurationError, match="q_scale"):
         SingleTrackEKF(q_scale=-1.0).seed(st, df)
+
+
+def test_the_filter_starts_from_the_offline_zero_errors(stiffness_drop, tmp_path):
+    """Seeded from a fit with zero errors, the filter reads its sensors less them and starts its steering offset
+    from the fit's: on a drive whose sensors read 0.3 m/s^2 and -0.01 rad/s off, its virtual sensors are those of
+    the same drive read true; a filter told of no zero errors misses by them. A file of version 2 (before zero
+    errors) reads as none."""
+    true = stiffness_drop.iloc[:DROP]
+    df = true.copy()
+    df["ay"] += 0.3
+    df["yaw_rate"] -= 0.01
+    train, test = df.iloc[:900], df.iloc[900:]
+    st = SingleTrack().fit(train)
+    assert st.offsets_["ay"] == pytest.approx(0.3, abs=0.01)
+    assert st.offsets_["yaw_rate"] == pytest.approx(-0.01, abs=5e-4)
+    ekf = SingleTrackEKF(q_scale=1.0).seed(st, train)
+    assert ekf.offsets_ == st.offsets_ and ekf.factors()["steer_offset"] == st.offsets_["steer"]
+    read_true = SingleTrackEKF(q_scale=1.0).seed(SingleTrack().fit(true.iloc[:900]), true.iloc[:900])
+    blind = SingleTrack(offsets=False)
+    blind.params_, blind.offsets_ = dict(st.params_), dict.fromkeys(st.offsets_, 0.0)
+    told, untold = ekf.score(test), SingleTrackEKF(q_scale=1.0).seed(blind, train).score(test)
+    truth = read_true.score(true.iloc[900:])
+    for o in ("ay", "yaw_rate"):
+        assert told[o]["rmse"] == pytest.approx(truth[o]["rmse"], rel=1e-3), (o, told[o], truth[o])
+        assert untold[o]["rmse"] > 5.0 * told[o]["rmse"], (o, told[o], untold[o])
+    path = tmp_path / "ekf.json"
+    ekf.save(path)
+    back = SingleTrackEKF.load(path)
+    assert back.offsets_ == ekf.offsets_ and back.score(test) == told
+    old = ekf.to_dict()
+    old["version"] = 2
+    del old["seed_offsets"]
+    assert SingleTrackEKF.from_dict(old).offsets_ == {"ay": 0.0, "yaw_rate": 0.0, "steer": 0.0}
+    bad = ekf.to_dict()
+    bad["seed_offsets"]["ay"] = float("nan")
+    with pytest.raises(ModelFileError, match="offsets"):
+        SingleTrackEKF.from_dict(bad, source="f.json")

@@ -77,9 +77,10 @@ def offline_section(df, with_mlp, bar):
     print("\nVirtual sensors (each output's measurement blanked after 2 rows, the others measured), extended preset, "
           "test data")
     print(format_virtual_sensor_table(study, "extended", noise))
-    p = study["single_track"]["parameters"]
+    p, zero = study["single_track"]["parameters"], study["single_track"]["offsets"]
     print("single-track model: " + ", ".join(f"{k} {v:.4g}" for k, v in p.items()) + " (cf, cr: C/m in 1/s^2; a, b: "
-          "m; kappa: m/J in 1/m^2; g: steering gain)")
+          "m; kappa: m/J in 1/m^2; g: steering gain); zero errors: ay "
+          f"{zero['ay']:.3g} m/s^2, yaw rate {zero['yaw_rate']:.3g} rad/s, steering {zero['steer']:.3g} rad")
     return study, offline_checks(study, noise)
 
 
@@ -186,7 +187,7 @@ def _run(args, final: Path, out: Path, t_start: float, bar) -> None:
               "protocol": {"train_fraction": 0.7, "train_rows": len(study["train"]), "test_rows": len(study["test"])},
               "offline": jsonable_results(study["results"]),
               "single_track": jsonable_results({k: v for k, v in study["single_track"].items()
-                                                if k in ("parameters", "scores", "fit_time_s")}),
+                                                if k in ("parameters", "offsets", "scores", "fit_time_s")}),
               "single_track_ekf": jsonable_results({k: v for k, v in study["single_track_ekf"].items()
                                                     if k in ("scores", "fit_time_s")}),
               "online": jsonable_results(online_report),

@@ -121,7 +121,8 @@ def run(args) -> int:
         st = SingleTrack().fit(df)
         model = st if args.model == "single-track" else SingleTrackEKF().seed(st, df)
         model.save(args.output)
-        print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_}
+        print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_,
+                          "zero_errors": st.offsets_}
                          | ({"measurement_noise": model.noise_, "q_scale": model.q_scale_} if model is not st else {})))
         return 0
     from ..identifier import VehicleIdentifier
