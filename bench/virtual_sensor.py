@@ -2,8 +2,8 @@
 single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and the
 real logs.
 
-Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (20-39 minutes on this 2-core
-machine with the defaults, the drives simulated afresh, depending on the day: 20 on 2026-12-23. Half of the CPU time
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (13-39 minutes on this 2-core
+machine with the defaults, the drives simulated afresh, depending on the day: 13-20 on 2026-12-23. Half of the CPU time
 is the single-track filter's fit, which tries four process-noise scales on each drive, and most of the rest the LMN
 trained for free run; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
 repository for the real logs (skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs
@@ -13,7 +13,8 @@ another setting, to compare it with the defaults on the same drives: decide on t
 Protocol per drive: the first 70 % of the rows fit every method, the last 30 % test it. Virtual sensor: each output
 in turn blanked after the first rows (initial conditions), the others measured, the frozen model run tick by tick
 (``VehicleIdentifier.score(test, mode="virtual-sensor")``); the single-track model never reads a measured ay or yaw
-rate, so its estimates of both are virtual sensors by construction. ``SingleTrack-EKF``
+rate, so its estimates of both are virtual sensors by construction; it is fitted with its defaults, the zero errors
+of the sensors and the steering and a weak prior on the parameters (:mod:`online_lmn.singletrack`). ``SingleTrack-EKF``
 (:class:`online_lmn.baselines.SingleTrackEKF`) is that model seeded from the same fit and run as a filter that
 tracks its stiffness, steering gain and offset; its virtual sensor of each output reads the other output, as the
 LMN's does. It is compared with the LMN after the targets, which are the issue's (against the offline model). One-step
