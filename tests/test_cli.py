@@ -119,6 +119,30 @@ def test_evaluate_virtual_sensor_json_predictions_and_compare(files, capsys, tmp
     assert "virtual-sensor" in capsys.readouterr().out
 
 
+def test_the_single_track_fit_options(files, capsys, tmp_path):
+    """``--no-zero-errors`` and ``--prior-std none`` give the issue's six-parameter, pure output-error fit; they are
+    refused for the LMN, and a prior that is neither a number nor 'none' is a usage error."""
+    st = tmp_path / "st.json"
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track", "--no-zero-errors", "--prior-std", "none",
+                 "-o", str(st)]) == 0
+    assert json.loads(capsys.readouterr().out)["zero_errors"] == {"ay": 0.0, "yaw_rate": 0.0, "steer": 0.0}
+    from online_lmn.baselines import SingleTrack
+    pure = SingleTrack.load(st)
+    assert pure.offsets is False and pure.prior_std is None
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track", "--prior-std", "1.5", "-o",
+                 str(st)]) == 0
+    assert SingleTrack.load(st).prior_std == 1.5
+    capsys.readouterr()
+    assert main(["fit", str(files / "drive.csv"), "--prior-std", "3", "-o", str(tmp_path / "m.json")]) == 2
+    assert "only apply with --model single-track" in capsys.readouterr().err
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track", "--prior-std", "-1", "-o",
+                 str(st)]) == 2
+    assert "prior_std must be None or in (0, inf)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["fit", str(files / "drive.csv"), "--model", "single-track", "--prior-std", "wide", "-o", str(st)])
+    assert "a positive number or 'none'" in capsys.readouterr().err
+
+
 def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):
     ekf = tmp_path / "ekf.json"
     assert main(["fit", str(files / "drive.csv"), "--model", "single-track-ekf", "-o", str(ekf)]) == 0

@@ -3,6 +3,7 @@ single-track baseline, offline or as its online filter)."""
 
 from __future__ import annotations
 
+import argparse
 import json
 
 from ..mirror import IMAGE_MARGIN
@@ -22,8 +23,24 @@ def add_subparser(subparsers) -> None:
                         "output error, the baseline for ay and yaw rate; single-track-ekf: that model run online by "
                         "an extended Kalman filter that tracks its stiffness, steering gain and steering offset")
     add_fit_arguments(p)
+    g = p.add_argument_group("the single-track model (--model single-track or single-track-ekf)")
+    g.add_argument("--no-zero-errors", dest="zero_errors", action="store_false", default=None,
+                   help="fit the six parameters alone; by default a steering offset is fitted too, and the ay and "
+                        "yaw-rate sensors' zeros where the drive shows the two disagree")
+    g.add_argument("--prior-std", type=_prior_std, default=None, metavar="STD|none",
+                   help="the weak prior on each log-parameter about the starting car (default 3: a factor of 20 at "
+                        "one standard deviation; 'none': the pure output-error fit)")
     add_data_arguments(p)
     p.set_defaults(func=run)
+
+
+def _prior_std(text: str):
+    if text.lower() == "none":
+        return "none"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a positive number or 'none', got {text!r}") from None
 
 
 def add_data_arguments(p) -> None:
@@ -116,15 +133,23 @@ def run(args) -> int:
         from ..singletrack_ekf import SingleTrackEKF
         if len(args.data) != 1:
             raise ConfigurationError(f"--model {args.model} fits one drive, got {len(args.data)} files")
+        options = {}
+        if args.zero_errors is False:
+            options["offsets"] = False
+        if args.prior_std is not None:
+            options["prior_std"] = None if args.prior_std == "none" else args.prior_std
         df = read_drive_csv(args.data[0], columns=COLUMNS, allow_implausible=args.allow_implausible,
                             tolerance=args.time_tolerance)
-        st = SingleTrack().fit(df)
+        st = SingleTrack(**options).fit(df)
         model = st if args.model == "single-track" else SingleTrackEKF().seed(st, df)
         model.save(args.output)
         print(json.dumps({"model": args.output, "rows": len(df), "single_track": st.params_,
                           "zero_errors": st.offsets_}
                          | ({"measurement_noise": model.noise_, "q_scale": model.q_scale_} if model is not st else {})))
         return 0
+    if args.zero_errors is not None or args.prior_std is not None:
+        raise ConfigurationError("--no-zero-errors and --prior-std only apply with --model single-track or "
+                                 "single-track-ekf")
     from ..identifier import VehicleIdentifier
     from ..regressors import resolve_regressors, signals_used
     options = fit_options(args)
