@@ -8,8 +8,9 @@
   ``max_iter`` iterations, L2 penalty ``alpha``), the best of ``n_seeds`` random initialisations by training loss;
   with ``target="delta"`` it learns the change ``y(k) - y(k-1)`` (a strong, common choice for dynamic data: the
   network need not reproduce the persistence part).
-- :class:`SingleTrack` (:mod:`online_lmn.singletrack`): the linear bicycle model fitted by output error, the
-  physical model a vehicle-dynamics engineer would use for ay and yaw rate.
+- :class:`SingleTrack` (:mod:`online_lmn.singletrack`): the linear bicycle model fitted by output error, with the
+  sensors' and the steering's zero errors and a weak prior on its parameters, the physical model a vehicle-dynamics
+  engineer would use for ay and yaw rate.
 - :class:`SingleTrackEKF` (:mod:`online_lmn.singletrack_ekf`): the same model online, an extended Kalman filter
   that tracks a stiffness factor, a steering gain and a steering offset (as openpilot's paramsd does) and, with
   one output's sensor out, estimates it from the other.

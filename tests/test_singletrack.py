@@ -1,4 +1,5 @@
-"""The single-track baseline: exact discretisation, parameter recovery, persistence, modes."""
+"""The single-track baseline: exact discretisation, parameter recovery, zero errors, the prior, persistence,
+modes."""
 
 import numpy as np
 import pytest
