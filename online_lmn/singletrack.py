@@ -276,18 +276,15 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
             raise ConfigurationError(f"initial must give positive values of {list(PARAMETERS)}, got {start}")
         df, vx, steer, ay, r = self._drive(df, "training data")
         sa, sr = float(np.std(ay)) or 1.0, float(np.std(r)) or 1.0
-        unit = float(np.std(steer)) or 1.0  # the steering offset's in the solver
         n = len(PARAMETERS)
         read = {"vx", "ay", "yaw_rate", "steer", *(w for pair in SWAPPED for w in pair)}  # what sensor_zero reads
         zero = sensor_zero({c: df[c].to_numpy(float) for c in df.columns if c in read}) if self.offsets else NO_OFFSETS
         disagree = any(v != 0.0 for v in zero.values())  # the sensors' zeros are fitted only then
-        units = np.array([unit, sa, sr][:1 + 2 * disagree])
+        free = (("steer",) + (("ay", "yaw_rate") if disagree else ())) if self.offsets else ()
+        unit = {"steer": float(np.std(steer)) or 1.0, "ay": sa, "yaw_rate": sr}  # each offset's in the solver
 
         def unpack(x):
-            if not self.offsets:
-                return np.exp(x[:n]), dict(NO_OFFSETS)
-            off = (x[n:] * units).tolist() + [0.0, 0.0]  # d0, then ay0 and r0 where fitted
-            return np.exp(x[:n]), {"ay": off[1], "yaw_rate": off[2], "steer": off[0]}
+            return np.exp(x[:n]), dict(NO_OFFSETS, **{k: float(v) * unit[k] for k, v in zip(free, x[n:])})
 
         x0 = np.log([float(start[k]) for k in PARAMETERS])
         prior = () if self.prior_std is None else (x0.copy(), float(self.prior_std))
@@ -300,8 +297,7 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
             res = np.where(np.isfinite(res), np.clip(res, -_RES_MAX, _RES_MAX), _RES_MAX)
             return np.concatenate((res, (x[:n] - prior[0]) / prior[1])) if prior else res
 
-        if self.offsets:
-            x0 = np.concatenate((x0, [0.0], [zero["ay"] / sa, zero["yaw_rate"] / sr][:2 * disagree]))
+        x0 = np.concatenate((x0, [zero.get(k, 0.0) / unit[k] for k in free]))  # from sensor_zero's estimate
         sol = least_squares(residuals, x0, method="trf", max_nfev=self.max_nfev)
         p, self.offsets_ = unpack(sol.x)
         self.params_ = {k: float(v) for k, v in zip(PARAMETERS, p)}
