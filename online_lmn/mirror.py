@@ -41,8 +41,8 @@ import numpy as np
 
 from .envelope import partner_values
 
-__all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "IMAGE_MARGIN", "keeps_image", "mirrored", "partners",
-           "sensor_zero"]
+__all__ = ["NEGATED", "SWAPPED", "ODD_OUTPUTS", "IMAGE_MARGIN", "SENSOR_ZERO_SIGNALS", "keeps_image", "mirrored",
+           "partners", "sensor_zero"]
 
 NEGATED = ("steer", "ay", "yaw_rate")
 """Signals that change sign in the mirror image (ISO 8855: positive to the left, or counter-clockwise)."""
@@ -52,6 +52,10 @@ SWAPPED = (("slip_fl", "slip_fr"), ("slip_rl", "slip_rr"))
 
 ODD_OUTPUTS = ("ay", "yaw_rate")
 """The outputs whose networks train on the mirror image as well."""
+
+SENSOR_ZERO_SIGNALS = ("vx", "ay", "yaw_rate", "steer") + tuple(w for pair in SWAPPED for w in pair)
+"""The signals :func:`sensor_zero` reads (the first four needed, the wheels' slips where present); a caller passes
+these columns of a drive and no others, so a non-numeric extra column never reaches it."""
 
 IMAGE_MARGIN = 0.02
 """With ``mirror="auto"``, the network trained with the image stays unless its hold-out virtual-sensor error exceeds
@@ -133,9 +137,10 @@ def sensor_zero(signals: dict, threshold: float = 4.0, block: int = 100, linear_
     standard errors out, short of 4; the image is then reflected about zero and the hold-out judges it.)
     """
     none = {"ay": 0.0, "yaw_rate": 0.0}
-    if any(k not in signals for k in ("vx", "ay", "yaw_rate", "steer")):
+    needed = SENSOR_ZERO_SIGNALS[:4]
+    if any(k not in signals for k in needed):
         return none
-    vx, ay, r, steer = (np.asarray(signals[k], dtype=float) for k in ("vx", "ay", "yaw_rate", "steer"))
+    vx, ay, r, steer = (np.asarray(signals[k], dtype=float) for k in needed)
     e = ay - partner_values({"vx": vx, "yaw_rate": r}, "ay")  # ay's kinematic partner, vx * yaw_rate, as the band's
     ok = np.isfinite(e) & np.isfinite(steer)
     vx, ay, r, steer, e = vx[ok], ay[ok], r[ok], steer[ok], e[ok]

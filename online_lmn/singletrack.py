@@ -73,7 +73,7 @@ import pandas as pd
 
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .metrics import MIN_SCORED_ROWS, score_outputs
-from .mirror import SWAPPED, sensor_zero
+from .mirror import SENSOR_ZERO_SIGNALS, sensor_zero
 from .params import Hyperparameters, Interval, Options
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
@@ -277,8 +277,8 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
         df, vx, steer, ay, r = self._drive(df, "training data")
         sa, sr = float(np.std(ay)) or 1.0, float(np.std(r)) or 1.0
         n = len(PARAMETERS)
-        read = {"vx", "ay", "yaw_rate", "steer", *(w for pair in SWAPPED for w in pair)}  # what sensor_zero reads
-        zero = sensor_zero({c: df[c].to_numpy(float) for c in df.columns if c in read}) if self.offsets else NO_OFFSETS
+        zero = (sensor_zero({c: df[c].to_numpy(float) for c in SENSOR_ZERO_SIGNALS if c in df.columns})
+                if self.offsets else NO_OFFSETS)
         disagree = any(v != 0.0 for v in zero.values())  # the sensors' zeros are fitted only then
         free = (("steer",) + (("ay", "yaw_rate") if disagree else ())) if self.offsets else ()
         unit = {"steer": float(np.std(steer)) or 1.0, "ay": sa, "yaw_rate": sr}  # each offset's in the solver

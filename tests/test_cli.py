@@ -135,12 +135,38 @@ def test_the_single_track_fit_options(files, capsys, tmp_path):
     capsys.readouterr()
     assert main(["fit", str(files / "drive.csv"), "--prior-std", "3", "-o", str(tmp_path / "m.json")]) == 2
     assert "only apply with --model single-track" in capsys.readouterr().err
+    assert main(["fit", str(files / "drive.csv"), "--initial", "a=1.3", "-o", str(tmp_path / "m.json")]) == 2
+    assert "only apply with --model single-track" in capsys.readouterr().err
     assert main(["fit", str(files / "drive.csv"), "--model", "single-track", "--prior-std", "-1", "-o",
                  str(st)]) == 2
     assert "prior_std must be None or in (0, inf)" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["fit", str(files / "drive.csv"), "--model", "single-track", "--prior-std", "wide", "-o", str(st)])
     assert "a positive number or 'none'" in capsys.readouterr().err
+
+
+def test_the_single_track_fit_starts_from_a_known_car(files, capsys, tmp_path):
+    """``--initial NAME=VALUE`` gives the car's known values: the fit starts there and the prior pulls there (a
+    tight prior holds them; the rest stay the compact car's start), and the model file keeps them."""
+    from online_lmn.baselines import SingleTrack
+    from online_lmn.singletrack import INITIAL
+    st = tmp_path / "st.json"
+    known = {"a": 1.45, "b": 1.35, "kappa": 0.75}
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track", "--prior-std", "0.001", "-o", str(st)]
+                + [f"--initial={k}={v}" for k, v in known.items()]) == 0
+    fitted = json.loads(capsys.readouterr().out)["single_track"]
+    for k, v in (INITIAL | known).items():
+        assert fitted[k] == pytest.approx(v, rel=0.01), k
+    assert SingleTrack.load(st).initial == known
+    assert main(["fit", str(files / "drive.csv"), "--model", "single-track-ekf", "--initial", "a=1.45", "-o",
+                 str(tmp_path / "ekf.json")]) == 0
+    capsys.readouterr()
+    for bad, says in (("mass=1500", "NAME one of cf, cr, a, b, kappa, g"), ("a", "NAME one of"),
+                      ("a=long", "a: a number"), ("b=0", "b: a positive, finite number"),
+                      ("g=nan", "g: a positive, finite number")):
+        with pytest.raises(SystemExit):
+            main(["fit", str(files / "drive.csv"), "--model", "single-track", "--initial", bad, "-o", str(st)])
+        assert says in capsys.readouterr().err, bad
 
 
 def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):

@@ -30,6 +30,11 @@ def add_subparser(subparsers) -> None:
     g.add_argument("--prior-std", type=_prior_std, default=None, metavar="STD|none",
                    help="the weak prior on each log-parameter about the starting car (default 3: a factor of 20 at "
                         "one standard deviation; 'none': the pure output-error fit)")
+    g.add_argument("--initial", action="append", type=_initial_value, default=None, metavar="NAME=VALUE",
+                   help="a known value of the car, where the fit starts and the prior pulls, repeatable: cf, cr "
+                        "(cornering stiffness over mass, 1/s^2), a, b (centre of gravity to front and rear axle, m), "
+                        "kappa (mass over yaw inertia, 1/m^2), g (steering gain); the rest a compact car's "
+                        "(online_lmn.singletrack.INITIAL)")
     add_data_arguments(p)
     p.set_defaults(func=run)
 
@@ -41,6 +46,21 @@ def _prior_std(text: str):
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"a positive number or 'none', got {text!r}") from None
+
+
+def _initial_value(text: str) -> tuple[str, float]:
+    from ..singletrack import PARAMETERS
+    name, sep, value = text.partition("=")
+    name = name.strip()
+    if not sep or name not in PARAMETERS:
+        raise argparse.ArgumentTypeError(f"NAME=VALUE with NAME one of {', '.join(PARAMETERS)}, got {text!r}")
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: a number, got {value!r}") from None
+    if not number > 0 or number == float("inf"):
+        raise argparse.ArgumentTypeError(f"{name}: a positive, finite number, got {value!r}")
+    return name, number
 
 
 def add_data_arguments(p) -> None:
@@ -138,6 +158,8 @@ def run(args) -> int:
             options["offsets"] = False
         if args.prior_std is not None:
             options["prior_std"] = None if args.prior_std == "none" else args.prior_std
+        if args.initial:
+            options["initial"] = dict(args.initial)  # the last of a repeated name counts
         df = read_drive_csv(args.data[0], columns=COLUMNS, allow_implausible=args.allow_implausible,
                             tolerance=args.time_tolerance)
         st = SingleTrack(**options).fit(df)
@@ -147,9 +169,9 @@ def run(args) -> int:
                           "zero_errors": st.offsets_}
                          | ({"measurement_noise": model.noise_, "q_scale": model.q_scale_} if model is not st else {})))
         return 0
-    if args.zero_errors is not None or args.prior_std is not None:
-        raise ConfigurationError("--no-zero-errors and --prior-std only apply with --model single-track or "
-                                 "single-track-ekf")
+    if args.zero_errors is not None or args.prior_std is not None or args.initial:
+        raise ConfigurationError("--no-zero-errors, --prior-std and --initial only apply with --model single-track "
+                                 "or single-track-ekf")
     from ..identifier import VehicleIdentifier
     from ..regressors import resolve_regressors, signals_used
     options = fit_options(args)
