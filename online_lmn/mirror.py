@@ -54,8 +54,9 @@ ODD_OUTPUTS = ("ay", "yaw_rate")
 """The outputs whose networks train on the mirror image as well."""
 
 SENSOR_ZERO_SIGNALS = ("vx", "ay", "yaw_rate", "steer") + tuple(w for pair in SWAPPED for w in pair)
-"""The signals :func:`sensor_zero` reads (the first four needed, the wheels' slips where present); a caller passes
-these columns of a drive and no others, so a non-numeric extra column never reaches it."""
+"""The signals :func:`sensor_zero` reads (the first four needed, the wheels' slips where present): a caller holding a
+table with other columns passes these alone (:class:`~online_lmn.singletrack.SingleTrack` does), so that a
+non-numeric extra column cannot break it."""
 
 IMAGE_MARGIN = 0.02
 """With ``mirror="auto"``, the network trained with the image stays unless its hold-out virtual-sensor error exceeds

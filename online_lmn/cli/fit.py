@@ -34,7 +34,8 @@ def add_subparser(subparsers) -> None:
                    help="a known value of the car, where the fit starts and the prior pulls, repeatable: cf, cr "
                         "(cornering stiffness over mass, 1/s^2), a, b (centre of gravity to front and rear axle, m), "
                         "kappa (mass over yaw inertia, 1/m^2), g (steering gain); the rest a compact car's "
-                        "(online_lmn.singletrack.INITIAL)")
+                        "(online_lmn.singletrack.INITIAL). A smaller --prior-std holds them where the drive cannot "
+                        "tell the parameters apart")
     add_data_arguments(p)
     p.set_defaults(func=run)
 
