@@ -28,7 +28,7 @@ Taken from ``sensor_zero`` instead of fitted, they would be wrong where the stee
 reads it as the yaw-rate sensor's (a test drive's 0.004 rad came out as -0.024 rad/s). Measured on the real logs
 (``bench/virtual_sensor.py``, 2026-12-23), RMSE of ay and the yaw rate without and with zero errors: the RAV4's
 0.110 -> 0.081 m/s^2 and 0.0062 -> 0.0022 rad/s (its yaw-rate sensor reads -0.006 rad/s on a straight road, as large
-as the six-parameter fit's whole error there); the race car's oval 0.398 -> 0.171 and 0.021 -> 0.0086 (there
+as the six-parameter fit's whole error there); the race car's oval 0.398 -> 0.172 and 0.021 -> 0.0086 (there
 ``sensor_zero`` finds none and the gain is the steering offset's, -0.005 rad).
 
 A drive seldom tells all six parameters apart: a highway drive's small steering shows the steady-state gains and
@@ -286,8 +286,8 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
         def unpack(x):
             return np.exp(x[:n]), dict(NO_OFFSETS, **{k: float(v) * unit[k] for k, v in zip(free, x[n:])})
 
-        x0 = np.log([float(start[k]) for k in PARAMETERS])
-        prior = () if self.prior_std is None else (x0.copy(), float(self.prior_std))
+        eta0 = np.log([float(start[k]) for k in PARAMETERS])  # the start's log-parameters, the prior's centre
+        prior = () if self.prior_std is None else (eta0, float(self.prior_std))
 
         def residuals(x):
             with np.errstate(over="ignore", invalid="ignore"):  # a trial step whose model diverges
@@ -297,7 +297,7 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
             res = np.where(np.isfinite(res), np.clip(res, -_RES_MAX, _RES_MAX), _RES_MAX)
             return np.concatenate((res, (x[:n] - prior[0]) / prior[1])) if prior else res
 
-        x0 = np.concatenate((x0, [zero.get(k, 0.0) / unit[k] for k in free]))  # from sensor_zero's estimate
+        x0 = np.concatenate((eta0, [zero.get(k, 0.0) / unit[k] for k in free]))  # from sensor_zero's estimate
         sol = least_squares(residuals, x0, method="trf", max_nfev=self.max_nfev)
         p, self.offsets_ = unpack(sol.x)
         self.params_ = {k: float(v) for k, v in zip(PARAMETERS, p)}

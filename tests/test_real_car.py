@@ -102,12 +102,12 @@ def test_the_single_track_fit_finds_the_yaw_rate_sensors_zero(rav4):
     finds the same zero its own way, and without it misses by about that much: its yaw-rate virtual sensor is then
     three times the error (bench/virtual_sensor.py: 0.0062 against 0.0022 rad/s)."""
     from online_lmn.baselines import SingleTrack
-    from online_lmn.mirror import sensor_zero
+    from online_lmn.mirror import SENSOR_ZERO_SIGNALS, sensor_zero
     df = rav4[0]
     n = int(0.7 * len(df))
     train, test = df.iloc[:n], df.iloc[n:]
     st = SingleTrack().fit(train)
-    zero = sensor_zero({c: train[c].to_numpy(float) for c in ("vx", "ay", "yaw_rate", "steer")})
+    zero = sensor_zero({c: train[c].to_numpy(float) for c in SENSOR_ZERO_SIGNALS if c in train.columns})
     assert zero["yaw_rate"] < -0.004 and st.offsets_["yaw_rate"] == pytest.approx(zero["yaw_rate"], abs=0.001)
     six = SingleTrack(offsets=False).fit(train)
     assert six.score(test)["yaw_rate"]["rmse"] > 2.0 * st.score(test)["yaw_rate"]["rmse"]

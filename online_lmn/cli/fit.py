@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 from ..mirror import IMAGE_MARGIN
 
@@ -59,7 +60,7 @@ def _initial_value(text: str) -> tuple[str, float]:
         number = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{name}: a number, got {value!r}") from None
-    if not number > 0 or number == float("inf"):
+    if not (math.isfinite(number) and number > 0):
         raise argparse.ArgumentTypeError(f"{name}: a positive, finite number, got {value!r}")
     return name, number
 
