@@ -155,17 +155,22 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, sigma: dict, meta: dict, f
     return rows
 
 
-def _simulated(job):
-    vehicle, scenario, seed, n, fit = job
+def simulated_drive(vehicle: str, scenario: str, seed: int, n: int) -> pd.DataFrame:
+    """``simulate(n, seed, scenario, vehicle)``, cached on disk (keyed on the simulator's ``REVISION``)."""
     CACHE.mkdir(parents=True, exist_ok=True)
     path = CACHE / f"{vehicle}_{scenario}_{seed}_{n}_r{REVISION}.csv"
     if path.exists():
-        df = pd.read_csv(path)
-    else:
-        df = online_lmn.simulate(n, seed=seed, scenario=scenario, params=vehicle)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        online_lmn.write_drive_csv(df, tmp)
-        os.replace(tmp, path)
+        return pd.read_csv(path)
+    df = online_lmn.simulate(n, seed=seed, scenario=scenario, params=vehicle)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    online_lmn.write_drive_csv(df, tmp)
+    os.replace(tmp, path)
+    return df
+
+
+def _simulated(job):
+    vehicle, scenario, seed, n, fit = job
+    df = simulated_drive(vehicle, scenario, seed, n)
     meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
     noise = sensor_noise(len(df), seed)
     truth = {o: df[o].to_numpy(float) - noise[o] for o in OUTPUTS}

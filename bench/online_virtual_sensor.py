@@ -1,0 +1,199 @@
+"""Does learning online help the virtual sensors? The LMN seeded offline, then learning on new driving, against the
+same model frozen and against a model refitted offline on all of it, on drives nobody tuned on.
+
+Run: ``python bench/online_virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out online_vs.csv]`` (about 20 minutes on
+this 2-core machine with the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
+repository for the real logs (skipped with a note otherwise).
+
+Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.py``), in three parts: A, the first
+``--fit-share`` (40 %) of the rows; B, the rows from there to 70 %; C, the last 30 %, the test part of
+``bench/virtual_sensor.py``. The LMN is the ``extended`` preset trained for free run.
+
+- ``frozen A``: fitted on A, frozen, each output's virtual sensor over C (``VehicleIdentifier.score(C,
+  mode="virtual-sensor")``: the output blanked after the first ``max_lag`` rows, the others measured);
+- ``online``: the same fit seeds an :class:`~online_lmn.OnlineIdentifier` (its defaults), which runs over B with
+  every sensor working, learning as it would in the car; then, from that state (saved and loaded as a user would,
+  bit for bit), over C with one output blanked after the same rows, the other outputs' networks still learning;
+- ``frozen A+B``: fitted on A and B, frozen (the LMN of ``bench/virtual_sensor.py``): what refitting offline on
+  the new driving would give.
+
+A ``drift`` drive's road turns wet half-way, inside B: the frozen model of A has never seen the wet road. Printed:
+per vehicle, scenario and output the geometric mean of ``online / frozen A`` and ``online / frozen A+B`` over the
+seeds, how many drive-outputs each way by more than 10 %, and the real logs row by row. Nothing here was tuned: it
+measures the package's online learner as it ships.
+
+The learner must meet new rows: run over the rows its model was fitted on (A and B, with the model fitted on A and
+B), it fits them again one step ahead, and on seeds 1020-1029 the yaw rate's virtual sensor was 6.5 % worse than
+frozen in the geometric mean (22 of 84 drive-outputs worse by more than 10 %).
+"""
+
+from __future__ import annotations
+
+import os
+
+# one BLAS thread per worker process: the workers already use every core
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import virtual_sensor as vsb  # noqa: E402
+
+import online_lmn  # noqa: E402
+from online_lmn import OnlineIdentifier  # noqa: E402
+from online_lmn.simulator import VEHICLES  # noqa: E402
+from online_lmn.studies import split_train_test  # noqa: E402
+
+LATERAL = ("ay", "yaw_rate")
+METHODS = ("frozen A", "online", "frozen A+B")
+
+
+def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, outputs=LATERAL, **online_kw) -> dict:
+    """An :class:`OnlineIdentifier` seeded from ``ident`` runs over ``new`` (every sensor working, learning), then
+    from that state over ``test`` once per output, that output's measurement blanked after ``ident.max_lag_``
+    rows: output -> its estimates over ``test`` (NaN where it has none), and the learner's counters after ``new``."""
+    online = OnlineIdentifier(ident, **online_kw)
+    for row in new.to_dict("records"):
+        online.step(row)
+    counters = dict(online.counters_)
+    lag = ident.max_lag_
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        state = Path(tmp) / "state.json"
+        online.save(state)
+        rows = test.to_dict("records")
+        for o in outputs:
+            learner = OnlineIdentifier.load(state, ident)
+            est = np.full(len(rows), np.nan)
+            for i, row in enumerate(rows):
+                if i >= lag:
+                    row = dict(row, **{o: float("nan")})
+                est[i] = learner.step(row)[o].value
+            out[o] = est
+    return out, counters
+
+
+def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:
+    e = est[lag:] - y[lag:]
+    return float(np.sqrt(np.mean(e * e))), float(np.nanmax(np.abs(est[lag:])))
+
+
+def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: float) -> list[dict]:
+    train, test = split_train_test(df)
+    a = int(round(fit_share * len(df)))
+    if not 0 < a < len(train):
+        raise SystemExit(f"--fit-share {fit_share} leaves no rows for A or B on {name}")
+    part_a, part_b = train.iloc[:a].reset_index(drop=True), train.iloc[a:].reset_index(drop=True)
+    make = lambda: online_lmn.VehicleIdentifier("extended", drive=drive, training="simulation")  # noqa: E731
+    t0 = time.perf_counter()
+    seed = make().fit(part_a)
+    lag = seed.max_lag_
+    frozen_a = seed.predict(test, "virtual-sensor")
+    t1 = time.perf_counter()
+    online, counters = online_virtual_sensors(seed, part_b, test)
+    t2 = time.perf_counter()
+    refit = make().fit(train)
+    frozen_ab = refit.predict(test, "virtual-sensor")
+    t3 = time.perf_counter()
+    rows = []
+    for o in LATERAL:
+        y = test[o].to_numpy(float)
+        for method, est, secs in (("frozen A", frozen_a[o].to_numpy(float), t1 - t0), ("online", online[o], t2 - t1),
+                                  ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2)):
+            rmse, max_abs = _scores(y, est, lag)
+            rows.append({"drive": name, **meta, "output": o, "method": method, "vs_rmse": rmse, "max_abs": max_abs,
+                         "seconds": secs, "updates_over_B": counters["updates"], "ticks_over_B": counters["ticks"],
+                         "projected_over_B": counters["projected_updates"]})
+    return rows
+
+
+def _simulated(job):
+    vehicle, scenario, seed, n, fit_share = job
+    df = vsb.simulated_drive(vehicle, scenario, seed, n)
+    meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
+    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, meta, fit_share)
+
+
+def _real(item, fit_share):
+    name, df, drive = item
+    return evaluate(name, df, drive, {"vehicle": name.split("/")[1], "scenario": "real", "seed": -1, "real": True},
+                    fit_share)
+
+
+def ratios(res: pd.DataFrame) -> pd.DataFrame:
+    """One row per drive-output: the three RMSEs and the online learner's ratios to both frozen models."""
+    keys = ["drive", "vehicle", "scenario", "real", "output"]
+    wide = res.pivot_table(index=keys, columns="method", values="vs_rmse").reset_index()
+    wide["online / frozen A"] = wide["online"] / wide["frozen A"]
+    wide["online / frozen A+B"] = wide["online"] / wide["frozen A+B"]
+    return wide
+
+
+def print_tables(res: pd.DataFrame) -> None:
+    pd.set_option("display.width", 200)
+    wide = ratios(res)
+
+    def gmean(x):
+        return float(np.exp(np.mean(np.log(x))))
+
+    cols = ["online / frozen A", "online / frozen A+B"]
+    sim = wide[~wide["real"]]
+    if len(sim):
+        g = sim.groupby(["vehicle", "scenario", "output"])
+        table = pd.DataFrame({"drives": g.size(), **{f"{c} (gmean)": g[c].agg(gmean) for c in cols},
+                              "better than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r < 0.9).sum())),
+                              "worse than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r > 1.1).sum()))})
+        print("\nSimulated drives: the virtual sensors over C, online learner against the frozen models")
+        print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+        for o in LATERAL:
+            s = sim[sim["output"] == o]
+            print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}, online / frozen A+B {gmean(s[cols[1]]):.3f} in "
+                  f"the geometric mean over {len(s)} drives; against frozen A {int((s[cols[0]] < 0.9).sum())} better "
+                  f"and {int((s[cols[0]] > 1.1).sum())} worse by more than 10 %")
+        print(f"all: online / frozen A {gmean(sim[cols[0]]):.3f}, online / frozen A+B {gmean(sim[cols[1]]):.3f}")
+    real = wide[wide["real"]]
+    if len(real):
+        print("\nReal logs")
+        print(real[["drive", "output", *METHODS, *cols]].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0-19", help="seeds, '0-19' or '0,3,7' (default 0-19)")
+    ap.add_argument("--scenarios", default=",".join(vsb.SCENARIOS), help="comma-separated (default: all)")
+    ap.add_argument("--vehicles", default=",".join(VEHICLES), help="comma-separated (default: all)")
+    ap.add_argument("--samples", type=int, default=2500, help="rows per simulated drive (default 2500)")
+    ap.add_argument("--fit-share", type=float, default=0.4, help="share of the rows in A (default 0.4)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
+    ap.add_argument("--no-real", action="store_true", help="skip the real logs")
+    ap.add_argument("--real", type=Path, default=vsb.REAL, help=f"folder of the real logs (default {vsb.REAL})")
+    ap.add_argument("--out", type=Path, help="write every row (drive x output x method) to this CSV")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    jobs = [(v, s, seed, args.samples, args.fit_share) for v in args.vehicles.split(",")
+            for s in args.scenarios.split(",") for seed in vsb._seeds(args.seeds)]
+    reals = [] if args.no_real else vsb.real_drives(args.real)
+    if not args.no_real and not reals:
+        print(f"note: no real logs under {args.real}; simulated drives only")
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = [r for rs in pool.map(_simulated, jobs) for r in rs]
+        rows += [r for rs in pool.map(_real, reals, [args.fit_share] * len(reals)) for r in rs]
+    res = pd.DataFrame(rows)
+    if args.out:
+        res.to_csv(args.out, index=False)
+    print_tables(res)
+    print(f"\n{len(jobs)} simulated drives, {len(reals)} real, in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
