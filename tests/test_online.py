@@ -377,6 +377,33 @@ def test_drift_online_tracks_the_friction_drop():
     assert all(v <= ACCEPTANCE["drift_before"] for v in r["before"].values()), r["before"]
 
 
+def test_a_virtual_sensor_after_learning_across_the_friction_drop_beats_the_frozen_model():
+    """Seeded on the dry road, learning over rows that cross the friction drop, ay's virtual sensor on the wet road
+    afterwards (its sensor out from the warm-up on, the other networks still learning) is well below the frozen
+    model's: 0.59x on this drive; ``bench/online_virtual_sensor.py`` measures 0.70x over 40 friction-drop drives."""
+    df = online_lmn.simulate(1500, seed=0, scenario="drift")
+    fit_end, learn_end = 600, 1050
+    assert fit_end < df.attrs["drop_index"] < learn_end
+    ident = online_lmn.VehicleIdentifier("extended").fit(df.iloc[:fit_end])
+    test = df.iloc[learn_end:].reset_index(drop=True)
+    lag = ident.max_lag_
+    frozen = ident.predict(test, "virtual-sensor")["ay"].to_numpy()
+    online = OnlineIdentifier(ident)
+    for row in df.iloc[fit_end:learn_end].to_dict("records"):
+        online.step(row)
+    updates = online.counters_["updates"]
+    est = []
+    for i, row in enumerate(test.to_dict("records")):
+        if i >= lag:
+            row["ay"] = float("nan")
+        est.append(online.step(row)["ay"])
+    assert all(e.mode == "virtual-sensor" and e.valid for e in est[lag:])
+    assert online.counters_["updates"] > updates  # the measured outputs' networks went on learning
+    y = test["ay"].to_numpy()
+    rmse = lambda v: float(np.sqrt(np.mean((np.asarray(v)[lag:] - y[lag:]) ** 2)))  # noqa: E731
+    assert rmse([e.value for e in est]) <= 0.75 * rmse(frozen)
+
+
 def test_global_error_option(ident, test_rows):
     local = OnlineIdentifier(ident).run(test_rows)
     glob = OnlineIdentifier(ident, error="global").run(test_rows)
