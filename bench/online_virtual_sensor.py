@@ -1,9 +1,9 @@
 """Does learning online help the virtual sensors? The LMN seeded offline, then learning on new driving, against the
 same model frozen and against a model refitted offline on all of it, on drives nobody tuned on.
 
-Run: ``python bench/online_virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out online_vs.csv]`` (about 20 minutes on
-this 2-core machine with the defaults; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
-repository for the real logs (skipped with a note otherwise).
+Run: ``python bench/online_virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out online_vs.csv]`` (about 9 minutes
+on this 2-core machine with the defaults, 2026-12-24; ``--seeds 0-2`` for a quick look). Needs ``../shared/real``
+beside the repository for the real logs (skipped with a note otherwise).
 
 Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.py``), in three parts: A, the first
 ``--fit-share`` (40 %) of the rows; B, the rows from there to 70 %; C, the last 30 %, the test part of
@@ -51,35 +51,26 @@ import virtual_sensor as vsb  # noqa: E402
 import online_lmn  # noqa: E402
 from online_lmn import OnlineIdentifier  # noqa: E402
 from online_lmn.simulator import VEHICLES  # noqa: E402
-from online_lmn.studies import split_train_test  # noqa: E402
+from online_lmn.studies import online_virtual_sensor, split_train_test  # noqa: E402
 
 LATERAL = ("ay", "yaw_rate")
 METHODS = ("frozen A", "online", "frozen A+B")
 
 
-def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, outputs=LATERAL, **online_kw) -> dict:
+def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict]:
     """An :class:`OnlineIdentifier` seeded from ``ident`` runs over ``new`` (every sensor working, learning), then
-    from that state over ``test`` once per output, that output's measurement blanked after ``ident.max_lag_``
-    rows: output -> its estimates over ``test`` (NaN where it has none), and the learner's counters after ``new``."""
+    from that state (saved and loaded) over ``test``, which follows ``new`` on the same drive, once per output
+    (:func:`online_lmn.studies.online_virtual_sensor`): output -> its estimates over ``test`` (NaN over the initial
+    conditions), and the learner's counters after ``new``."""
     online = OnlineIdentifier(ident, **online_kw)
     for row in new.to_dict("records"):
         online.step(row)
     counters = dict(online.counters_)
-    lag = ident.max_lag_
-    out = {}
     with tempfile.TemporaryDirectory() as tmp:
         state = Path(tmp) / "state.json"
         online.save(state)
-        rows = test.to_dict("records")
-        for o in outputs:
-            learner = OnlineIdentifier.load(state, ident)
-            est = np.full(len(rows), np.nan)
-            for i, row in enumerate(rows):
-                if i >= lag:
-                    row = dict(row, **{o: float("nan")})
-                est[i] = learner.step(row)[o].value
-            out[o] = est
-    return out, counters
+        pred, _ = online_virtual_sensor(lambda: OnlineIdentifier.load(state, ident), test)
+    return {o: pred[o].to_numpy(float) for o in ident.outputs}, counters
 
 
 def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:

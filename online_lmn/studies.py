@@ -21,8 +21,8 @@ from .identifier import PREDICTION_MODES, VehicleIdentifier
 from .metrics import score_outputs
 from .schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD, validate_drive
 
-__all__ = ["ACCEPTANCE", "split_train_test", "prequential", "offline_study", "online_vs_offline",
-           "drift_study", "DRIFT_SETTINGS", "MODEL_NAMES"]
+__all__ = ["ACCEPTANCE", "split_train_test", "prequential", "online_virtual_sensor", "offline_study",
+           "online_vs_offline", "drift_study", "DRIFT_SETTINGS", "MODEL_NAMES"]
 
 ACCEPTANCE = {
     "extended_one_step_noise": 2.0,  # extended preset, one-step RMSE at most this many sensor-noise std
@@ -72,6 +72,32 @@ def prequential(online, df: pd.DataFrame, progress=None) -> pd.DataFrame:
         out[f"{name}_mode"] = modes[:, k]
         out[f"{name}_flags"] = flags[:, k]
     return out
+
+
+def online_virtual_sensor(make, df: pd.DataFrame, progress=None) -> tuple[pd.DataFrame, dict]:
+    """Each output's virtual sensor as the online learner runs it: for each output in turn, a learner from
+    ``make()`` (an :class:`~online_lmn.online.OnlineIdentifier`, fresh or resumed) runs :func:`prequential` over
+    ``df`` with that output's measurement blanked after the first ``max_lag`` rows, the other outputs measured and
+    their networks learning. Returns the table of :func:`prequential` with each output's columns (estimate, mode,
+    flags) from its own run, and each run's counters (output -> counters). The rows before ``max_lag`` are initial
+    conditions, as in ``VehicleIdentifier.predict(mode="virtual-sensor")``: their estimates are NaN here.
+    ``progress(i)`` is told the rows done over all the runs (``len(outputs) * len(df)`` in all)."""
+    out, counters, first = None, {}, make()
+    for k, name in enumerate(first.outputs):
+        online = first if k == 0 else make()
+        blanked = df.copy()
+        if name in blanked.columns:
+            blanked.loc[blanked.index[online.max_lag:], name] = np.nan
+        else:
+            blanked[name] = np.nan
+        run = prequential(online, blanked, None if progress is None else lambda i, k=k: progress(k * len(df) + i))
+        run.loc[run.index[:online.max_lag], name] = np.nan
+        if out is None:
+            out = run
+        else:
+            out[[name, f"{name}_mode", f"{name}_flags"]] = run[[name, f"{name}_mode", f"{name}_flags"]]
+        counters[name] = dict(online.counters_)
+    return out, counters
 
 
 def _models(preset: str, with_mlp: bool, names) -> dict:

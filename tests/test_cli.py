@@ -49,6 +49,46 @@ def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
     assert OnlineIdentifier.load(state, VehicleIdentifier.load(files / "model.json")).counters_["ticks"] == 600
 
 
+def test_evaluate_online_virtual_sensor_from_a_learned_state(files, capsys, tmp_path):
+    """A learner saved after one drive (--state) resumes on the next (--resume: learned state kept, lag history
+    afresh) and runs each output's virtual sensor in turn, the others learning: the estimates are the Python API's
+    (studies.online_virtual_sensor) to the CSV's digits."""
+    import numpy as np
+
+    from online_lmn import OnlineIdentifier, VehicleIdentifier
+    from online_lmn.studies import online_virtual_sensor
+    df = pd.read_csv(files / "drive.csv")
+    first, second = tmp_path / "first.csv", tmp_path / "second.csv"
+    df.iloc[:300].to_csv(first, index=False)
+    df.iloc[300:].to_csv(second, index=False)
+    model, state, pred = files / "model.json", tmp_path / "state.json", tmp_path / "pred.csv"
+    assert main(["evaluate", str(model), str(first), "--online", "--state", str(state)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(model), str(second), "--online", "--resume", str(state), "--mode", "virtual-sensor",
+                 "--json", "--predictions", str(pred)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"] == "online virtual-sensor" and report["resumed"] == str(state)
+    for o in ("vx", "ay", "yaw_rate"):
+        assert report["outputs"][o]["n"] == 300 - 2  # scored after the initial conditions
+        assert report["modes"][o]["virtual-sensor"] == 300 - 2
+        c = report["counters"][o]
+        assert c["ticks"] == 600 and c["missing_outputs"] == 300 - 2  # the first drive's 300 ticks resumed
+        assert c["updates"] > 0  # the other outputs' networks learned
+    ident = VehicleIdentifier.load(model)
+
+    def resumed():
+        online = OnlineIdentifier.load(state, ident)
+        online.new_drive()
+        return online
+    api, _ = online_virtual_sensor(resumed, df.iloc[300:].reset_index(drop=True))
+    p = pd.read_csv(pred)
+    assert p.iloc[:2, 1:].isna().all().all()
+    for o in ("vx", "ay", "yaw_rate"):
+        np.testing.assert_allclose(p[o].to_numpy()[2:], api[o].to_numpy()[2:], rtol=1e-9, atol=1e-12)
+    fresh, _ = online_virtual_sensor(lambda: OnlineIdentifier(ident), df.iloc[300:].reset_index(drop=True))
+    assert not np.allclose(fresh["ay"].to_numpy()[2:], api["ay"].to_numpy()[2:])  # what was learned counts
+
+
 def test_evaluate_simulation_mode_text(files, capsys):
     capsys.readouterr()
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--mode", "simulation"]) == 0
@@ -186,7 +226,10 @@ def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):
 
 @pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),
                                             (["--state", "s.json"], "--state only applies with --online"),
-                                            (["--forgetting", "0.99"], "--forgetting only applies")])
+                                            (["--forgetting", "0.99"], "--forgetting only applies"),
+                                            (["--resume", "s.json"], "--resume only applies with --online"),
+                                            (["--online", "--mode", "virtual-sensor", "--state", "s.json"],
+                                             "runs one per output")])
 def test_contradictory_evaluate_options_are_errors(files, capsys, extra, message):
     capsys.readouterr()
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), *extra]) == 2

@@ -22,9 +22,13 @@ def add_subparser(subparsers) -> None:
                    help="also score this model (e.g. 'online-lmn fit --model single-track') on the same data and "
                         "mode, and print the RMSE ratio model / other")
     p.add_argument("--online", action="store_true",
-                   help="run the online identifier prequentially (estimate, then learn, tick by tick)")
+                   help="run the online identifier prequentially (estimate, then learn, tick by tick); with "
+                        "--mode virtual-sensor once per output, that output's sensor out after the first rows")
     p.add_argument("--forgetting", type=float, default=None, help="with --online: forgetting factor (default 0.995)")
     p.add_argument("--state", metavar="STATE.json", help="with --online: save the final online state here")
+    p.add_argument("--resume", metavar="STATE.json",
+                   help="with --online: start from this saved state (what the learner learned on earlier drives; "
+                        "DATA is a new drive, so its lag history starts afresh)")
     p.add_argument("--json", action="store_true", help="print the scores as JSON on stdout")
     p.add_argument("--predictions", metavar="PRED.csv",
                    help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
@@ -64,10 +68,15 @@ def _check(args, model):
         if single_track:
             raise ConfigurationError("--online runs the LMN's RLS learner; the single-track models have none "
                                      "(the EKF adapts within --mode virtual-sensor)")
-        if args.mode is not None or args.compare:
-            raise ConfigurationError("--online runs the prequential one-step learner: drop --mode / --compare")
+        if args.mode == "simulation" or args.compare:
+            raise ConfigurationError("--online runs the prequential learner, one step ahead or (--mode "
+                                     "virtual-sensor) with each output's sensor out in turn: drop --mode simulation "
+                                     "/ --compare")
+        if args.mode == "virtual-sensor" and args.state:
+            raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
+        return "online" if args.mode in (None, "one-step") else "online virtual-sensor"
     else:
-        for flag, value in (("--state", args.state), ("--forgetting", args.forgetting)):
+        for flag, value in (("--state", args.state), ("--forgetting", args.forgetting), ("--resume", args.resume)):
             if value is not None:
                 raise ConfigurationError(f"{flag} only applies with --online")
     mode = args.mode or ("virtual-sensor" if single_track else "one-step")
@@ -76,11 +85,21 @@ def _check(args, model):
     return mode
 
 
+def _learner(model, resume):
+    """A fresh online learner on ``model``, or the one saved in ``resume``, at the start of a new drive."""
+    from ..online import OnlineIdentifier
+    if resume is None:
+        return OnlineIdentifier(model)
+    online = OnlineIdentifier.load(resume, model)
+    online.new_drive()
+    return online
+
+
 def run(args) -> int:
     from ..metrics import MIN_SCORED_ROWS, score_outputs
     from ..schema import read_drive_csv
     from .paths import check_outputs
-    check_outputs({"MODEL": args.model, "DATA": args.data, "--compare": args.compare},
+    check_outputs({"MODEL": args.model, "DATA": args.data, "--compare": args.compare, "--resume": args.resume},
                   {"--predictions": args.predictions, "--state": args.state})
     model = load_model(args.model)
     mode = _check(args, model)
@@ -90,19 +109,31 @@ def run(args) -> int:
             "needed_for": f"{start} of initial conditions and {MIN_SCORED_ROWS} to score"}
     extra = {}
     if args.online:
-        from ..online import OnlineIdentifier
-        from ..studies import prequential
+        from ..studies import online_virtual_sensor, prequential
         from .progress import Progress
         df = read_drive_csv(args.data, allow_missing_outputs=True, **rows)
-        online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting)
-        with Progress(len(df), "online") as bar:
-            pred = prequential(online, df, progress=bar.update)
-            bar.update(len(df))
-        mode = "online"
+
+        def learner():
+            online = _learner(model, args.resume)
+            if args.forgetting is not None:
+                online.set_params(forgetting=args.forgetting)
+            return online
+        if mode == "online":
+            online = learner()
+            with Progress(len(df), "online") as bar:
+                pred = prequential(online, df, progress=bar.update)
+                bar.update(len(df))
+            counters = online.counters_
+        else:
+            with Progress(len(model.outputs) * len(df), "online, each sensor out in turn") as bar:
+                pred, counters = online_virtual_sensor(learner, df, progress=bar.update)
+                bar.update(len(model.outputs) * len(df))
         scores = score_outputs({c: df[c].to_numpy() for c in model.outputs},
                                {c: pred[c].to_numpy() for c in model.outputs})
-        extra = {"counters": online.counters_,
+        extra = {"counters": counters,
                  "modes": {c: pred[f"{c}_mode"].value_counts().to_dict() for c in model.outputs}}
+        if args.resume:
+            extra["resumed"] = str(args.resume)
         if args.state:
             online.save(args.state)
     else:
