@@ -209,12 +209,13 @@ def jsonable_results(results: dict) -> dict:
 
 def format_online_table(rows: dict) -> str:
     """``rows[label] = scores`` (as from :func:`online_vs_offline`): RMSE offline vs online and the ratio."""
-    head = f"{'case':<28} {'output':<9} {'offline RMSE':>12} {'online RMSE':>12} {'online/offline':>15}"
+    width = max([28, *map(len, rows)])
+    head = f"{'case':<{width}} {'output':<9} {'offline RMSE':>12} {'online RMSE':>12} {'online/offline':>15}"
     lines = [head, "-" * len(head)]
     for label, scores in rows.items():
         for out in OUTPUTS:
             a, b = scores["offline"][out]["rmse"], scores["online"][out]["rmse"]
-            lines.append(f"{label:<28} {out:<9} {a:>12.5f} {b:>12.5f} {b / a:>15.3f}")
+            lines.append(f"{label:<{width}} {out:<9} {a:>12.5f} {b:>12.5f} {b / a:>15.3f}")
     return "\n".join(lines)
 
 

@@ -196,7 +196,10 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     offline and the online identifier over the rest of the drive, across the drop.
 
     Scored separately before the drop (rows after the fit, before the ramp starts) and after it (from the end
-    of the 2 s ramp on).
+    of the 2 s ramp on), one step ahead. Then the virtual sensors on the wet road (``virtual_sensor``): the
+    learner's state after the first half of the rows after the drop (every sensor working), each output's sensor
+    out in turn over the second half (:func:`online_virtual_sensor`, the other networks still learning), against
+    the offline network's virtual sensor on the same rows.
     """
     df = _drift_drive(int(n_samples), int(seed)).copy()
     k_drop = df.attrs["drop_index"]
@@ -211,4 +214,23 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
               for seg in segments}
     return {"preset": preset, "training": training, "scores": scores, "ratios": ratios, "run": run,
             "offline": offline, "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples,
-            "seed": seed}
+            "seed": seed, "virtual_sensor": _wet_virtual_sensors(ident, run, k + settle, **online_kw)}
+
+
+def _wet_virtual_sensors(ident: VehicleIdentifier, run: pd.DataFrame, after: int, **online_kw) -> dict:
+    """:func:`drift_study`'s virtual sensors: learned over ``run`` up to half-way through its rows from ``after``
+    on, then each output's virtual sensor over the rest, online and offline (both from the same measured initial
+    conditions, scored on the same rows)."""
+    import copy
+
+    from .online import OnlineIdentifier
+
+    split = after + (len(run) - after) // 2
+    learner = OnlineIdentifier(ident, **online_kw)
+    prequential(learner, run.iloc[:split])
+    test = run.iloc[split:].reset_index(drop=True)
+    online, _ = online_virtual_sensor(lambda: copy.deepcopy(learner), test)
+    offline = ident.predict(test, "virtual-sensor")
+    scores = {"offline": _score(test, offline), "online": _score(test, online)}
+    return {"scores": scores, "ratios": {c: scores["online"][c]["rmse"] / scores["offline"][c]["rmse"]
+                                         for c in OUTPUTS}, "learned_rows": split, "rows": len(test)}

@@ -369,12 +369,17 @@ def test_diagnostics(ident, test_rows):
 
 
 def test_drift_online_tracks_the_friction_drop():
-    """Issue 3: after the drop online RMSE <= 0.75 x offline for ay and yaw_rate; before, at most 5 % worse."""
+    """Issue 3: after the drop online RMSE <= 0.75 x offline for ay and yaw_rate; before, at most 5 % worse. On the
+    wet road the learner's virtual sensors beat the offline network's (paper regressors: vx 0.06x, ay 0.92x, yaw rate
+    0.97x)."""
     from online_lmn.studies import ACCEPTANCE, drift_study
     study = drift_study("paper")
     r = study["ratios"]
     assert r["after"]["ay"] <= ACCEPTANCE["drift_after"] and r["after"]["yaw_rate"] <= ACCEPTANCE["drift_after"]
     assert all(v <= ACCEPTANCE["drift_before"] for v in r["before"].values()), r["before"]
+    vs = study["virtual_sensor"]  # on the wet road, the learner's virtual sensors against the offline network's
+    assert vs["rows"] > 500 and all(s["n"] == vs["rows"] - 2 for s in vs["scores"]["online"].values())
+    assert vs["ratios"]["vx"] < 0.5 and vs["ratios"]["ay"] < 1.0 and vs["ratios"]["yaw_rate"] < 1.0, vs["ratios"]
 
 
 def test_a_virtual_sensor_after_learning_across_the_friction_drop_beats_the_frozen_model():

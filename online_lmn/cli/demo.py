@@ -99,8 +99,11 @@ def online_section(study, bar):
         d = drifts[preset] = drift_study(preset)
         for seg in ("before", "after"):
             rows[f"drift {seg} drop, {preset}"] = d["scores"][seg]
+    for preset, d in drifts.items():  # below the one-step rows: the virtual sensors on the wet road
+        rows[f"drift wet, virtual sensor, {preset}"] = d["virtual_sensor"]["scores"]
         report[f"drift_{preset}"] = {"scores": d["scores"], "ratios": d["ratios"], "fit_rows": d["fit_rows"],
-                                     "drop_row": d["drop_row"], **DRIFT_SETTINGS}
+                                     "drop_row": d["drop_row"], "virtual_sensor": d["virtual_sensor"],
+                                     **DRIFT_SETTINGS}
         r = d["ratios"]
         worst_after = max(r["after"]["ay"], r["after"]["yaw_rate"])
         checks.append((f"drift, {preset}: after the drop online/offline RMSE ay {r['after']['ay']:.3f}, yaw_rate "
@@ -111,10 +114,13 @@ def online_section(study, bar):
                        max(r["before"].values()) <= ACCEPTANCE["drift_before"]))
     lam = OnlineIdentifier(study["models"]["paper"]["LMN"]).forgetting
     d = drifts["paper"]
+    vs = d["virtual_sensor"]
     print(f"\nOnline identifier (validity-weighted RLS, lambda {lam}) vs the offline network, one-step, prequential")
     print(f"drift: simulate({DRIFT_SETTINGS['n_samples']}, seed={DRIFT_SETTINGS['seed']}, scenario='drift'), "
           f"mu 1.0 -> 0.45 at row {d['drop_row'] + d['fit_rows']}; fit on the first {d['fit_rows']} rows; "
-          "'after' starts when the 2 s ramp ends")
+          "'after' starts when the 2 s ramp ends; 'wet, virtual sensor': the learner's state after row "
+          f"{vs['learned_rows'] + d['fit_rows']}, then each output's sensor out in turn over the last {vs['rows']} "
+          "rows (the other networks learning), against the offline network's virtual sensor")
     print(format_online_table(rows))
     return report, drifts, checks
 
