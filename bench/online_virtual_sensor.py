@@ -51,7 +51,7 @@ import virtual_sensor as vsb  # noqa: E402
 import online_lmn  # noqa: E402
 from online_lmn import OnlineIdentifier  # noqa: E402
 from online_lmn.simulator import VEHICLES  # noqa: E402
-from online_lmn.studies import online_virtual_sensor, split_train_test  # noqa: E402
+from online_lmn.studies import online_virtual_sensor, prequential, split_train_test  # noqa: E402
 
 LATERAL = ("ay", "yaw_rate")
 METHODS = ("frozen A", "online", "frozen A+B")
@@ -63,8 +63,7 @@ def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **onlin
     (:func:`online_lmn.studies.online_virtual_sensor`): output -> its estimates over ``test`` (NaN over the initial
     conditions), and the learner's counters after ``new``."""
     online = OnlineIdentifier(ident, **online_kw)
-    for row in new.to_dict("records"):
-        online.step(row)
+    prequential(online, new)
     counters = dict(online.counters_)
     with tempfile.TemporaryDirectory() as tmp:
         state = Path(tmp) / "state.json"
@@ -126,6 +125,7 @@ def ratios(res: pd.DataFrame) -> pd.DataFrame:
     wide = res.pivot_table(index=keys, columns="method", values="vs_rmse").reset_index()
     wide["online / frozen A"] = wide["online"] / wide["frozen A"]
     wide["online / frozen A+B"] = wide["online"] / wide["frozen A+B"]
+    wide["frozen A / frozen A+B"] = wide["frozen A"] / wide["frozen A+B"]
     return wide
 
 
@@ -147,10 +147,13 @@ def print_tables(res: pd.DataFrame) -> None:
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
         for o in LATERAL:
             s = sim[sim["output"] == o]
+            worst = s.loc[s[cols[0]].idxmax()]
             print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}, online / frozen A+B {gmean(s[cols[1]]):.3f} in "
                   f"the geometric mean over {len(s)} drives; against frozen A {int((s[cols[0]] < 0.9).sum())} better "
-                  f"and {int((s[cols[0]] > 1.1).sum())} worse by more than 10 %")
-        print(f"all: online / frozen A {gmean(sim[cols[0]]):.3f}, online / frozen A+B {gmean(sim[cols[1]]):.3f}")
+                  f"and {int((s[cols[0]] > 1.1).sum())} worse by more than 10 % (worst {worst[cols[0]]:.3f}, "
+                  f"{worst['drive']})")
+        print(f"all: online / frozen A {gmean(sim[cols[0]]):.3f}, online / frozen A+B {gmean(sim[cols[1]]):.3f}, "
+              f"frozen A / frozen A+B {gmean(sim['frozen A / frozen A+B']):.3f}")
     real = wide[wide["real"]]
     if len(real):
         print("\nReal logs")
