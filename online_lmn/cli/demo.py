@@ -115,7 +115,8 @@ def online_section(study, bar):
     lam = OnlineIdentifier(study["models"]["paper"]["LMN"]).forgetting
     d = drifts["paper"]
     vs = d["virtual_sensor"]
-    print(f"\nOnline identifier (validity-weighted RLS, lambda {lam}) vs the offline network, one-step, prequential")
+    print(f"\nOnline identifier (validity-weighted RLS, lambda {lam}) vs the offline network: one-step, prequential; "
+          "on the wet road also as virtual sensors")
     print(f"drift: simulate({DRIFT_SETTINGS['n_samples']}, seed={DRIFT_SETTINGS['seed']}, scenario='drift'), "
           f"mu 1.0 -> 0.45 at row {d['drop_row'] + d['fit_rows']}; fit on the first {d['fit_rows']} rows; "
           "'after' starts when the 2 s ramp ends; 'wet, virtual sensor': the learner's state after row "
