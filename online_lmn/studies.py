@@ -10,6 +10,7 @@ make even persistence look good one step ahead.
 
 from __future__ import annotations
 
+import copy
 import functools
 import time
 
@@ -164,6 +165,12 @@ def _score(test: pd.DataFrame, pred: pd.DataFrame, rows: slice = slice(None)) ->
     return score_outputs({c: test[c].to_numpy()[rows] for c in OUTPUTS}, {c: pred[c].to_numpy()[rows] for c in OUTPUTS})
 
 
+def _segment_scores(test: pd.DataFrame, offline: pd.DataFrame, online: pd.DataFrame, segments: dict) -> dict:
+    """``scores[segment][model][output]`` of the offline and the online estimates over each segment's rows."""
+    return {seg: {"offline": _score(test, offline, sl), "online": _score(test, online, sl)}
+            for seg, sl in segments.items()}
+
+
 def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: dict | None = None, **online_kw):
     """Offline (one-step) against online (prequential RLS) estimates on ``test``, scored per segment.
 
@@ -174,10 +181,7 @@ def online_vs_offline(ident: VehicleIdentifier, test: pd.DataFrame, segments: di
 
     offline = ident.predict(test, "one-step")
     online = prequential(OnlineIdentifier(ident, **online_kw), test)
-    segments = segments or {"all": slice(0, len(test))}
-    scores = {}
-    for seg, sl in segments.items():
-        scores[seg] = {"offline": _score(test, offline, sl), "online": _score(test, online, sl)}
+    scores = _segment_scores(test, offline, online, segments or {"all": slice(0, len(test))})
     return scores, offline, online
 
 
@@ -201,6 +205,8 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     out in turn over the second half (:func:`online_virtual_sensor`, the other networks still learning), against
     the offline network's virtual sensor on the same rows.
     """
+    from .online import OnlineIdentifier
+
     df = _drift_drive(int(n_samples), int(seed)).copy()
     k_drop = df.attrs["drop_index"]
     n_fit = int(DRIFT_SETTINGS["fit_fraction"] * k_drop)
@@ -209,28 +215,29 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     k = k_drop - n_fit
     settle = int(round(DRIFT_SETTINGS["settle_s"] / SAMPLE_PERIOD))
     segments = {"before": slice(0, k), "after": slice(k + settle, len(run))}
-    scores, offline, online = online_vs_offline(ident, run, segments, **online_kw)
+    # one prequential run over the whole drive (online_vs_offline's), paused half-way through the wet road to keep
+    # a copy of the learner for the virtual sensors
+    split = k + settle + (len(run) - k - settle) // 2
+    offline = ident.predict(run, "one-step")
+    learner = OnlineIdentifier(ident, **online_kw)
+    head = prequential(learner, run.iloc[:split])
+    wet = copy.deepcopy(learner)
+    online = pd.concat([head, prequential(learner, run.iloc[split:])], ignore_index=True)
+    scores = _segment_scores(run, offline, online, segments)
     ratios = {seg: {c: scores[seg]["online"][c]["rmse"] / scores[seg]["offline"][c]["rmse"] for c in OUTPUTS}
               for seg in segments}
     return {"preset": preset, "training": training, "scores": scores, "ratios": ratios, "run": run,
             "offline": offline, "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples,
-            "seed": seed, "virtual_sensor": _wet_virtual_sensors(ident, run, k + settle, **online_kw)}
+            "seed": seed, "virtual_sensor": _wet_virtual_sensors(ident, wet, run.iloc[split:].reset_index(drop=True),
+                                                                 split)}
 
 
-def _wet_virtual_sensors(ident: VehicleIdentifier, run: pd.DataFrame, after: int, **online_kw) -> dict:
-    """:func:`drift_study`'s virtual sensors: learned over ``run`` up to half-way through its rows from ``after``
-    on, then each output's virtual sensor over the rest, online and offline (both from the same measured initial
-    conditions, scored on the same rows)."""
-    import copy
-
-    from .online import OnlineIdentifier
-
-    split = after + (len(run) - after) // 2
-    learner = OnlineIdentifier(ident, **online_kw)
-    prequential(learner, run.iloc[:split])
-    test = run.iloc[split:].reset_index(drop=True)
+def _wet_virtual_sensors(ident: VehicleIdentifier, learner, test: pd.DataFrame, learned_rows: int) -> dict:
+    """:func:`drift_study`'s virtual sensors over ``test``: each output's run by a copy of ``learner`` (its state
+    after the drive's rows before ``test``), and the offline network's, from the same measured initial conditions
+    and scored on the same rows."""
     online, _ = online_virtual_sensor(lambda: copy.deepcopy(learner), test)
     offline = ident.predict(test, "virtual-sensor")
     scores = {"offline": _score(test, offline), "online": _score(test, online)}
     return {"scores": scores, "ratios": {c: scores["online"][c]["rmse"] / scores["offline"][c]["rmse"]
-                                         for c in OUTPUTS}, "learned_rows": split, "rows": len(test)}
+                                         for c in OUTPUTS}, "learned_rows": learned_rows, "rows": len(test)}

@@ -1,3 +1,4 @@
+import copy
 import json
 import math
 
@@ -6,8 +7,10 @@ import pytest
 
 import online_lmn
 from online_lmn import Flags, ModelFileError, OnlineIdentifier
+from online_lmn.flags import OutputEstimate
 from online_lmn.narx import term_value
 from online_lmn.rls import bound_trace, leaf_forgetting, rls_step, rls_update, seed_covariance
+from online_lmn.studies import online_virtual_sensor, prequential
 from online_lmn.wls import weighted_least_squares
 
 
@@ -394,16 +397,12 @@ def test_a_virtual_sensor_after_learning_across_the_friction_drop_beats_the_froz
     lag = ident.max_lag_
     frozen = ident.predict(test, "virtual-sensor")["ay"].to_numpy()
     online = OnlineIdentifier(ident)
-    for row in df.iloc[fit_end:learn_end].to_dict("records"):
-        online.step(row)
+    prequential(online, df.iloc[fit_end:learn_end])
     updates = online.counters_["updates"]
-    est = []
-    for i, row in enumerate(test.to_dict("records")):
-        if i >= lag:
-            row["ay"] = float("nan")
-        est.append(online.step(row)["ay"])
+    run, counters = online_virtual_sensor(lambda: copy.deepcopy(online), test)
+    est = [OutputEstimate(v, m, f, math.nan) for v, m, f in zip(run["ay"], run["ay_mode"], run["ay_flags"])]
     assert all(e.mode == "virtual-sensor" and e.valid for e in est[lag:])
-    assert online.counters_["updates"] > updates  # the measured outputs' networks went on learning
+    assert counters["ay"]["updates"] > updates  # the measured outputs' networks went on learning
     y = test["ay"].to_numpy()
     rmse = lambda v: float(np.sqrt(np.mean((np.asarray(v)[lag:] - y[lag:]) ** 2)))  # noqa: E731
     assert rmse([e.value for e in est]) <= 0.75 * rmse(frozen)
