@@ -16,7 +16,10 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
    inputs are excited (:class:`~online_lmn.excitation.ExcitationMonitor`), by :func:`~online_lmn.rls.rls_step` on
    its leaves with validity >= ``activity_threshold`` (:class:`~online_lmn.leaves.LeafEstimators`, which hold
    every leaf's parameters and covariance); an update that would make a leaf's autoregressive part unstable is
-   projected back (:func:`~online_lmn.stability.project_posterior`), flagged ``PROJECTED`` and counted;
+   projected back (:func:`~online_lmn.stability.project_posterior`), flagged ``PROJECTED`` and counted. By
+   default a network learns on the history's regressors (equation error); with ``training="simulation"`` on its
+   parallel model's, its own-output lags its own earlier estimates (:class:`~online_lmn.parallel.ParallelModel`:
+   output error);
 4. (:meth:`TickEstimator.store <online_lmn.tick.TickEstimator.store>`) the measured outputs enter the history; a
    missing one is replaced by the network's own (saturated) estimate: a virtual sensor, exactly
    :meth:`VehicleIdentifier.predict(mode="virtual-sensor") <online_lmn.identifier.VehicleIdentifier.predict>` when
@@ -37,6 +40,7 @@ from .flags import WARMUP_FLAGS, Flags, OutputEstimate, mode_and_flags
 from .identifier import VehicleIdentifier
 from .leaves import LeafEstimators
 from .narx import LagBuffer
+from .parallel import ParallelModel, free_run_outputs
 from .params import Hyperparameters, Interval, Options
 from .persistence import OnlineStateFile
 from .regressors import signals_used
@@ -81,6 +85,16 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         this (default 1e-4: a standard deviation of 1 % of the training range).
     learn : bool
         False freezes the parameters (the networks only estimate: the offline model run tick by tick).
+    training : {"one-step", "simulation"} or dict
+        What each network's RLS fits (:mod:`online_lmn.parallel`), for all networks or per output (a mapping
+        output -> mode; an output it does not name: ``"one-step"``). ``"one-step"`` (default, equation error): the
+        one-step prediction, its own-output lags the measured ones. ``"simulation"`` (output error): its virtual
+        sensor, its own-output lags its own earlier estimates since the drive began, the other outputs measured;
+        the criterion of the offline training for free run, which equation error pulls back toward the one-step
+        fit. Estimates are computed the same way either way (one step ahead where the sensor works, the virtual
+        sensor where it is out); only what is learned differs, and so which of the two gets better. Measured
+        (README, "Online"): the yaw rate's virtual sensor 0.95x with ``{"yaw_rate": "simulation"}``, at 1.12x one
+        step ahead; ay's virtual sensor no better; vx's worse (1.48x), as its one-step estimate (1.57x).
 
     Examples
     --------
@@ -105,7 +119,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def __init__(self, identifier: VehicleIdentifier, *, forgetting: float = 0.995,
                  activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "local",
                  seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, min_excitation: float = 1e-4,
-                 learn: bool = True):
+                 learn: bool = True, training: str | dict = "one-step"):
         self.identifier = identifier
         self.forgetting = forgetting
         self.activity_threshold = activity_threshold
@@ -115,6 +129,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.extrapolation_margin = extrapolation_margin
         self.min_excitation = min_excitation
         self.learn = learn
+        self.training = training
         self.reset()
 
     # ------------------------------------------------------------------ hyperparameters and state
@@ -125,6 +140,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         if not hasattr(self.identifier, "networks_"):
             raise NotFittedError("OnlineIdentifier needs a fitted VehicleIdentifier: call fit(df) or load(path)")
         super()._validate_params()
+        free_run_outputs(self.training, list(self.identifier.networks_))
 
     def set_params(self, **params) -> "OnlineIdentifier":
         """Change hyperparameters; they act from the next tick. ``identifier`` and, after the first update,
@@ -143,6 +159,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             raise
         if "seed_ridge" in params:
             self.leaves_ = self._seeded_leaves()
+        if "training" in params or "learn" in params:  # a parallel run not advanced meanwhile begins again
+            self.parallel_ = self._parallel_model()
         return self
 
     def new_drive(self) -> None:
@@ -152,6 +170,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.lags_.clear()
         self.last_valid_ = np.zeros(len(self.signals))
         self.last_estimate_ = np.full(len(self.outputs), np.nan)
+        self.parallel_.reset()
 
     def reset(self) -> None:
         """Learned state back to the offline fit (parameters, covariances, history, counters)."""
@@ -167,10 +186,16 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.ticks_ = TickEstimator(ident.specs_, self.outputs, self.signals, self.lags_, self.stack_, self.bounds_,
                                     ident.kinematic_bands_, ident.corrections_)
         self.excitation_ = ExcitationMonitor(self.stack_.term_onehot[:, self.ticks_.input_terms])
+        self.parallel_ = self._parallel_model()
         self.leaves_ = self._seeded_leaves()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
         self.counters_ = dict.fromkeys(COUNTERS, 0)
         self.new_drive()
+
+    def _parallel_model(self) -> ParallelModel:
+        ident = self.identifier
+        return ParallelModel(ident.specs_, self.outputs, self.signals, self.stack_, self.max_lag,
+                             free_run_outputs(self.training, self.outputs))
 
     def _seeded_leaves(self) -> LeafEstimators:
         margins = stability_margins(getattr(self.identifier, "stability_margin", None), self.outputs)
@@ -208,9 +233,11 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
         rejected = projected = (False,) * n
-        if any(update):
-            rejected, projected = self._learn(tick, measured, update)
         self.validity_ = tick.phi.copy()  # (compiled, the tick's arrays are the stack's, reused next tick)
+        if self.learn and self.parallel_.learned:
+            rejected, projected = self._learn_parallel(tick, measured, update)
+        elif any(update):
+            rejected, projected = self._learn(tick.x, tick.phi, tick.f, tick.y_hat, measured, update)
         c["estimates"] += 1
         c["unexcited"] += excited.count(False)
         c["implausible"] += implausible.count(True)
@@ -225,11 +252,28 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.last_estimate_ = np.array([v if math.isfinite(v) else lv for v, lv in zip(values, last)])
         return result, state
 
-    def _learn(self, tick: Tick, measured: list, update: list) -> tuple[tuple, tuple]:
-        """RLS on the active leaves (validity >= ``activity_threshold``) of the networks in ``update``; returns
-        per network whether its update was rejected and whether a leaf was projected back to stability."""
-        prediction = tick.f if self.error == "local" else tick.y_hat[self.stack_.leaf_net]
-        done = self.leaves_.update(tick.x, measured, tick.phi, update, self.activity_threshold, self.forgetting,
+    def _learn_parallel(self, tick: Tick, measured: list, update: list) -> tuple[tuple, tuple]:
+        """The networks in ``update`` learn, those learned for free run on their parallel model's regressors (output
+        error; the others' regressors are the tick's, so they learn as by equation error, bit for bit), and the
+        parallel model runs on by one tick (:mod:`online_lmn.parallel`)."""
+        par, theta = self.parallel_, self.leaves_.theta_
+        if not par.started:
+            par.start(tick.values, self.ticks_.output_columns)
+        z = par.regressors(tick.z, tick.values)
+        phi, x, f, y_hat = self.stack_.forward(z, theta)  # (overwrites the tick's arrays when compiled)
+        estimates = self.ticks_.parallel(y_hat, tick, measured, par.estimates[:, 0], par.rows)
+        done = (False,) * len(update), (False,) * len(update)
+        if any(update):
+            done = self._learn(x, phi, f, y_hat, measured, update)
+        par.advance(estimates)
+        return done
+
+    def _learn(self, x, phi, f, y_hat, measured: list, update: list) -> tuple[tuple, tuple]:
+        """RLS on the active leaves (validity ``phi`` >= ``activity_threshold``) of the networks in ``update``, from
+        regressors ``x`` and the leaves' and networks' outputs ``f``, ``y_hat`` there; returns per network whether
+        its update was rejected and whether a leaf was projected back to stability."""
+        prediction = f if self.error == "local" else y_hat[self.stack_.leaf_net]
+        done = self.leaves_.update(x, measured, phi, update, self.activity_threshold, self.forgetting,
                                    self.trace_factor, prediction)
         c = self.counters_
         c["rejected_updates"] += done.n_rejected

@@ -146,8 +146,9 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
 
 # ---------------------------------------------------------------------------------------------- online state
 ONLINE_FORMAT = "online_lmn.OnlineIdentifier"
-ONLINE_VERSION = 2
-ONLINE_READS = (1, 2)
+ONLINE_VERSION = 3  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter
+ONLINE_READS = (1, 2, 3)  # files before version 3 learned by equation error and resume so (the default ``training``);
+# a reader of version 2 refuses version 3 by its number (it would not know ``training``)
 _LEAF_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")  # online.leaves_
 _TICK_ARRAYS = ("validity_", "last_valid_", "last_estimate_")  # the online learner's own
 _STATE_ARRAYS = _LEAF_ARRAYS + _TICK_ARRAYS
@@ -272,7 +273,7 @@ def online_state_to_dict(online) -> dict:
     lags, exc = online.lags_, online.excitation_
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
-                 counters=dict(online.counters_))
+                 counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates))
     return {"format": ONLINE_FORMAT, "version": ONLINE_VERSION, "params": params,
             "model_sha256": model_fingerprint(online.identifier), "state": state}
 
@@ -350,6 +351,8 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         obj.excitation_.var_ = arr("input_var", obj.excitation_.var_)
         obj.excitation_.seen_ = bool(st["input_seen"])
         obj.counters_ = dict(obj.counters_, **{k: int(v) for k, v in st["counters"].items()})
+        if d["version"] >= 3:
+            obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
     except ModelFileError:
         raise
     except (KeyError, TypeError, ValueError, LMNError) as err:

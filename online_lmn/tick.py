@@ -206,6 +206,23 @@ class TickEstimator:
             implausible.append(out)
         return values, implausible, state
 
+    def parallel(self, y_hat: np.ndarray, tick: Tick, measured: list, previous: np.ndarray, rows: list) -> list:
+        """The parallel model's estimates (:mod:`online_lmn.parallel`) of the networks ``rows`` from their outputs
+        ``y_hat`` (NaN for the others): each held inside its envelope and, where the tick measured its partner, its
+        kinematic band, as the virtual sensor's estimate is in :meth:`bounded` (uncorrected, as the virtual sensor's
+        state); a held network gives its ``previous`` parallel estimate."""
+        out = [math.nan] * len(self.bounds)
+        for k in rows:
+            lo, hi = self.bounds[k]
+            if tick.held[k]:
+                out[k] = float(previous[k])
+                continue
+            if self.bands[k] is not None:
+                lo, hi = self._banded(k, lo, hi, tick, measured)
+            v = float(y_hat[k])
+            out[k] = v if lo <= v <= hi else saturate(v, lo, hi)[0]
+        return out
+
     def _corrected(self, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
         """A network's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
         the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from the
