@@ -89,6 +89,39 @@ def test_evaluate_online_virtual_sensor_from_a_learned_state(files, capsys, tmp_
     assert not np.allclose(fresh["ay"].to_numpy()[2:], api["ay"].to_numpy()[2:])  # what was learned counts
 
 
+def test_evaluate_online_learning_for_free_run(files, capsys, tmp_path):
+    """``--learning simulation``: the learner fits each network's virtual sensor (output error), as
+    ``OnlineIdentifier(training="simulation")`` does, to the CSV's digits; it learns apart from the default."""
+    import numpy as np
+
+    from online_lmn import OnlineIdentifier, VehicleIdentifier
+    from online_lmn.studies import prequential
+    df = pd.read_csv(files / "drive.csv")
+    ident = VehicleIdentifier.load(files / "model.json")
+    preds = {}
+    for learning in ("simulation", "one-step"):
+        preds[learning] = tmp_path / f"{learning}.csv"
+        assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning",
+                     learning, "--json", "--predictions", str(preds[learning])]) == 0
+        capsys.readouterr()
+    api = prequential(OnlineIdentifier(ident, training="simulation"), df)
+    p, q = pd.read_csv(preds["simulation"]), pd.read_csv(preds["one-step"])
+    for o in ("vx", "ay", "yaw_rate"):
+        np.testing.assert_allclose(p[o].to_numpy()[2:], api[o].to_numpy()[2:], rtol=1e-9, atol=1e-12)
+    assert not np.allclose(p["yaw_rate"].to_numpy()[2:], q["yaw_rate"].to_numpy()[2:])
+    # per output: the yaw rate for free run, the others one step ahead
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning",
+                 "yaw_rate=simulation", "--predictions", str(preds["one-step"])]) == 0
+    api = prequential(OnlineIdentifier(ident, training={"yaw_rate": "simulation"}), df)
+    p = pd.read_csv(preds["one-step"])
+    for o in ("vx", "ay", "yaw_rate"):
+        np.testing.assert_allclose(p[o].to_numpy()[2:], api[o].to_numpy()[2:], rtol=1e-9, atol=1e-12)
+    capsys.readouterr()
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning",
+                 "yaw=simulation"]) == 2
+    assert "training: {'yaw': 'simulation'} is not output" in capsys.readouterr().err
+
+
 def test_evaluate_simulation_mode_text(files, capsys):
     capsys.readouterr()
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--mode", "simulation"]) == 0
@@ -227,6 +260,7 @@ def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):
 @pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),
                                             (["--state", "s.json"], "--state only applies with --online"),
                                             (["--forgetting", "0.99"], "--forgetting only applies"),
+                                            (["--learning", "simulation"], "--learning only applies"),
                                             (["--resume", "s.json"], "--resume only applies with --online"),
                                             (["--online", "--mode", "virtual-sensor", "--state", "s.json"],
                                              "runs one per output")])

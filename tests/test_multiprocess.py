@@ -95,10 +95,10 @@ def test_serve_saves_state_on_sigterm_and_resumes(tmp_path, model_and_data):
     online_lmn.write_drive_csv(second, tmp_path / "b.csv")
     state = tmp_path / "state.json"
     phases = []
-    for part, n in (("a", 300), ("b", 200)):
+    for part, n, extra in (("a", 300, ["--learning", "simulation"]), ("b", 200, [])):
         rec = tmp_path / f"est_{part}.csv"
         phases.append({"serve": ["serve", "--model", str(d / "model.json"), *_bus(), "--state", str(state),
-                                 "--record", str(rec), "--stats-json", str(tmp_path / f"stats_{part}.json")],
+                                 "--record", str(rec), "--stats-json", str(tmp_path / f"stats_{part}.json"), *extra],
                        "replay": [str(tmp_path / f"{part}.csv"), *_bus(), "--rate", "20", "-q"],
                        "record": str(rec), "expect_ticks": n})
     res = run_phases(tmp_path, phases)
@@ -108,10 +108,11 @@ def test_serve_saves_state_on_sigterm_and_resumes(tmp_path, model_and_data):
     assert json.loads((tmp_path / "stats_a.json").read_text())["identifier"]["ticks"] == 300
     resumed = online_lmn.OnlineIdentifier.load(state, online_lmn.VehicleIdentifier.load(d / "model.json"))
     assert resumed.counters_["ticks"] == 500  # the second run continued the first one's state
+    assert resumed.training == "simulation"  # learning for free run (--learning), kept in the state
     # and the resumed run equals one uninterrupted run over both parts (the drive's alive counters restart at
     # the second file, which the adapter accepts as a new first frame after the restart)
     est_b = pd.read_csv(tmp_path / "est_b.csv")
-    ref = online_lmn.OnlineIdentifier(ident)
+    ref = online_lmn.OnlineIdentifier(ident, training="simulation")
     q = quantised_drive(pd.concat([first, second], ignore_index=True), LMNCodec())
     ref_run = ref.run(q)
     for o in ("vx", "ay", "yaw_rate"):

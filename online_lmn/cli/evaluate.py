@@ -8,6 +8,7 @@ import sys
 
 def add_subparser(subparsers) -> None:
     from .fit import add_data_arguments
+    from .learning import add_learning_argument
     p = subparsers.add_parser("evaluate", help="score a model on a drive CSV",
                               description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
                                           "|estimate| and how many estimates were saturated to the plausibility "
@@ -25,6 +26,7 @@ def add_subparser(subparsers) -> None:
                    help="run the online identifier prequentially (estimate, then learn, tick by tick); with "
                         "--mode virtual-sensor once per output, that output's sensor out after the first rows")
     p.add_argument("--forgetting", type=float, default=None, help="with --online: forgetting factor (default 0.995)")
+    add_learning_argument(p, " (with --online)")
     p.add_argument("--state", metavar="STATE.json", help="with --online: save the final online state here")
     p.add_argument("--resume", metavar="STATE.json",
                    help="with --online: start from this saved state (what the learner learned on earlier drives; "
@@ -76,7 +78,8 @@ def _check(args, model):
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
         return "online" if args.mode in (None, "one-step") else "online virtual-sensor"
     else:
-        for flag, value in (("--state", args.state), ("--forgetting", args.forgetting), ("--resume", args.resume)):
+        for flag, value in (("--state", args.state), ("--forgetting", args.forgetting), ("--resume", args.resume),
+                            ("--learning", args.learning)):
             if value is not None:
                 raise ConfigurationError(f"{flag} only applies with --online")
     mode = args.mode or ("virtual-sensor" if single_track else "one-step")
@@ -117,6 +120,8 @@ def run(args) -> int:
             online = _learner(model, args.resume)
             if args.forgetting is not None:
                 online.set_params(forgetting=args.forgetting)
+            if args.learning is not None:
+                online.set_params(training=args.learning)
             return online
         if mode == "online":
             online = learner()

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from .canopts import add_bus_arguments, add_map_arguments, load_map_and_dbc, open_bus
+from .learning import add_learning_argument
 
 
 def add_subparser(subparsers) -> None:
@@ -28,6 +29,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--forgetting", type=float, default=None,
                    help="forgetting factor lambda (default 0.995; given with a resumed --state, it replaces the "
                         "state's from the first tick)")
+    add_learning_argument(p, "; given with a resumed --state, it replaces the state's from the first tick")
     p.add_argument("--max-ticks", type=int, default=None, help="exit after this many ticks")
     p.add_argument("--warn-after", type=float, default=5.0, metavar="SECONDS",
                    help="warn when no frame has arrived after this long, or none of the frames decodes (default 5)")
@@ -66,9 +68,12 @@ def run(args) -> int:
             raise ModelFileError(f"{err} (--model {args.model})") from err
         if args.forgetting is not None:
             online.set_params(forgetting=args.forgetting)
+        if args.learning is not None:
+            online.set_params(training=args.learning)
         resumed = True
     else:
-        online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting)
+        online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting,
+                                  training=args.learning or "one-step")
         resumed = False
     bus = open_bus(args)
     service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)
