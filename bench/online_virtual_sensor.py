@@ -14,13 +14,16 @@ Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.p
 - ``online``: the same fit seeds an :class:`~online_lmn.OnlineIdentifier` (its defaults), which runs over B with
   every sensor working, learning as it would in the car; then, from that state (saved and loaded as a user would,
   bit for bit), over C with one output blanked after the same rows, the other outputs' networks still learning;
+- ``online for free run``: the same with ``OnlineIdentifier(training=...)`` from ``--learning`` (default
+  ``simulation``, every network; ``yaw_rate=simulation`` the yaw rate's alone), which learns those networks on
+  their virtual sensor's regressors (output error, :mod:`online_lmn.parallel`) instead of the measured lags;
 - ``frozen A+B``: fitted on A and B, frozen (the LMN of ``bench/virtual_sensor.py``): what refitting offline on
   the new driving would give.
 
 A ``drift`` drive's road turns wet half-way, inside B: the frozen model of A has never seen the wet road. Printed:
 per vehicle, scenario and output the geometric mean of ``online / frozen A`` and ``online / frozen A+B`` over the
-seeds, how many drive-outputs each way by more than 10 %, and the real logs row by row. Nothing here was tuned: it
-measures the package's online learner as it ships.
+seeds, how many drive-outputs each way by more than 10 %, the same of ``online for free run / online``, and the real
+logs row by row. Nothing here was tuned: it measures the package's online learner as it ships, both ways.
 
 The learner must meet new rows: run over the rows its model was fitted on (A and B, with the model fitted on A and
 B), it fits them again one step ahead, and on seeds 1020-1029 the yaw rate's virtual sensor was 6.5 % worse than
@@ -50,11 +53,12 @@ import virtual_sensor as vsb  # noqa: E402
 
 import online_lmn  # noqa: E402
 from online_lmn import OnlineIdentifier  # noqa: E402
+from online_lmn.cli.learning import learning_mode  # noqa: E402
 from online_lmn.simulator import VEHICLES  # noqa: E402
 from online_lmn.studies import online_virtual_sensor, prequential, split_train_test  # noqa: E402
 
 LATERAL = ("ay", "yaw_rate")
-METHODS = ("frozen A", "online", "frozen A+B")
+METHODS = ("frozen A", "online", "online for free run", "frozen A+B")
 
 
 def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict]:
@@ -77,7 +81,8 @@ def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:
     return float(np.sqrt(np.mean(e * e))), float(np.nanmax(np.abs(est[lag:])))
 
 
-def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: float) -> list[dict]:
+def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: float,
+             learning="simulation") -> list[dict]:
     train, test = split_train_test(df)
     a = int(round(fit_share * len(df)))
     if not 0 < a < len(train):
@@ -91,6 +96,8 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
     t1 = time.perf_counter()
     online, counters = online_virtual_sensors(seed, part_b, test)
     t2 = time.perf_counter()
+    free_run, _ = online_virtual_sensors(seed, part_b, test, training=learning)
+    t2b = time.perf_counter()
     refit = make().fit(train)
     frozen_ab = refit.predict(test, "virtual-sensor")
     t3 = time.perf_counter()
@@ -98,7 +105,8 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
     for o in LATERAL:
         y = test[o].to_numpy(float)
         for method, est, secs in (("frozen A", frozen_a[o].to_numpy(float), t1 - t0), ("online", online[o], t2 - t1),
-                                  ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2)):
+                                  ("online for free run", free_run[o], t2b - t2),
+                                  ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2b)):
             rmse, max_abs = _scores(y, est, lag)
             rows.append({"drive": name, **meta, "output": o, "method": method, "vs_rmse": rmse, "max_abs": max_abs,
                          "seconds": secs, "updates_over_B": counters["updates"], "ticks_over_B": counters["ticks"],
@@ -107,16 +115,16 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
 
 
 def _simulated(job):
-    vehicle, scenario, seed, n, fit_share = job
+    vehicle, scenario, seed, n, fit_share, learning = job
     df = vsb.simulated_drive(vehicle, scenario, seed, n)
     meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
-    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, meta, fit_share)
+    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, meta, fit_share, learning)
 
 
-def _real(item, fit_share):
+def _real(item, fit_share, learning):
     name, df, drive = item
     return evaluate(name, df, drive, {"vehicle": name.split("/")[1], "scenario": "real", "seed": -1, "real": True},
-                    fit_share)
+                    fit_share, learning)
 
 
 def ratios(res: pd.DataFrame) -> pd.DataFrame:
@@ -126,6 +134,9 @@ def ratios(res: pd.DataFrame) -> pd.DataFrame:
     wide["online / frozen A"] = wide["online"] / wide["frozen A"]
     wide["online / frozen A+B"] = wide["online"] / wide["frozen A+B"]
     wide["frozen A / frozen A+B"] = wide["frozen A"] / wide["frozen A+B"]
+    wide["free run / online"] = wide["online for free run"] / wide["online"]
+    wide["free run / frozen A"] = wide["online for free run"] / wide["frozen A"]
+    wide["free run / frozen A+B"] = wide["online for free run"] / wide["frozen A+B"]
     return wide
 
 
@@ -136,13 +147,15 @@ def print_tables(res: pd.DataFrame) -> None:
     def gmean(x):
         return float(np.exp(np.mean(np.log(x))))
 
-    cols = ["online / frozen A", "online / frozen A+B"]
+    cols = ["online / frozen A", "online / frozen A+B", "free run / online"]
     sim = wide[~wide["real"]]
     if len(sim):
         g = sim.groupby(["vehicle", "scenario", "output"])
         table = pd.DataFrame({"drives": g.size(), **{f"{c} (gmean)": g[c].agg(gmean) for c in cols},
                               "better than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r < 0.9).sum())),
-                              "worse than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r > 1.1).sum()))})
+                              "worse than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r > 1.1).sum())),
+                              "free run better / worse by > 10 %": g[cols[2]].agg(
+                                  lambda r: f"{int((r < 0.9).sum())} / {int((r > 1.1).sum())}")})
         print("\nSimulated drives: the virtual sensors over C, online learner against the frozen models")
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
         for o in LATERAL:
@@ -151,9 +164,16 @@ def print_tables(res: pd.DataFrame) -> None:
             print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}, online / frozen A+B {gmean(s[cols[1]]):.3f} in "
                   f"the geometric mean over {len(s)} drives; against frozen A {int((s[cols[0]] < 0.9).sum())} better "
                   f"and {int((s[cols[0]] > 1.1).sum())} worse by more than 10 % (worst {worst[cols[0]]:.3f}, "
-                  f"{worst['drive']})")
+                  f"{worst['drive']}); learning for free run / online {gmean(s[cols[2]]):.3f}, "
+                  f"{int((s[cols[2]] < 0.9).sum())} better and {int((s[cols[2]] > 1.1).sum())} worse by more than 10 %")
         print(f"all: online / frozen A {gmean(sim[cols[0]]):.3f}, online / frozen A+B {gmean(sim[cols[1]]):.3f}, "
               f"frozen A / frozen A+B {gmean(sim['frozen A / frozen A+B']):.3f}")
+        for o in LATERAL:
+            s = sim[sim["output"] == o]
+            print(f"{o}, learning for free run: / frozen A {gmean(s['free run / frozen A']):.3f} "
+                  f"({int((s['free run / frozen A'] < 0.9).sum())} better, "
+                  f"{int((s['free run / frozen A'] > 1.1).sum())} worse by more than 10 %), "
+                  f"/ frozen A+B {gmean(s['free run / frozen A+B']):.3f}")
     real = wide[wide["real"]]
     if len(real):
         print("\nReal logs")
@@ -167,20 +187,24 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", default=",".join(VEHICLES), help="comma-separated (default: all)")
     ap.add_argument("--samples", type=int, default=2500, help="rows per simulated drive (default 2500)")
     ap.add_argument("--fit-share", type=float, default=0.4, help="share of the rows in A (default 0.4)")
+    ap.add_argument("--learning", type=learning_mode, default="simulation", metavar="MODE",
+                    help="the training of 'online for free run': simulation (default, every network) or "
+                         "OUTPUT=MODE[,...], e.g. yaw_rate=simulation")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
     ap.add_argument("--no-real", action="store_true", help="skip the real logs")
     ap.add_argument("--real", type=Path, default=vsb.REAL, help=f"folder of the real logs (default {vsb.REAL})")
     ap.add_argument("--out", type=Path, help="write every row (drive x output x method) to this CSV")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    jobs = [(v, s, seed, args.samples, args.fit_share) for v in args.vehicles.split(",")
+    jobs = [(v, s, seed, args.samples, args.fit_share, args.learning) for v in args.vehicles.split(",")
             for s in args.scenarios.split(",") for seed in vsb._seeds(args.seeds)]
     reals = [] if args.no_real else vsb.real_drives(args.real)
     if not args.no_real and not reals:
         print(f"note: no real logs under {args.real}; simulated drives only")
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = [r for rs in pool.map(_simulated, jobs) for r in rs]
-        rows += [r for rs in pool.map(_real, reals, [args.fit_share] * len(reals)) for r in rs]
+        rows += [r for rs in pool.map(_real, reals, [args.fit_share] * len(reals), [args.learning] * len(reals))
+                 for r in rs]
     res = pd.DataFrame(rows)
     if args.out:
         res.to_csv(args.out, index=False)

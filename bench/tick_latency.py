@@ -8,11 +8,12 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    the numpy code alone (``ONLINE_LMN_COMPILED=0``), and a straightforward implementation: the same networks'
    validities per network, and a per-leaf loop over filterpy ``KalmanFilter`` objects used as RLS (x = theta,
    F = I, Q = 0, H = x', R = lambda_i / Phi_i, alpha = 1 / sqrt(lambda_i); update then predict), which is what
-   the online identifier computes. The three take turns pass by pass over the test rows (each keeps its own
-   state), so that all see the same machine: this one's speed drifts by up to 2x within minutes, which the
-   printed probe (10^6 Python additions, timed before each preset) shows.
-   Then a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay measured), with the
-   correction of :mod:`online_lmn.observer` and without it, taking turns the same way.
+   the online identifier computes by equation error (``training="one-step"``). The three take turns pass by pass
+   over the test rows (each keeps its own state), so that all see the same machine: this one's speed drifts by up
+   to 2x within minutes, which the printed probe (10^6 Python additions, timed before each preset) shows.
+   Then the tick that learns for free run (``training="simulation"``, output error: :mod:`online_lmn.parallel`)
+   against equation error, and a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay
+   measured), with the correction of :mod:`online_lmn.observer` and without it, taking turns the same way.
 2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
 """
 
@@ -119,12 +120,13 @@ def time_steps(steps, rows, repeat):
     return ts * 1e6
 
 
-def learner(ident, compiled):
-    """An always-learning OnlineIdentifier (the worst case per tick), with or without the compiled kernels."""
+def learner(ident, compiled, training="one-step"):
+    """An always-learning OnlineIdentifier (the worst case per tick), with or without the compiled kernels; by
+    equation error unless told (``training``), which is what the filterpy loop computes."""
     old = os.environ.get("ONLINE_LMN_COMPILED")
     os.environ["ONLINE_LMN_COMPILED"] = "1" if compiled else "0"
     try:
-        return OnlineIdentifier(ident, min_excitation=0.0)
+        return OnlineIdentifier(ident, min_excitation=0.0, training=training)
     finally:
         if old is None:
             del os.environ["ONLINE_LMN_COMPILED"]
@@ -184,6 +186,16 @@ def main(argv=None):
           "target: <= 100 us median")
 
     ident = online_lmn.VehicleIdentifier("extended").fit(train)
+    print("\n   learning for free run (training='simulation', output error: online_lmn.parallel) against equation "
+          "error (the default), extended preset, every sensor working")
+    makers = [partial(learner, ident, compiled, "simulation"), partial(learner, ident, compiled, "one-step")]
+    probe = probe_ms()
+    ts = time_steps([make().step for make in makers], rows, args.repeat)
+    med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
+    print(f"   {'compiled' if compiled else 'numpy'}: output error median {med[0]:.1f} us (p99 {p99[0]:.1f}), "
+          f"equation error {med[1]:.1f} us (p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | "
+          f"{probe:.0f} ms")
+
     print("\n   a virtual-sensor tick (extended preset, the yaw-rate sensor out, ay measured): the correction by the "
           "ay network's residual (online_lmn.observer) against none")
     blank = [dict(r, yaw_rate=math.nan) for r in rows]
@@ -195,8 +207,8 @@ def main(argv=None):
     print(f"   {'compiled' if compiled else 'numpy'}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected "
           f"{med[1]:.1f} us (p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | {probe:.0f} ms")
 
-    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning)")
-    online = learner(ident, compiled)
+    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning for free run)")
+    online = learner(ident, compiled, "simulation")
     t0 = time.perf_counter()
     marks = []
     for k in range(args.ticks):
