@@ -1,8 +1,8 @@
 """The parallel model the online learner learns on when it trains for free run (output error).
 
-Two regressor vectors can drive a network's recursive least squares (Nelles, *Nonlinear System Identification*,
-Springer 2001, sec. 17.2: series-parallel and parallel models; Ljung, *System Identification*, 2nd ed., sec. 11.3 and
-Landau, *Adaptive Control*, ch. 5: the pseudo-linear regression of the output-error model):
+Two regressor vectors can drive a network's recursive least squares (the series-parallel and the parallel model of
+Nelles, *Nonlinear System Identification*, Springer 2001; in Ljung's *System Identification* and Landau's output-error
+adaptation, the recursive pseudo-linear regression of the output-error model):
 
 - **equation error** (series-parallel, ``training="one-step"``): the network's own-output lags are the
   measurements; RLS then fits the one-step prediction, the HBT's own criterion (eq. 4);
@@ -18,7 +18,8 @@ tick's regressors (``z``, all networks'), the regressors each network's parallel
 of :func:`online_lmn.narx.term_value`, factor by factor), the other terms as they are. A term that reads another
 output reads its history, measured where the learner learns at all. The parallel estimates are held inside the
 envelope and, where the tick measured the output's partner, the kinematic band, exactly as the virtual sensor's
-(:meth:`online_lmn.tick.TickEstimator.bounded`): frozen, they are that virtual sensor's estimates (tested).
+(:meth:`online_lmn.tick.TickEstimator.parallel`, as :meth:`~online_lmn.tick.TickEstimator.bounded` holds the virtual
+sensor): frozen, they are that virtual sensor's estimates (tested).
 
 O(1) state (``n_outputs x max_lag`` values); nothing here does I/O.
 """
