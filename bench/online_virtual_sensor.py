@@ -1,7 +1,7 @@
 """Does learning online help the virtual sensors? The LMN seeded offline, then learning on new driving, against the
 same model frozen and against a model refitted offline on all of it, on drives nobody tuned on.
 
-Run: ``python bench/online_virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out online_vs.csv]`` (about 9 minutes
+Run: ``python bench/online_virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out online_vs.csv]`` (about 10 minutes
 on this 2-core machine with the defaults, 2026-12-24; ``--seeds 0-2`` for a quick look). Needs ``../shared/real``
 beside the repository for the real logs (skipped with a note otherwise).
 
@@ -20,10 +20,12 @@ Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.p
 - ``frozen A+B``: fitted on A and B, frozen (the LMN of ``bench/virtual_sensor.py``): what refitting offline on
   the new driving would give.
 
-A ``drift`` drive's road turns wet half-way, inside B: the frozen model of A has never seen the wet road. Printed:
-per vehicle, scenario and output the geometric mean of ``online / frozen A`` and ``online / frozen A+B`` over the
-seeds, how many drive-outputs each way by more than 10 %, the same of ``online for free run / online``, and the real
-logs row by row. Nothing here was tuned: it measures the package's online learner as it ships, both ways.
+A ``drift`` drive's road turns wet half-way, inside B: the frozen model of A has never seen the wet road. Printed: per
+vehicle, scenario and output the geometric mean of ``online / frozen A`` and ``online / frozen A+B`` over the seeds, how
+many drive-outputs each way by more than 10 %, the same of ``online for free run / online``, and the real logs row by
+row; then every method's one-step RMSE over C (every sensor working, the learners from their state after B), since
+learning for free run trades one for the other. Nothing here was tuned: it measures the package's online learner as it
+ships, both ways.
 
 The learner must meet new rows: run over the rows its model was fitted on (A and B, with the model fitted on A and
 B), it fits them again one step ahead, and on seeds 1020-1029 the yaw rate's virtual sensor was 6.5 % worse than
@@ -58,14 +60,16 @@ from online_lmn.simulator import VEHICLES  # noqa: E402
 from online_lmn.studies import online_virtual_sensor, prequential, split_train_test  # noqa: E402
 
 LATERAL = ("ay", "yaw_rate")
+OUTPUTS = ("vx", "ay", "yaw_rate")
 METHODS = ("frozen A", "online", "online for free run", "frozen A+B")
 
 
-def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict]:
+def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict, dict]:
     """An :class:`OnlineIdentifier` seeded from ``ident`` runs over ``new`` (every sensor working, learning), then
     from that state (saved and loaded) over ``test``, which follows ``new`` on the same drive, once per output
     (:func:`online_lmn.studies.online_virtual_sensor`): output -> its estimates over ``test`` (NaN over the initial
-    conditions), and the learner's counters after ``new``."""
+    conditions); output -> its one-step estimates over ``test`` from the same state with every sensor working
+    (:func:`online_lmn.studies.prequential`); and the learner's counters after ``new``."""
     online = OnlineIdentifier(ident, **online_kw)
     prequential(online, new)
     counters = dict(online.counters_)
@@ -73,7 +77,9 @@ def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **onlin
         state = Path(tmp) / "state.json"
         online.save(state)
         pred, _ = online_virtual_sensor(lambda: OnlineIdentifier.load(state, ident), test)
-    return {o: pred[o].to_numpy(float) for o in ident.outputs}, counters
+        one_step = prequential(OnlineIdentifier.load(state, ident), test)
+    outputs = ident.outputs
+    return {o: pred[o].to_numpy(float) for o in outputs}, {o: one_step[o].to_numpy(float) for o in outputs}, counters
 
 
 def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:
@@ -94,21 +100,25 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
     lag = seed.max_lag_
     frozen_a = seed.predict(test, "virtual-sensor")
     t1 = time.perf_counter()
-    online, counters = online_virtual_sensors(seed, part_b, test)
+    online, online_1s, counters = online_virtual_sensors(seed, part_b, test)
     t2 = time.perf_counter()
-    free_run, _ = online_virtual_sensors(seed, part_b, test, training=learning)
+    free_run, free_run_1s, _ = online_virtual_sensors(seed, part_b, test, training=learning)
     t2b = time.perf_counter()
     refit = make().fit(train)
     frozen_ab = refit.predict(test, "virtual-sensor")
     t3 = time.perf_counter()
+    one_step = {"frozen A": seed.predict(test, "one-step"), "online": online_1s, "online for free run": free_run_1s,
+                "frozen A+B": refit.predict(test, "one-step")}
     rows = []
-    for o in LATERAL:
+    for o in OUTPUTS:
         y = test[o].to_numpy(float)
         for method, est, secs in (("frozen A", frozen_a[o].to_numpy(float), t1 - t0), ("online", online[o], t2 - t1),
                                   ("online for free run", free_run[o], t2b - t2),
                                   ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2b)):
             rmse, max_abs = _scores(y, est, lag)
+            rmse_1s, _ = _scores(y, np.asarray(one_step[method][o], float), lag)
             rows.append({"drive": name, **meta, "output": o, "method": method, "vs_rmse": rmse, "max_abs": max_abs,
+                         "one_step_rmse": rmse_1s,
                          "seconds": secs, "updates_over_B": counters["updates"], "ticks_over_B": counters["ticks"],
                          "projected_over_B": counters["projected_updates"]})
     return rows
@@ -127,10 +137,11 @@ def _real(item, fit_share, learning):
                     fit_share, learning)
 
 
-def ratios(res: pd.DataFrame) -> pd.DataFrame:
-    """One row per drive-output: the three RMSEs and the online learner's ratios to both frozen models."""
+def ratios(res: pd.DataFrame, values: str = "vs_rmse") -> pd.DataFrame:
+    """One row per drive-output: the methods' RMSEs (``values``: of the virtual sensors, or ``one_step_rmse``) and
+    the online learners' ratios to both frozen models and to each other."""
     keys = ["drive", "vehicle", "scenario", "real", "output"]
-    wide = res.pivot_table(index=keys, columns="method", values="vs_rmse").reset_index()
+    wide = res.pivot_table(index=keys, columns="method", values=values).reset_index()
     wide["online / frozen A"] = wide["online"] / wide["frozen A"]
     wide["online / frozen A+B"] = wide["online"] / wide["frozen A+B"]
     wide["frozen A / frozen A+B"] = wide["frozen A"] / wide["frozen A+B"]
@@ -158,7 +169,7 @@ def print_tables(res: pd.DataFrame) -> None:
                                   lambda r: f"{int((r < 0.9).sum())} / {int((r > 1.1).sum())}")})
         print("\nSimulated drives: the virtual sensors over C, online learner against the frozen models")
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
-        for o in LATERAL:
+        for o in OUTPUTS:
             s = sim[sim["output"] == o]
             worst = s.loc[s[cols[0]].idxmax()]
             print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}, online / frozen A+B {gmean(s[cols[1]]):.3f} in "
@@ -166,17 +177,26 @@ def print_tables(res: pd.DataFrame) -> None:
                   f"and {int((s[cols[0]] > 1.1).sum())} worse by more than 10 % (worst {worst[cols[0]]:.3f}, "
                   f"{worst['drive']}); learning for free run / online {gmean(s[cols[2]]):.3f}, "
                   f"{int((s[cols[2]] < 0.9).sum())} better and {int((s[cols[2]] > 1.1).sum())} worse by more than 10 %")
-        print(f"all: online / frozen A {gmean(sim[cols[0]]):.3f}, online / frozen A+B {gmean(sim[cols[1]]):.3f}, "
-              f"frozen A / frozen A+B {gmean(sim['frozen A / frozen A+B']):.3f}")
-        for o in LATERAL:
+        lat = sim[sim["output"].isin(LATERAL)]
+        print(f"ay and yaw rate: online / frozen A {gmean(lat[cols[0]]):.3f}, online / frozen A+B "
+              f"{gmean(lat[cols[1]]):.3f}, frozen A / frozen A+B {gmean(lat['frozen A / frozen A+B']):.3f}")
+        for o in OUTPUTS:
             s = sim[sim["output"] == o]
             print(f"{o}, learning for free run: / frozen A {gmean(s['free run / frozen A']):.3f} "
                   f"({int((s['free run / frozen A'] < 0.9).sum())} better, "
                   f"{int((s['free run / frozen A'] > 1.1).sum())} worse by more than 10 %), "
                   f"/ frozen A+B {gmean(s['free run / frozen A+B']):.3f}")
+        one = ratios(res, "one_step_rmse")
+        one = one[~one["real"]]
+        print("\nOne step ahead over C (every sensor working; the learners from their state after B, learning on):")
+        for o in OUTPUTS:
+            s = one[one["output"] == o]
+            print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}; learning for free run / online "
+                  f"{gmean(s[cols[2]]):.3f} (up to {s[cols[2]].max():.3f}), / frozen A "
+                  f"{gmean(s['free run / frozen A']):.3f}")
     real = wide[wide["real"]]
     if len(real):
-        print("\nReal logs")
+        print("\nReal logs (virtual sensors)")
         print(real[["drive", "output", *METHODS, *cols]].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
 

@@ -92,9 +92,10 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         sensor, its own-output lags its own earlier estimates since the drive began, the other outputs measured;
         the criterion of the offline training for free run, which equation error pulls back toward the one-step
         fit. Estimates are computed the same way either way (one step ahead where the sensor works, the virtual
-        sensor where it is out); only what is learned differs, and so which of the two gets better. Measured
-        (README, "Online"): the yaw rate's virtual sensor 0.95x with ``{"yaw_rate": "simulation"}``, at 1.12x one
-        step ahead; ay's virtual sensor no better; vx's worse (1.48x), as its one-step estimate (1.57x).
+        sensor where it is out); only what is learned differs, and so which of the two gets better. Measured on
+        drives nobody tuned on (README, "Online"): the yaw rate's virtual sensor 0.95x with ``{"yaw_rate":
+        "simulation"}``, at 1.09x one step ahead; ay's virtual sensor no better; vx's worse (1.87x), as its one-step
+        estimate (1.94x).
 
     Examples
     --------
