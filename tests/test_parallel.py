@@ -49,7 +49,7 @@ def test_output_error_learning_keeps_what_the_free_run_training_bought():
     """On a drive where learning by equation error makes the yaw rate's virtual sensor worse than the frozen model
     (the rear-wheel-drive car's road turning wet; the online learner's worst case in ``bench/online_virtual_sensor.py``
     before it trained for free run), output-error learning keeps it at the frozen model's level: 0.0048 rad/s frozen,
-    0.0112 by equation error, 0.0049 by output error, measured on this drive (a development seed)."""
+    0.0130 by equation error, 0.0049 by output error, measured on this drive (a development seed)."""
     df = online_lmn.simulate(2500, seed=1047, scenario="drift", params="rwd")
     a, b = 1000, 1750
     ident = online_lmn.VehicleIdentifier("extended", drive="rwd").fit(df.iloc[:a])
