@@ -94,8 +94,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         fit. Estimates are computed the same way either way (one step ahead where the sensor works, the virtual
         sensor where it is out); only what is learned differs, and so which of the two gets better. Measured on
         drives nobody tuned on (README, "Online"): the yaw rate's virtual sensor 0.95x with ``{"yaw_rate":
-        "simulation"}``, at 1.09x one step ahead; ay's virtual sensor no better; vx's worse (1.87x), as its one-step
-        estimate (1.94x).
+        "simulation"}``, at 1.09x one step ahead; ay's virtual sensor, learned so, no better; vx's worse (1.87x),
+        as its one-step estimate (1.94x).
 
     Examples
     --------

@@ -88,12 +88,14 @@ def _check(args, model):
     return mode
 
 
-def _learner(model, resume):
-    """A fresh online learner on ``model``, or the one saved in ``resume``, at the start of a new drive."""
+def _learner(model, resume, params: dict):
+    """A fresh online learner on ``model`` with hyperparameters ``params``, or the one saved in ``resume`` with them
+    replacing the state's, at the start of a new drive."""
     from ..online import OnlineIdentifier
     if resume is None:
-        return OnlineIdentifier(model)
+        return OnlineIdentifier(model, **params)
     online = OnlineIdentifier.load(resume, model)
+    online.set_params(**params)
     online.new_drive()
     return online
 
@@ -116,13 +118,10 @@ def run(args) -> int:
         from .progress import Progress
         df = read_drive_csv(args.data, allow_missing_outputs=True, **rows)
 
+        given = {"forgetting": args.forgetting, "training": args.learning}
+
         def learner():
-            online = _learner(model, args.resume)
-            if args.forgetting is not None:
-                online.set_params(forgetting=args.forgetting)
-            if args.learning is not None:
-                online.set_params(training=args.learning)
-            return online
+            return _learner(model, args.resume, {k: v for k, v in given.items() if v is not None})
         if mode == "online":
             online = learner()
             with Progress(len(df), "online") as bar:

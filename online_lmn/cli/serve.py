@@ -73,7 +73,7 @@ def run(args) -> int:
         resumed = True
     else:
         online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting,
-                                  training=args.learning or "one-step")
+                                  **({} if args.learning is None else {"training": args.learning}))
         resumed = False
     bus = open_bus(args)
     service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)
