@@ -58,13 +58,17 @@ class LeafEstimators:
         Last forgetting factor applied, last error used, number of updates.
     """
 
+    ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")
+    """The per-leaf state (what an online state file keeps)."""
+
     def __init__(self, stack, theta: np.ndarray, p: np.ndarray, noise_var: np.ndarray, rho_max: np.ndarray):
         self.stack = stack
         self.theta_ = theta
         self.P_ = p
         self.seed_trace_ = np.einsum("mii->m", p)
         self._bound = (None, None, None)
-        self.r = np.asarray(noise_var, dtype=float)[stack.leaf_net]  # measurement-noise variance per leaf
+        self.noise_var = np.asarray(noise_var, dtype=float)  # per network
+        self.r = self.noise_var[stack.leaf_net]  # measurement-noise variance per leaf
         self.rho_max = np.asarray(rho_max, dtype=float)  # spectral-radius bound per leaf
         self.rho_max_list = self.rho_max.tolist()
         self.compiled = stack.compiled and stack.order <= kernels.MAX_ORDER  # online_lmn.kernels
@@ -162,6 +166,20 @@ class LeafEstimators:
             elif s == 2:
                 projected[k] = True
         return LeafUpdate(tuple(rejected), tuple(projected), n_updated, status.count(3), status.count(2))
+
+    def copy(self) -> "LeafEstimators":
+        """An independent copy of the state (the same stack and bounds)."""
+        out = LeafEstimators(self.stack, self.theta_.copy(), self.P_.copy(), self.noise_var, self.rho_max)
+        for name in self.ARRAYS[2:]:
+            setattr(out, name, getattr(self, name).copy())
+        return out
+
+    def take(self, other: "LeafEstimators", k: int) -> None:
+        """Network k's leaves take ``other``'s state (parameters, covariances, and what the updates recorded)."""
+        sl = self.stack.leaf_slices[k]
+        for name in self.ARRAYS:
+            getattr(self, name)[sl] = getattr(other, name)[sl]
+        self._bound = (None, None, None)  # (the trace bound follows the seed's trace)
 
     def trace_bound(self, trace_factor: float) -> np.ndarray:
         """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""

@@ -19,7 +19,8 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
    projected back (:func:`~online_lmn.stability.project_posterior`), flagged ``PROJECTED`` and counted. By
    default a network learns on the history's regressors (equation error); with ``training="simulation"`` on its
    parallel model's, its own-output lags its own earlier estimates (:class:`~online_lmn.parallel.ParallelModel`:
-   output error);
+   output error); with ``training="both"`` it keeps a parameter set learned each way, and estimates one step ahead
+   with the first, as a virtual sensor with the second;
 4. (:meth:`TickEstimator.store <online_lmn.tick.TickEstimator.store>`) the measured outputs enter the history; a
    missing one is replaced by the network's own (saturated) estimate: a virtual sensor, exactly
    :meth:`VehicleIdentifier.predict(mode="virtual-sensor") <online_lmn.identifier.VehicleIdentifier.predict>` when
@@ -40,7 +41,7 @@ from .flags import WARMUP_FLAGS, Flags, OutputEstimate, mode_and_flags
 from .identifier import VehicleIdentifier
 from .leaves import LeafEstimators
 from .narx import LagBuffer
-from .parallel import ParallelModel, free_run_outputs
+from .parallel import ParallelModel, free_run_outputs, learning_modes
 from .params import Hyperparameters, Interval, Options
 from .persistence import OnlineStateFile
 from .regressors import signals_used
@@ -85,17 +86,25 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         this (default 1e-4: a standard deviation of 1 % of the training range).
     learn : bool
         False freezes the parameters (the networks only estimate: the offline model run tick by tick).
-    training : {"one-step", "simulation"} or dict
+    training : {"auto", "one-step", "simulation", "both"} or dict
         What each network's RLS fits (:mod:`online_lmn.parallel`), for all networks or per output (a mapping
-        output -> mode; an output it does not name: ``"one-step"``). ``"one-step"`` (default, equation error): the
-        one-step prediction, its own-output lags the measured ones. ``"simulation"`` (output error): its virtual
-        sensor, its own-output lags its own earlier estimates since the drive began, the other outputs measured;
-        the criterion of the offline training for free run, which equation error pulls back toward the one-step
-        fit. Estimates are computed the same way either way (one step ahead where the sensor works, the virtual
-        sensor where it is out); only what is learned differs, and so which of the two gets better. Measured on
-        drives nobody tuned on (README, "Online"): the yaw rate's virtual sensor 0.95x with ``{"yaw_rate":
-        "simulation"}``, at 1.09x one step ahead; ay's virtual sensor, learned so, no better; vx's worse (1.87x),
-        as its one-step estimate (1.94x).
+        output -> mode; an output it does not name: ``"one-step"``).
+
+        - ``"one-step"`` (equation error): the one-step prediction, its own-output lags the measured ones;
+        - ``"simulation"`` (output error): its virtual sensor, its own-output lags its own earlier estimates since
+          the drive began, the other outputs measured: the criterion of the offline training for free run, which
+          equation error pulls back toward the one-step fit. Estimates are computed as with ``"one-step"`` (one
+          step ahead where the sensor works, the virtual sensor where it is out); only what is learned differs,
+          and so which of the two gets better;
+        - ``"both"``: two parameter sets, one learned each way; the one-step estimate uses the first, the virtual
+          sensor (any tick the network's sensor is missing) the second, so each is learned for what it is used for;
+          one more update per tick;
+        - ``"auto"`` (the default, :data:`online_lmn.parallel.AUTO`): ``"both"`` for the yaw rate, ``"one-step"``
+          for the others.
+
+        Measured on drives nobody tuned on (README, "Online"): the yaw rate's virtual sensor 0.95x the one-step
+        learner's, learned for free run, which costs 1.09x one step ahead with ``"simulation"`` and nothing with
+        ``"both"``; ay's virtual sensor, learned so, no better; vx's worse (1.87x).
 
     Examples
     --------
@@ -120,7 +129,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def __init__(self, identifier: VehicleIdentifier, *, forgetting: float = 0.995,
                  activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "local",
                  seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, min_excitation: float = 1e-4,
-                 learn: bool = True, training: str | dict = "one-step"):
+                 learn: bool = True, training: str | dict = "auto"):
         self.identifier = identifier
         self.forgetting = forgetting
         self.activity_threshold = activity_threshold
@@ -160,8 +169,10 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             raise
         if "seed_ridge" in params:
             self.leaves_ = self._seeded_leaves()
+            self.free_run_leaves_ = None
         if "training" in params or "learn" in params:  # a parallel run not advanced meanwhile begins again
             self.parallel_ = self._parallel_model()
+        self._learning_sets(old["training"] if "training" in params else self.training)
         return self
 
     def new_drive(self) -> None:
@@ -189,6 +200,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.excitation_ = ExcitationMonitor(self.stack_.term_onehot[:, self.ticks_.input_terms])
         self.parallel_ = self._parallel_model()
         self.leaves_ = self._seeded_leaves()
+        self.free_run_leaves_ = None
+        self._learning_sets()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
         self.counters_ = dict.fromkeys(COUNTERS, 0)
         self.new_drive()
@@ -198,6 +211,46 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         return ParallelModel(ident.specs_, self.outputs, self.signals, self.stack_, self.max_lag,
                              free_run_outputs(self.training, self.outputs))
 
+    def _learning_sets(self, before=None) -> None:
+        """The networks' modes (:func:`~online_lmn.parallel.learning_modes`) and the free-run parameter set of those
+        learned both ways (``free_run_leaves_``, None if there are none). A network that comes to learn both ways
+        (from ``before``, the training until now) starts its free-run set from its parameters as they stand; one that
+        stops keeps the set its new mode learns: the free-run one for ``"simulation"``, else the one-step one."""
+        modes = learning_modes(self.training, self.outputs)
+        was = learning_modes(self.training if before is None else before, self.outputs)
+        self.modes_ = [modes[o] for o in self.outputs]
+        self._both = [k for k, m in enumerate(self.modes_) if m == "both"]
+        free = self.free_run_leaves_
+        if free is not None:
+            for k, o in enumerate(self.outputs):
+                if was[o] == "both" and modes[o] == "simulation":
+                    self.leaves_.take(free, k)
+        if not self._both:
+            self.free_run_leaves_ = None
+            return
+        if free is None:
+            free = self.leaves_.copy()
+        for k, o in enumerate(self.outputs):
+            if modes[o] == "both" and (was[o] != "both" or self.free_run_leaves_ is None):
+                free.take(self.leaves_, k)
+        self.free_run_leaves_ = free
+        self._both_leaves = np.isin(self.stack_.leaf_net, self._both)[:, None]
+
+    def _theta(self, missing: list) -> np.ndarray:
+        """The leaves' parameters a tick estimates with: a network learned both ways uses its free-run set at a tick
+        its sensor is ``missing`` (its virtual sensor), its one-step set otherwise."""
+        theta = self.leaves_.theta_
+        if self.free_run_leaves_ is None or not any(missing[k] for k in self._both):
+            return theta
+        rows = np.isin(self.stack_.leaf_net, [k for k in self._both if missing[k]])[:, None]
+        return np.where(rows, self.free_run_leaves_.theta_, theta)
+
+    def _parallel_theta(self) -> np.ndarray:
+        """The parameters the parallel model runs on: the free-run set of a network learned both ways."""
+        if self.free_run_leaves_ is None:
+            return self.leaves_.theta_
+        return np.where(self._both_leaves, self.free_run_leaves_.theta_, self.leaves_.theta_)
+
     def _seeded_leaves(self) -> LeafEstimators:
         margins = stability_margins(getattr(self.identifier, "stability_margin", None), self.outputs)
         rho_max = np.array([1.0 - margins[o] for o in self.outputs])[self.stack_.leaf_net]
@@ -206,8 +259,11 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
 
     # ------------------------------------------------------------------ the tick
     def _estimate(self, sample, outputs=None) -> Tick:
-        return self.ticks_.estimate(sample, sample if outputs is None else outputs, self.last_valid_,
-                                    self.leaves_.theta_, self.extrapolation_margin)
+        outputs = sample if outputs is None else outputs
+        theta = self.leaves_.theta_
+        if self.free_run_leaves_ is not None:
+            theta = self._theta([not math.isfinite(as_float(outputs.get(o))) for o in self.outputs])
+        return self.ticks_.estimate(sample, outputs, self.last_valid_, theta, self.extrapolation_margin)
 
     def _commit(self, tick: Tick, measured: list) -> dict:
         """Learn from the tick's measured outputs, store the history, return the estimates."""
@@ -229,7 +285,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def _estimate_and_learn(self, tick: Tick, measured: list, missing: list):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
-        values, implausible, state = self.ticks_.bounded(tick, last, measured, self.leaves_.theta_)
+        values, implausible, state = self.ticks_.bounded(tick, last, measured, self._theta(missing))
         excited = self.excitation_.observe(tick.z, self.ticks_.input_terms, tick.bad_inputs == 0, self.forgetting,
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
@@ -254,33 +310,48 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         return result, state
 
     def _learn_parallel(self, tick: Tick, measured: list, update: list) -> tuple[tuple, tuple]:
-        """The networks in ``update`` learn, those learned for free run on their parallel model's regressors (output
-        error; the others' regressors are the tick's, so they learn as by equation error, bit for bit), and the
-        parallel model runs on by one tick (:mod:`online_lmn.parallel`)."""
-        par, theta = self.parallel_, self.leaves_.theta_
+        """The networks in ``update`` learn: by equation error on the tick's regressors (``"one-step"``, and the
+        one-step set of ``"both"``), then by output error on their parallel model's (``"simulation"``, and the
+        free-run set of ``"both"``); the parallel model runs on by one tick (:mod:`online_lmn.parallel`). A network
+        learned one way only learns exactly as if every network were learned so."""
+        par, modes = self.parallel_, self.modes_
         if not par.started:
             par.start(tick.values, self.ticks_.output_columns)
-        z = par.regressors(tick.z, tick.values)
-        phi, x, f, y_hat = self.stack_.forward(z, theta)  # (overwrites the tick's arrays when compiled)
-        estimates = self.ticks_.parallel(y_hat, tick, measured, par.estimates[:, 0], par.rows)
-        done = (False,) * len(update), (False,) * len(update)
-        if any(update):
-            done = self._learn(x, phi, f, y_hat, measured, update)
-        par.advance(estimates)
-        return done
+        n = len(update)
+        rejected, projected = [False] * n, [False] * n
 
-    def _learn(self, x, phi, f, y_hat, measured: list, update: list) -> tuple[tuple, tuple]:
+        def learn(leaves, x, phi, f, y_hat, which, count=True):
+            if any(which):
+                for k, (r, p) in enumerate(zip(*self._learn(x, phi, f, y_hat, measured, which, leaves, count))):
+                    rejected[k], projected[k] = rejected[k] or r, projected[k] or p
+
+        learn(self.leaves_, tick.x, tick.phi, tick.f, tick.y_hat,
+              [u and m != "simulation" for u, m in zip(update, modes)])
+        z = par.regressors(tick.z, tick.values)
+        phi, x, f, y_hat = self.stack_.forward(z, self._parallel_theta())  # (overwrites the tick's arrays, compiled)
+        estimates = self.ticks_.parallel(y_hat, tick, measured, par.estimates[:, 0], par.rows)
+        learn(self.leaves_, x, phi, f, y_hat, [u and m == "simulation" for u, m in zip(update, modes)])
+        if self.free_run_leaves_ is not None:
+            learn(self.free_run_leaves_, x, phi, f, y_hat, [u and m == "both" for u, m in zip(update, modes)], False)
+        par.advance(estimates)
+        return tuple(rejected), tuple(projected)
+
+    def _learn(self, x, phi, f, y_hat, measured: list, update: list, leaves=None,
+               count_updates: bool = True) -> tuple[tuple, tuple]:
         """RLS on the active leaves (validity ``phi`` >= ``activity_threshold``) of the networks in ``update``, from
-        regressors ``x`` and the leaves' and networks' outputs ``f``, ``y_hat`` there; returns per network whether
-        its update was rejected and whether a leaf was projected back to stability."""
+        regressors ``x`` and the leaves' and networks' outputs ``f``, ``y_hat`` there, of the parameter set
+        ``leaves`` (default: the one-step one, ``leaves_``); returns per network whether its update was rejected and
+        whether a leaf was projected back to stability. A free-run set's update (``count_updates`` False) counts
+        its rejected and projected leaves, not the network's update again."""
         prediction = f if self.error == "local" else y_hat[self.stack_.leaf_net]
-        done = self.leaves_.update(x, measured, phi, update, self.activity_threshold, self.forgetting,
-                                   self.trace_factor, prediction)
+        done = (leaves or self.leaves_).update(x, measured, phi, update, self.activity_threshold, self.forgetting,
+                                               self.trace_factor, prediction)
         c = self.counters_
         c["rejected_updates"] += done.n_rejected
         c["projected_updates"] += done.n_projected
-        c["updates"] += sum(u and not r for u, r in zip(update, done.rejected))
-        c["leaf_updates"] += done.n_updated
+        if count_updates:
+            c["updates"] += sum(u and not r for u, r in zip(update, done.rejected))
+            c["leaf_updates"] += done.n_updated
         return done.rejected, done.projected
 
     def step(self, sample) -> dict[str, OutputEstimate]:
@@ -296,8 +367,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
         measured = [as_float(x.get(o)) for o in self.outputs]
-        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured,
-                                                          self.leaves_.theta_)[0]))
+        theta = self._theta([not math.isfinite(v) for v in measured])
+        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured, theta)[0]))
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""
@@ -314,24 +385,44 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         """Measurement-noise variance r of each output (the offline fit's one-step residual variance)."""
         return {o: float(self.identifier.noise_var_.get(o, 1.0)) for o in self.outputs}
 
-    def network_parameters(self, output: str) -> np.ndarray:
-        """Current local model parameters of one output's network (M, p + 1), scaled coordinates, natural order."""
-        return self.leaves_.parameters(self.outputs.index(output))
+    def _set(self, output: str, free_run: bool) -> tuple[LeafEstimators, int]:
+        k = self.outputs.index(output)
+        if not free_run:
+            return self.leaves_, k
+        if self.modes_[k] == "both":
+            return self.free_run_leaves_, k
+        raise ConfigurationError(f"{output!r} is not learned both ways (training {self.training!r}): it has one "
+                                 f"parameter set; ask without free_run")
 
-    def covariances(self, output: str) -> np.ndarray:
-        """Current covariances of one output's leaves (M, p + 1, p + 1), natural order."""
-        return self.leaves_.covariances(self.outputs.index(output))
+    def network_parameters(self, output: str, free_run: bool = False) -> np.ndarray:
+        """Current local model parameters of one output's network (M, p + 1), scaled coordinates, natural order;
+        for a network learned both ways, ``free_run`` asks for the free-run set."""
+        leaves, k = self._set(output, free_run)
+        return leaves.parameters(k)
+
+    def covariances(self, output: str, free_run: bool = False) -> np.ndarray:
+        """Current covariances of one output's leaves (M, p + 1, p + 1), natural order (``free_run``: as for
+        :meth:`network_parameters`)."""
+        leaves, k = self._set(output, free_run)
+        return leaves.covariances(k)
 
     def diagnostics(self) -> dict:
         """Per output and leaf (:meth:`LeafEstimators.diagnostics <online_lmn.leaves.LeafEstimators.diagnostics>`),
         plus the counters."""
-        return {"counters": dict(self.counters_),
-                "outputs": {o: self.leaves_.diagnostics(k, self.trace_factor, self.validity_)
-                            for k, o in enumerate(self.outputs)}}
+        out = {"counters": dict(self.counters_),
+               "outputs": {o: self.leaves_.diagnostics(k, self.trace_factor, self.validity_)
+                           for k, o in enumerate(self.outputs)}}
+        if self.free_run_leaves_ is not None:  # the free-run sets of the networks learned both ways
+            out["free_run"] = {self.outputs[k]: self.free_run_leaves_.diagnostics(k, self.trace_factor, self.validity_)
+                               for k in self._both}
+        return out
 
-    def to_identifier(self) -> VehicleIdentifier:
-        """A :class:`VehicleIdentifier` with the current (adapted) local models, e.g. to save as a new model."""
+    def to_identifier(self, free_run: bool = True) -> VehicleIdentifier:
+        """A :class:`VehicleIdentifier` with the current (adapted) local models, e.g. to save as a new model. A
+        network learned both ways gives its free-run set (``free_run``, the default: the criterion of the offline
+        training for free run, and what its virtual sensor used) or its one-step set."""
         ident = VehicleIdentifier.from_dict(self.identifier.to_dict())
-        for o in self.outputs:
-            ident.networks_[o] = ident.networks_[o].with_theta(self.network_parameters(o))
+        for k, o in enumerate(self.outputs):
+            theta = self.network_parameters(o, free_run and self.modes_[k] == "both")
+            ident.networks_[o] = ident.networks_[o].with_theta(theta)
         return ident

@@ -10,7 +10,12 @@ adaptation, the recursive pseudo-linear regression of the output-error model):
   estimates*, run on from the drive's first rows as if its sensor were out, and the other outputs are measured: the
   regressors of that output's virtual sensor. RLS then moves each leaf toward what the virtual sensor needs, the
   criterion the offline training for free run (:mod:`online_lmn.noe`) minimised. Fed measured lags instead, the
-  learner pulls a model trained for free run back toward the one-step fit that training moved away from.
+  learner pulls a model trained for free run back toward the one-step fit that training moved away from;
+- **both** (``training="both"``): the network keeps two sets of local parameters, each with its own covariances,
+  both seeded from the offline fit: one learned by equation error, which its one-step estimate uses, and one by
+  output error, which its virtual sensor and its parallel model use. Each estimate is then learned for what it is
+  used for, at the cost of a second update of that network per tick; the one-step criterion and the free-run one
+  never pull one set between them.
 
 :class:`ParallelModel` holds, per output, its last ``max_lag`` parallel estimates and computes from them, beside a
 tick's regressors (``z``, all networks'), the regressors each network's parallel model reads: every term of network
@@ -34,24 +39,39 @@ import numpy as np
 from .exceptions import ConfigurationError
 from .regressors import V_MIN
 
-__all__ = ["ParallelModel", "TRAININGS", "free_run_outputs"]
+__all__ = ["AUTO", "ParallelModel", "TRAININGS", "free_run_outputs", "learning_modes"]
 
-TRAININGS = ("one-step", "simulation")
-"""What a network's RLS may fit: ``"one-step"`` (equation error), ``"simulation"`` (output error)."""
+TRAININGS = ("one-step", "simulation", "both")
+"""What a network's RLS may fit: ``"one-step"`` (equation error), ``"simulation"`` (output error), ``"both"`` (two
+parameter sets, one each way)."""
+
+AUTO = {"yaw_rate": "both"}
+"""The modes of ``training="auto"`` (the online learner's default; an output it does not name: ``"one-step"``),
+chosen on development seeds and confirmed on the check drives of ``bench/online_virtual_sensor.py`` (README,
+"Online"): learned both ways, the yaw rate's virtual sensor gains what learning it for free run gains, at no cost one
+step ahead; ay's virtual sensor gains nothing by it, vx's loses."""
 
 
-def free_run_outputs(training, outputs) -> frozenset:
-    """The outputs among ``outputs`` whose networks learn for free run: ``training`` is one of :data:`TRAININGS` for
-    all of them, or a mapping output -> one of them (an output it does not name: ``"one-step"``)."""
+def learning_modes(training, outputs) -> dict:
+    """Each output's mode, one of :data:`TRAININGS`: ``training`` is one of them for all ``outputs``, ``"auto"``
+    (:data:`AUTO`), or a mapping output -> one of them (an output it does not name: ``"one-step"``)."""
+    if training == "auto":
+        return {o: AUTO.get(o, "one-step") for o in outputs}
     if isinstance(training, str) and training in TRAININGS:
-        return frozenset(outputs) if training == "simulation" else frozenset()
+        return dict.fromkeys(outputs, training)
     if not isinstance(training, dict):
-        raise ConfigurationError(f"training must be one of {TRAININGS} or a mapping output -> one of them, got "
-                                 f"{training!r}")
+        raise ConfigurationError(f"training must be 'auto', one of {TRAININGS} or a mapping output -> one of them, "
+                                 f"got {training!r}")
     bad = {o: m for o, m in training.items() if o not in outputs or m not in TRAININGS}
     if bad:
         raise ConfigurationError(f"training: {bad} is not output -> one of {TRAININGS} (outputs: {list(outputs)})")
-    return frozenset(o for o, m in training.items() if m == "simulation")
+    return {o: training.get(o, "one-step") for o in outputs}
+
+
+def free_run_outputs(training, outputs) -> frozenset:
+    """The outputs among ``outputs`` (:func:`learning_modes`) whose networks learn for free run, on the parallel
+    model: those in ``"simulation"`` or ``"both"``."""
+    return frozenset(o for o, m in learning_modes(training, outputs).items() if m != "one-step")
 
 
 class _OwnTerm(NamedTuple):

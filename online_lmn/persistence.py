@@ -146,10 +146,12 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
 
 # ---------------------------------------------------------------------------------------------- online state
 ONLINE_FORMAT = "online_lmn.OnlineIdentifier"
-ONLINE_VERSION = 3  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter
-ONLINE_READS = (1, 2, 3)  # files before version 3 learned by equation error and resume so (the default ``training``);
-# a reader of version 2 refuses version 3 by its number (it would not know ``training``)
-_LEAF_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")  # online.leaves_
+ONLINE_VERSION = 4  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter;
+# 4: ``training="both"`` and the free-run parameter set of the networks learned so (``free_run``)
+ONLINE_READS = (1, 2, 3, 4)  # files before version 3 learned by equation error and resume so (the default
+# ``training``); a reader of version 2 refuses version 3 by its number (it would not know ``training``), one of
+# version 3 refuses version 4 (it would not know "both" and would drop the free-run set)
+_LEAF_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")  # LeafEstimators.ARRAYS
 _TICK_ARRAYS = ("validity_", "last_valid_", "last_estimate_")  # the online learner's own
 _STATE_ARRAYS = _LEAF_ARRAYS + _TICK_ARRAYS
 
@@ -274,6 +276,8 @@ def online_state_to_dict(online) -> dict:
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
                  counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates))
+    if online.free_run_leaves_ is not None:  # (all leaves, in the stacked layout; used: those learned both ways)
+        state["free_run"] = {k.rstrip("_"): _plain(getattr(online.free_run_leaves_, k)) for k in _LEAF_ARRAYS}
     return {"format": ONLINE_FORMAT, "version": ONLINE_VERSION, "params": params,
             "model_sha256": model_fingerprint(online.identifier), "state": state}
 
@@ -327,11 +331,13 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         if want is not None and want != now and not (want == as_written and now == as_loaded):
             raise ModelFileError(f"{source}: this online state was learned on another model (sha256 {want[:12]}..., "
                                  f"the given model is {now[:12]}...)")
+        if d["version"] < 3:  # it learned by equation error: it resumes so, whatever the default now
+            params.setdefault("training", "one-step")
         obj = cls(identifier, **params)
         st = d["state"]
 
-        def arr(key, like, dtype=float):
-            vals = [math.nan if v is None else v for v in st[key]]
+        def arr(key, like, dtype=float, within=None):
+            vals = [math.nan if v is None else v for v in (st if within is None else within)[key]]
             a = np.asarray(vals, dtype=dtype)
             if a.size != np.size(like):
                 raise ValueError(f"state {key!r} has {a.size} values, expected {np.size(like)}")
@@ -353,12 +359,20 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         obj.counters_ = dict(obj.counters_, **{k: int(v) for k, v in st["counters"].items()})
         if d["version"] >= 3:
             obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
+        free = obj.free_run_leaves_
+        if free is not None:  # training "both": version 4 on (before it, no file learned so)
+            for k in _LEAF_ARRAYS:
+                setattr(free, k, arr(k.rstrip("_"), getattr(free, k), np.int64 if k == "n_updates_" else float,
+                                     st["free_run"]))
     except ModelFileError:
         raise
     except (KeyError, TypeError, ValueError, LMNError) as err:
         raise ModelFileError(f"{source}: corrupt online state: {type(err).__name__}: {err}") from err
-    bad = [k for k, a in (("theta", obj.leaves_.theta_), ("P", obj.leaves_.P_), ("history", obj.lags_.values),
-                          ("input_var", obj.excitation_.var_)) if not np.all(np.isfinite(a))]
+    arrays = [("theta", obj.leaves_.theta_), ("P", obj.leaves_.P_), ("history", obj.lags_.values),
+              ("input_var", obj.excitation_.var_)]
+    if obj.free_run_leaves_ is not None:
+        arrays += [("free_run theta", obj.free_run_leaves_.theta_), ("free_run P", obj.free_run_leaves_.P_)]
+    bad = [k for k, a in arrays if not np.all(np.isfinite(a))]
     if bad:
         raise ModelFileError(f"{source}: corrupt online state: non-finite values in {bad}")
     return obj

@@ -116,6 +116,11 @@ def test_evaluate_online_learning_for_free_run(files, capsys, tmp_path):
     p = pd.read_csv(preds["one-step"])
     for o in ("vx", "ay", "yaw_rate"):
         np.testing.assert_allclose(p[o].to_numpy()[2:], api[o].to_numpy()[2:], rtol=1e-9, atol=1e-12)
+    # both ways: with every sensor working, the one-step set estimates, learned as by equation error alone
+    both = tmp_path / "both.csv"
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning", "both",
+                 "--predictions", str(both)]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(both), q)
     capsys.readouterr()
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning",
                  "yaw=simulation"]) == 2

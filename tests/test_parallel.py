@@ -72,7 +72,9 @@ def test_output_error_learning_keeps_what_the_free_run_training_bought():
 
 
 def test_training_is_a_hyperparameter(fitted_extended, train_test):
-    assert OnlineIdentifier(fitted_extended).training == "one-step"  # the default, whatever the model's training
+    default = OnlineIdentifier(fitted_extended)  # whatever the model's training
+    assert default.training == "auto" and default.modes_ == ["one-step", "one-step", "both"]
+    assert default.outputs == ["vx", "ay", "yaw_rate"]
     with pytest.raises(online_lmn.ConfigurationError, match="training"):
         OnlineIdentifier(fitted_extended, training="free-run")
     test = train_test[1].iloc[:200].reset_index(drop=True)
@@ -82,7 +84,7 @@ def test_training_is_a_hyperparameter(fitted_extended, train_test):
     # switched mid-drive, the parallel model begins again from the history at the next tick
     online = OnlineIdentifier(fitted_extended, training="one-step")
     prequential(online, test.iloc[:50])
-    assert not online.parallel_.learned  # no parallel model runs
+    assert not online.parallel_.learned and online.free_run_leaves_ is None  # no parallel model runs
     online.set_params(training="simulation")
     assert not online.parallel_.started
     prequential(online, test.iloc[50:60])
@@ -124,10 +126,94 @@ def test_a_state_resumes_the_parallel_model_bit_for_bit(fitted_extended, train_t
     assert np.array_equal(resumed.leaves_.theta_, whole.leaves_.theta_)
     # a state written before the parallel model (version 2) learned by equation error, and resumes so
     d = json.loads(path.read_text())
-    assert d["version"] == 3 and d["params"]["training"] == {"ay": "simulation", "yaw_rate": "simulation"}
+    assert d["version"] == 4 and d["params"]["training"] == {"ay": "simulation", "yaw_rate": "simulation"}
+    assert "free_run" not in d["state"]  # no network learned both ways
     assert resumed.parallel_.learned == {"ay", "yaw_rate"}
     del d["params"]["training"], d["state"]["parallel"]
     path.write_text(json.dumps(dict(d, version=2)))
     old = OnlineIdentifier.load(path, fitted_extended)
     assert old.training == "one-step" and not old.parallel_.learned
     assert math.isfinite(old.step(rows[150])["ay"].value)
+
+
+def test_both_keeps_one_set_learned_each_way(fitted_extended, train_test):
+    """``training={"yaw_rate": "both"}``: the yaw rate's one-step set learns, and estimates one step ahead, exactly
+    as the equation-error learner's; its free-run set learns, and runs the virtual sensor, exactly as the
+    output-error learner's; the other networks as by equation error. No trade between the two estimates."""
+    test = train_test[1].reset_index(drop=True)
+    learn, after = test.iloc[:400], test.iloc[400:].reset_index(drop=True)
+    learners = {name: OnlineIdentifier(fitted_extended, training=training) for name, training in
+                (("one-step", "one-step"), ("simulation", {"yaw_rate": "simulation"}), ("both", {"yaw_rate": "both"}))}
+    one_step = {name: prequential(online, learn) for name, online in learners.items()}
+    both, ee, oe = learners["both"], learners["one-step"], learners["simulation"]
+    assert both.counters_["updates"] > 1000 and both.counters_ == ee.counters_
+    for o in both.outputs:
+        assert np.array_equal(both.network_parameters(o), ee.network_parameters(o)), o
+        np.testing.assert_array_equal(one_step["both"][o].to_numpy(), one_step["one-step"][o].to_numpy())
+    assert np.array_equal(both.network_parameters("yaw_rate", free_run=True), oe.network_parameters("yaw_rate"))
+    assert np.array_equal(both.covariances("yaw_rate", free_run=True), oe.covariances("yaw_rate"))
+    assert not np.array_equal(both.network_parameters("yaw_rate", free_run=True), both.network_parameters("yaw_rate"))
+    runs = {name: online_virtual_sensor(lambda online=online: copy.deepcopy(online), after)[0]
+            for name, online in learners.items()}
+    np.testing.assert_array_equal(runs["both"]["yaw_rate"], runs["simulation"]["yaw_rate"])
+    assert not np.allclose(runs["both"]["yaw_rate"], runs["one-step"]["yaw_rate"], equal_nan=True)
+    for o in ("vx", "ay"):  # their networks learn as by equation error while the yaw rate's sensor is out
+        np.testing.assert_array_equal(runs["both"][o], runs["one-step"][o])
+    # a tick with the yaw rate's sensor out estimates with the free-run set, the other networks as before
+    row = after.iloc[10].to_dict()
+    est = both.predict_one(dict(row, yaw_rate=float("nan")))
+    assert est["yaw_rate"] != both.predict_one(row)["yaw_rate"]
+    assert est["yaw_rate"] == oe.predict_one(dict(row, yaw_rate=float("nan")))["yaw_rate"]
+    # the free-run set: in the diagnostics, and in the identifier the learner gives (by default)
+    assert set(both.diagnostics()["free_run"]) == {"yaw_rate"}
+    np.testing.assert_array_equal(both.to_identifier().networks_["yaw_rate"].theta,
+                                  oe.to_identifier().networks_["yaw_rate"].theta)
+    np.testing.assert_array_equal(both.to_identifier(free_run=False).networks_["yaw_rate"].theta,
+                                  ee.to_identifier().networks_["yaw_rate"].theta)
+    with pytest.raises(online_lmn.ConfigurationError, match="both ways"):
+        both.network_parameters("ay", free_run=True)
+
+
+def test_switching_to_and_from_both(fitted_extended, train_test):
+    """A network that comes to learn both ways starts its free-run set from its parameters as they stand; leaving
+    for ``"simulation"`` it keeps the free-run set, for ``"one-step"`` the one-step set."""
+    test = train_test[1].iloc[:300].reset_index(drop=True)
+    online = OnlineIdentifier(fitted_extended, training="one-step")
+    prequential(online, test.iloc[:100])
+    learned = online.network_parameters("yaw_rate")
+    online.set_params(training={"yaw_rate": "both"})
+    assert np.array_equal(online.network_parameters("yaw_rate", free_run=True), learned)
+    prequential(online, test.iloc[100:200])
+    free, one = online.network_parameters("yaw_rate", free_run=True), online.network_parameters("yaw_rate")
+    online.set_params(forgetting=0.99)  # another parameter: both sets kept
+    assert np.array_equal(online.network_parameters("yaw_rate", free_run=True), free)
+    online.set_params(training={"yaw_rate": "simulation"})
+    assert online.free_run_leaves_ is None and np.array_equal(online.network_parameters("yaw_rate"), free)
+    online.set_params(training="both")
+    prequential(online, test.iloc[200:])
+    one = online.network_parameters("yaw_rate")
+    online.set_params(training="one-step")
+    assert online.free_run_leaves_ is None and np.array_equal(online.network_parameters("yaw_rate"), one)
+
+
+def test_a_state_resumes_both_sets_bit_for_bit(fitted_extended, train_test, tmp_path):
+    rows = train_test[1].iloc[:300].to_dict("records")
+    for r in rows[200:240]:  # the yaw rate's sensor out a while: the virtual sensor runs on the free-run set
+        r["yaw_rate"] = float("nan")
+    whole = OnlineIdentifier(fitted_extended, training="both")
+    ref = [whole.step(r) for r in rows]
+    first = OnlineIdentifier(fitted_extended, training="both")
+    got = [first.step(r) for r in rows[:150]]
+    path = tmp_path / "state.json"
+    first.save(path)
+    resumed = OnlineIdentifier.load(path, fitted_extended)
+    got += [resumed.step(r) for r in rows[150:]]
+    assert got == ref
+    for o in whole.outputs:
+        assert np.array_equal(resumed.network_parameters(o, free_run=True), whole.network_parameters(o, free_run=True))
+        assert np.array_equal(resumed.covariances(o), whole.covariances(o))
+    d = json.loads(path.read_text())
+    del d["state"]["free_run"]
+    path.write_text(json.dumps(d))
+    with pytest.raises(online_lmn.ModelFileError, match="free_run"):
+        OnlineIdentifier.load(path, fitted_extended)
