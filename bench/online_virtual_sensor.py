@@ -11,21 +11,22 @@ Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.p
 
 - ``frozen A``: fitted on A, frozen, each output's virtual sensor over C (``VehicleIdentifier.score(C,
   mode="virtual-sensor")``: the output blanked after the first ``max_lag`` rows, the others measured);
-- ``online``: the same fit seeds an :class:`~online_lmn.OnlineIdentifier` (its defaults), which runs over B with
-  every sensor working, learning as it would in the car; then, from that state (saved and loaded as a user would,
-  bit for bit), over C with one output blanked after the same rows, the other outputs' networks still learning;
-- ``online for free run``: the same with ``OnlineIdentifier(training=...)`` from ``--learning`` (default
-  ``simulation``, every network; ``yaw_rate=simulation`` the yaw rate's alone), which learns those networks on
-  their virtual sensor's regressors (output error, :mod:`online_lmn.parallel`) instead of the measured lags;
+- ``online``: the same fit seeds an :class:`~online_lmn.OnlineIdentifier` (its defaults: ``training="auto"``, the
+  yaw rate's network learned both ways, :mod:`online_lmn.parallel`), which runs over B with every sensor working,
+  learning as it would in the car; then, from that state (saved and loaded as a user would, bit for bit), over C
+  with one output blanked after the same rows, the other outputs' networks still learning;
+- ``online (--learning)``: the same with ``OnlineIdentifier(training=...)`` from ``--learning`` (default
+  ``one-step``, every network by equation error, the learner's default before ``"auto"``; ``simulation`` every
+  network for free run; or per output, e.g. ``yaw_rate=simulation``);
 - ``frozen A+B``: fitted on A and B, frozen (the LMN of ``bench/virtual_sensor.py``): what refitting offline on
   the new driving would give.
 
 A ``drift`` drive's road turns wet half-way, inside B: the frozen model of A has never seen the wet road. Printed: per
 vehicle, scenario and output the geometric mean of ``online / frozen A`` and ``online / frozen A+B`` over the seeds, how
-many drive-outputs each way by more than 10 %, the same of ``online for free run / online``, and the real logs row by
+many drive-outputs each way by more than 10 %, the same of ``online (--learning) / online``, and the real logs row by
 row; then every method's one-step RMSE over C (every sensor working, the learners from their state after B), since
-learning for free run trades one for the other. Nothing here was tuned: it measures the package's online learner as it
-ships, both ways.
+learning for free run alone (``simulation``) trades one for the other. Nothing here was tuned: it measures the
+package's online learner as it ships, two ways.
 
 The learner must meet new rows: run over the rows its model was fitted on (A and B, with the model fitted on A and
 B), it fits them again one step ahead, and on seeds 1020-1029 the yaw rate's virtual sensor was 6.5 % worse than
@@ -61,7 +62,7 @@ from online_lmn.studies import online_virtual_sensor, prequential, split_train_t
 
 LATERAL = ("ay", "yaw_rate")
 OUTPUTS = ("vx", "ay", "yaw_rate")
-METHODS = ("frozen A", "online", "online for free run", "frozen A+B")
+METHODS = ("frozen A", "online", "online (--learning)", "frozen A+B")
 
 
 def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict, dict]:
@@ -88,7 +89,7 @@ def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:
 
 
 def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: float,
-             learning="simulation") -> list[dict]:
+             learning="one-step") -> list[dict]:
     train, test = split_train_test(df)
     a = int(round(fit_share * len(df)))
     if not 0 < a < len(train):
@@ -102,18 +103,18 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
     t1 = time.perf_counter()
     online, online_1s, counters = online_virtual_sensors(seed, part_b, test)
     t2 = time.perf_counter()
-    free_run, free_run_1s, _ = online_virtual_sensors(seed, part_b, test, training=learning)
+    other, other_1s, _ = online_virtual_sensors(seed, part_b, test, training=learning)
     t2b = time.perf_counter()
     refit = make().fit(train)
     frozen_ab = refit.predict(test, "virtual-sensor")
     t3 = time.perf_counter()
-    one_step = {"frozen A": seed.predict(test, "one-step"), "online": online_1s, "online for free run": free_run_1s,
+    one_step = {"frozen A": seed.predict(test, "one-step"), "online": online_1s, "online (--learning)": other_1s,
                 "frozen A+B": refit.predict(test, "one-step")}
     rows = []
     for o in OUTPUTS:
         y = test[o].to_numpy(float)
         for method, est, secs in (("frozen A", frozen_a[o].to_numpy(float), t1 - t0), ("online", online[o], t2 - t1),
-                                  ("online for free run", free_run[o], t2b - t2),
+                                  ("online (--learning)", other[o], t2b - t2),
                                   ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2b)):
             rmse, max_abs = _scores(y, est, lag)
             rmse_1s, _ = _scores(y, np.asarray(one_step[method][o], float), lag)
@@ -145,9 +146,9 @@ def ratios(res: pd.DataFrame, values: str = "vs_rmse") -> pd.DataFrame:
     wide["online / frozen A"] = wide["online"] / wide["frozen A"]
     wide["online / frozen A+B"] = wide["online"] / wide["frozen A+B"]
     wide["frozen A / frozen A+B"] = wide["frozen A"] / wide["frozen A+B"]
-    wide["free run / online"] = wide["online for free run"] / wide["online"]
-    wide["free run / frozen A"] = wide["online for free run"] / wide["frozen A"]
-    wide["free run / frozen A+B"] = wide["online for free run"] / wide["frozen A+B"]
+    wide["--learning / online"] = wide["online (--learning)"] / wide["online"]
+    wide["--learning / frozen A"] = wide["online (--learning)"] / wide["frozen A"]
+    wide["--learning / frozen A+B"] = wide["online (--learning)"] / wide["frozen A+B"]
     return wide
 
 
@@ -158,14 +159,14 @@ def print_tables(res: pd.DataFrame) -> None:
     def gmean(x):
         return float(np.exp(np.mean(np.log(x))))
 
-    cols = ["online / frozen A", "online / frozen A+B", "free run / online"]
+    cols = ["online / frozen A", "online / frozen A+B", "--learning / online"]
     sim = wide[~wide["real"]]
     if len(sim):
         g = sim.groupby(["vehicle", "scenario", "output"])
         table = pd.DataFrame({"drives": g.size(), **{f"{c} (gmean)": g[c].agg(gmean) for c in cols},
                               "better than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r < 0.9).sum())),
                               "worse than A by > 10 %": g["online / frozen A"].agg(lambda r: int((r > 1.1).sum())),
-                              "free run better / worse by > 10 %": g[cols[2]].agg(
+                              "--learning better / worse by > 10 %": g[cols[2]].agg(
                                   lambda r: f"{int((r < 0.9).sum())} / {int((r > 1.1).sum())}")})
         print("\nSimulated drives: the virtual sensors over C, online learner against the frozen models")
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
@@ -175,25 +176,25 @@ def print_tables(res: pd.DataFrame) -> None:
             print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}, online / frozen A+B {gmean(s[cols[1]]):.3f} in "
                   f"the geometric mean over {len(s)} drives; against frozen A {int((s[cols[0]] < 0.9).sum())} better "
                   f"and {int((s[cols[0]] > 1.1).sum())} worse by more than 10 % (worst {worst[cols[0]]:.3f}, "
-                  f"{worst['drive']}); learning for free run / online {gmean(s[cols[2]]):.3f}, "
+                  f"{worst['drive']}); --learning / online {gmean(s[cols[2]]):.3f}, "
                   f"{int((s[cols[2]] < 0.9).sum())} better and {int((s[cols[2]] > 1.1).sum())} worse by more than 10 %")
         lat = sim[sim["output"].isin(LATERAL)]
         print(f"ay and yaw rate: online / frozen A {gmean(lat[cols[0]]):.3f}, online / frozen A+B "
               f"{gmean(lat[cols[1]]):.3f}, frozen A / frozen A+B {gmean(lat['frozen A / frozen A+B']):.3f}")
         for o in OUTPUTS:
             s = sim[sim["output"] == o]
-            print(f"{o}, learning for free run: / frozen A {gmean(s['free run / frozen A']):.3f} "
-                  f"({int((s['free run / frozen A'] < 0.9).sum())} better, "
-                  f"{int((s['free run / frozen A'] > 1.1).sum())} worse by more than 10 %), "
-                  f"/ frozen A+B {gmean(s['free run / frozen A+B']):.3f}")
+            print(f"{o}, --learning: / frozen A {gmean(s['--learning / frozen A']):.3f} "
+                  f"({int((s['--learning / frozen A'] < 0.9).sum())} better, "
+                  f"{int((s['--learning / frozen A'] > 1.1).sum())} worse by more than 10 %), "
+                  f"/ frozen A+B {gmean(s['--learning / frozen A+B']):.3f}")
         one = ratios(res, "one_step_rmse")
         one = one[~one["real"]]
         print("\nOne step ahead over C (every sensor working; the learners from their state after B, learning on):")
         for o in OUTPUTS:
             s = one[one["output"] == o]
-            print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}; learning for free run / online "
+            print(f"{o}: online / frozen A {gmean(s[cols[0]]):.3f}; --learning / online "
                   f"{gmean(s[cols[2]]):.3f} (up to {s[cols[2]].max():.3f}), / frozen A "
-                  f"{gmean(s['free run / frozen A']):.3f}")
+                  f"{gmean(s['--learning / frozen A']):.3f}")
     real = wide[wide["real"]]
     if len(real):
         print("\nReal logs (virtual sensors)")
@@ -207,9 +208,9 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", default=",".join(VEHICLES), help="comma-separated (default: all)")
     ap.add_argument("--samples", type=int, default=2500, help="rows per simulated drive (default 2500)")
     ap.add_argument("--fit-share", type=float, default=0.4, help="share of the rows in A (default 0.4)")
-    ap.add_argument("--learning", type=learning_mode, default="simulation", metavar="MODE",
-                    help="the training of 'online for free run': simulation (default, every network) or "
-                         "OUTPUT=MODE[,...], e.g. yaw_rate=simulation")
+    ap.add_argument("--learning", type=learning_mode, default="one-step", metavar="MODE",
+                    help="the training of 'online (--learning)': one-step (default), simulation, both or auto for "
+                         "every network, or OUTPUT=MODE[,...], e.g. yaw_rate=simulation")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
     ap.add_argument("--no-real", action="store_true", help="skip the real logs")
     ap.add_argument("--real", type=Path, default=vsb.REAL, help=f"folder of the real logs (default {vsb.REAL})")

@@ -11,9 +11,11 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    the online identifier computes by equation error (``training="one-step"``). The three take turns pass by pass
    over the test rows (each keeps its own state), so that all see the same machine: this one's speed drifts by up
    to 2x within minutes, which the printed probe (10^6 Python additions, timed before each preset) shows.
-   Then the tick that learns for free run (``training="simulation"``, output error: :mod:`online_lmn.parallel`)
-   against equation error, and a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay
-   measured), with the correction of :mod:`online_lmn.observer` and without it, taking turns the same way.
+   Then the ticks that learn for free run (:mod:`online_lmn.parallel`: ``training="simulation"``, every network by
+   output error; ``{"yaw_rate": "both"}``, the yaw rate's network with a parameter set learned each way) against
+   equation error, and a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay measured),
+   with the correction of :mod:`online_lmn.observer` and without it, and learning the yaw rate both ways, taking
+   turns the same way.
 2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
 """
 
@@ -186,29 +188,36 @@ def main(argv=None):
           "target: <= 100 us median")
 
     ident = online_lmn.VehicleIdentifier("extended").fit(train)
-    print("\n   learning for free run (training='simulation', output error: online_lmn.parallel) against equation "
-          "error (the default), extended preset, every sensor working")
-    makers = [partial(learner, ident, compiled, "simulation"), partial(learner, ident, compiled, "one-step")]
+    both = {"yaw_rate": "both"}
+    print("\n   learning for free run (online_lmn.parallel) against equation error (training='one-step'), extended "
+          "preset, every sensor working")
+    makers = [partial(learner, ident, compiled, "simulation"), partial(learner, ident, compiled, both),
+              partial(learner, ident, compiled, "one-step")]
     probe = probe_ms()
     ts = time_steps([make().step for make in makers], rows, args.repeat)
     med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
-    print(f"   {'compiled' if compiled else 'numpy'}: output error median {med[0]:.1f} us (p99 {p99[0]:.1f}), "
-          f"equation error {med[1]:.1f} us (p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | "
-          f"{probe:.0f} ms")
+    kind = "compiled" if compiled else "numpy"
+    for name, i in (("every network by output error ('simulation')", 0), (f"the yaw rate both ways ({both})", 1)):
+        print(f"   {kind}: {name} median {med[i]:.1f} us (p99 {p99[i]:.1f}), equation error {med[2]:.1f} us "
+              f"(p99 {p99[2]:.1f}): {med[i] / med[2]:.2f}x, +{med[i] - med[2]:.1f} us | {probe:.0f} ms")
 
     print("\n   a virtual-sensor tick (extended preset, the yaw-rate sensor out, ay measured): the correction by the "
           "ay network's residual (online_lmn.observer) against none")
     blank = [dict(r, yaw_rate=math.nan) for r in rows]
     plain = online_lmn.VehicleIdentifier.from_dict(ident.to_dict()).set_params(observer=False)
-    makers = [partial(learner, ident, compiled), partial(learner, plain, compiled)]
+    makers = [partial(learner, ident, compiled, "one-step"), partial(learner, plain, compiled, "one-step"),
+              partial(learner, ident, compiled, both)]
     probe = probe_ms()
     ts = time_steps([make().step for make in makers], blank, args.repeat)
     med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
-    print(f"   {'compiled' if compiled else 'numpy'}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected "
+    print(f"   {kind}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected "
           f"{med[1]:.1f} us (p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | {probe:.0f} ms")
+    print(f"   {kind}: corrected, the yaw rate learned both ways (its free-run set estimates) median {med[2]:.1f} us "
+          f"(p99 {p99[2]:.1f}): {med[2] / med[0]:.2f}x the one-step learner's")
 
-    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, learning for free run)")
-    online = learner(ident, compiled, "simulation")
+    print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, every network learned both ways: the "
+          "largest state)")
+    online = learner(ident, compiled, "both")
     t0 = time.perf_counter()
     marks = []
     for k in range(args.ticks):
