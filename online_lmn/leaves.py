@@ -179,7 +179,11 @@ class LeafEstimators:
         sl = self.stack.leaf_slices[k]
         for name in self.ARRAYS:
             getattr(self, name)[sl] = getattr(other, name)[sl]
-        self._bound = (None, None, None)  # (the trace bound follows the seed's trace)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """After the arrays were written in place: the trace bound follows the seed's trace again."""
+        self._bound = (None, None, None)
 
     def trace_bound(self, trace_factor: float) -> np.ndarray:
         """The trace bound of every leaf's P: ``trace_factor`` times its seed's trace (kept between ticks)."""

@@ -219,13 +219,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         modes = learning_modes(self.training, self.outputs)
         was = learning_modes(self.training if before is None else before, self.outputs)
         self.modes_ = [modes[o] for o in self.outputs]
-        self._both = [k for k, m in enumerate(self.modes_) if m == "both"]
+        self.both_ = [k for k, m in enumerate(self.modes_) if m == "both"]
         free = self.free_run_leaves_
         if free is not None:
             for k, o in enumerate(self.outputs):
                 if was[o] == "both" and modes[o] == "simulation":
                     self.leaves_.take(free, k)
-        if not self._both:
+        if not self.both_:
             self.free_run_leaves_ = None
             return
         if free is None:
@@ -234,15 +234,15 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             if modes[o] == "both" and (was[o] != "both" or self.free_run_leaves_ is None):
                 free.take(self.leaves_, k)
         self.free_run_leaves_ = free
-        self._both_leaves = np.isin(self.stack_.leaf_net, self._both)[:, None]
+        self._both_leaves = np.isin(self.stack_.leaf_net, self.both_)[:, None]
 
     def _theta(self, missing: list) -> np.ndarray:
         """The leaves' parameters a tick estimates with: a network learned both ways uses its free-run set at a tick
         its sensor is ``missing`` (its virtual sensor), its one-step set otherwise."""
         theta = self.leaves_.theta_
-        if self.free_run_leaves_ is None or not any(missing[k] for k in self._both):
+        if self.free_run_leaves_ is None or not any(missing[k] for k in self.both_):
             return theta
-        rows = np.isin(self.stack_.leaf_net, [k for k in self._both if missing[k]])[:, None]
+        rows = np.isin(self.stack_.leaf_net, [k for k in self.both_ if missing[k]])[:, None]
         return np.where(rows, self.free_run_leaves_.theta_, theta)
 
     def _parallel_theta(self) -> np.ndarray:
@@ -414,7 +414,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
                            for k, o in enumerate(self.outputs)}}
         if self.free_run_leaves_ is not None:  # the free-run sets of the networks learned both ways
             out["free_run"] = {self.outputs[k]: self.free_run_leaves_.diagnostics(k, self.trace_factor, self.validity_)
-                               for k in self._both}
+                               for k in self.both_}
         return out
 
     def to_identifier(self, free_run: bool = True) -> VehicleIdentifier:

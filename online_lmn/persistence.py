@@ -276,8 +276,10 @@ def online_state_to_dict(online) -> dict:
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
                  counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates))
-    if online.free_run_leaves_ is not None:  # (all leaves, in the stacked layout; used: those learned both ways)
-        state["free_run"] = {k.rstrip("_"): _plain(getattr(online.free_run_leaves_, k)) for k in _LEAF_ARRAYS}
+    if online.free_run_leaves_ is not None:  # per network learned both ways: its leaves' rows, stacked layout
+        free, slices = online.free_run_leaves_, online.stack_.leaf_slices
+        state["free_run"] = {online.outputs[j]: {k.rstrip("_"): _plain(getattr(free, k)[slices[j]])
+                                                 for k in _LEAF_ARRAYS} for j in online.both_}
     return {"format": ONLINE_FORMAT, "version": ONLINE_VERSION, "params": params,
             "model_sha256": model_fingerprint(online.identifier), "state": state}
 
@@ -361,9 +363,12 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
             obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
         free = obj.free_run_leaves_
         if free is not None:  # training "both": version 4 on (before it, no file learned so)
-            for k in _LEAF_ARRAYS:
-                setattr(free, k, arr(k.rstrip("_"), getattr(free, k), np.int64 if k == "n_updates_" else float,
-                                     st["free_run"]))
+            for j in obj.both_:
+                sl, rows = obj.stack_.leaf_slices[j], st["free_run"][obj.outputs[j]]
+                for k in _LEAF_ARRAYS:
+                    a = getattr(free, k)
+                    a[sl] = arr(k.rstrip("_"), a[sl], a.dtype, rows)
+            free.refresh()
     except ModelFileError:
         raise
     except (KeyError, TypeError, ValueError, LMNError) as err:

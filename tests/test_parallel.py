@@ -213,7 +213,9 @@ def test_a_state_resumes_both_sets_bit_for_bit(fitted_extended, train_test, tmp_
         assert np.array_equal(resumed.network_parameters(o, free_run=True), whole.network_parameters(o, free_run=True))
         assert np.array_equal(resumed.covariances(o), whole.covariances(o))
     d = json.loads(path.read_text())
-    del d["state"]["free_run"]
+    assert set(d["state"]["free_run"]) == set(whole.outputs)  # per network, its leaves alone
+    assert len(d["state"]["free_run"]["ay"]["theta"]) == fitted_extended.networks_["ay"].n_leaves * whole.stack_.q
+    del d["state"]["free_run"]["ay"]
     path.write_text(json.dumps(d))
-    with pytest.raises(online_lmn.ModelFileError, match="free_run"):
+    with pytest.raises(online_lmn.ModelFileError, match="'ay'"):
         OnlineIdentifier.load(path, fitted_extended)
