@@ -8,11 +8,12 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    the numpy code alone (``ONLINE_LMN_COMPILED=0``), and a straightforward implementation: the same networks'
    validities per network, and a per-leaf loop over filterpy ``KalmanFilter`` objects used as RLS (x = theta,
    F = I, Q = 0, H = x', R = lambda_i / Phi_i, alpha = 1 / sqrt(lambda_i); update then predict), which is what
-   the online identifier computes by equation error (``training="one-step"``). The three take turns pass by pass
+   the online identifier computes by equation error (``training="one-step"``; the default learner, ``"auto"``, is
+   timed below). The three take turns pass by pass
    over the test rows (each keeps its own state), so that all see the same machine: this one's speed drifts by up
    to 2x within minutes, which the printed probe (10^6 Python additions, timed before each preset) shows.
    Then the ticks that learn for free run (:mod:`online_lmn.parallel`: ``training="simulation"``, every network by
-   output error; ``{"yaw_rate": "both"}``, the yaw rate's network with a parameter set learned each way) against
+   output error; ``"auto"``, the default, the yaw rate's network with a parameter set learned each way) against
    equation error, and a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay measured),
    with the correction of :mod:`online_lmn.observer` and without it, and learning the yaw rate both ways, taking
    turns the same way.
@@ -188,7 +189,7 @@ def main(argv=None):
           "target: <= 100 us median")
 
     ident = online_lmn.VehicleIdentifier("extended").fit(train)
-    both = {"yaw_rate": "both"}
+    both = "auto"  # the default: the yaw rate both ways (online_lmn.parallel.AUTO)
     print("\n   learning for free run (online_lmn.parallel) against equation error (training='one-step'), extended "
           "preset, every sensor working")
     makers = [partial(learner, ident, compiled, "simulation"), partial(learner, ident, compiled, both),
@@ -197,7 +198,8 @@ def main(argv=None):
     ts = time_steps([make().step for make in makers], rows, args.repeat)
     med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
     kind = "compiled" if compiled else "numpy"
-    for name, i in (("every network by output error ('simulation')", 0), (f"the yaw rate both ways ({both})", 1)):
+    for name, i in (("every network by output error ('simulation')", 0),
+                    ("the default, the yaw rate both ways ('auto')", 1)):
         print(f"   {kind}: {name} median {med[i]:.1f} us (p99 {p99[i]:.1f}), equation error {med[2]:.1f} us "
               f"(p99 {p99[2]:.1f}): {med[i] / med[2]:.2f}x, +{med[i] - med[2]:.1f} us | {probe:.0f} ms")
 

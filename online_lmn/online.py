@@ -225,6 +225,10 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             for k, o in enumerate(self.outputs):
                 if was[o] == "both" and modes[o] == "simulation":
                     self.leaves_.take(free, k)
+        # what learns where (_learn_parallel): per network whether it learns by equation error, and the parameter sets
+        # that learn on the parallel model, each with its networks
+        self._on_tick = tuple(m != "simulation" for m in self.modes_)
+        self._on_parallel = [(self.leaves_, tuple(m == "simulation" for m in self.modes_), True)]
         if not self.both_:
             self.free_run_leaves_ = None
             return
@@ -234,22 +238,30 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             if modes[o] == "both" and (was[o] != "both" or self.free_run_leaves_ is None):
                 free.take(self.leaves_, k)
         self.free_run_leaves_ = free
-        self._both_leaves = np.isin(self.stack_.leaf_net, self.both_)[:, None]
+        self._on_parallel.append((free, tuple(m == "both" for m in self.modes_), False))
+        # the parallel model reads no network it does not learn: with none learned by output error alone, it runs
+        # on the free-run set as it stands (the rows of the other networks unused)
+        self._free_run_only = "simulation" not in self.modes_
+
+    def _with_free_run(self, networks) -> np.ndarray:
+        """The one-step set's parameters with those of ``networks`` (learned both ways) from the free-run set."""
+        theta, free, slices = self.leaves_.theta_.copy(), self.free_run_leaves_.theta_, self.stack_.leaf_slices
+        for k in networks:
+            theta[slices[k]] = free[slices[k]]
+        return theta
 
     def _theta(self, missing: list) -> np.ndarray:
         """The leaves' parameters a tick estimates with: a network learned both ways uses its free-run set at a tick
         its sensor is ``missing`` (its virtual sensor), its one-step set otherwise."""
-        theta = self.leaves_.theta_
         if self.free_run_leaves_ is None or not any(missing[k] for k in self.both_):
-            return theta
-        rows = np.isin(self.stack_.leaf_net, [k for k in self.both_ if missing[k]])[:, None]
-        return np.where(rows, self.free_run_leaves_.theta_, theta)
+            return self.leaves_.theta_
+        return self._with_free_run([k for k in self.both_ if missing[k]])
 
     def _parallel_theta(self) -> np.ndarray:
         """The parameters the parallel model runs on: the free-run set of a network learned both ways."""
         if self.free_run_leaves_ is None:
             return self.leaves_.theta_
-        return np.where(self._both_leaves, self.free_run_leaves_.theta_, self.leaves_.theta_)
+        return self.free_run_leaves_.theta_ if self._free_run_only else self._with_free_run(self.both_)
 
     def _seeded_leaves(self) -> LeafEstimators:
         margins = stability_margins(getattr(self.identifier, "stability_margin", None), self.outputs)
@@ -261,8 +273,10 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def _estimate(self, sample, outputs=None) -> Tick:
         outputs = sample if outputs is None else outputs
         theta = self.leaves_.theta_
-        if self.free_run_leaves_ is not None:
-            theta = self._theta([not math.isfinite(as_float(outputs.get(o))) for o in self.outputs])
+        if self.free_run_leaves_ is not None:  # a network learned both ways whose sensor is out: its free-run set
+            out = [k for k in self.both_ if not math.isfinite(as_float(outputs.get(self.outputs[k])))]
+            if out:
+                theta = self._with_free_run(out)
         return self.ticks_.estimate(sample, outputs, self.last_valid_, theta, self.extrapolation_margin)
 
     def _commit(self, tick: Tick, measured: list) -> dict:
@@ -314,27 +328,24 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         one-step set of ``"both"``), then by output error on their parallel model's (``"simulation"``, and the
         free-run set of ``"both"``); the parallel model runs on by one tick (:mod:`online_lmn.parallel`). A network
         learned one way only learns exactly as if every network were learned so."""
-        par, modes = self.parallel_, self.modes_
+        par = self.parallel_
         if not par.started:
             par.start(tick.values, self.ticks_.output_columns)
-        n = len(update)
-        rejected, projected = [False] * n, [False] * n
-
-        def learn(leaves, x, phi, f, y_hat, which, count=True):
-            if any(which):
-                for k, (r, p) in enumerate(zip(*self._learn(x, phi, f, y_hat, measured, which, leaves, count))):
-                    rejected[k], projected[k] = rejected[k] or r, projected[k] or p
-
-        learn(self.leaves_, tick.x, tick.phi, tick.f, tick.y_hat,
-              [u and m != "simulation" for u, m in zip(update, modes)])
+        rejected = projected = (False,) * len(update)
+        which = [u and m for u, m in zip(update, self._on_tick)]
+        if any(which):
+            rejected, projected = self._learn(tick.x, tick.phi, tick.f, tick.y_hat, measured, which)
         z = par.regressors(tick.z, tick.values)
         phi, x, f, y_hat = self.stack_.forward(z, self._parallel_theta())  # (overwrites the tick's arrays, compiled)
         estimates = self.ticks_.parallel(y_hat, tick, measured, par.estimates[:, 0], par.rows)
-        learn(self.leaves_, x, phi, f, y_hat, [u and m == "simulation" for u, m in zip(update, modes)])
-        if self.free_run_leaves_ is not None:
-            learn(self.free_run_leaves_, x, phi, f, y_hat, [u and m == "both" for u, m in zip(update, modes)], False)
+        for leaves, networks, count in self._on_parallel:
+            which = [u and m for u, m in zip(update, networks)]
+            if any(which):
+                r, p = self._learn(x, phi, f, y_hat, measured, which, leaves, count)
+                rejected = tuple(a or b for a, b in zip(rejected, r))
+                projected = tuple(a or b for a, b in zip(projected, p))
         par.advance(estimates)
-        return tuple(rejected), tuple(projected)
+        return rejected, projected
 
     def _learn(self, x, phi, f, y_hat, measured: list, update: list, leaves=None,
                count_updates: bool = True) -> tuple[tuple, tuple]:
