@@ -16,11 +16,11 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
    inputs are excited (:class:`~online_lmn.excitation.ExcitationMonitor`), by :func:`~online_lmn.rls.rls_step` on
    its leaves with validity >= ``activity_threshold`` (:class:`~online_lmn.leaves.LeafEstimators`, which hold
    every leaf's parameters and covariance); an update that would make a leaf's autoregressive part unstable is
-   projected back (:func:`~online_lmn.stability.project_posterior`), flagged ``PROJECTED`` and counted. By
-   default a network learns on the history's regressors (equation error); with ``training="simulation"`` on its
-   parallel model's, its own-output lags its own earlier estimates (:class:`~online_lmn.parallel.ParallelModel`:
-   output error); with ``training="both"`` it keeps a parameter set learned each way, and estimates one step ahead
-   with the first, as a virtual sensor with the second;
+   projected back (:func:`~online_lmn.stability.project_posterior`), flagged ``PROJECTED`` and counted. A network
+   learns on the history's regressors (``training="one-step"``, equation error), on its parallel model's, its
+   own-output lags its own earlier estimates (``"simulation"``, :class:`~online_lmn.parallel.ParallelModel`: output
+   error), or it keeps a parameter set learned each way and estimates one step ahead with the first, as a virtual
+   sensor with the second (``"both"``; by default the yaw rate's network, the others one step ahead);
 4. (:meth:`TickEstimator.store <online_lmn.tick.TickEstimator.store>`) the measured outputs enter the history; a
    missing one is replaced by the network's own (saturated) estimate: a virtual sensor, exactly
    :meth:`VehicleIdentifier.predict(mode="virtual-sensor") <online_lmn.identifier.VehicleIdentifier.predict>` when
