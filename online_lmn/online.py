@@ -355,8 +355,9 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         whether a leaf was projected back to stability. A free-run set's update (``count_updates`` False) counts
         its rejected and projected leaves, not the network's update again."""
         prediction = f if self.error == "local" else y_hat[self.stack_.leaf_net]
-        done = (leaves or self.leaves_).update(x, measured, phi, update, self.activity_threshold, self.forgetting,
-                                               self.trace_factor, prediction)
+        leaves = self.leaves_ if leaves is None else leaves
+        done = leaves.update(x, measured, phi, update, self.activity_threshold, self.forgetting, self.trace_factor,
+                             prediction)
         c = self.counters_
         c["rejected_updates"] += done.n_rejected
         c["projected_updates"] += done.n_projected
@@ -419,7 +420,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
 
     def diagnostics(self) -> dict:
         """Per output and leaf (:meth:`LeafEstimators.diagnostics <online_lmn.leaves.LeafEstimators.diagnostics>`),
-        plus the counters."""
+        plus the counters; per network learned both ways, its free-run set's leaves too (``"free_run"``; their
+        validity the tick's, not the parallel model's)."""
         out = {"counters": dict(self.counters_),
                "outputs": {o: self.leaves_.diagnostics(k, self.trace_factor, self.validity_)
                            for k, o in enumerate(self.outputs)}}
