@@ -103,7 +103,7 @@ def test_evaluate_online_learning_for_free_run(files, capsys, tmp_path):
         preds[learning] = tmp_path / f"{learning}.csv"
         assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning",
                      learning, "--json", "--predictions", str(preds[learning])]) == 0
-        capsys.readouterr()
+        assert json.loads(capsys.readouterr().out)["learning"] == dict.fromkeys(("vx", "ay", "yaw_rate"), learning)
     api = prequential(OnlineIdentifier(ident, training="simulation"), df)
     p, q = pd.read_csv(preds["simulation"]), pd.read_csv(preds["one-step"])
     for o in ("vx", "ay", "yaw_rate"):
@@ -118,10 +118,13 @@ def test_evaluate_online_learning_for_free_run(files, capsys, tmp_path):
         np.testing.assert_allclose(p[o].to_numpy()[2:], api[o].to_numpy()[2:], rtol=1e-9, atol=1e-12)
     # both ways: with every sensor working, the one-step set estimates, learned as by equation error alone
     both = tmp_path / "both.csv"
+    capsys.readouterr()
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning", "both",
                  "--predictions", str(both)]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(both), q)
-    capsys.readouterr()
+    assert "learned" in capsys.readouterr().out  # the text report names each output's learning
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["learning"] == {"vx": "one-step", "ay": "one-step", "yaw_rate": "both"}
     assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online", "--learning",
                  "yaw=simulation"]) == 2
     assert "training: {'yaw': 'simulation'} is not output" in capsys.readouterr().err

@@ -122,8 +122,9 @@ def run(args) -> int:
 
         def learner():
             return _learner(model, args.resume, {k: v for k, v in given.items() if v is not None})
+        online = learner()  # (--mode virtual-sensor: one learner per output, built alike; this one names them)
+        learning = dict(zip(online.outputs, online.modes_))
         if mode == "online":
-            online = learner()
             with Progress(len(df), "online") as bar:
                 pred = prequential(online, df, progress=bar.update)
                 bar.update(len(df))
@@ -134,7 +135,7 @@ def run(args) -> int:
                 bar.update(len(model.outputs) * len(df))
         scores = score_outputs({c: df[c].to_numpy() for c in model.outputs},
                                {c: pred[c].to_numpy() for c in model.outputs})
-        extra = {"counters": counters,
+        extra = {"counters": counters, "learning": learning,
                  "modes": {c: pred[f"{c}_mode"].value_counts().to_dict() for c in model.outputs}}
         if args.resume:
             extra["resumed"] = str(args.resume)
@@ -157,9 +158,12 @@ def run(args) -> int:
         json.dump(report, sys.stdout)
         sys.stdout.write("\n")
         return 0
-    print(f"{'output':<9} {'RMSE':>10} {'NMSE':>9} {'max|est|':>9} {'n':>6}   ({mode}, {len(df)} rows)")
+    learned = extra.get("learning", {})
+    print(f"{'output':<9} {'RMSE':>10} {'NMSE':>9} {'max|est|':>9} {'n':>6}   ({mode}, {len(df)} rows)"
+          + ("   learned" if learned else ""))
     for c, s in scores.items():
-        print(f"{c:<9} {s['rmse']:>10.5f} {s['nmse']:>9.5f} {s.get('max_abs', float('nan')):>9.4g} {s['n']:>6}")
+        print(f"{c:<9} {s['rmse']:>10.5f} {s['nmse']:>9.5f} {s.get('max_abs', float('nan')):>9.4g} {s['n']:>6}"
+              + (f"   {learned[c]}" if c in learned else ""))
     if "compare" in extra:
         print(f"\nagainst {args.compare} ({mode}):")
         for o, r in extra["compare"]["rmse_ratio"].items():
