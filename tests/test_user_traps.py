@@ -305,6 +305,7 @@ def test_serve_names_its_bus_and_warns_on_silence(files, tmp_path):
     try:
         ready = proc.stderr.readline()
         assert "serving on virtual channel quiet (from python-can's configuration" in ready, ready
+        assert "fresh state; learning vx one-step, ay one-step, yaw_rate both)" in ready, ready  # the default
         warning = proc.stderr.readline()
         assert "no CAN frame received on virtual channel quiet" in warning, warning
     finally:

@@ -83,8 +83,10 @@ def run(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def ready():
+        learning = ", ".join(f"{o} {m}" for o, m in zip(online.outputs, online.modes_))
         print(f"serving on {args.interface} channel {args.channel} (from {args.bus_source}; {smap.name} map, "
-              f"{'resumed from ' + args.state if resumed else 'fresh state'})", file=sys.stderr, flush=True)
+              f"{'resumed from ' + args.state if resumed else 'fresh state'}; learning {learning})", file=sys.stderr,
+              flush=True)
     def status(st):  # candump-style: one rewritten line on a terminal
         modes = "  ".join(f"{o} {m}" for o, m in service.last_modes.items())
         sys.stderr.write(f"\rticks {st['ticks_processed']}  estimates {st['estimates_published']}  frames "
