@@ -9,9 +9,9 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    validities per network, and a per-leaf loop over filterpy ``KalmanFilter`` objects used as RLS (x = theta,
    F = I, Q = 0, H = x', R = lambda_i / Phi_i, alpha = 1 / sqrt(lambda_i); update then predict), which is what
    the online identifier computes by equation error (``training="one-step"``; the default learner, ``"auto"``, is
-   timed below). The three take turns pass by pass
-   over the test rows (each keeps its own state), so that all see the same machine: this one's speed drifts by up
-   to 2x within minutes, which the printed probe (10^6 Python additions, timed before each preset) shows.
+   timed below). The three take turns pass by pass over the test rows (each keeps its own state), so that all see
+   the same machine: this one's speed drifts by up to 2x within minutes, which the printed probe (10^6 Python
+   additions, timed before each preset) shows.
    Then the ticks that learn for free run (:mod:`online_lmn.parallel`: ``training="simulation"``, every network by
    output error; ``"auto"``, the default, the yaw rate's network with a parameter set learned each way) against
    equation error, and a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay measured),
