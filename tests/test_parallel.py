@@ -111,17 +111,24 @@ def test_training_per_output(fitted_extended, train_test):
             OnlineIdentifier(fitted_extended, training=bad)
 
 
-def test_a_state_resumes_the_parallel_model_bit_for_bit(fitted_extended, train_test, tmp_path):
-    rows = train_test[1].iloc[:300].to_dict("records")
-    whole = OnlineIdentifier(fitted_extended, training={"ay": "simulation", "yaw_rate": "simulation"})
+def _whole_and_resumed(ident, rows, path, training):
+    """A learner stepped over all ``rows``, and one saved to ``path`` half-way and resumed from it; both asserted to
+    give the same estimates on every row."""
+    whole = OnlineIdentifier(ident, training=training)
     ref = [whole.step(r) for r in rows]
-    first = OnlineIdentifier(fitted_extended, training={"ay": "simulation", "yaw_rate": "simulation"})
+    first = OnlineIdentifier(ident, training=training)
     got = [first.step(r) for r in rows[:150]]
-    path = tmp_path / "state.json"
     first.save(path)
-    resumed = OnlineIdentifier.load(path, fitted_extended)
+    resumed = OnlineIdentifier.load(path, ident)
     got += [resumed.step(r) for r in rows[150:]]
     assert got == ref
+    return whole, resumed
+
+
+def test_a_state_resumes_the_parallel_model_bit_for_bit(fitted_extended, train_test, tmp_path):
+    rows = train_test[1].iloc[:300].to_dict("records")
+    path = tmp_path / "state.json"
+    whole, resumed = _whole_and_resumed(fitted_extended, rows, path, {"ay": "simulation", "yaw_rate": "simulation"})
     assert np.array_equal(resumed.parallel_.estimates, whole.parallel_.estimates, equal_nan=True)  # vx: none
     assert np.array_equal(resumed.leaves_.theta_, whole.leaves_.theta_)
     # a state written before the parallel model (version 2) learned by equation error, and resumes so
@@ -200,15 +207,8 @@ def test_a_state_resumes_both_sets_bit_for_bit(fitted_extended, train_test, tmp_
     rows = train_test[1].iloc[:300].to_dict("records")
     for r in rows[200:240]:  # the yaw rate's sensor out a while: the virtual sensor runs on the free-run set
         r["yaw_rate"] = float("nan")
-    whole = OnlineIdentifier(fitted_extended, training="both")
-    ref = [whole.step(r) for r in rows]
-    first = OnlineIdentifier(fitted_extended, training="both")
-    got = [first.step(r) for r in rows[:150]]
     path = tmp_path / "state.json"
-    first.save(path)
-    resumed = OnlineIdentifier.load(path, fitted_extended)
-    got += [resumed.step(r) for r in rows[150:]]
-    assert got == ref
+    whole, resumed = _whole_and_resumed(fitted_extended, rows, path, "both")
     for o in whole.outputs:
         assert np.array_equal(resumed.network_parameters(o, free_run=True), whole.network_parameters(o, free_run=True))
         assert np.array_equal(resumed.covariances(o), whole.covariances(o))
