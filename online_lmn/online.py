@@ -250,12 +250,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             theta[slices[k]] = free[slices[k]]
         return theta
 
-    def _theta(self, missing: list) -> np.ndarray:
+    def _theta(self, outputs) -> np.ndarray:
         """The leaves' parameters a tick estimates with: a network learned both ways uses its free-run set at a tick
-        its sensor is ``missing`` (its virtual sensor), its one-step set otherwise."""
-        if self.free_run_leaves_ is None or not any(missing[k] for k in self.both_):
+        its sensor is missing from ``outputs`` (its virtual sensor), its one-step set otherwise."""
+        if self.free_run_leaves_ is None:
             return self.leaves_.theta_
-        return self._with_free_run([k for k in self.both_ if missing[k]])
+        out = [k for k in self.both_ if not math.isfinite(as_float(outputs.get(self.outputs[k])))]
+        return self._with_free_run(out) if out else self.leaves_.theta_
 
     def _parallel_theta(self) -> np.ndarray:
         """The parameters the parallel model runs on: the free-run set of a network learned both ways."""
@@ -272,12 +273,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     # ------------------------------------------------------------------ the tick
     def _estimate(self, sample, outputs=None) -> Tick:
         outputs = sample if outputs is None else outputs
-        theta = self.leaves_.theta_
-        if self.free_run_leaves_ is not None:  # a network learned both ways whose sensor is out: its free-run set
-            out = [k for k in self.both_ if not math.isfinite(as_float(outputs.get(self.outputs[k])))]
-            if out:
-                theta = self._with_free_run(out)
-        return self.ticks_.estimate(sample, outputs, self.last_valid_, theta, self.extrapolation_margin)
+        return self.ticks_.estimate(sample, outputs, self.last_valid_, self._theta(outputs), self.extrapolation_margin)
 
     def _commit(self, tick: Tick, measured: list) -> dict:
         """Learn from the tick's measured outputs, store the history, return the estimates."""
@@ -299,7 +295,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def _estimate_and_learn(self, tick: Tick, measured: list, missing: list):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
-        values, implausible, state = self.ticks_.bounded(tick, last, measured, self._theta(missing))
+        values, implausible, state = self.ticks_.bounded(tick, last, measured)
         excited = self.excitation_.observe(tick.z, self.ticks_.input_terms, tick.bad_inputs == 0, self.forgetting,
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
@@ -379,8 +375,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
         measured = [as_float(x.get(o)) for o in self.outputs]
-        theta = self._theta([not math.isfinite(v) for v in measured])
-        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured, theta)[0]))
+        return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured)[0]))
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""

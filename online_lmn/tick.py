@@ -60,6 +60,7 @@ class Tick(NamedTuple):
     held: tuple = ()  # per network: an input regressor was substituted
     virtual: tuple = ()  # an output regressor is not a measurement
     extrapolating: tuple = ()  # a regressor lies outside the training range by more than the margin
+    theta: np.ndarray | None = None  # the leaves' parameters the estimates were computed with
 
 
 class _TickCorrection(NamedTuple):
@@ -180,15 +181,15 @@ class TickEstimator:
             extra = none
         else:
             extra = tuple((((z < -margin) | (z > 1 + margin)).astype(float) @ st.term_onehot.T > 0).tolist())
-        return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra)
+        return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra, theta)
 
-    def bounded(self, tick: Tick, last: list, measured: list, theta: np.ndarray) -> tuple[list, list, list]:
+    def bounded(self, tick: Tick, last: list, measured: list) -> tuple[list, list, list]:
         """Each network's estimate inside its envelope, whether it had to be saturated (implausible), and what enters
         the history where the output is missing (:meth:`store`); a held network gives its ``last`` estimate, which
         is inside already. A virtual sensor (its output missing from ``measured``, the outputs' measurements with
         NaN where missing) is held inside its kinematic band as well where the tick measured the partner, and,
-        where the tick measured its reader, reported corrected (:mod:`online_lmn.observer`; ``theta``: the leaves'
-        parameters) while its uncorrected estimate enters the history."""
+        where the tick measured its reader, reported corrected (:mod:`online_lmn.observer`, with the parameters the
+        tick was estimated with) while its uncorrected estimate enters the history."""
         values, implausible, state = [], [], []
         y_hat = tick.y_hat.tolist()
         for k, (lo, hi) in enumerate(self.bounds):
@@ -201,7 +202,7 @@ class TickEstimator:
             fix = self.corrections[k]
             if fix is not None and not held and not math.isfinite(measured[k]) and math.isfinite(measured[fix.reader]) \
                     and not tick.held[fix.reader]:
-                v, out = saturate(self._corrected(v, fix, tick, measured, theta), lo, hi)  # what is published
+                v, out = saturate(self._corrected(v, fix, tick, measured, tick.theta), lo, hi)  # what is published
             values.append(v)
             implausible.append(out)
         return values, implausible, state
