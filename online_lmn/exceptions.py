@@ -9,6 +9,11 @@ can catch either::
      +-- NotFittedError (AttributeError)    predict before fit
      +-- ConfigurationError (ValueError)    an invalid hyperparameter, preset or signal map
      +-- BusError (RuntimeError)            wraps python-can / cantools failures at the CAN edge
+
+and one of warnings, rooted at :class:`LMNWarning` (a ``UserWarning``)::
+
+    LMNWarning
+     +-- ShortDataWarning                   a fit had fewer rows than its networks' parameters need
 """
 
 from __future__ import annotations
@@ -36,3 +41,13 @@ class ConfigurationError(LMNError, ValueError):
 
 class BusError(LMNError, RuntimeError):
     """A CAN bus or DBC operation failed (wraps python-can and cantools errors)."""
+
+
+class LMNWarning(UserWarning):
+    """Root of every warning online_lmn issues: the call did its work, but the result deserves a look."""
+
+
+class ShortDataWarning(LMNWarning):
+    """A fit had fewer rows than :data:`online_lmn.hbt.MIN_SAMPLES_PER_PARAMETER` per parameter of a network's local
+    model: the model is fitted (a tiny ridge keeps the least squares solvable), but poorly determined, and its
+    hold-out short."""

@@ -44,14 +44,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import numpy as np
 import pandas as pd
 
 from .envelope import RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
-from .exceptions import ConfigurationError, DataValidationError, NotFittedError
+from .exceptions import ConfigurationError, DataValidationError, NotFittedError, ShortDataWarning
 from .freerun import free_run
-from .hbt import DIVISIONS, fit_hbt, validation_rows
+from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
 from .mirror import ODD_OUTPUTS, keeps_image, mirrored, partners, sensor_zero
 from .narx import narx_design
@@ -109,6 +110,22 @@ def as_drives(data) -> list:
             raise DataValidationError("no drives given: expected a DataFrame or a non-empty list of them")
         return list(data)
     return [data]
+
+
+def _warn_if_short(specs: dict, drives: list, lag: int, source: str) -> None:
+    """A :class:`ShortDataWarning` when the drives give fewer than ``MIN_SAMPLES_PER_PARAMETER`` rows per parameter
+    of a network's local model (its regressors and the offset): the HBT then cannot divide even once, and the one
+    local model it fits matches its own rows and little else."""
+    rows = sum(len(next(iter(d.values()))) - lag for d in drives)
+    short = {o: len(s.terms) + 1 for o, s in specs.items() if rows < MIN_SAMPLES_PER_PARAMETER * (len(s.terms) + 1)}
+    if short:
+        first, *rest = [(o, p, math.ceil(MIN_SAMPLES_PER_PARAMETER * p)) for o, p in short.items()]
+        needs = ", ".join([f"{first[0]} ({first[1]} parameters, {first[2]} rows needed)"]
+                          + [f"{o} ({p}, {n})" for o, p, n in rest])
+        warnings.warn(f"{source}: {rows} rows to fit (after {lag} of initial conditions per drive), fewer than "
+                      f"{MIN_SAMPLES_PER_PARAMETER:g} per parameter of a local model: the networks of {needs} are "
+                      "poorly determined and will not hold up as virtual sensors; fit on a longer drive or with "
+                      "fewer regressors", ShortDataWarning, stacklevel=3)
 
 
 def _stacked_design(drives: list, spec: RegressorSpec, lag: int, n_val) -> tuple[np.ndarray, np.ndarray, int]:
@@ -373,6 +390,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                needed_for=f"{lag} of initial conditions and 20 to fit"
                                + (" (the mirror image needs both wheels of an axle)" if mirror else ""))
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
+        _warn_if_short(specs, drives, lag, (frames[0].attrs.get("source") or "training data") if len(frames) == 1
+                       else f"{len(frames)} training drives")
         # with the mirror, the odd outputs' networks may see each drive and its image (mirrored about its own
         # sensors' zero, online_lmn.mirror.sensor_zero), and the training range holds both (the envelope of ay and
         # the yaw rate is symmetric about zero anyway); the bands come from the drives alone, the images'

@@ -5,12 +5,13 @@ permissions, strict DBCs, error wording."""
 import json
 import os
 import stat
+import warnings
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from online_lmn import ConfigurationError, DataValidationError, VehicleIdentifier
+from online_lmn import ConfigurationError, DataValidationError, ShortDataWarning, VehicleIdentifier
 from online_lmn.canbus.database import load_dbc
 from online_lmn.canbus.signal_map import load_signal_map
 from online_lmn.cli import main
@@ -131,6 +132,30 @@ def test_too_few_rows_one_rule_one_message(files, tmp_path, capsys):
     write_drive_csv(df.iloc[:15], tmp_path / "tiny.csv")
     assert main(["fit", str(tmp_path / "tiny.csv"), "-o", str(tmp_path / "m.json")]) == 2
     assert "tiny.csv: 15 rows, but at least" in capsys.readouterr().err  # the file, not "training data"
+
+
+def test_a_fit_too_short_for_its_parameters_warns_and_says_how_many_rows(files, tmp_path, capsys):
+    df = pd.read_csv(files / "drive.csv")
+    write_drive_csv(df.iloc[:30], tmp_path / "short.csv")
+    with warnings.catch_warnings():
+        warnings.simplefilter("default", ShortDataWarning)  # as outside the suite (its configuration makes it an error)
+        assert main(["fit", str(tmp_path / "short.csv"), "-o", str(tmp_path / "m.json")]) == 0  # fitted all the same
+    err = capsys.readouterr().err
+    assert ("warning: " + str(tmp_path / "short.csv") + ": 28 rows to fit (after 2 of initial conditions per drive), "
+            "fewer than 5 per parameter of a local model: the networks of vx (7 parameters, 35 rows needed), ay (7, "
+            "35), yaw_rate (7, 35)") in err
+    assert VehicleIdentifier.load(tmp_path / "m.json").n_train_ == 30
+    ext = VehicleIdentifier("extended", training="one-step")  # 15 parameters for the yaw rate: 75 rows after 2
+    with pytest.warns(ShortDataWarning, match=r"training data: 74 rows .* the networks of yaw_rate \(15 parameters, "
+                                              r"75 rows needed\) are poorly determined") as record:
+        ext.fit(df.iloc[:76])
+    assert len(record) == 1 and "ay" not in str(record[0].message).split("networks of")[1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ShortDataWarning)
+        ext.fit(df.iloc[:77])
+        ext.fit([df.iloc[:40], df.iloc[40:80]])  # the drives' rows count together: 76 after their initial ones
+    with pytest.warns(ShortDataWarning, match=r"^2 training drives: 66 rows"):
+        ext.fit([df.iloc[:35], df.iloc[35:70]])
 
 
 # ---------------------------------------------------------------- 10. folders and permissions

@@ -1,14 +1,16 @@
 """``online-lmn``: command-line interface. One module per subcommand, each with ``add_subparser``.
 
-Errors print as ``error: ...`` and exit 2 (bad input) or 1; ``--debug`` shows the traceback.
+Errors print as ``error: ...`` and exit 2 (bad input) or 1; ``--debug`` shows the traceback. The package's warnings
+(:class:`~online_lmn.exceptions.LMNWarning`) print as ``warning: ...`` and the command goes on.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 
-from ..exceptions import LMNError
+from ..exceptions import LMNError, LMNWarning
 
 __all__ = ["main"]
 
@@ -32,6 +34,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _shown(show):
+    """``warnings.showwarning`` with the package's own warnings printed as a command's are: ``warning: ...``."""
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, LMNWarning):
+            print(f"warning: {message}", file=sys.stderr if file is None else file)
+        else:
+            show(message, category, filename, lineno, file, line)
+    return showwarning
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -39,7 +51,9 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     try:
-        rc = args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _shown(warnings.showwarning)
+            rc = args.func(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
