@@ -19,14 +19,19 @@ Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.p
   ``one-step``, every network by equation error, the learner's default before ``"auto"``; ``simulation`` every
   network for free run; or per output, e.g. ``yaw_rate=simulation``);
 - ``frozen A+B``: fitted on A and B, frozen (the LMN of ``bench/virtual_sensor.py``): what refitting offline on
-  the new driving would give.
+  the new driving would give;
+- ``single-track EKF``: the online baseline (:class:`~online_lmn.baselines.SingleTrackEKF`), fitted on A (its
+  single-track model and its process noise's scale) and run over B with both of its sensors, then on into C with one
+  blanked after the same rows: the single-track model learning online on the same rows, for ay and the yaw rate
+  (it has no vx).
 
 A ``drift`` drive's road turns wet half-way, inside B: the frozen model of A has never seen the wet road. Printed: per
 vehicle, scenario and output the geometric mean of ``online / frozen A`` and ``online / frozen A+B`` over the seeds, how
-many drive-outputs each way by more than 10 %, the same of ``online (--learning) / online``, and the real logs row by
-row; then every method's one-step RMSE over C (every sensor working, the learners from their state after B), since
-learning for free run alone (``simulation``) trades one for the other. Nothing here was tuned: it measures the
-package's online learner as it ships, two ways.
+many drive-outputs each way by more than 10 %, the same of ``online (--learning) / online``, then ``online /
+single-track EKF`` for ay and the yaw rate, and the real logs row by row; then every method's one-step RMSE over C
+(every sensor working, the learners from their state after B), since learning for free run alone (``simulation``)
+trades one for the other. Nothing here was tuned: it measures the package's online learner as it ships, two ways,
+beside the online baseline.
 
 The learner must meet new rows: run over the rows its model was fitted on (A and B, with the model fitted on A and
 B), it fits them again one step ahead, and on seeds 1020-1029 the yaw rate's virtual sensor was 6.5 % worse than
@@ -56,13 +61,15 @@ import virtual_sensor as vsb  # noqa: E402
 
 import online_lmn  # noqa: E402
 from online_lmn import OnlineIdentifier  # noqa: E402
+from online_lmn.baselines import SingleTrackEKF  # noqa: E402
 from online_lmn.cli.learning import learning_mode  # noqa: E402
 from online_lmn.simulator import VEHICLES  # noqa: E402
 from online_lmn.studies import online_virtual_sensor, prequential, split_train_test  # noqa: E402
 
 LATERAL = ("ay", "yaw_rate")
 OUTPUTS = ("vx", "ay", "yaw_rate")
-METHODS = ("frozen A", "online", "online (--learning)", "frozen A+B")
+METHODS = ("frozen A", "online", "online (--learning)", "frozen A+B", "single-track EKF")
+EKF = "single-track EKF"
 
 
 def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict, dict]:
@@ -81,6 +88,16 @@ def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **onlin
         one_step = prequential(OnlineIdentifier.load(state, ident), test)
     outputs = ident.outputs
     return {o: pred[o].to_numpy(float) for o in outputs}, {o: one_step[o].to_numpy(float) for o in outputs}, counters
+
+
+def ekf_virtual_sensors(part_a: pd.DataFrame, new: pd.DataFrame, test: pd.DataFrame, lag: int) -> dict:
+    """The single-track EKF fitted on ``part_a``, run over ``new`` with both sensors and on into ``test`` with one
+    output blanked after its first ``lag`` rows, once per output: output -> its estimates over ``test``."""
+    ekf = SingleTrackEKF().fit(part_a)
+    both = pd.concat([new, test], ignore_index=True)
+    lateral = tuple(SingleTrackEKF.outputs)
+    return {o: ekf.run(both, measured=tuple(x for x in lateral if x != o), after=len(new) + lag)[o]
+            .to_numpy(float)[len(new):] for o in lateral}
 
 
 def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:
@@ -108,6 +125,8 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
     refit = make().fit(train)
     frozen_ab = refit.predict(test, "virtual-sensor")
     t3 = time.perf_counter()
+    ekf = ekf_virtual_sensors(part_a, part_b, test, lag)
+    t4 = time.perf_counter()
     one_step = {"frozen A": seed.predict(test, "one-step"), "online": online_1s, "online (--learning)": other_1s,
                 "frozen A+B": refit.predict(test, "one-step")}
     rows = []
@@ -115,9 +134,12 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
         y = test[o].to_numpy(float)
         for method, est, secs in (("frozen A", frozen_a[o].to_numpy(float), t1 - t0), ("online", online[o], t2 - t1),
                                   ("online (--learning)", other[o], t2b - t2),
-                                  ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2b)):
+                                  ("frozen A+B", frozen_ab[o].to_numpy(float), t3 - t2b),
+                                  (EKF, ekf.get(o), t4 - t3)):
+            if est is None:  # the single-track model has no vx
+                continue
             rmse, max_abs = _scores(y, est, lag)
-            rmse_1s, _ = _scores(y, np.asarray(one_step[method][o], float), lag)
+            rmse_1s = _scores(y, np.asarray(one_step[method][o], float), lag)[0] if method in one_step else np.nan
             rows.append({"drive": name, **meta, "output": o, "method": method, "vs_rmse": rmse, "max_abs": max_abs,
                          "one_step_rmse": rmse_1s,
                          "seconds": secs, "updates_over_B": counters["updates"], "ticks_over_B": counters["ticks"],
@@ -149,6 +171,9 @@ def ratios(res: pd.DataFrame, values: str = "vs_rmse") -> pd.DataFrame:
     wide["--learning / online"] = wide["online (--learning)"] / wide["online"]
     wide["--learning / frozen A"] = wide["online (--learning)"] / wide["frozen A"]
     wide["--learning / frozen A+B"] = wide["online (--learning)"] / wide["frozen A+B"]
+    if EKF in wide:
+        wide["online / EKF"] = wide["online"] / wide[EKF]
+        wide["frozen A / EKF"] = wide["frozen A"] / wide[EKF]
     return wide
 
 
@@ -187,6 +212,22 @@ def print_tables(res: pd.DataFrame) -> None:
                   f"({int((s['--learning / frozen A'] < 0.9).sum())} better, "
                   f"{int((s['--learning / frozen A'] > 1.1).sum())} worse by more than 10 %), "
                   f"/ frozen A+B {gmean(s['--learning / frozen A+B']):.3f}")
+        ekf = lat.dropna(subset=["online / EKF"])
+        if len(ekf):
+            g = ekf.groupby(["vehicle", "scenario", "output"])
+            table = pd.DataFrame({"drives": g.size(), "online / EKF (gmean)": g["online / EKF"].agg(gmean),
+                                  "frozen A / EKF (gmean)": g["frozen A / EKF"].agg(gmean),
+                                  "online better / worse than EKF by > 10 %": g["online / EKF"].agg(
+                                      lambda r: f"{int((r < 0.9).sum())} / {int((r > 1.1).sum())}")})
+            print("\nBeside the single-track model online (its EKF fitted on A, run over B and on into C)")
+            print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+            for o in LATERAL:
+                r = ekf[ekf["output"] == o]
+                worst = r.loc[r["online / EKF"].idxmax()]
+                print(f"{o}: online / EKF {gmean(r['online / EKF']):.3f} (frozen A / EKF "
+                      f"{gmean(r['frozen A / EKF']):.3f}); online at most the EKF's RMSE on "
+                      f"{int((r['online / EKF'] <= 1.0).sum())} of {len(r)}, worse by more than 10 % on "
+                      f"{int((r['online / EKF'] > 1.1).sum())} (worst {worst['online / EKF']:.3f}, {worst['drive']})")
         one = ratios(res, "one_step_rmse")
         one = one[~one["real"]]
         print("\nOne step ahead over C (every sensor working; the learners from their state after B, learning on):")
@@ -198,7 +239,8 @@ def print_tables(res: pd.DataFrame) -> None:
     real = wide[wide["real"]]
     if len(real):
         print("\nReal logs (virtual sensors)")
-        print(real[["drive", "output", *METHODS, *cols]].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+        shown = [c for c in ("drive", "output", *METHODS, *cols, "online / EKF") if c in real]
+        print(real[shown].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
 
 def main(argv=None) -> int:
