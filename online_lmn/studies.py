@@ -203,7 +203,8 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     of the 2 s ramp on), one step ahead. Then the virtual sensors on the wet road (``virtual_sensor``): the
     learner's state after the first half of the rows after the drop (every sensor working), each output's sensor
     out in turn over the second half (:func:`online_virtual_sensor`, the other networks still learning), against
-    the offline network's virtual sensor on the same rows.
+    the offline network's virtual sensor on the same rows, and the online baseline's (``virtual_sensor
+    ["single_track_ekf"]``: the single-track EKF fitted on the LMN's rows, learning across the drop).
     """
     from .online import OnlineIdentifier
 
@@ -226,10 +227,32 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     scores = _segment_scores(run, offline, online, segments)
     ratios = {seg: {c: scores[seg]["online"][c]["rmse"] / scores[seg]["offline"][c]["rmse"] for c in OUTPUTS}
               for seg in segments}
+    wet_vs = _wet_virtual_sensors(ident, wet, run.iloc[split:].reset_index(drop=True), split)
+    wet_vs["single_track_ekf"] = ekf = dict(_wet_single_track(int(n_samples), int(seed), n_fit, split,
+                                                             ident.max_lag_))  # a copy: cached for both presets
+    ekf["learner_ratios"] = {c: wet_vs["scores"]["online"][c]["rmse"] / ekf["scores"][c]["rmse"] for c in ekf["scores"]}
     return {"preset": preset, "training": training, "scores": scores, "ratios": ratios, "run": run,
             "offline": offline, "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples,
-            "seed": seed, "virtual_sensor": _wet_virtual_sensors(ident, wet, run.iloc[split:].reset_index(drop=True),
-                                                                 split)}
+            "seed": seed, "virtual_sensor": wet_vs}
+
+
+@functools.lru_cache(maxsize=2)
+def _wet_single_track(n_samples: int, seed: int, n_fit: int, split: int, lag: int) -> dict:
+    """The online baseline on :func:`drift_study`'s wet rows: the single-track EKF fitted on the drive's first
+    ``n_fit`` rows, run over the rest with both its sensors up to row ``split`` of it (learning across the drop, as
+    the learner does) and on, for each of its outputs in turn, with that output's sensor blanked from ``split + lag``;
+    scored on the rows the learner's virtual sensors are. Cached: it does not depend on the LMN's preset."""
+    df = _drift_drive(n_samples, seed)
+    fit, run = df.iloc[:n_fit], df.iloc[n_fit:].reset_index(drop=True)
+    ekf = SingleTrackEKF().fit(fit)
+    test = run.iloc[split:].reset_index(drop=True)
+    pred = {}
+    for o in ekf.outputs:
+        est = ekf.run(run, measured=tuple(x for x in ekf.outputs if x != o), after=split + lag)[o].to_numpy(float)
+        pred[o] = est[split:].copy()
+        pred[o][:lag] = np.nan  # initial conditions, as the learner's
+    scores = score_outputs({o: test[o].to_numpy() for o in ekf.outputs}, pred)
+    return {"scores": scores, "q_scale": ekf.q_scale_}
 
 
 def _wet_virtual_sensors(ident: VehicleIdentifier, learner, test: pd.DataFrame, learned_rows: int) -> dict:

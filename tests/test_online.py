@@ -7,6 +7,7 @@ import pytest
 
 import online_lmn
 from online_lmn import Flags, ModelFileError, OnlineIdentifier
+from online_lmn.baselines import SingleTrackEKF
 from online_lmn.flags import OutputEstimate
 from online_lmn.narx import term_value
 from online_lmn.rls import bound_trace, leaf_forgetting, rls_step, rls_update, seed_covariance
@@ -374,7 +375,7 @@ def test_diagnostics(ident, test_rows):
 def test_drift_online_tracks_the_friction_drop():
     """Issue 3: after the drop online RMSE <= 0.75 x offline for ay and yaw_rate; before, at most 5 % worse. On the
     wet road the learner's virtual sensors beat the offline network's (paper regressors: vx 0.06x, ay 0.92x, yaw rate
-    0.97x)."""
+    0.77x), and the online baseline's are scored on the same rows by the same protocol."""
     from online_lmn.studies import ACCEPTANCE, drift_study
     study = drift_study("paper")
     r = study["ratios"]
@@ -383,6 +384,18 @@ def test_drift_online_tracks_the_friction_drop():
     vs = study["virtual_sensor"]  # on the wet road, the learner's virtual sensors against the offline network's
     assert vs["rows"] > 500 and all(s["n"] == vs["rows"] - 2 for s in vs["scores"]["online"].values())
     assert vs["ratios"]["vx"] < 0.5 and vs["ratios"]["ay"] < 1.0 and vs["ratios"]["yaw_rate"] < 1.0, vs["ratios"]
+    # the online baseline on the same rows: the single-track EKF fitted on the LMN's rows, both its sensors working
+    # up to the learner's state, then the yaw-rate sensor blanked after the warm-up, as the learner's was
+    ekf = vs["single_track_ekf"]
+    assert {o: s["n"] for o, s in ekf["scores"].items()} == {o: vs["rows"] - 2 for o in ("ay", "yaw_rate")}
+    drive = online_lmn.simulate(study["n_samples"], seed=study["seed"], scenario="drift")
+    fit, rest = drive.iloc[:study["fit_rows"]], drive.iloc[study["fit_rows"]:].reset_index(drop=True)
+    split = vs["learned_rows"]
+    yaw = SingleTrackEKF().fit(fit).run(rest, measured=("ay",), after=split + 2)["yaw_rate"].to_numpy()[split + 2:]
+    assert ekf["scores"]["yaw_rate"]["rmse"] == pytest.approx(online_lmn.rmse(rest["yaw_rate"].to_numpy()[split + 2:],
+                                                                              yaw), rel=1e-12)
+    assert ekf["learner_ratios"]["yaw_rate"] == vs["scores"]["online"]["yaw_rate"]["rmse"] / ekf["scores"]["yaw_rate"][
+        "rmse"]
 
 
 def test_a_virtual_sensor_after_learning_across_the_friction_drop_beats_the_frozen_model():

@@ -123,6 +123,12 @@ def online_section(study, bar):
           f"{vs['learned_rows'] + d['fit_rows']}, then each output's sensor out in turn over the last {vs['rows']} "
           "rows (the other networks learning), against the offline network's virtual sensor")
     print(format_online_table(rows))
+    ekf = d["virtual_sensor"]["single_track_ekf"]
+    print("wet road, beside the online baseline (the single-track EKF fitted on the same rows, learning across the "
+          "drop): its virtual sensors' RMSE " + ", ".join(f"{o} {v['rmse']:.5f}" for o, v in ekf["scores"].items())
+          + "; the learner's / the filter's: "
+          + "; ".join(f"{preset} " + ", ".join(f"{o} {r:.2f}" for o, r in dd["virtual_sensor"]["single_track_ekf"]
+                                              ["learner_ratios"].items()) for preset, dd in drifts.items()))
     return report, drifts, checks
 
 
