@@ -265,6 +265,30 @@ def test_fit_and_evaluate_the_single_track_filter(files, capsys, tmp_path):
     assert "the single-track models have none" in capsys.readouterr().err
 
 
+def test_the_learner_beside_the_online_baseline(files, capsys, tmp_path):
+    """``evaluate --online --compare``: the other model runs as it would (an LMN frozen, the EKF adapting)."""
+    from online_lmn import VehicleIdentifier
+    from online_lmn.baselines import SingleTrackEKF
+    model, drive, ekf, state = (str(p) for p in (files / "model.json", files / "drive.csv", tmp_path / "ekf.json",
+                                                 tmp_path / "state.json"))
+    assert main(["fit", drive, "--model", "single-track-ekf", "-o", ekf]) == 0
+    assert main(["evaluate", model, drive, "--online", "--state", state]) == 0  # the learner, learned on the drive
+    capsys.readouterr()
+    assert main(["evaluate", model, drive, "--online", "--resume", state, "--mode", "virtual-sensor", "--compare", ekf,
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    df = pd.read_csv(drive)
+    want = SingleTrackEKF.load(ekf).score(df)  # the filter's own virtual sensors, adapting as it runs
+    assert report["mode"] == "online virtual-sensor" and report["compare"]["outputs"] == want
+    assert report["compare"]["rmse_ratio"] == {o: report["outputs"][o]["rmse"] / want[o]["rmse"]
+                                               for o in ("ay", "yaw_rate")}
+    assert main(["evaluate", model, drive, "--online", "--compare", model, "--json"]) == 0  # one step ahead, frozen
+    report = json.loads(capsys.readouterr().out)
+    assert report["compare"]["outputs"] == VehicleIdentifier.load(model).score(df, "one-step")
+    assert main(["evaluate", model, drive, "--online", "--compare", ekf]) == 2
+    assert "the single-track models estimate an output only without its sensor" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),
                                             (["--state", "s.json"], "--state only applies with --online"),
                                             (["--forgetting", "0.99"], "--forgetting only applies"),

@@ -21,7 +21,9 @@ def add_subparser(subparsers) -> None:
                         "only mode) or simulation (no measured output at all)")
     p.add_argument("--compare", metavar="OTHER.json",
                    help="also score this model (e.g. 'online-lmn fit --model single-track') on the same data and "
-                        "mode, and print the RMSE ratio model / other")
+                        "mode, and print the RMSE ratio model / other; with --online the other runs as it would "
+                        "(an LMN frozen, the single-track EKF adapting), so that '--online --mode virtual-sensor "
+                        "--compare ekf.json' sets the learner beside the online baseline")
     p.add_argument("--online", action="store_true",
                    help="run the online identifier prequentially (estimate, then learn, tick by tick); with "
                         "--mode virtual-sensor once per output, that output's sensor out after the first rows")
@@ -70,10 +72,13 @@ def _check(args, model):
         if single_track:
             raise ConfigurationError("--online runs the LMN's RLS learner; the single-track models have none "
                                      "(the EKF adapts within --mode virtual-sensor)")
-        if args.mode == "simulation" or args.compare:
+        if args.mode == "simulation":
             raise ConfigurationError("--online runs the prequential learner, one step ahead or (--mode "
-                                     "virtual-sensor) with each output's sensor out in turn: drop --mode simulation "
-                                     "/ --compare")
+                                     "virtual-sensor) with each output's sensor out in turn: drop --mode simulation")
+        if args.compare and args.mode != "virtual-sensor" and isinstance(load_model(args.compare),
+                                                                         (SingleTrack, SingleTrackEKF)):
+            raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
+                                     "without its sensor: add --mode virtual-sensor")
         if args.mode == "virtual-sensor" and args.state:
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
         return "online" if args.mode in (None, "one-step") else "online virtual-sensor"
@@ -146,7 +151,7 @@ def run(args) -> int:
         scores, pred = model.score(df, mode, return_predictions=True)  # one run for both
     if args.compare:
         other = load_model(args.compare)
-        theirs = other.score(df, mode)
+        theirs = other.score(df, {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode))
         extra["compare"] = {"model": str(args.compare), "outputs": theirs,
                             "rmse_ratio": {o: scores[o]["rmse"] / theirs[o]["rmse"] for o in scores
                                            if o in theirs and theirs[o]["rmse"] > 0}}
