@@ -285,8 +285,9 @@ def test_the_learner_beside_the_online_baseline(files, capsys, tmp_path):
     assert main(["evaluate", model, drive, "--online", "--compare", model, "--json"]) == 0  # one step ahead, frozen
     report = json.loads(capsys.readouterr().out)
     assert report["compare"]["outputs"] == VehicleIdentifier.load(model).score(df, "one-step")
-    assert main(["evaluate", model, drive, "--online", "--compare", ekf]) == 2
-    assert "the single-track models estimate an output only without its sensor" in capsys.readouterr().err
+    for online in (["--online"], []):  # one step ahead, online or not, the single-track models have no estimate
+        assert main(["evaluate", model, drive, *online, "--compare", ekf]) == 2
+        assert "the single-track models estimate an output only without its sensor" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),

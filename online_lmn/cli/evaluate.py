@@ -75,21 +75,21 @@ def _check(args, model):
         if args.mode == "simulation":
             raise ConfigurationError("--online runs the prequential learner, one step ahead or (--mode "
                                      "virtual-sensor) with each output's sensor out in turn: drop --mode simulation")
-        if args.compare and args.mode != "virtual-sensor" and isinstance(load_model(args.compare),
-                                                                         (SingleTrack, SingleTrackEKF)):
-            raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
-                                     "without its sensor: add --mode virtual-sensor")
         if args.mode == "virtual-sensor" and args.state:
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
-        return "online" if args.mode in (None, "one-step") else "online virtual-sensor"
+        mode = "online" if args.mode in (None, "one-step") else "online virtual-sensor"
     else:
         for flag, value in (("--state", args.state), ("--forgetting", args.forgetting), ("--resume", args.resume),
                             ("--learning", args.learning)):
             if value is not None:
                 raise ConfigurationError(f"{flag} only applies with --online")
-    mode = args.mode or ("virtual-sensor" if single_track else "one-step")
-    if single_track and mode == "one-step":
-        raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
+        mode = args.mode or ("virtual-sensor" if single_track else "one-step")
+        if single_track and mode == "one-step":
+            raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
+    if (args.compare and mode in ("one-step", "online")
+            and isinstance(load_model(args.compare), (SingleTrack, SingleTrackEKF))):
+        raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
+                                 "without its sensor: add --mode virtual-sensor")
     return mode
 
 
