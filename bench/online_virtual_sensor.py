@@ -68,8 +68,8 @@ from online_lmn.studies import online_virtual_sensor, prequential, split_train_t
 
 LATERAL = ("ay", "yaw_rate")
 OUTPUTS = ("vx", "ay", "yaw_rate")
-METHODS = ("frozen A", "online", "online (--learning)", "frozen A+B", "single-track EKF")
 EKF = "single-track EKF"
+METHODS = ("frozen A", "online", "online (--learning)", "frozen A+B", EKF)
 
 
 def online_virtual_sensors(ident, new: pd.DataFrame, test: pd.DataFrame, **online_kw) -> tuple[dict, dict, dict]:

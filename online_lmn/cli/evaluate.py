@@ -63,7 +63,7 @@ def load_model(path):
     return VehicleIdentifier.load(path)
 
 
-def _check(args, model):
+def _check(args, model, other):
     from ..exceptions import ConfigurationError
     from ..singletrack import SingleTrack
     from ..singletrack_ekf import SingleTrackEKF
@@ -86,8 +86,7 @@ def _check(args, model):
         mode = args.mode or ("virtual-sensor" if single_track else "one-step")
         if single_track and mode == "one-step":
             raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
-    if (args.compare and mode in ("one-step", "online")
-            and isinstance(load_model(args.compare), (SingleTrack, SingleTrackEKF))):
+    if mode in ("one-step", "online") and isinstance(other, (SingleTrack, SingleTrackEKF)):
         raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
                                  "without its sensor: add --mode virtual-sensor")
     return mode
@@ -112,7 +111,8 @@ def run(args) -> int:
     check_outputs({"MODEL": args.model, "DATA": args.data, "--compare": args.compare, "--resume": args.resume},
                   {"--predictions": args.predictions, "--state": args.state})
     model = load_model(args.model)
-    mode = _check(args, model)
+    other = load_model(args.compare) if args.compare else None
+    mode = _check(args, model, other)
     start = getattr(model, "max_lag_", getattr(model, "warmup", 0))  # initial conditions (LMN) or warm-up (ST)
     rows = {"allow_implausible": args.allow_implausible, "tolerance": args.time_tolerance,
             "min_rows": start + MIN_SCORED_ROWS,
@@ -149,8 +149,7 @@ def run(args) -> int:
     else:
         df = read_drive_csv(args.data, **rows)
         scores, pred = model.score(df, mode, return_predictions=True)  # one run for both
-    if args.compare:
-        other = load_model(args.compare)
+    if other is not None:
         theirs = other.score(df, {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode))
         extra["compare"] = {"model": str(args.compare), "outputs": theirs,
                             "rmse_ratio": {o: scores[o]["rmse"] / theirs[o]["rmse"] for o in scores
