@@ -127,7 +127,7 @@ def run(args) -> int:
 
         def learner():
             return _learner(model, args.resume, {k: v for k, v in given.items() if v is not None})
-        online = learner()  # (--mode virtual-sensor: one learner per output, built alike; this one names them)
+        online = learner()  # (--mode virtual-sensor: one learner per output, built alike; this one runs first)
         learning = dict(zip(online.outputs, online.modes_))
         if mode == "online":
             with Progress(len(df), "online") as bar:
@@ -136,7 +136,9 @@ def run(args) -> int:
             counters = online.counters_
         else:
             with Progress(len(model.outputs) * len(df), "online, each sensor out in turn") as bar:
-                pred, counters = online_virtual_sensor(learner, df, progress=bar.update)
+                unused = [online]  # the first output's learner: the one already built, not a second build
+                pred, counters = online_virtual_sensor(lambda: unused.pop() if unused else learner(), df,
+                                                       progress=bar.update)
                 bar.update(len(model.outputs) * len(df))
         scores = score_outputs({c: df[c].to_numpy() for c in model.outputs},
                                {c: pred[c].to_numpy() for c in model.outputs})
