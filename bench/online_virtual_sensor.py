@@ -17,7 +17,9 @@ Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.p
   with one output blanked after the same rows, the other outputs' networks still learning;
 - ``online (--learning)``: the same with ``OnlineIdentifier(training=...)`` from ``--learning`` (default
   ``one-step``, every network by equation error, the learner's default before ``"auto"``; ``simulation`` every
-  network for free run; or per output, e.g. ``yaw_rate=simulation``);
+  network for free run; or per output, e.g. ``yaw_rate=simulation``) and ``reset_factor`` from ``--reset-factor``
+  (default the learner's; ``--learning auto --reset-factor 1`` is the default learner without covariance resetting,
+  :mod:`online_lmn.change`);
 - ``frozen A+B``: fitted on A and B, frozen (the LMN of ``bench/virtual_sensor.py``): what refitting offline on
   the new driving would give;
 - ``single-track EKF``: the online baseline (:class:`~online_lmn.baselines.SingleTrackEKF`), fitted on A (its
@@ -106,7 +108,7 @@ def _scores(y: np.ndarray, est: np.ndarray, lag: int) -> tuple[float, float]:
 
 
 def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: float,
-             learning="one-step") -> list[dict]:
+             learning="one-step", reset_factor=None) -> list[dict]:
     train, test = split_train_test(df)
     a = int(round(fit_share * len(df)))
     if not 0 < a < len(train):
@@ -120,7 +122,8 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
     t1 = time.perf_counter()
     online, online_1s, counters = online_virtual_sensors(seed, part_b, test)
     t2 = time.perf_counter()
-    other, other_1s, _ = online_virtual_sensors(seed, part_b, test, training=learning)
+    other, other_1s, _ = online_virtual_sensors(seed, part_b, test, training=learning,
+                                                **({} if reset_factor is None else {"reset_factor": reset_factor}))
     t2b = time.perf_counter()
     refit = make().fit(train)
     frozen_ab = refit.predict(test, "virtual-sensor")
@@ -143,21 +146,23 @@ def evaluate(name: str, df: pd.DataFrame, drive: str, meta: dict, fit_share: flo
             rows.append({"drive": name, **meta, "output": o, "method": method, "vs_rmse": rmse, "max_abs": max_abs,
                          "one_step_rmse": rmse_1s,
                          "seconds": secs, "updates_over_B": counters["updates"], "ticks_over_B": counters["ticks"],
-                         "projected_over_B": counters["projected_updates"]})
+                         "projected_over_B": counters["projected_updates"],
+                         "resets_over_B": counters["covariance_resets"]})
     return rows
 
 
 def _simulated(job):
-    vehicle, scenario, seed, n, fit_share, learning = job
+    vehicle, scenario, seed, n, fit_share, learning, reset_factor = job
     df = vsb.simulated_drive(vehicle, scenario, seed, n)
     meta = {"vehicle": vehicle, "scenario": scenario, "seed": seed, "real": False}
-    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, meta, fit_share, learning)
+    return evaluate(f"{vehicle}/{scenario}/{seed}", df, VEHICLES[vehicle].drive, meta, fit_share, learning,
+                    reset_factor)
 
 
-def _real(item, fit_share, learning):
+def _real(item, fit_share, learning, reset_factor):
     name, df, drive = item
     return evaluate(name, df, drive, {"vehicle": name.split("/")[1], "scenario": "real", "seed": -1, "real": True},
-                    fit_share, learning)
+                    fit_share, learning, reset_factor)
 
 
 def ratios(res: pd.DataFrame, values: str = "vs_rmse") -> pd.DataFrame:
@@ -195,6 +200,11 @@ def print_tables(res: pd.DataFrame) -> None:
                                   lambda r: f"{int((r < 0.9).sum())} / {int((r > 1.1).sum())}")})
         print("\nSimulated drives: the virtual sensors over C, online learner against the frozen models")
         print(table.to_string(float_format=lambda v: f"{v:.3f}"))
+        if "resets_over_B" in res:  # covariance resets of the learner over B (online_lmn.change), per drive
+            b = res[(res["method"] == "online") & (res["output"] == "vx") & ~res["real"]]
+            print("covariance resets over B per drive (online): " + ", ".join(
+                f"{s} {r.mean():.1f} (none on {int((r == 0).sum())} of {len(r)})"
+                for s, r in b.groupby("scenario")["resets_over_B"]))
         for o in OUTPUTS:
             s = sim[sim["output"] == o]
             worst = s.loc[s[cols[0]].idxmax()]
@@ -253,21 +263,25 @@ def main(argv=None) -> int:
     ap.add_argument("--learning", type=learning_mode, default="one-step", metavar="MODE",
                     help="the training of 'online (--learning)': one-step (default), simulation, both or auto for "
                          "every network, or OUTPUT=MODE[,...], e.g. yaw_rate=simulation")
+    ap.add_argument("--reset-factor", type=float, default=None, metavar="FACTOR",
+                    help="the covariance resetting of 'online (--learning)' (default the learner's; 1: none)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
     ap.add_argument("--no-real", action="store_true", help="skip the real logs")
     ap.add_argument("--real", type=Path, default=vsb.REAL, help=f"folder of the real logs (default {vsb.REAL})")
     ap.add_argument("--out", type=Path, help="write every row (drive x output x method) to this CSV")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    jobs = [(v, s, seed, args.samples, args.fit_share, args.learning) for v in args.vehicles.split(",")
+    jobs = [(v, s, seed, args.samples, args.fit_share, args.learning, args.reset_factor)
+            for v in args.vehicles.split(",")
             for s in args.scenarios.split(",") for seed in vsb._seeds(args.seeds)]
     reals = [] if args.no_real else vsb.real_drives(args.real)
     if not args.no_real and not reals:
         print(f"note: no real logs under {args.real}; simulated drives only")
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = [r for rs in pool.map(_simulated, jobs) for r in rs]
-        rows += [r for rs in pool.map(_real, reals, [args.fit_share] * len(reals), [args.learning] * len(reals))
-                 for r in rs]
+        n = len(reals)
+        rows += [r for rs in pool.map(_real, reals, [args.fit_share] * n, [args.learning] * n,
+                                      [args.reset_factor] * n) for r in rs]
     res = pd.DataFrame(rows)
     if args.out:
         res.to_csv(args.out, index=False)

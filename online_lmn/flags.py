@@ -39,6 +39,7 @@ class Flags(enum.IntFlag):
     NOT_EXCITED = 128  #: the network's inputs have not varied enough recently to learn from (no update)
     IMPLAUSIBLE = 256  #: the estimate left its plausibility envelope: saturated to it and not valid
     PROJECTED = 512  #: an update would have made a leaf's autoregressive part unstable: projected back
+    RESET = 1024  #: a change of the car or road was detected: the network's covariances were reset before learning
 
 
 class OutputEstimate(NamedTuple):
@@ -64,7 +65,7 @@ _BIT = {f.name: int(f) for f in Flags}  # plain ints: IntFlag arithmetic is slow
 
 
 def mode_and_flags(held: bool, missing: bool, virtual: bool, extrapolating: bool, updated: bool, rejected: bool,
-                   excited: bool, implausible: bool, projected: bool, /) -> tuple[str, int]:
+                   excited: bool, implausible: bool, projected: bool, reset: bool = False, /) -> tuple[str, int]:
     """The mode and the flags of one output's estimate after warm-up, from what its tick found (positional: it
     runs three times a tick). Held beats virtual sensor beats one-step."""
     b = _BIT
@@ -73,7 +74,7 @@ def mode_and_flags(held: bool, missing: bool, virtual: bool, extrapolating: bool
             | (b["VIRTUAL"] if virtual else 0) | (b["EXTRAPOLATION"] if extrapolating else 0)
             | (0 if updated else b["NOT_UPDATED"]) | (b["REJECTED"] if rejected else 0)
             | (0 if excited else b["NOT_EXCITED"]) | (b["IMPLAUSIBLE"] if implausible else 0)
-            | (b["PROJECTED"] if projected else 0))
+            | (b["PROJECTED"] if projected else 0) | (b["RESET"] if reset else 0))
 
 
 WARMUP_FLAGS = _BIT["WARMUP"] | _BIT["NOT_UPDATED"]

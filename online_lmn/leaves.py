@@ -167,6 +167,15 @@ class LeafEstimators:
                 projected[k] = True
         return LeafUpdate(tuple(rejected), tuple(projected), n_updated, status.count(3), status.count(2))
 
+    def inflate(self, networks: list, factor: float, trace_factor: float) -> None:
+        """Covariance resetting: the leaves of the ``networks`` (per network, bool) get ``P_i`` multiplied by
+        ``factor``, at most up to the trace bound (a leaf already there stays), in place."""
+        bound = self.trace_bound(trace_factor)
+        leaves = [i for i, k in enumerate(self._leaf_net) if networks[k]]
+        trace = np.einsum("mii->m", self.P_[leaves])
+        scale = np.clip(bound[leaves] / trace, 1.0, factor)
+        self.P_[leaves] *= scale[:, None, None]
+
     def copy(self) -> "LeafEstimators":
         """An independent copy of the state (the same stack and bounds)."""
         out = LeafEstimators(self.stack, self.theta_.copy(), self.P_.copy(), self.noise_var, self.rho_max)

@@ -20,7 +20,10 @@ One tick (:meth:`OnlineIdentifier.step`), over the kernels it is built from:
    learns on the history's regressors (``training="one-step"``, equation error), on its parallel model's, its
    own-output lags its own earlier estimates (``"simulation"``, :class:`~online_lmn.parallel.ParallelModel`: output
    error), or it keeps a parameter set learned each way and estimates one step ahead with the first, as a virtual
-   sensor with the second (``"both"``; by default the yaw rate's network, the others one step ahead);
+   sensor with the second (``"both"``; by default the yaw rate's network, the others one step ahead). Before it
+   learns, a network whose one-step errors in mild driving say that the car or road has changed
+   (:class:`~online_lmn.change.ChangeDetector`) has its one-step leaves' covariances scaled up by
+   ``reset_factor`` (covariance resetting), flagged ``RESET`` and counted, so that it re-learns in seconds;
 4. (:meth:`TickEstimator.store <online_lmn.tick.TickEstimator.store>`) the measured outputs enter the history; a
    missing one is replaced by the network's own (saturated) estimate: a virtual sensor, exactly
    :meth:`VehicleIdentifier.predict(mode="virtual-sensor") <online_lmn.identifier.VehicleIdentifier.predict>` when
@@ -35,6 +38,7 @@ import math
 
 import numpy as np
 
+from .change import ChangeDetector
 from .exceptions import ConfigurationError, NotFittedError
 from .excitation import ExcitationMonitor
 from .flags import WARMUP_FLAGS, Flags, OutputEstimate, mode_and_flags
@@ -52,7 +56,7 @@ from .tick import Tick, TickEstimator, as_float
 __all__ = ["OnlineIdentifier", "OutputEstimate", "Flags"]
 
 COUNTERS = ("ticks", "estimates", "warmup", "held", "virtual", "invalid_inputs", "missing_outputs", "updates",
-            "leaf_updates", "rejected_updates", "unexcited", "implausible", "projected_updates")
+            "leaf_updates", "rejected_updates", "unexcited", "implausible", "projected_updates", "covariance_resets")
 _MISSING = int(Flags.OUTPUT_MISSING)
 
 
@@ -105,6 +109,16 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         Measured on drives nobody tuned on (README, "Online"): the yaw rate's virtual sensor 0.95x the one-step
         learner's, learned for free run, which costs 1.09x one step ahead with ``"simulation"`` and nothing with
         ``"both"``; ay's virtual sensor, learned so, no better; vx's worse (1.87x).
+    reset_factor : float
+        Covariance resetting on a detected change of the car or road (:mod:`online_lmn.change`): the one-step
+        leaves of a network whose alarm fires have their covariances multiplied by it, at most up to the trace
+        bound; 1 turns resetting off. What a network learns for free run (its set with ``"simulation"``, its
+        free-run set with ``"both"``) is not reset: resetting it cost the yaw rate's virtual sensor on development
+        drives.
+    change_threshold : float
+        The alarm fires when a network's mean-square one-step error in mild driving (|ay| below half its training
+        range's largest over the last second; memory 10 such ticks) exceeds this many times its training residual
+        variance; it holds until the ratio falls below 1.5.
 
     Examples
     --------
@@ -124,12 +138,14 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     _parameter_constraints = {"forgetting": Interval(0.0, 1.0, "right"), "error": Options(("local", "global")),
                               "activity_threshold": Interval(0.0, 1.0, "neither"), "trace_factor": Interval(1.0),
                               "seed_ridge": Interval(0.0), "extrapolation_margin": Interval(0.0),
-                              "min_excitation": Interval(0.0), "learn": Options((True, False))}
+                              "min_excitation": Interval(0.0), "learn": Options((True, False)),
+                              "reset_factor": Interval(1.0), "change_threshold": Interval(1.5, None, "neither")}
 
     def __init__(self, identifier: VehicleIdentifier, *, forgetting: float = 0.995,
                  activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "local",
                  seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, min_excitation: float = 1e-4,
-                 learn: bool = True, training: str | dict = "auto"):
+                 learn: bool = True, training: str | dict = "auto", reset_factor: float = 10.0,
+                 change_threshold: float = 4.0):
         self.identifier = identifier
         self.forgetting = forgetting
         self.activity_threshold = activity_threshold
@@ -140,6 +156,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.min_excitation = min_excitation
         self.learn = learn
         self.training = training
+        self.reset_factor = reset_factor
+        self.change_threshold = change_threshold
         self.reset()
 
     # ------------------------------------------------------------------ hyperparameters and state
@@ -172,6 +190,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             self.free_run_leaves_ = None
         if "training" in params or "learn" in params:  # a parallel run not advanced meanwhile begins again
             self.parallel_ = self._parallel_model()
+        if "change_threshold" in params:
+            self.change_.threshold = float(self.change_threshold)
         self._learning_sets(old["training"] if "training" in params else self.training)
         return self
 
@@ -183,6 +203,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.last_valid_ = np.zeros(len(self.signals))
         self.last_estimate_ = np.full(len(self.outputs), np.nan)
         self.parallel_.reset()
+        self.change_.new_drive()
 
     def reset(self) -> None:
         """Learned state back to the offline fit (parameters, covariances, history, counters)."""
@@ -198,6 +219,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.ticks_ = TickEstimator(ident.specs_, self.outputs, self.signals, self.lags_, self.stack_, self.bounds_,
                                     ident.kinematic_bands_, ident.corrections_)
         self.excitation_ = ExcitationMonitor(self.stack_.term_onehot[:, self.ticks_.input_terms])
+        self.change_ = self._change_detector()
         self.parallel_ = self._parallel_model()
         self.leaves_ = self._seeded_leaves()
         self.free_run_leaves_ = None
@@ -205,6 +227,15 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
         self.counters_ = dict.fromkeys(COUNTERS, 0)
         self.new_drive()
+
+    def _change_detector(self) -> ChangeDetector:
+        """The detector of each network's change (:mod:`online_lmn.change`), mild driving judged by ay's training
+        range (without an ay network or its range, nothing is mild and nothing fires)."""
+        ident = self.identifier
+        low, high = getattr(ident, "output_range_", {}).get("ay", (math.nan, math.nan))
+        self._lateral = self.outputs.index("ay") if "ay" in self.outputs else None
+        limit = max(abs(low), abs(high)) if self._lateral is not None else math.nan
+        return ChangeDetector([ident.noise_var_.get(o, 1.0) for o in self.outputs], limit, self.change_threshold)
 
     def _parallel_model(self) -> ParallelModel:
         ident = self.identifier
@@ -300,6 +331,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
         rejected = projected = (False,) * n
+        reset = self._detect_change(tick, measured, values, update) if self.learn else rejected
         self.validity_ = tick.phi.copy()  # (compiled, the tick's arrays are the stack's, reused next tick)
         if self.learn and self.parallel_.learned:
             rejected, projected = self._learn_parallel(tick, measured, update)
@@ -312,12 +344,28 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         for k, name in enumerate(self.outputs):
             mode, fl = mode_and_flags(tick.held[k], missing[k], tick.virtual[k], tick.extrapolating[k],
                                       update[k] and not rejected[k], rejected[k], excited[k], implausible[k],
-                                      projected[k])
+                                      projected[k], reset[k])
             if mode != "one-step":
                 c["held" if mode == "held" else "virtual"] += 1
             result[name] = OutputEstimate(values[k], mode, fl, math.nan if missing[k] else measured[k] - values[k])
         self.last_estimate_ = np.array([v if math.isfinite(v) else lv for v, lv in zip(values, last)])
         return result, state
+
+    def _detect_change(self, tick: Tick, measured: list, values: list, update: list) -> list:
+        """The tick's one-step errors into the change detector (before the tick is learned from, the networks'
+        raw estimates); the one-step leaves of each network whose alarm fires get their covariances reset (a
+        network learned for free run alone, ``"simulation"``, has none: it is not reset). Returns per network whether
+        it was reset."""
+        y_hat = tick.y_hat.tolist()
+        k = self._lateral
+        lateral = math.nan if k is None else measured[k] if math.isfinite(measured[k]) else values[k]
+        fired = self.change_.observe([m - e for m, e in zip(measured, y_hat)], update, lateral)
+        fired = [f and t for f, t in zip(fired, self._on_tick)]  # (no reset of a set learned for free run)
+        if self.reset_factor > 1.0 and any(fired):
+            self.leaves_.inflate(fired, self.reset_factor, self.trace_factor)
+            self.counters_["covariance_resets"] += fired.count(True)
+            return fired
+        return [False] * len(fired)
 
     def _learn_parallel(self, tick: Tick, measured: list, update: list) -> tuple[tuple, tuple]:
         """The networks in ``update`` learn: by equation error on the tick's regressors (``"one-step"``, and the
@@ -416,10 +464,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def diagnostics(self) -> dict:
         """Per output and leaf (:meth:`LeafEstimators.diagnostics <online_lmn.leaves.LeafEstimators.diagnostics>`),
         plus the counters; per network learned both ways, its free-run set's leaves too (``"free_run"``; their
-        validity the tick's, not the parallel model's)."""
+        validity the tick's, not the parallel model's); per network the change detector's statistic over the
+        training residual and whether its alarm holds (``"change"``, :mod:`online_lmn.change`)."""
         out = {"counters": dict(self.counters_),
                "outputs": {o: self.leaves_.diagnostics(k, self.trace_factor, self.validity_)
-                           for k, o in enumerate(self.outputs)}}
+                           for k, o in enumerate(self.outputs)},
+               "change": {o: {"ratio": r, "alarm": a}
+                          for o, r, a in zip(self.outputs, self.change_.ratios(), self.change_.alarm_)}}
         if self.free_run_leaves_ is not None:  # the free-run sets of the networks learned both ways
             out["free_run"] = {self.outputs[k]: self.free_run_leaves_.diagnostics(k, self.trace_factor, self.validity_)
                                for k in self.both_}

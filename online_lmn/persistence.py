@@ -146,11 +146,13 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
 
 # ---------------------------------------------------------------------------------------------- online state
 ONLINE_FORMAT = "online_lmn.OnlineIdentifier"
-ONLINE_VERSION = 4  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter;
-# 4: ``training="both"`` and the free-run parameter set of the networks learned so (``free_run``)
-ONLINE_READS = (1, 2, 3, 4)  # files before version 3 learned by equation error and resume so (the default
+ONLINE_VERSION = 5  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter;
+# 4: ``training="both"`` and the free-run parameter set of the networks learned so (``free_run``); 5: covariance
+# resetting (``reset_factor``, ``change_threshold``) and the change detector's state (``change``)
+ONLINE_READS = (1, 2, 3, 4, 5)  # files before version 3 learned by equation error and resume so (the default
 # ``training``); a reader of version 2 refuses version 3 by its number (it would not know ``training``), one of
-# version 3 refuses version 4 (it would not know "both" and would drop the free-run set)
+# version 3 refuses version 4 (it would not know "both" and would drop the free-run set), one of version 4 refuses
+# version 5 (unknown parameters); files before version 5 learned without resetting and resume so
 _LEAF_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")  # LeafEstimators.ARRAYS
 _TICK_ARRAYS = ("validity_", "last_valid_", "last_estimate_")  # the online learner's own
 _STATE_ARRAYS = _LEAF_ARRAYS + _TICK_ARRAYS
@@ -276,6 +278,9 @@ def online_state_to_dict(online) -> dict:
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
                  counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates))
+    det = online.change_
+    state["change"] = {"mean_square": _plain(det.mean_square_), "alarm": list(det.alarm_),
+                       "recent": _plain(det.recent_), "position": det.position_}
     if online.free_run_leaves_ is not None:  # per network learned both ways: its leaves' rows, stacked layout
         free, slices = online.free_run_leaves_, online.stack_.leaf_slices
         state["free_run"] = {online.outputs[j]: {k.rstrip("_"): _plain(getattr(free, k)[slices[j]])
@@ -335,6 +340,8 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
                                  f"the given model is {now[:12]}...)")
         if d["version"] < 3:  # it learned by equation error: it resumes so, whatever the default now
             params.setdefault("training", "one-step")
+        if d["version"] < 5:  # it learned without covariance resetting: it resumes so
+            params.setdefault("reset_factor", 1.0)
         obj = cls(identifier, **params)
         st = d["state"]
 
@@ -361,6 +368,15 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         obj.counters_ = dict(obj.counters_, **{k: int(v) for k, v in st["counters"].items()})
         if d["version"] >= 3:
             obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
+        if d["version"] >= 5:
+            det, change = obj.change_, st["change"]
+            det.mean_square_ = arr("mean_square", det.mean_square_, within=change).tolist()
+            det.alarm_ = arr("alarm", det.alarm_, bool, change).tolist()
+            recent = arr("recent", det.recent_, within=change)  # (inf, before the first ticks, is written null)
+            det.recent_ = np.where(np.isnan(recent), math.inf, recent).tolist()
+            det.position_ = int(change["position"])
+            if not 0 <= det.position_ < det.window:
+                raise ValueError(f"state 'change' position {det.position_} outside the window of {det.window}")
         free = obj.free_run_leaves_
         if free is not None:  # training "both": version 4 on (before it, no file learned so)
             for j in obj.both_:

@@ -47,6 +47,13 @@ def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
     assert p["ay"].iloc[100:121].notna().all()  # estimates exist through the outage
     from online_lmn import OnlineIdentifier, VehicleIdentifier
     assert OnlineIdentifier.load(state, VehicleIdentifier.load(files / "model.json")).counters_["ticks"] == 600
+    # covariance resetting off: the learner saved says so, and nothing was reset
+    assert main(["evaluate", str(files / "model.json"), str(data), "--online", "--reset-factor", "1", "--state",
+                 str(state)]) == 0
+    off = OnlineIdentifier.load(state, VehicleIdentifier.load(files / "model.json"))
+    assert off.reset_factor == 1.0 and off.counters_["covariance_resets"] == 0
+    assert main(["evaluate", str(files / "model.json"), str(data), "--online", "--reset-factor", "0.5"]) == 2
+    assert "reset_factor must be in [1, inf)" in capsys.readouterr().err
 
 
 def test_evaluate_online_virtual_sensor_from_a_learned_state(files, capsys, tmp_path):
@@ -294,6 +301,7 @@ def test_the_learner_beside_the_online_baseline(files, capsys, tmp_path):
                                             (["--state", "s.json"], "--state only applies with --online"),
                                             (["--forgetting", "0.99"], "--forgetting only applies"),
                                             (["--learning", "simulation"], "--learning only applies"),
+                                            (["--reset-factor", "1"], "--reset-factor only applies"),
                                             (["--resume", "s.json"], "--resume only applies with --online"),
                                             (["--online", "--mode", "virtual-sensor", "--state", "s.json"],
                                              "runs one per output")])

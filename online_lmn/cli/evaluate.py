@@ -28,6 +28,9 @@ def add_subparser(subparsers) -> None:
                    help="run the online identifier prequentially (estimate, then learn, tick by tick); with "
                         "--mode virtual-sensor once per output, that output's sensor out after the first rows")
     p.add_argument("--forgetting", type=float, default=None, help="with --online: forgetting factor (default 0.995)")
+    p.add_argument("--reset-factor", type=float, default=None, metavar="FACTOR",
+                   help="with --online: covariance resetting on a detected change of the car or road, the factor "
+                        "(default 10; 1 turns it off)")
     add_learning_argument(p, " (with --online)")
     p.add_argument("--state", metavar="STATE.json", help="with --online: save the final online state here")
     p.add_argument("--resume", metavar="STATE.json",
@@ -80,7 +83,7 @@ def _check(args, model, other):
         mode = "online" if args.mode in (None, "one-step") else "online virtual-sensor"
     else:
         for flag, value in (("--state", args.state), ("--forgetting", args.forgetting), ("--resume", args.resume),
-                            ("--learning", args.learning)):
+                            ("--learning", args.learning), ("--reset-factor", args.reset_factor)):
             if value is not None:
                 raise ConfigurationError(f"{flag} only applies with --online")
         mode = args.mode or ("virtual-sensor" if single_track else "one-step")
@@ -123,7 +126,7 @@ def run(args) -> int:
         from .progress import Progress
         df = read_drive_csv(args.data, allow_missing_outputs=True, **rows)
 
-        given = {"forgetting": args.forgetting, "training": args.learning}
+        given = {"forgetting": args.forgetting, "training": args.learning, "reset_factor": args.reset_factor}
 
         def learner():
             return _learner(model, args.resume, {k: v for k, v in given.items() if v is not None})

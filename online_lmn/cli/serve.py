@@ -29,6 +29,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--forgetting", type=float, default=None,
                    help="forgetting factor lambda (default 0.995; given with a resumed --state, it replaces the "
                         "state's from the first tick)")
+    p.add_argument("--reset-factor", type=float, default=None, metavar="FACTOR",
+                   help="covariance resetting on a detected change of the car or road, the factor (default 10; 1 "
+                        "turns it off; given with a resumed --state, it replaces the state's)")
     add_learning_argument(p, "; given with a resumed --state, it replaces the state's from the first tick")
     p.add_argument("--max-ticks", type=int, default=None, help="exit after this many ticks")
     p.add_argument("--warn-after", type=float, default=5.0, metavar="SECONDS",
@@ -70,10 +73,13 @@ def run(args) -> int:
             online.set_params(forgetting=args.forgetting)
         if args.learning is not None:
             online.set_params(training=args.learning)
+        if args.reset_factor is not None:
+            online.set_params(reset_factor=args.reset_factor)
         resumed = True
     else:
+        given = {"training": args.learning, "reset_factor": args.reset_factor}
         online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting,
-                                  **({} if args.learning is None else {"training": args.learning}))
+                                  **{k: v for k, v in given.items() if v is not None})
         resumed = False
     bus = open_bus(args)
     service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)
