@@ -41,12 +41,16 @@ from online_lmn.stability import ARPart, spectral_radius, stability_margins
 class FilterpyBaseline:
     """Per-leaf loop over filterpy KalmanFilter objects; estimates and learns like OnlineIdentifier (local error,
     same activity threshold, same forgetting, no excitation gate, the same stability projection after an update:
-    the AR part's poles scaled onto the disc, the other parameters to their conditional mean)."""
+    the AR part's poles scaled onto the disc, the other parameters to their conditional mean; the same covariance
+    resetting, :class:`online_lmn.change.ChangeDetector` on the networks' errors, each filter's P scaled by the
+    reset factor up to 100 x its seed's trace)."""
 
     def __init__(self, ident, forgetting=0.995, threshold=0.01):
         from filterpy.kalman import KalmanFilter
         self.ident, self.lam, self.threshold = ident, forgetting, threshold
         seed = OnlineIdentifier(ident, forgetting=forgetting)
+        self.change, self.reset_factor = seed._change_detector(), seed.reset_factor
+        self.trace_max = {}
         self.filters = {}
         for o in ident.networks_:
             net = ident.networks_[o]
@@ -59,6 +63,7 @@ class FilterpyBaseline:
                 kf.F = np.eye(q)
                 kf.Q = np.zeros((q, q))
                 kfs.append(kf)
+            self.trace_max[o] = [seed.trace_factor * float(np.trace(kf.P)) for kf in kfs]
             self.filters[o] = kfs
         self.r = {o: ident.noise_var_[o] for o in ident.networks_}
         margins = stability_margins(ident.stability_margin, list(ident.networks_))
@@ -84,7 +89,7 @@ class FilterpyBaseline:
         lag = self.ident.max_lag_
         self.hist.append(sample)
         self.hist = self.hist[-(lag + 1):]
-        out = {}
+        out, seen = {}, {}
         if len(self.hist) <= lag:
             return out
         for o, net in self.ident.networks_.items():
@@ -93,9 +98,16 @@ class FilterpyBaseline:
             z = net.transform(u)
             x = np.concatenate([[1.0], z])
             phi = net.validity_one_scaled(z)
+            out[o] = sum(p * float(kf.x[:, 0] @ x) for p, kf in zip(phi, self.filters[o]))
+            seen[o] = x, phi
+        nets = list(self.ident.networks_)
+        fired = self.change.observe([sample[o] - out[o] for o in nets], [True] * len(nets), sample["ay"])
+        for o, net in self.ident.networks_.items():
+            x, phi = seen[o]
             kfs = self.filters[o]
-            y_hat = sum(p * float(kf.x[:, 0] @ x) for p, kf in zip(phi, kfs))
-            out[o] = y_hat
+            if fired[nets.index(o)]:
+                for kf, most in zip(kfs, self.trace_max[o]):
+                    kf.P = kf.P * min(self.reset_factor, max(1.0, most / float(np.trace(kf.P))))
             y = sample[o]
             for p, kf in zip(phi, kfs):
                 if p < self.threshold:

@@ -401,7 +401,7 @@ def test_drift_online_tracks_the_friction_drop():
 def test_a_virtual_sensor_after_learning_across_the_friction_drop_beats_the_frozen_model():
     """Seeded on the dry road, learning over rows that cross the friction drop, ay's virtual sensor on the wet road
     afterwards (its sensor out from the warm-up on, the other networks still learning) is well below the frozen
-    model's: 0.59x on this drive; ``bench/online_virtual_sensor.py`` measures 0.70x over 40 friction-drop drives."""
+    model's: 0.59x on this drive; ``bench/online_virtual_sensor.py`` measures 0.56x over 40 friction-drop drives."""
     df = online_lmn.simulate(1500, seed=0, scenario="drift")
     fit_end, learn_end = 600, 1050
     assert fit_end < df.attrs["drop_index"] < learn_end
