@@ -393,6 +393,7 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
               ("input_var", obj.excitation_.var_)]
     if obj.free_run_leaves_ is not None:
         arrays += [("free_run theta", obj.free_run_leaves_.theta_), ("free_run P", obj.free_run_leaves_.P_)]
+    arrays.append(("change mean_square", np.asarray(obj.change_.mean_square_)))
     bad = [k for k, a in arrays if not np.all(np.isfinite(a))]
     if bad:
         raise ModelFileError(f"{source}: corrupt online state: non-finite values in {bad}")

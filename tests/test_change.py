@@ -121,7 +121,7 @@ def test_a_state_saved_during_an_alarm_resumes_it_exactly(friction_drop, tmp_pat
     assert resumed.counters_ == whole.counters_ and resumed.change_.mean_square_ == whole.change_.mean_square_
     # a state written before resetting existed (version 4) learned without it, and resumes so
     d = json.loads(path.read_text())
-    del d["state"]["change"]
+    saved = d["state"].pop("change")
     del d["params"]["reset_factor"], d["params"]["change_threshold"]
     path.write_text(json.dumps(dict(d, version=4)))
     old = OnlineIdentifier.load(path, ident)
@@ -129,6 +129,10 @@ def test_a_state_saved_during_an_alarm_resumes_it_exactly(friction_drop, tmp_pat
     d["state"]["change"] = {"mean_square": [1.0], "alarm": [False], "recent": [], "position": 0}
     path.write_text(json.dumps(dict(d, version=5)))
     with pytest.raises(online_lmn.ModelFileError, match=r"corrupt online state.*'mean_square' has 1 values"):
+        OnlineIdentifier.load(path, ident)
+    d["state"]["change"] = dict(saved, mean_square=[None, 1.0, 1.0])
+    path.write_text(json.dumps(dict(d, version=5)))
+    with pytest.raises(online_lmn.ModelFileError, match=r"non-finite values in \['change mean_square'\]"):
         OnlineIdentifier.load(path, ident)
 
 
