@@ -144,3 +144,23 @@ def test_reset_settings_are_checked(friction_drop):
         OnlineIdentifier(ident, change_threshold=1.5)
     online = OnlineIdentifier(ident).set_params(change_threshold=8.0)
     assert online.change_.threshold == 8.0
+
+
+def test_the_change_alarm_is_on_the_bus_while_it_holds(friction_drop):
+    """LMN_STATUS.CHANGE_ALARM (virtual bus, our DBC) is 1 exactly on the ticks after which the API's learner, run on
+    the same quantised data, holds an alarm: never on the dry road, and on the wet one."""
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.demo import bus_round_trip
+    from online_lmn.canbus.encode import quantised_drive
+    df, ident = friction_drop
+    rest = df.iloc[600:].reset_index(drop=True)
+    trip = bus_round_trip(ident, rest)
+    assert trip["ticks_lost"] == 0 and len(trip["status"]) == len(rest)
+    learner = OnlineIdentifier(ident)
+    holds = []
+    for row in quantised_drive(rest, LMNCodec()).to_dict("records"):
+        learner.step(row)
+        holds.append(int(any(learner.change_.alarm_)))
+    assert [s["CHANGE_ALARM"] for s in trip["status"]] == holds
+    drop = df.attrs["drop_index"] - 600
+    assert not any(holds[:drop]) and sum(holds[drop:]) > 10

@@ -4,7 +4,7 @@
 full history; :attr:`~online_lmn.flags.OutputEstimate.valid`) *and* the frame can carry it unclamped (the DBC's
 range). ``LMN_STATUS``: each output's mode (:data:`~online_lmn.flags.MODE_CODES`), how many leaves were updated
 since the last tick, the largest normalised innovation, rejected frames by reason and the stale signals, each
-saturated to its signal's width.
+saturated to its signal's width, and whether a change alarm holds (:mod:`online_lmn.change`).
 """
 
 from __future__ import annotations
@@ -31,9 +31,11 @@ def estimate_signals(est: dict, codec) -> dict:
     return values
 
 
-def status_signals(est: dict, stale, frame_stats: dict, active_leaves: int, sigma: dict) -> dict:
+def status_signals(est: dict, stale, frame_stats: dict, active_leaves: int, sigma: dict,
+                   change_alarm: bool = False) -> dict:
     """``LMN_STATUS``'s signals: ``stale`` the tick's stale signals, ``frame_stats`` the adapter's counts,
-    ``active_leaves`` the leaves updated at this tick, ``sigma`` each output's noise std (innovation scale)."""
+    ``active_leaves`` the leaves updated at this tick, ``sigma`` each output's noise std (innovation scale),
+    ``change_alarm`` whether any network's change alarm holds after the tick."""
     st = frame_stats
     innov = [abs(e.innovation) / sigma[o] for o, e in est.items() if math.isfinite(e.innovation) and sigma[o] > 0]
     return {**{MODE_SIGNALS[o]: MODE_CODES[e.mode] for o, e in est.items()},
@@ -43,4 +45,5 @@ def status_signals(est: dict, stale, frame_stats: dict, active_leaves: int, sigm
             "REJ_LENGTH": min(st["rejected_length"] + st["rejected_decode"], 255),
             "REJ_RANGE": min(st["rejected_range"], 255),
             "STALE_INPUTS": min(sum(1 for s in stale if s in INPUTS), 7),
-            "STALE_OUTPUTS": min(sum(1 for s in stale if s in OUTPUTS), 7)}
+            "STALE_OUTPUTS": min(sum(1 for s in stale if s in OUTPUTS), 7),
+            "CHANGE_ALARM": 1 if change_alarm else 0}

@@ -98,7 +98,8 @@ class IdentifierService:
     def _publish(self, tick: Tick, est: dict) -> None:
         leaf_updates = self.online.counters_["leaf_updates"]
         values = estimate_signals(est, self.codec)
-        status = status_signals(est, tick.stale, self.adapter.stats, leaf_updates - self._leaf_updates, self._sigma)
+        status = status_signals(est, tick.stale, self.adapter.stats, leaf_updates - self._leaf_updates, self._sigma,
+                                any(self.online.change_.alarm_))
         self._leaf_updates = leaf_updates
         for name, vals in (("LMN_ESTIMATE", values), ("LMN_STATUS", status)):
             try:
