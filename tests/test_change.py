@@ -136,6 +136,19 @@ def test_a_state_saved_during_an_alarm_resumes_it_exactly(friction_drop, tmp_pat
         OnlineIdentifier.load(path, ident)
 
 
+def test_a_new_drive_keeps_the_evidence_and_waits_a_second(friction_drop):
+    df, ident = friction_drop
+    online = OnlineIdentifier(ident)
+    online.run(df.iloc[600:770])  # into vx's alarm
+    alarm, mean_square = list(online.change_.alarm_), list(online.change_.mean_square_)
+    online.new_drive()
+    assert online.change_.alarm_ == alarm and online.change_.mean_square_ == mean_square and any(alarm)
+    assert online.change_.recent_ == [math.inf] * online.change_.window  # not mild until a second has been seen
+    for row in df.iloc[770:770 + online.change_.window].to_dict("records"):
+        online.step(row)  # the lag history's warm-up, then ticks whose errors do not count yet
+    assert online.change_.mean_square_ == mean_square
+
+
 def test_reset_settings_are_checked(friction_drop):
     _, ident = friction_drop
     with pytest.raises(online_lmn.ConfigurationError, match="reset_factor must be in"):
