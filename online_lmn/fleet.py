@@ -365,8 +365,10 @@ def run(manifest, out, client=None, *, options: dict | None = None, online_optio
         Write ``fleet.png`` (needs matplotlib).
     """
     from .cli.progress import Progress
+    from .online import OnlineIdentifier
     options = dict(options or {})
     online_options = dict(online_options or {})
+    OnlineIdentifier.check_params(online_options, exclude=("identifier",))  # before any vehicle is fitted
     entries = read_manifest(manifest)
     groups = _groups(entries)
     out = Path(out)

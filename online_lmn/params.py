@@ -57,6 +57,11 @@ class Options:
         return f"one of {list(self.values)}"
 
 
+def _out_of_range(name: str, value, allowed) -> ConfigurationError:
+    return ConfigurationError(f"{name} must be {'in ' if isinstance(allowed, Interval) else ''}{allowed}, "
+                              f"got {value!r}")
+
+
 class Hyperparameters:
     _parameter_constraints: dict = {}
 
@@ -72,8 +77,19 @@ class Hyperparameters:
         for name, allowed in self._parameter_constraints.items():
             value = getattr(self, name)
             if value not in allowed:
-                raise ConfigurationError(f"{name} must be {'in ' if isinstance(allowed, Interval) else ''}"
-                                         f"{allowed}, got {value!r}")
+                raise _out_of_range(name, value, allowed)
+
+    @classmethod
+    def check_params(cls, params: dict, exclude=()) -> None:
+        """The names of ``params`` and the values the class declares ranges for, checked without an instance
+        (before the work that would build one), with the messages of :meth:`set_params` and ``fit``."""
+        valid = [k for k in cls._get_param_names() if k not in exclude]
+        for k, v in params.items():
+            if k not in valid:
+                raise ConfigurationError(f"invalid parameter {k!r} for {cls.__name__}; valid: {valid}")
+            allowed = cls._parameter_constraints.get(k)
+            if allowed is not None and v not in allowed:
+                raise _out_of_range(k, v, allowed)
 
     def get_params(self, deep: bool = True) -> dict:
         """The hyperparameters, as given to ``__init__``."""

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from online_lmn import DataValidationError
+from online_lmn import ConfigurationError, DataValidationError
 from online_lmn.canbus.database import LMNCodec
 from online_lmn.canbus.encode import drive_frames
 from online_lmn.cli import main
@@ -130,6 +130,16 @@ def test_a_vehicle_without_a_readable_train_drive_fails_alone(tmp_path, fleet_da
     report = json.loads((tmp_path / "out" / "fleet.json").read_text())
     assert report["vehicles"]["lost"]["status"] == "failed" and report["vehicles"]["car000"]["status"] == "fitted"
     assert set(scores["vehicle"]) == {"car000"} and not (tmp_path / "out" / "models" / "lost.json").exists()
+
+
+def test_bad_online_options_are_refused_before_any_vehicle_is_fitted(tmp_path, fleet_data, capsys):
+    for online, match in (({"reset_factor": 0.5}, r"reset_factor must be in \[1, inf\), got 0.5"),
+                          ({"forgeting": 0.99}, "invalid parameter 'forgeting' for OnlineIdentifier")):
+        with pytest.raises(ConfigurationError, match=match):
+            run(fleet_data, tmp_path / "out", options=FAST, online_options=online, sequential=True, figure=False)
+        assert not (tmp_path / "out").exists()
+    assert main(["fleet", str(fleet_data), "-o", str(tmp_path / "o"), "--sequential", "--reset-factor", "0.5"]) == 2
+    assert "reset_factor must be in [1, inf)" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
 def test_manifest_roles_and_errors(tmp_path):

@@ -29,6 +29,9 @@ def add_subparser(subparsers) -> None:
                        help="no Dask: one vehicle after the other in this process (same results)")
     p.add_argument("--forgetting", type=float, default=None,
                    help="forgetting factor of the online runs over the test drives (default the learner's)")
+    p.add_argument("--reset-factor", type=float, default=None, metavar="FACTOR",
+                   help="covariance resetting of the online runs on a detected change (default the learner's, 10; "
+                        "1 turns it off)")
     p.add_argument("--no-figure", action="store_true", help="do not draw fleet.png")
     add_fit_arguments(p)
     p.set_defaults(func=run)
@@ -49,7 +52,8 @@ def run(args) -> int:
         except ImportError as err:
             raise ConfigurationError("the fleet needs Dask: pip install 'online-lmn[fleet]' "
                                      "(or run it with --sequential)") from err
-    online = {} if args.forgetting is None else {"forgetting": args.forgetting}
+    given = {"forgetting": args.forgetting, "reset_factor": args.reset_factor}
+    online = {k: v for k, v in given.items() if v is not None}
     scores = run_fleet(args.manifest, args.output, options=fit_options(args), online_options=online,
                        workers=args.workers, scheduler=args.scheduler, sequential=args.sequential,
                        progress=sys.stderr.isatty(), figure=not args.no_figure)
