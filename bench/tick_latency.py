@@ -102,10 +102,10 @@ class FilterpyBaseline:
             seen[o] = x, phi
         nets = list(self.ident.networks_)
         fired = self.change.observe([sample[o] - out[o] for o in nets], [True] * len(nets), sample["ay"])
-        for o, net in self.ident.networks_.items():
+        for (o, net), reset in zip(self.ident.networks_.items(), fired):
             x, phi = seen[o]
             kfs = self.filters[o]
-            if fired[nets.index(o)]:
+            if reset:
                 for kf, most in zip(kfs, self.trace_max[o]):
                     kf.P = kf.P * min(self.reset_factor, max(1.0, most / float(np.trace(kf.P))))
             y = sample[o]

@@ -112,7 +112,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     reset_factor : float
         Covariance resetting on a detected change of the car or road (:mod:`online_lmn.change`): the one-step
         leaves of a network whose alarm fires have their covariances multiplied by it, at most up to the trace
-        bound; 1 turns resetting off. What a network learns for free run (its set with ``"simulation"``, its
+        bound; 1 turns resetting off (the detector still runs, and its alarm is reported in ``diagnostics()`` and
+        on the bus). What a network learns for free run (its set with ``"simulation"``, its
         free-run set with ``"both"``) is not reset: resetting it cost the yaw rate's virtual sensor on development
         drives.
     change_threshold : float
@@ -331,7 +332,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
         rejected = projected = (False,) * n
-        reset = self._detect_change(tick, measured, values, update) if self.learn else rejected
+        reset = self._detect_change(tick, measured, values, update) if self.learn else (False,) * n
         self.validity_ = tick.phi.copy()  # (compiled, the tick's arrays are the stack's, reused next tick)
         if self.learn and self.parallel_.learned:
             rejected, projected = self._learn_parallel(tick, measured, update)
