@@ -31,7 +31,8 @@ class ChangeDetector:
     Parameters
     ----------
     noise_var : sequence of float
-        Each network's training residual variance: the statistic's reference and its start.
+        Each network's training residual variance: the statistic's reference and its start. A network whose
+        variance is not positive and finite (a noise-free or degenerate fit) has no reference: it never fires.
     lateral_limit : float
         The training range's largest |ay| (m/s²). Not finite (a model without an ay network or its training
         range): no tick is mild, and nothing fires.
@@ -57,6 +58,7 @@ class ChangeDetector:
     def __init__(self, noise_var, lateral_limit: float, threshold: float = 4.0, release: float = 1.5,
                  memory: float = 10.0, window: int = 10, mild: float = 0.5):
         self.noise_var = [float(v) for v in noise_var]
+        self._reference = [v if 0.0 < v < math.inf else math.inf for v in self.noise_var]  # (no reference: ratio 0)
         self.lateral_limit = float(lateral_limit)
         self.threshold, self.release, self.memory = float(threshold), float(release), float(memory)
         self.window, self.mild = int(window), float(mild)
@@ -65,7 +67,7 @@ class ChangeDetector:
 
     def reset(self) -> None:
         """Back to no evidence: the statistic at the training residual, no alarm, no recent tick."""
-        self.mean_square_ = list(self.noise_var)
+        self.mean_square_ = [v if math.isfinite(v) else 0.0 for v in self.noise_var]
         self.alarm_ = [False] * len(self.noise_var)
         self.recent_ = [math.inf] * self.window
         self.position_ = 0
@@ -77,7 +79,7 @@ class ChangeDetector:
 
     def ratios(self) -> list[float]:
         """The statistic over the training residual, per network."""
-        return [s / v for s, v in zip(self.mean_square_, self.noise_var)]
+        return [s / v for s, v in zip(self.mean_square_, self._reference)]
 
     def observe(self, errors: list, learned: list, lateral: float) -> list[bool]:
         """One tick: each network's one-step a-priori error (measured - estimate; NaN without a measurement),
@@ -94,7 +96,7 @@ class ChangeDetector:
             fire = False
             if learn and math.isfinite(e):
                 s = self.mean_square_[k] = (1.0 - w) * self.mean_square_[k] + w * e * e
-                ratio = s / self.noise_var[k]
+                ratio = s / self._reference[k]
                 fire = ratio > self.threshold and not self.alarm_[k]
                 self.alarm_[k] = (self.alarm_[k] or fire) and ratio >= self.release
             fired.append(fire)

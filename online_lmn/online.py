@@ -207,7 +207,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.change_.new_drive()
 
     def reset(self) -> None:
-        """Learned state back to the offline fit (parameters, covariances, history, counters)."""
+        """Learned state back to the offline fit (parameters, covariances, history, counters, the change
+        detector's evidence)."""
         self._validate_params()
         ident = self.identifier
         self.outputs = list(ident.networks_)

@@ -55,6 +55,9 @@ def test_without_a_lateral_range_nothing_fires():
     assert det.mean_square_ == [1.0]
     det = ChangeDetector([1.0], lateral_limit=8.0)
     assert not any(det.observe([100.0], [True], math.nan)[0] for _ in range(50))  # an unknown ay is not mild
+    det = ChangeDetector([0.0, math.nan, 1.0], lateral_limit=8.0, window=1)  # no reference for the first two
+    assert [any(f) for f in zip(*(det.observe([100.0] * 3, [True] * 3, 0.0) for _ in range(5)))] == [False, False, True]
+    assert det.ratios()[:2] == [0.0, 0.0]
 
 
 @pytest.fixture(scope="module")
