@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from .baselines import MLPIdentifier, SingleTrack, SingleTrackEKF, linear_arx
+from .flags import Flags
 from .identifier import PREDICTION_MODES, VehicleIdentifier
 from .metrics import score_outputs
 from .schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD, validate_drive
@@ -204,7 +205,9 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     learner's state after the first half of the rows after the drop (every sensor working), each output's sensor
     out in turn over the second half (:func:`online_virtual_sensor`, the other networks still learning), against
     the offline network's virtual sensor on the same rows, and the online baseline's (``virtual_sensor
-    ["single_track_ekf"]``: the single-track EKF fitted on the LMN's rows, learning across the drop).
+    ["single_track_ekf"]``: the single-track EKF fitted on the LMN's rows, learning across the drop). ``resets``:
+    per output, the drive's rows at which the learner reset its covariances on a detected change
+    (:mod:`online_lmn.change`; the drop is at row ``fit_rows + drop_row``).
     """
     from .online import OnlineIdentifier
 
@@ -231,9 +234,11 @@ def drift_study(preset: str = "paper", n_samples: int = DRIFT_SETTINGS["n_sample
     wet_vs["single_track_ekf"] = ekf = dict(_wet_single_track(int(n_samples), int(seed), n_fit, split,
                                                              ident.max_lag_))  # a copy: cached for both presets
     ekf["learner_ratios"] = {c: wet_vs["scores"]["online"][c]["rmse"] / ekf["scores"][c]["rmse"] for c in ekf["scores"]}
+    resets = {c: (np.flatnonzero(online[f"{c}_flags"].to_numpy() & int(Flags.RESET)) + n_fit).tolist()
+              for c in OUTPUTS}
     return {"preset": preset, "training": training, "scores": scores, "ratios": ratios, "run": run,
             "offline": offline, "online": online, "drop_row": k, "fit_rows": n_fit, "n_samples": n_samples,
-            "seed": seed, "virtual_sensor": wet_vs}
+            "seed": seed, "virtual_sensor": wet_vs, "resets": resets}
 
 
 @functools.lru_cache(maxsize=2)

@@ -381,6 +381,8 @@ def test_drift_online_tracks_the_friction_drop():
     r = study["ratios"]
     assert r["after"]["ay"] <= ACCEPTANCE["drift_after"] and r["after"]["yaw_rate"] <= ACCEPTANCE["drift_after"]
     assert all(v <= ACCEPTANCE["drift_before"] for v in r["before"].values()), r["before"]
+    drop = study["fit_rows"] + study["drop_row"]  # the learner reset its covariances after the drop, never before
+    assert study["resets"]["vx"] and min(r for rs in study["resets"].values() for r in rs) >= drop, study["resets"]
     vs = study["virtual_sensor"]  # on the wet road, the learner's virtual sensors against the offline network's
     assert vs["rows"] > 500 and all(s["n"] == vs["rows"] - 2 for s in vs["scores"]["online"].values())
     assert vs["ratios"]["vx"] < 0.5 and vs["ratios"]["ay"] < 1.0 and vs["ratios"]["yaw_rate"] < 1.0, vs["ratios"]

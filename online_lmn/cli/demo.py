@@ -103,7 +103,7 @@ def online_section(study, bar):
         rows[f"drift wet, virtual sensor, {preset}"] = d["virtual_sensor"]["scores"]
         report[f"drift_{preset}"] = {"scores": d["scores"], "ratios": d["ratios"], "fit_rows": d["fit_rows"],
                                      "drop_row": d["drop_row"], "virtual_sensor": d["virtual_sensor"],
-                                     **DRIFT_SETTINGS}
+                                     "covariance_resets": d["resets"], **DRIFT_SETTINGS}
         r = d["ratios"]
         worst_after = max(r["after"]["ay"], r["after"]["yaw_rate"])
         checks.append((f"drift, {preset}: after the drop online/offline RMSE ay {r['after']['ay']:.3f}, yaw_rate "
@@ -112,6 +112,11 @@ def online_section(study, bar):
         checks.append((f"drift, {preset}: before the drop online/offline RMSE at most "
                        f"{max(r['before'].values()):.3f} (<= {ACCEPTANCE['drift_before']:g})",
                        max(r["before"].values()) <= ACCEPTANCE["drift_before"]))
+        rows_reset = sorted(row for rs in d["resets"].values() for row in rs)
+        drop = d["drop_row"] + d["fit_rows"]
+        checks.append((f"drift, {preset}: covariances reset on the wet road only ({len(rows_reset)} resets, the "
+                       f"first at row {rows_reset[0] if rows_reset else '-'}; the drop at row {drop})",
+                       bool(rows_reset) and rows_reset[0] >= drop))
     lam = OnlineIdentifier(study["models"]["paper"]["LMN"]).forgetting
     d = drifts["paper"]
     vs = d["virtual_sensor"]
@@ -129,6 +134,10 @@ def online_section(study, bar):
           + "; the learner's / the filter's: "
           + "; ".join(f"{preset} " + ", ".join(f"{o} {r:.2f}" for o, r in dd["virtual_sensor"]["single_track_ekf"]
                                               ["learner_ratios"].items()) for preset, dd in drifts.items()))
+    print(f"covariance resets on a change detected in mild driving (online_lmn.change), at the drive's rows (the drop "
+          f"at row {d['drop_row'] + d['fit_rows']}): " + "; ".join(
+              f"{preset} " + ", ".join(f"{o} {' '.join(map(str, rs)) or 'none'}" for o, rs in dd["resets"].items())
+              for preset, dd in drifts.items()))
     return report, drifts, checks
 
 
