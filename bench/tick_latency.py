@@ -49,7 +49,7 @@ class FilterpyBaseline:
         from filterpy.kalman import KalmanFilter
         self.ident, self.lam, self.threshold = ident, forgetting, threshold
         seed = OnlineIdentifier(ident, forgetting=forgetting)
-        self.change, self.reset_factor = seed._change_detector(), seed.reset_factor
+        self.change, self.reset_factor = seed.change_, seed.reset_factor  # (the seed's own, still fresh)
         self.trace_max = {}
         self.filters = {}
         for o in ident.networks_:

@@ -371,6 +371,8 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         if d["version"] >= 5:
             det, change = obj.change_, st["change"]
             det.mean_square_ = arr("mean_square", det.mean_square_, within=change).tolist()
+            if not all(isinstance(v, bool) for v in change["alarm"]):  # (a null would read as True)
+                raise ValueError(f"state 'change' alarm must hold true/false values, got {change['alarm']!r}")
             det.alarm_ = arr("alarm", det.alarm_, bool, change).tolist()
             recent = arr("recent", det.recent_, within=change)  # (inf, before the first ticks, is written null)
             det.recent_ = np.where(np.isnan(recent), math.inf, recent).tolist()

@@ -133,6 +133,10 @@ def test_a_state_saved_during_an_alarm_resumes_it_exactly(friction_drop, tmp_pat
     path.write_text(json.dumps(dict(d, version=5)))
     with pytest.raises(online_lmn.ModelFileError, match=r"corrupt online state.*'mean_square' has 1 values"):
         OnlineIdentifier.load(path, ident)
+    d["state"]["change"] = dict(saved, alarm=[None, False, False])
+    path.write_text(json.dumps(dict(d, version=5)))
+    with pytest.raises(online_lmn.ModelFileError, match=r"corrupt online state.*'change' alarm must hold true/false"):
+        OnlineIdentifier.load(path, ident)
     d["state"]["change"] = dict(saved, mean_square=[None, 1.0, 1.0])
     path.write_text(json.dumps(dict(d, version=5)))
     with pytest.raises(online_lmn.ModelFileError, match=r"non-finite values in \['change mean_square'\]"):
