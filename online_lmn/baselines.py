@@ -27,7 +27,7 @@ from .envelope import RANGE_MARGIN
 from .identifier import NARXPredictions, VehicleIdentifier
 from .narx import narx_design
 from .params import Hyperparameters, Interval, Options
-from .regressors import DRIVES, max_lag, resolve_regressors, signals_used
+from .regressors import DEFAULT_PRESET, DRIVES, max_lag, resolve_regressors, signals_used
 from .schema import validate_drive
 from .singletrack import SingleTrack
 from .singletrack_ekf import SingleTrackEKF
@@ -35,7 +35,7 @@ from .singletrack_ekf import SingleTrackEKF
 __all__ = ["linear_arx", "MLPIdentifier", "SingleTrack", "SingleTrackEKF"]
 
 
-def linear_arx(regressors="paper", drive: str = "fwd") -> VehicleIdentifier:
+def linear_arx(regressors=DEFAULT_PRESET, drive: str = "fwd") -> VehicleIdentifier:
     """An unfitted linear ARX model on the given regressors (an LMN restricted to one local model, equation
     error as ARX is defined)."""
     return VehicleIdentifier(regressors, drive=drive, max_leaves=1, criterion="max_leaves", training="one-step")
@@ -66,7 +66,7 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
     _parameter_constraints = {"target": Options(("level", "delta")), "drive": Options(tuple(DRIVES)),
                               "hidden": Interval(1), "alpha": Interval(0.0)}
 
-    def __init__(self, regressors="paper", *, drive: str = "fwd", hidden: int = 10, alpha: float = 1e-3,
+    def __init__(self, regressors=DEFAULT_PRESET, *, drive: str = "fwd", hidden: int = 10, alpha: float = 1e-3,
                  max_iter: int = 1000, n_seeds: int = 3, random_state: int = 0, target: str = "level"):
         self.regressors = regressors
         self.drive = drive

@@ -61,7 +61,7 @@ from .noe import refine_output_error
 from .observer import corrections
 from .params import Hyperparameters, Interval, Options
 from .persistence import MODEL_FORMAT, MODEL_READS, JSONFile, identifier_from_dict, identifier_to_dict
-from .regressors import DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
+from .regressors import DEFAULT_PRESET, DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
 from .schema import OUTPUTS, validate_drive
 from .stability import ARPart, stability_margins
 from .wls import information_matrix
@@ -271,8 +271,10 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
 
     Parameters
     ----------
-    regressors : "paper" | "extended" | dict
-        A preset of :mod:`online_lmn.regressors` or a mapping ``output -> terms``.
+    regressors : "extended" | "paper" | dict
+        A preset of :mod:`online_lmn.regressors` or a mapping ``output -> terms``. Default ``extended``
+        (:data:`~online_lmn.regressors.DEFAULT_PRESET`); ``paper`` is the seed paper's Table 1, whose virtual sensors
+        the single-track model beats on most drives.
     drive : {"fwd", "rwd", "awd"}
         Driven axle: which wheels' slips the presets use (default the paper's front-wheel drive).
     training : {"one-step", "simulation"}
@@ -337,7 +339,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                               "shrinkage": Interval(0.0), "observer": Options((True, False)),
                               "mirror": Options(MIRRORS)}
 
-    def __init__(self, regressors="paper", *, drive: str = "fwd", training: str = "simulation",
+    def __init__(self, regressors=DEFAULT_PRESET, *, drive: str = "fwd", training: str = "simulation",
                  partition: str = "preset", divisions: str = "half", max_leaves: int = 15,
                  smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
                  patience: int = 3, min_improvement: float = 0.005, shrinkage: float = 0.0, stability_margin=None,

@@ -64,8 +64,8 @@ from dataclasses import dataclass
 from .exceptions import ConfigurationError
 from .schema import INPUTS, OPTIONAL, OUTPUTS
 
-__all__ = ["Term", "V_MIN", "RegressorSpec", "PRESETS", "PRESET_NAMES", "DRIVES", "preset", "resolve_regressors",
-           "max_lag", "signals_used", "evaluation_order", "same_tick_outputs", "deferred_reads",
+__all__ = ["Term", "V_MIN", "RegressorSpec", "PRESETS", "PRESET_NAMES", "DEFAULT_PRESET", "DRIVES", "preset",
+           "resolve_regressors", "max_lag", "signals_used", "evaluation_order", "same_tick_outputs", "deferred_reads",
            "with_deferred_at_previous_tick"]
 
 SIGNALS = INPUTS + OPTIONAL + OUTPUTS
@@ -203,6 +203,9 @@ def preset(name: str, drive: str = "fwd") -> dict[str, RegressorSpec]:
 
 
 PRESET_NAMES = ("paper", "extended")
+DEFAULT_PRESET = "extended"
+"""The preset a fit uses unless told otherwise: ``extended``, whose virtual sensors beat the single-track model; the
+paper's Table 1 (``paper``) loses to it on most drives nobody tuned on (``bench/virtual_sensor_history.md``)."""
 PRESETS: dict[str, dict[str, RegressorSpec]] = {name: preset(name, "fwd") for name in PRESET_NAMES}
 """The front-wheel-drive presets (the paper's car): ``paper`` is Table 1, ``extended`` ours."""
 
@@ -313,7 +316,7 @@ def with_deferred_at_previous_tick(spec: RegressorSpec, deferred) -> RegressorSp
     return RegressorSpec(spec.output, terms, spec.split_terms)
 
 
-def resolve_regressors(regressors="paper", drive: str = "fwd") -> dict[str, RegressorSpec]:
+def resolve_regressors(regressors=DEFAULT_PRESET, drive: str = "fwd") -> dict[str, RegressorSpec]:
     """A preset name (its slips those of the ``drive``), or a mapping ``output -> list of terms`` (or
     ``{"terms": [...], "split": [...]}``), which names its slips itself."""
     out = _resolve(regressors, drive)

@@ -142,8 +142,8 @@ def test_a_fit_too_short_for_its_parameters_warns_and_says_how_many_rows(files, 
         assert main(["fit", str(tmp_path / "short.csv"), "-o", str(tmp_path / "m.json")]) == 0  # fitted all the same
     err = capsys.readouterr().err
     assert ("warning: " + str(tmp_path / "short.csv") + ": 28 rows to fit (after 2 of initial conditions per drive), "
-            "fewer than 5 per parameter of a local model: the networks of vx (7 parameters, 35 rows needed), ay (7, "
-            "35), yaw_rate (7, 35)") in err
+            "fewer than 5 per parameter of a local model: the networks of vx (9 parameters, 45 rows needed), ay (13, "
+            "65), yaw_rate (15, 75)") in err
     assert VehicleIdentifier.load(tmp_path / "m.json").n_train_ == 30
     ext = VehicleIdentifier("extended", training="one-step")  # 15 parameters for the yaw rate: 75 rows after 2
     with pytest.warns(ShortDataWarning, match=r"training data: 74 rows .* the networks of yaw_rate \(15 parameters, "

@@ -8,6 +8,7 @@ import json
 import math
 
 from ..mirror import IMAGE_MARGIN
+from ..regressors import DEFAULT_PRESET
 
 
 def add_subparser(subparsers) -> None:
@@ -80,8 +81,10 @@ def add_data_arguments(p) -> None:
 
 def add_fit_arguments(p) -> None:
     """The LMN's fitting options (``fit`` and ``fleet``)."""
-    p.add_argument("--regressors", default="paper",
-                   help="preset 'paper' (Table 1, default) or 'extended', or a JSON file mapping output -> terms")
+    p.add_argument("--regressors", default=DEFAULT_PRESET,
+                   help=f"preset 'extended' (ours) or 'paper' (the seed paper's Table 1, whose virtual sensors a "
+                        f"single-track model beats), or a JSON file mapping output -> terms (default "
+                        f"{DEFAULT_PRESET})")
     p.add_argument("--drive", choices=["fwd", "rwd", "awd"], default="fwd",
                    help="driven axle: whose slips the presets use (default fwd, the paper's car)")
     p.add_argument("--training", choices=["one-step", "simulation"], default="simulation",
