@@ -21,11 +21,24 @@ def test_evaluate_json_and_predictions(files, capsys):
     report = json.loads(capsys.readouterr().out)
     assert set(report["outputs"]) == {"vx", "ay", "yaw_rate"}
     for s in report["outputs"].values():
-        assert set(s) >= {"rmse", "nmse", "n"} and s["n"] == 598
+        assert set(s) >= {"rmse", "nmse", "n", "max_abs"} and s["n"] == 598
     p = pd.read_csv(pred)
     assert list(p.columns) == ["t", "vx", "ay", "yaw_rate"]
     assert len(p) == 600
     assert p.iloc[:2, 1:].isna().all().all() and p.iloc[2:, 1:].notna().all().all()
+    # without --mode: the virtual sensors, and one step ahead beside them, never instead of them
+    from online_lmn import VehicleIdentifier
+    ident, df = VehicleIdentifier.load(files / "model.json"), pd.read_csv(files / "drive.csv")
+    assert report["mode"] == "virtual-sensor" and report["outputs"] == ident.score(df, "virtual-sensor")
+    assert report["beside"] == {"mode": "one-step", "outputs": ident.score(df, "one-step")}
+    pd.testing.assert_frame_equal(p, ident.predict(df, "virtual-sensor"), check_dtype=False, rtol=1e-9)  # (%.10g)
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--mode", "one-step", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)  # a mode asked for: that mode alone
+    assert report["mode"] == "one-step" and "beside" not in report
+    assert report["outputs"] == ident.score(df, "one-step")
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv")]) == 0
+    text = capsys.readouterr().out
+    assert "(virtual-sensor, 600 rows)" in text and "(beside it: one-step)" in text
 
 
 def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
@@ -42,6 +55,14 @@ def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
     assert report["mode"] == "online" and report["counters"]["missing_outputs"] == 21
     assert report["modes"]["ay"]["virtual-sensor"] >= 21
     assert report["outputs"]["ay"]["n"] == 600 - 2 - 21  # scored where a measurement exists
+    beside = report["beside"]  # without --mode: each sensor out in turn beside it, on learners of their own
+    assert beside["mode"] == "online virtual-sensor" and {o: c["ticks"] for o, c in beside["counters"].items()} == {
+        "vx": 600, "ay": 600, "yaw_rate": 600}
+    capsys.readouterr()
+    assert main(["evaluate", str(files / "model.json"), str(data), "--online", "--mode", "virtual-sensor",
+                 "--json"]) == 0
+    alone = json.loads(capsys.readouterr().out)
+    assert alone["mode"] == beside["mode"] and "beside" not in alone and alone["outputs"] == beside["outputs"]
     p = pd.read_csv(pred)
     assert list(p.columns) == ["t", "vx", "ay", "yaw_rate"] and len(p) == 600
     assert p["ay"].iloc[100:121].notna().all()  # estimates exist through the outage
@@ -292,9 +313,12 @@ def test_the_learner_beside_the_online_baseline(files, capsys, tmp_path):
     assert main(["evaluate", model, drive, "--online", "--compare", model, "--json"]) == 0  # one step ahead, frozen
     report = json.loads(capsys.readouterr().out)
     assert report["compare"]["outputs"] == VehicleIdentifier.load(model).score(df, "one-step")
-    for online in (["--online"], []):  # one step ahead, online or not, the single-track models have no estimate
-        assert main(["evaluate", model, drive, *online, "--compare", ekf]) == 2
+    for one_step in (["--online"], ["--mode", "one-step"]):  # one step ahead the single-track models have none
+        assert main(["evaluate", model, drive, *one_step, "--compare", ekf]) == 2
         assert "the single-track models estimate an output only without its sensor" in capsys.readouterr().err
+    assert main(["evaluate", model, drive, "--compare", ekf, "--json"]) == 0  # without --mode: virtual sensors
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"] == "virtual-sensor" and report["compare"]["outputs"] == want
 
 
 @pytest.mark.parametrize("extra, message", [(["--online", "--mode", "simulation"], "drop --mode"),

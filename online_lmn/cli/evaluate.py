@@ -12,13 +12,18 @@ def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("evaluate", help="score a model on a drive CSV",
                               description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
                                           "|estimate| and how many estimates were saturated to the plausibility "
-                                          "envelope.")
+                                          "envelope. Without --mode, an LMN is scored as a virtual sensor and one "
+                                          "step ahead beside it (with --online: the learner one step ahead, and "
+                                          "each output's sensor out in turn beside it).")
     p.add_argument("model", help="model JSON written by 'online-lmn fit' (an LMN, the single-track model or its EKF)")
     p.add_argument("data", help="drive CSV in the data schema")
     p.add_argument("--mode", choices=["one-step", "virtual-sensor", "simulation"], default=None,
-                   help="one-step (measured past outputs; the default for an LMN), virtual-sensor (each output's "
-                        "measurement blanked after the first rows, the others measured; the single-track models' "
-                        "only mode) or simulation (no measured output at all)")
+                   help="virtual-sensor (each output's measurement blanked after the first rows, the others "
+                        "measured; the single-track models' only mode), one-step (measured past outputs) or "
+                        "simulation (no measured output at all); this mode alone. Default for an LMN: "
+                        "virtual-sensor, with one-step beside it (one-step measured outputs' lags flatter: even "
+                        "persistence scores well); with --online, one-step (the learner as it runs, what --state "
+                        "saves), with virtual-sensor beside it")
     p.add_argument("--compare", metavar="OTHER.json",
                    help="also score this model (e.g. 'online-lmn fit --model single-track') on the same data and "
                         "mode, and print the RMSE ratio model / other; with --online the other runs as it would "
@@ -66,7 +71,10 @@ def load_model(path):
     return VehicleIdentifier.load(path)
 
 
-def _check(args, model, other):
+def _check(args, model, other) -> tuple[str, str | None]:
+    """The mode to score in, and the one to score beside it (None: none): without ``--mode`` an LMN is scored both
+    as a virtual sensor and one step ahead, so that one-step scores, which measured output lags flatter, are never
+    reported instead of the virtual sensor's."""
     from ..exceptions import ConfigurationError
     from ..singletrack import SingleTrack
     from ..singletrack_ekf import SingleTrackEKF
@@ -81,18 +89,20 @@ def _check(args, model, other):
         if args.mode == "virtual-sensor" and args.state:
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
         mode = "online" if args.mode in (None, "one-step") else "online virtual-sensor"
+        beside = "online virtual-sensor" if args.mode is None else None
     else:
         for flag, value in (("--state", args.state), ("--forgetting", args.forgetting), ("--resume", args.resume),
                             ("--learning", args.learning), ("--reset-factor", args.reset_factor)):
             if value is not None:
                 raise ConfigurationError(f"{flag} only applies with --online")
-        mode = args.mode or ("virtual-sensor" if single_track else "one-step")
+        mode = args.mode or "virtual-sensor"
+        beside = "one-step" if args.mode is None and not single_track else None
         if single_track and mode == "one-step":
             raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
     if mode in ("one-step", "online") and isinstance(other, (SingleTrack, SingleTrackEKF)):
         raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
                                  "without its sensor: add --mode virtual-sensor")
-    return mode
+    return mode, beside
 
 
 def _learner(model, resume, params: dict):
@@ -107,53 +117,71 @@ def _learner(model, resume, params: dict):
     return online
 
 
+def _print_table(scores: dict, title: str, learned: dict) -> None:
+    print(f"{'output':<9} {'RMSE':>10} {'NMSE':>9} {'max|est|':>9} {'n':>6}   ({title})"
+          + ("   learned" if learned else ""))
+    for c, s in scores.items():
+        print(f"{c:<9} {s['rmse']:>10.5f} {s['nmse']:>9.5f} {s.get('max_abs', float('nan')):>9.4g} {s['n']:>6}"
+              + (f"   {learned[c]}" if c in learned else ""))
+
+
+def _online(model, online, learner, df, mode):
+    """The learner ``online`` over ``df``: one step ahead, prequentially (``mode`` "online"), or once per output
+    with that output's sensor out after the first rows (each run on a learner from ``learner()``, the first on
+    ``online``). Returns the scores, the estimates and what the report adds (counters, learning, modes)."""
+    from ..metrics import score_outputs
+    from ..studies import online_virtual_sensor, prequential
+    from .progress import Progress
+    learning = dict(zip(online.outputs, online.modes_))
+    if mode == "online":
+        with Progress(len(df), "online") as bar:
+            pred = prequential(online, df, progress=bar.update)
+            bar.update(len(df))
+        counters = dict(online.counters_)
+    else:
+        with Progress(len(model.outputs) * len(df), "online, each sensor out in turn") as bar:
+            unused = [online]  # the first output's learner: the one already built, not a second build
+            pred, counters = online_virtual_sensor(lambda: unused.pop() if unused else learner(), df,
+                                                   progress=bar.update)
+            bar.update(len(model.outputs) * len(df))
+    scores = score_outputs({c: df[c].to_numpy() for c in model.outputs},
+                           {c: pred[c].to_numpy() for c in model.outputs})
+    return scores, pred, {"counters": counters, "learning": learning,
+                          "modes": {c: pred[f"{c}_mode"].value_counts().to_dict() for c in model.outputs}}
+
+
 def run(args) -> int:
-    from ..metrics import MIN_SCORED_ROWS, score_outputs
+    from ..metrics import MIN_SCORED_ROWS
     from ..schema import read_drive_csv
     from .paths import check_outputs
     check_outputs({"MODEL": args.model, "DATA": args.data, "--compare": args.compare, "--resume": args.resume},
                   {"--predictions": args.predictions, "--state": args.state})
     model = load_model(args.model)
     other = load_model(args.compare) if args.compare else None
-    mode = _check(args, model, other)
+    mode, beside = _check(args, model, other)
     start = getattr(model, "max_lag_", getattr(model, "warmup", 0))  # initial conditions (LMN) or warm-up (ST)
     rows = {"allow_implausible": args.allow_implausible, "tolerance": args.time_tolerance,
             "min_rows": start + MIN_SCORED_ROWS,
             "needed_for": f"{start} of initial conditions and {MIN_SCORED_ROWS} to score"}
-    extra = {}
     if args.online:
-        from ..studies import online_virtual_sensor, prequential
-        from .progress import Progress
         df = read_drive_csv(args.data, allow_missing_outputs=True, **rows)
-
         given = {"forgetting": args.forgetting, "training": args.learning, "reset_factor": args.reset_factor}
 
         def learner():
             return _learner(model, args.resume, {k: v for k, v in given.items() if v is not None})
-        online = learner()  # (--mode virtual-sensor: one learner per output, built alike; this one runs first)
-        learning = dict(zip(online.outputs, online.modes_))
-        if mode == "online":
-            with Progress(len(df), "online") as bar:
-                pred = prequential(online, df, progress=bar.update)
-                bar.update(len(df))
-            counters = online.counters_
-        else:
-            with Progress(len(model.outputs) * len(df), "online, each sensor out in turn") as bar:
-                unused = [online]  # the first output's learner: the one already built, not a second build
-                pred, counters = online_virtual_sensor(lambda: unused.pop() if unused else learner(), df,
-                                                       progress=bar.update)
-                bar.update(len(model.outputs) * len(df))
-        scores = score_outputs({c: df[c].to_numpy() for c in model.outputs},
-                               {c: pred[c].to_numpy() for c in model.outputs})
-        extra = {"counters": counters, "learning": learning,
-                 "modes": {c: pred[f"{c}_mode"].value_counts().to_dict() for c in model.outputs}}
+        online = learner()  # (the first run's learner; every further run builds its own alike)
+        scores, pred, extra = _online(model, online, learner, df, mode)
         if args.resume:
             extra["resumed"] = str(args.resume)
         if args.state:
             online.save(args.state)
+        if beside is not None:
+            theirs, _, more = _online(model, learner(), learner, df, beside)
+            extra["beside"] = {"mode": beside, "outputs": theirs, "counters": more["counters"]}
     else:
         df = read_drive_csv(args.data, **rows)
         scores, pred = model.score(df, mode, return_predictions=True)  # one run for both
+        extra = {} if beside is None else {"beside": {"mode": beside, "outputs": model.score(df, beside)}}
     if other is not None:
         theirs = other.score(df, {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode))
         extra["compare"] = {"model": str(args.compare), "outputs": theirs,
@@ -168,11 +196,10 @@ def run(args) -> int:
         sys.stdout.write("\n")
         return 0
     learned = extra.get("learning", {})
-    print(f"{'output':<9} {'RMSE':>10} {'NMSE':>9} {'max|est|':>9} {'n':>6}   ({mode}, {len(df)} rows)"
-          + ("   learned" if learned else ""))
-    for c, s in scores.items():
-        print(f"{c:<9} {s['rmse']:>10.5f} {s['nmse']:>9.5f} {s.get('max_abs', float('nan')):>9.4g} {s['n']:>6}"
-              + (f"   {learned[c]}" if c in learned else ""))
+    _print_table(scores, f"{mode}, {len(df)} rows", learned)
+    if "beside" in extra:
+        print()
+        _print_table(extra["beside"]["outputs"], f"beside it: {extra['beside']['mode']}", learned)
     if "compare" in extra:
         print(f"\nagainst {args.compare} ({mode}):")
         for o, r in extra["compare"]["rmse_ratio"].items():
