@@ -21,8 +21,8 @@ def add_subparser(subparsers) -> None:
                    help="virtual-sensor (each output's measurement blanked after the first rows, the others "
                         "measured; the single-track models' only mode), one-step (measured past outputs) or "
                         "simulation (no measured output at all); this mode alone. Default for an LMN: "
-                        "virtual-sensor, with one-step beside it (one-step measured outputs' lags flatter: even "
-                        "persistence scores well); with --online, one-step (the learner as it runs, what --state "
+                        "virtual-sensor, with one-step beside it (the measured output lags flatter a one-step score: "
+                        "even persistence scores well); with --online, one-step (the learner as it runs, what --state "
                         "saves), with virtual-sensor beside it")
     p.add_argument("--compare", metavar="OTHER.json",
                    help="also score this model (e.g. 'online-lmn fit --model single-track') on the same data and "
