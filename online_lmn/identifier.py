@@ -322,6 +322,13 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     virtual_sensor_var_ : dict
         Per output, the mean square of its (uncorrected) virtual sensor's error on the training rows: the prior of
         :mod:`online_lmn.observer` (empty for a model file written before it).
+    training_report_ : dict
+        Per output, what the fit did: leaves, partition, whether the output-error refinement paid, and with a hold-out
+        (``criterion="validation"``, the default) ``holdout_virtual_sensor_rmse``, the kept network's virtual-sensor
+        RMSE on the HBT's hold-out rows before it saw them (each hold-out window run from measured initial conditions,
+        the other outputs measured; the network's own estimate, without :mod:`online_lmn.observer`'s correction):
+        what to expect of its virtual sensor over outages of :data:`HOLDOUT_WINDOW` rows on driving like the
+        training drive's (a longer outage drifts further, vx's most).
 
     Examples
     --------
@@ -423,6 +430,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                 if self.training == "simulation":
                     net, noe = self._refine(cand, net, hist.selected_network, own, lag, bounds, rho, judge=drives)
                     report.update(noe)
+                elif self.criterion == "validation":  # the one-step network's virtual sensor on the hold-out
+                    report["holdout_score"] = self._holdout_free_run(cand, drives, lag, bounds)(hist.selected_network)
                 scores[kind] = report.pop("holdout_score", math.nan)
                 fitted[kind] = (own, cand, net, hist, report)
             if len(fitted) == 1:
@@ -431,6 +440,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                 own, spec, net, hist, report = fitted["mirrored" if keeps_image(scores["drive"], scores["mirrored"])
                                                       else "drive"]
                 report["holdout_free_run_rmse_by_mirror"] = scores
+            expected = scores["mirrored" if report["mirrored"] else "drive"]
+            if math.isfinite(expected):  # (free-run training with a hold-out: what its virtual sensor did there)
+                report["holdout_virtual_sensor_rmse"] = expected
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
                 report["mirror_zero"] = [dict(z) for z in zeros]
             u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)

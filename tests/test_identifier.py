@@ -169,6 +169,30 @@ def test_the_hold_out_is_cut_into_windows_that_cover_it():
     assert holdout_windows(5, 5, 100) == []
 
 
+def test_the_training_report_gives_the_kept_networks_virtual_sensor_on_the_hold_out(fitted_extended, train_test):
+    # what 'online-lmn fit' prints beside each network: its virtual sensor on the hold-out, from before it saw it
+    import math
+
+    from online_lmn.identifier import holdout_windows
+    df = train_test[0]
+    one = VehicleIdentifier("extended", training="one-step").fit(df)  # its leaves never see the hold-out
+    lag = one.max_lag_
+    n_rows = len(df) - lag
+    first = lag + n_rows - one._n_val(n_rows)
+    for o in ("vx", "ay"):  # the public virtual sensor, window by window (the yaw rate's is the observer's)
+        scores = [one.score(df.iloc[start - lag:stop], "virtual-sensor")[o] for start, stop in
+                  holdout_windows(first, len(df))]
+        pooled = math.sqrt(sum(s["rmse"] ** 2 * s["n"] for s in scores) / sum(s["n"] for s in scores))
+        assert one.training_report_[o]["holdout_virtual_sensor_rmse"] == pytest.approx(pooled, rel=1e-9)
+    for o, report in fitted_extended.training_report_.items():  # trained for free run: the network kept
+        kept = report["holdout_free_run_rmse_refined" if report["refined"] else "holdout_free_run_rmse_one_step"]
+        if "holdout_free_run_rmse_by_mirror" in report:  # (judged on the measured drive, not its image)
+            kept = report["holdout_free_run_rmse_by_mirror"]["mirrored" if report["mirrored"] else "drive"]
+        assert report["holdout_virtual_sensor_rmse"] == kept
+    aicc = VehicleIdentifier("extended", training="one-step", criterion="aicc").fit(df)
+    assert all("holdout_virtual_sensor_rmse" not in r for r in aicc.training_report_.values())  # no hold-out
+
+
 def test_the_hold_out_score_is_the_pooled_error_of_runs_restarted_from_measured_values(fitted_extended, train_test):
     # training for free run scores a candidate network on the hold-out as runs of HOLDOUT_WINDOW rows, each from
     # the measured rows before it: the score is the RMSE of those runs' rows, pooled, and differs from one run

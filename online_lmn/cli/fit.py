@@ -188,7 +188,8 @@ def run(args) -> int:
     ident.fit(drives if len(drives) > 1 else drives[0], progress=lambda name: bar.step(f"fitted {name}"))
     ident.save(args.output)
     summary = {name: {"leaves": s["leaves"], "fit_time_s": round(s["fit_time_s"], 4),
-                      "refined_by_output_error": (s["training"] or {}).get("refined")}
+                      "refined_by_output_error": (s["training"] or {}).get("refined"),
+                      "holdout_virtual_sensor_rmse": (s["training"] or {}).get("holdout_virtual_sensor_rmse")}
                for name, s in ident.summary().items()}
     print(json.dumps({"model": args.output, "drives": len(drives), "rows": sum(len(d) for d in drives),
                       "training": args.training, "outputs": summary}))
