@@ -441,7 +441,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                                       else "drive"]
                 report["holdout_free_run_rmse_by_mirror"] = scores
             expected = scores["mirrored" if report["mirrored"] else "drive"]
-            if math.isfinite(expected):  # (free-run training with a hold-out: what its virtual sensor did there)
+            if math.isfinite(expected):  # (a fit with a hold-out: what the kept network's virtual sensor did there)
                 report["holdout_virtual_sensor_rmse"] = expected
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
                 report["mirror_zero"] = [dict(z) for z in zeros]
