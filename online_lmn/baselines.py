@@ -6,8 +6,10 @@
   ``report`` extra). The paper does not say how its MLP was built; ours is trained fairly and says how: inputs and
   target standardised on the training rows, one hidden layer of ``hidden`` tanh units, L-BFGS (full batch, up to
   ``max_iter`` iterations, L2 penalty ``alpha``), the best of ``n_seeds`` random initialisations by training loss;
-  with ``target="delta"`` it learns the change ``y(k) - y(k-1)`` (a strong, common choice for dynamic data: the
-  network need not reproduce the persistence part).
+  with ``target="delta"`` (the default) it learns the change ``y(k) - y(k-1)`` (a strong, common choice for dynamic
+  data: the network need not reproduce the persistence part; on development seeds 1191-1195, both cars, every
+  scenario, the ``extended`` regressors, its virtual sensors' RMSE 0.20x (vx), 0.89x (ay, the yaw rate) that of
+  ``target="level"``), with ``"level"`` ``y(k)`` itself, as the demo's MLP on the paper's regressors.
 - :class:`SingleTrack` (:mod:`online_lmn.singletrack`): the linear bicycle model fitted by output error, with the
   sensors' and the steering's zero errors and a weak prior on its parameters, the physical model a vehicle-dynamics
   engineer would use for ay and yaw rate.
@@ -67,7 +69,7 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
                               "hidden": Interval(1), "alpha": Interval(0.0)}
 
     def __init__(self, regressors=DEFAULT_PRESET, *, drive: str = "fwd", hidden: int = 10, alpha: float = 1e-3,
-                 max_iter: int = 1000, n_seeds: int = 3, random_state: int = 0, target: str = "level"):
+                 max_iter: int = 1000, n_seeds: int = 3, random_state: int = 0, target: str = "delta"):
         self.regressors = regressors
         self.drive = drive
         self.hidden = hidden
