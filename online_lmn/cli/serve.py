@@ -64,23 +64,18 @@ def run(args) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     smap, db, codec = load_map_and_dbc(args)
     model = VehicleIdentifier.load(args.model)  # always: a state is resumed only on the model it was learned on
-    if args.state and Path(args.state).exists():
+    given = {k: v for k, v in {"forgetting": args.forgetting, "training": args.learning,
+                               "reset_factor": args.reset_factor}.items() if v is not None}
+    resumed = bool(args.state and Path(args.state).exists())
+    if resumed:
         try:
             online = OnlineIdentifier.load(args.state, model)
         except ModelFileError as err:
             raise ModelFileError(f"{err} (--model {args.model})") from err
-        if args.forgetting is not None:
-            online.set_params(forgetting=args.forgetting)
-        if args.learning is not None:
-            online.set_params(training=args.learning)
-        if args.reset_factor is not None:
-            online.set_params(reset_factor=args.reset_factor)
-        resumed = True
+        if given:  # the options given replace the state's, from the first tick
+            online.set_params(**given)
     else:
-        given = {"training": args.learning, "reset_factor": args.reset_factor}
-        online = OnlineIdentifier(model, forgetting=0.995 if args.forgetting is None else args.forgetting,
-                                  **{k: v for k, v in given.items() if v is not None})
-        resumed = False
+        online = OnlineIdentifier(model, **given)
     bus = open_bus(args)
     service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)
 
