@@ -1,9 +1,10 @@
-"""Virtual sensors on drives nobody tuned on: the LMN trained one-step and for free run, a linear ARX, the linear
-single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and the
-real logs.
+"""Virtual sensors on drives nobody tuned on: the LMN trained one-step and for free run, a linear ARX, an MLP, the
+linear single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and
+the real logs.
 
 Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (13-39 minutes on this 2-core
-machine with the defaults, the drives simulated afresh, depending on the day: 13-20 on 2026-12-23. Half of the CPU time
+machine with the defaults, the drives simulated afresh, depending on the day: 13-20 on 2026-12-23, 12.4 with the MLP
+on 2026-12-24, the drives cached. Half of the CPU time
 is the single-track filter's fit, which tries four process-noise scales on each drive, and most of the rest the LMN
 trained for free run; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
 repository for the real logs (skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs
@@ -17,8 +18,11 @@ rate, so its estimates of both are virtual sensors by construction; it is fitted
 of the sensors and the steering and a weak prior on the parameters (:mod:`online_lmn.singletrack`). ``SingleTrack-EKF``
 (:class:`online_lmn.baselines.SingleTrackEKF`) is that model seeded from the same fit and run as a filter that
 tracks its stiffness, steering gain and offset; its virtual sensor of each output reads the other output, as the
-LMN's does. It is compared with the LMN after the targets, which are the issue's (against the offline model). One-step
-RMSE is printed beside it.
+LMN's does. It is compared with the LMN after the targets, which are the issue's (against the offline model). ``MLP``
+(:class:`online_lmn.baselines.MLPIdentifier`, its defaults: the change y(k) - y(k-1) learnt by 10 tanh units on the
+same regressors) is the nonlinear black box of issue 7's point 5, which the LMN must not lose to; the comparison is
+printed after the targets too, one step ahead beside the virtual sensor. One-step RMSE is printed beside every
+virtual-sensor figure.
 
 Drives: ``simulate(2500, seed, scenario, vehicle)`` for seeds 0-19, scenarios default, limit, drift, highway, city,
 vehicles ``v70`` (front-wheel drive, the default data's car) and ``rwd`` (another car, rear-wheel drive); the
@@ -67,13 +71,13 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 import online_lmn  # noqa: E402
-from online_lmn.baselines import SingleTrack, SingleTrackEKF, linear_arx  # noqa: E402
+from online_lmn.baselines import MLPIdentifier, SingleTrack, SingleTrackEKF, linear_arx  # noqa: E402
 from online_lmn.envelope import PLAUSIBLE_RANGE  # noqa: E402
 from online_lmn.simulator import NOISE_STD, REVISION, SCENARIOS, VEHICLES, sensor_noise  # noqa: E402
 from online_lmn.studies import split_train_test  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
-METHODS = ("LMN-sim", "LMN-1s", "ARX", "SingleTrack", "SingleTrack-EKF")
+METHODS = ("LMN-sim", "LMN-1s", "ARX", "MLP", "SingleTrack", "SingleTrack-EKF")
 OUTPUTS = ("ay", "yaw_rate", "vx")
 CACHE = Path(tempfile.gettempdir()) / "online_lmn_bench_drives"
 
@@ -85,6 +89,8 @@ def _model(method: str, drive: str, fit: dict | None = None):
         return online_lmn.VehicleIdentifier("extended", drive=drive, training="one-step", **(fit or {}))
     if method == "ARX":
         return linear_arx("extended", drive)
+    if method == "MLP":
+        return MLPIdentifier("extended", drive=drive)
     return SingleTrack()
 
 
@@ -282,7 +288,28 @@ def check_targets(res: pd.DataFrame) -> bool:
         ok &= met == len(default)
     _against_truth(both, st)
     _against_filter(both, res)
+    _against_mlp(lmn, res)
     return bool(ok)
+
+
+def _against_mlp(lmn: pd.DataFrame, res: pd.DataFrame) -> None:
+    """The LMN against the MLP on the same regressors (issue 7, point 5: the LMN must not lose to it; not one of the
+    targets' lines): virtual sensor and one step ahead, every output, geometric means of the ratio."""
+    mlp = res[res["method"] == "MLP"].set_index(["drive", "output"])
+    if not len(mlp):
+        return
+    part = lmn.join(mlp[["vs_rmse", "one_step_rmse"]].rename(columns={"vs_rmse": "mlp", "one_step_rmse": "mlp_1s"}),
+                    how="inner")
+    part = part.assign(r=part["vs_rmse"] / part["mlp"], r1=part["one_step_rmse"] / part["mlp_1s"])
+    print(f"\nBeside the MLP ({MLPIdentifier().describe()}; the same regressors and rows; not a target line)")
+    for out in OUTPUTS:
+        p = part[part.index.get_level_values("output") == out]
+        if not len(p):
+            continue
+        gm = float(np.exp(np.mean(np.log(p["r"])))), float(np.exp(np.mean(np.log(p["r1"]))))
+        print(f"  {out}: virtual sensor LMN <= 1.0 x MLP on {int((p['r'] <= 1.0).sum())} of {len(p)} drive-outputs "
+              f"(geometric mean {gm[0]:.3f}, worst {p['r'].max():.3f}); one step ahead on "
+              f"{int((p['r1'] <= 1.0).sum())} (geometric mean {gm[1]:.3f}, worst {p['r1'].max():.3f})")
 
 
 def _against_filter(both: pd.DataFrame, res: pd.DataFrame) -> None:
