@@ -48,8 +48,12 @@ Presets
       the development drives, the virtual sensors of ay and the yaw rate were 4.6 % and 3.8 % better in the
       geometric mean, 14-37 % on ``limit`` drives. Both changes together, on the check drives nobody tuned on,
       seeds 0-19 and the real logs of ``bench/virtual_sensor.py``: ay's virtual sensor 14 % lower, the yaw rate's
-      3 %; see ``bench/virtual_sensor_history.md``.) The other regressors act linearly in each band. vx's own
-      network is partitioned on vx(k-1) (drag grows with vx^2) and the slips (tyre curve).
+      3 %; see ``bench/virtual_sensor_history.md``.) The other regressors act linearly in each band.
+    - vx's own network is partitioned on vx(k-1) (drag grows with vx^2), the slips (the tyre curve) and the turn,
+      ``yaw_rate(k-1)`` and ``ay(k-1)``: ``dvx/dt = Fx / m + r vy`` gains the term ``r vy`` in a turn, and a tyre
+      that carries side force has less grip left for traction (the friction ellipse), so the same slips drive the
+      car forward less. (On the development drives, seeds 1198-1201 of both cars, 40 drives: vx's virtual sensor
+      0.61x, one step ahead 0.89x, in the geometric mean; 0.28-0.39x on ``limit`` drives, 0.96-1.0x on ``drift``.)
 
 Both presets take the driven wheels' slips (:data:`DRIVES`: front for ``fwd``, the paper's car; rear for ``rwd``;
 all four for ``awd``).
@@ -174,7 +178,7 @@ def _extended(slips) -> dict[str, RegressorSpec]:
     vx_slips = [(s, lag) for s in slips for lag in (0, 1)]
     return {
         "vx": RegressorSpec("vx", _t(("vx", 1), ("vx", 2), *vx_slips, ("yaw_rate", 1), ("ay", 1)),
-                            split_terms=(0,) + tuple(2 + 2 * i for i in range(ns))),
+                            split_terms=(0,) + tuple(2 + 2 * i for i in range(ns)) + (2 + 2 * ns, 3 + 2 * ns)),
         "ay": RegressorSpec("ay", _t(("vx", 1), ("ay", 1), ("ay", 2), ("yaw_rate", 1), ("yaw_rate", 2),
                                      ("steer", 0), ("steer", 1), ("steer", 2))
                             + (Term("vx", 1, (("yaw_rate", 1, 1),)), Term("yaw_rate", 0),

@@ -12,7 +12,7 @@ from online_lmn.freerun import free_run
 from online_lmn.hbt import fit_hbt
 from online_lmn.narx import narx_design
 from online_lmn.noe import sensitivities
-from online_lmn.regressors import RegressorSpec, Term
+from online_lmn.regressors import RegressorSpec, Term, preset
 from online_lmn.studies import split_train_test
 
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -22,7 +22,11 @@ START = 5
 @pytest.fixture(scope="module")
 def fitted():
     train, test = split_train_test(online_lmn.simulate(1200, seed=1, scenario="limit"))
-    ident = VehicleIdentifier("extended", training="one-step", max_leaves=4, criterion="max_leaves").fit(train)
+    specs = preset("extended")
+    # vx scheduled on its own fed-back lag alone (the preset's also has the slips and the turn, which the tree
+    # prefers on this drive): the case the scheduled recursion exists for
+    specs["vx"] = RegressorSpec("vx", specs["vx"].terms, (0,))
+    ident = VehicleIdentifier(specs, training="one-step", max_leaves=4, criterion="max_leaves").fit(train)
     return ident, {c: test[c].to_numpy(float) for c in ("slip_fl", "slip_fr", "steer") + OUTPUTS}
 
 

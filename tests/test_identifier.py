@@ -144,12 +144,14 @@ def test_score_can_return_the_estimates_it_scored(fitted_extended, train_test):
     assert [len(p) for p in preds] == [300, len(test) - 300]
 
 
-def test_training_for_free_run_learns_from_the_hold_out_rows(fitted_extended, train_test):
+def test_training_for_free_run_learns_from_the_hold_out_rows(fitted_extended, fitted_extended_unmirrored,
+                                                             train_test):
     # the HBT's hold-out (the training part's last fifth) chooses the tree's size; training for free run then
-    # re-estimates the leaves on every row, so a network whose output-error refinement was rejected (vx here) is
-    # not left as fitted before the hold-out. One-step training (the paper's method) keeps the leaves as grown.
+    # re-estimates the leaves on every row, so a network whose output-error refinement was rejected (ay on the
+    # drive alone, here) is not left as fitted before the hold-out. One-step training (the paper's method) keeps
+    # the leaves as grown.
     one = VehicleIdentifier("extended", training="one-step").fit(train_test[0])
-    for ident, refitted in ((fitted_extended, True), (one, False)):
+    for ident, refitted in ((fitted_extended, True), (fitted_extended_unmirrored, True), (one, False)):
         for o, net in ident.networks_.items():
             hist = ident.history_[o]
             grown = hist.selected_network
@@ -158,7 +160,7 @@ def test_training_for_free_run_learns_from_the_hold_out_rows(fitted_extended, tr
                 np.testing.assert_array_equal(net.theta, grown.theta)
             elif not ident.training_report_[o]["refined"]:
                 assert np.abs(net.theta - grown.theta).max() > 1e-6 * np.abs(grown.theta).max()
-    assert not fitted_extended.training_report_["vx"]["refined"]
+    assert not fitted_extended_unmirrored.training_report_["ay"]["refined"]
 
 
 def test_the_hold_out_is_cut_into_windows_that_cover_it():

@@ -146,6 +146,14 @@ def test_presets_follow_the_driven_axle():
         preset("extended", "4wd")
 
 
+@pytest.mark.parametrize("drive", ["fwd", "rwd", "awd"])
+def test_extended_vx_is_scheduled_on_speed_the_driven_slips_and_the_turn(drive):
+    from online_lmn.regressors import DRIVES, preset
+    vx = preset("extended", drive)["vx"]
+    split = {vx.names[i] for i in vx.split_terms}
+    assert split == {"vx(k-1)", "yaw_rate(k-1)", "ay(k-1)"} | {f"{s}(k)" for s in DRIVES[drive]}
+
+
 def test_lag_buffer_knows_when_its_history_is_all_measured(rng):
     """history_measured (kept as a count by store, the tick's shortcut to its common case) always equals the
     newest max_lag stored rows being all measured: through gaps, a state loaded over it, and a clear."""
