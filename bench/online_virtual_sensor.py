@@ -2,7 +2,7 @@
 same model frozen and against a model refitted offline on all of it, on drives nobody tuned on.
 
 Run: ``python bench/online_virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out online_vs.csv]`` (about 15 minutes
-on this 2-core machine with the defaults, 764-884 s on 2026-12-24; ``--seeds 0-2`` for a quick look). Needs
+on this 2-core machine with the defaults, 610-884 s on 2026-12-24; ``--seeds 0-2`` for a quick look). Needs
 ``../shared/real`` beside the repository for the real logs (skipped with a note otherwise).
 
 Protocol per drive (the drives, preset and real logs of ``bench/virtual_sensor.py``), in three parts: A, the first
