@@ -185,10 +185,7 @@ def ratios(res: pd.DataFrame, values: str = "vs_rmse") -> pd.DataFrame:
 def print_tables(res: pd.DataFrame) -> None:
     pd.set_option("display.width", 200)
     wide = ratios(res)
-
-    def gmean(x):
-        return float(np.exp(np.mean(np.log(x))))
-
+    gmean = vsb.gmean
     cols = ["online / frozen A", "online / frozen A+B", "--learning / online"]
     sim = wide[~wide["real"]]
     if len(sim):

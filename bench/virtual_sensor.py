@@ -94,6 +94,11 @@ def _model(method: str, drive: str, fit: dict | None = None):
     return SingleTrack()
 
 
+def gmean(x) -> float:
+    """Geometric mean, the benches' average of ratios."""
+    return float(np.exp(np.mean(np.log(x))))
+
+
 def sigma_estimate(y: np.ndarray) -> float:
     """Noise std from second differences (robust: the median absolute deviation)."""
     d2 = np.diff(y, 2)
@@ -306,10 +311,9 @@ def _against_mlp(lmn: pd.DataFrame, res: pd.DataFrame) -> None:
         p = part[part.index.get_level_values("output") == out]
         if not len(p):
             continue
-        gm = float(np.exp(np.mean(np.log(p["r"])))), float(np.exp(np.mean(np.log(p["r1"]))))
         print(f"  {out}: virtual sensor LMN <= 1.0 x MLP on {int((p['r'] <= 1.0).sum())} of {len(p)} drive-outputs "
-              f"(geometric mean {gm[0]:.3f}, worst {p['r'].max():.3f}); one step ahead on "
-              f"{int((p['r1'] <= 1.0).sum())} (geometric mean {gm[1]:.3f}, worst {p['r1'].max():.3f})")
+              f"(geometric mean {gmean(p['r']):.3f}, worst {p['r'].max():.3f}); one step ahead on "
+              f"{int((p['r1'] <= 1.0).sum())} (geometric mean {gmean(p['r1']):.3f}, worst {p['r1'].max():.3f})")
 
 
 def _against_filter(both: pd.DataFrame, res: pd.DataFrame) -> None:
