@@ -60,6 +60,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -219,6 +220,11 @@ def _setting(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep:
         raise SystemExit(f"--fit takes KEY=VALUE, got {text!r}")
+    if value.lstrip()[:1] in "{[":  # a mapping or list, e.g. stability_margin={"ay": 0.1}
+        try:
+            return key, json.loads(value)
+        except json.JSONDecodeError as err:
+            raise SystemExit(f"--fit {key}: cannot read {value!r} as JSON ({err})") from None
     for conv in (int, float):
         try:
             return key, conv(value)
@@ -368,6 +374,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="write every row (drive x output x method) to this CSV")
     ap.add_argument("--fit", action="append", default=[], metavar="KEY=VALUE",
                     help="a VehicleIdentifier setting of both LMNs, e.g. --fit divisions=quantiles --fit patience=5 "
+                         "--fit 'stability_margin={\"ay\": 0.1}' (a mapping or list as JSON) "
                          "(to compare settings; the defaults are what the package ships)")
     args = ap.parse_args(argv)
     fit = dict(_setting(kv) for kv in args.fit)
