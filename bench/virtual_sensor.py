@@ -2,14 +2,15 @@
 linear single-track model and that model online (an EKF), over both simulated vehicles, every scenario, 20 seeds, and
 the real logs.
 
-Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (13-39 minutes on this 2-core
-machine with the defaults, the drives simulated afresh, depending on the day: 13-20 on 2026-12-23, 12.4 with the MLP
-on 2026-12-24, the drives cached. Half of the CPU time
+Run: ``python bench/virtual_sensor.py [--seeds 0-19] [--jobs 2] [--out vs.csv]`` (12-39 minutes on this 2-core
+machine with the defaults, depending on the day: 13-20 on 2026-12-23, the drives simulated afresh; with the MLP on
+2026-12-24, 12.4 with the drives cached and 20 simulating them on a fresh machine. Half of the CPU time
 is the single-track filter's fit, which tries four process-noise scales on each drive, and most of the rest the LMN
 trained for free run; ``--seeds 0-2`` for a quick look). Needs ``../shared/real`` beside the
 repository for the real logs (skipped with a note otherwise). ``--fit KEY=VALUE`` (repeatable) gives both LMNs
-another setting, to compare it with the defaults on the same drives: decide on the development seeds (``--seeds
-1000-1009 --no-real``, half the simulated drives of the default run), then check on these.
+another setting (a mapping or list as JSON: ``--fit 'stability_margin={"ay": 0.1}'`` changes ay's alone), to compare
+it with the defaults on the same drives: decide on the development seeds (``--seeds 1000-1009 --no-real``, half the
+simulated drives of the default run), then check on these.
 
 Protocol per drive: the first 70 % of the rows fit every method, the last 30 % test it. Virtual sensor: each output
 in turn blanked after the first rows (initial conditions), the others measured, the frozen model run tick by tick
