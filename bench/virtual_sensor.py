@@ -221,7 +221,7 @@ def _setting(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep:
         raise SystemExit(f"--fit takes KEY=VALUE, got {text!r}")
-    if value.lstrip()[:1] in "{[":  # a mapping or list, e.g. stability_margin={"ay": 0.1}
+    if value.lstrip().startswith(("{", "[")):  # a mapping or list, e.g. stability_margin={"ay": 0.1}
         try:
             return key, json.loads(value)
         except json.JSONDecodeError as err:
