@@ -14,9 +14,9 @@ estimated first reads the other's previous value (:func:`online_lmn.regressors.d
 learner does. An estimate outside its output's bounds (the plausibility envelope, see
 :mod:`online_lmn.envelope`, narrowed to the kinematic band where its partner's signals are measured) is saturated
 to them before it is fed back and reported as saturated: a runaway estimate can then neither grow without limit nor
-poison the estimates that follow. A free output with a correction (:mod:`online_lmn.observer`: the yaw rate, whose
-reader ay stays measured) is reported corrected by its reader's residual and held inside its bounds again; its
-uncorrected estimate is what is fed back.
+poison the estimates that follow. A free output with a correction (:mod:`online_lmn.observer`: the yaw rate and vx,
+whose reader ay stays measured) is reported corrected by its reader's residual and held inside its bounds again;
+the yaw rate's uncorrected estimate is what is fed back, vx's corrected one.
 
 Three ways to compute the same run:
 
@@ -48,7 +48,7 @@ import numpy as np
 from .envelope import banded, partner_signals, partner_values, saturate
 from .narx import narx_design, term_value
 from .network import LocalModelNetwork, split_columns, validities, validity_gradient
-from .observer import EPS, corrected
+from .observer import EPS, updated
 from .regressors import RegressorSpec, deferred_reads, evaluation_order, with_deferred_at_previous_tick
 
 __all__ = ["free_run", "FreeRun", "Linearisation"]
@@ -157,6 +157,7 @@ def _row_bounds(o, bounds, bands, signals, free, start) -> tuple[list, list]:
 
 def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linearise, readers=None):
     readers = readers or {}
+    var = dict.fromkeys(readers, 0.0)  # a fed-back correction's error variance (online_lmn.observer)
     for k in range(start, n):
         r = k - start
 
@@ -169,9 +170,11 @@ def _step_loop(networks, plans, signals, sim, est, sat, limits, start, n, linear
                 u[j] = term_value(t, value_of)
             v, clipped = saturate(net.predict_one(u), limits[o][0][r], limits[o][1][r])  # eqs. 1, 2, 7-13
             shown = v
-            if o in readers:  # published corrected; the uncorrected estimate stays the run's state
-                shown, clipped = saturate(_corrected(o, v, readers[o], sim, value_of, signals, k), limits[o][0][r],
-                                          limits[o][1][r])
+            if o in readers:  # published corrected; the uncorrected estimate stays the run's state unless fed back
+                fixed, var[o] = _corrected(o, v, readers[o], sim, value_of, signals, k, var[o])
+                shown, clipped = saturate(fixed, limits[o][0][r], limits[o][1][r])
+                if readers[o][0].fed_back:
+                    v = shown
             sim[o][k], est[o][k] = v, shown
             sat[o][k] = clipped
     if linearise is None:
@@ -251,15 +254,21 @@ def _scheduled_recursion(networks, plans, sim, est, sat, limits, start, n) -> No
         sat[o][start:] = flags[o]
 
 
-def _corrected(o, v, reader, sim, value_of, signals, k) -> float:
-    """Row ``k``'s estimate ``v`` of ``o`` corrected by its reader's residual
-    (:func:`online_lmn.observer.corrected`)."""
+def _corrected(o, v, reader, sim, value_of, signals, k, var) -> tuple[float, float]:
+    """Row ``k``'s estimate ``v`` of ``o`` corrected by its reader's residual, and the variance of its error after
+    the update (:func:`online_lmn.observer.updated`; ``var``: the row before's). The reader's network at ``v +- EPS``,
+    for a fed-back correction with every value of ``o`` it reads moved by ``+- EPS``."""
     correction, net, spec = reader
     at = []
-    for value in (v + EPS, v - EPS):
-        sim[o][k] = value
-        at.append(net.predict_one(np.array([term_value(t, value_of) for t in spec.terms])))
-    return corrected(v, at[0], at[1], float(signals[correction.reader][k]), correction)
+    sim[o][k] = v
+    for step in (EPS, -EPS):
+        if correction.fed_back:
+            def read(sig, lag, step=step):
+                return value_of(sig, lag) + (step if sig == o else 0.0)
+        else:
+            sim[o][k], read = v + step, value_of
+        at.append(net.predict_one(np.array([term_value(t, read) for t in spec.terms])))
+    return updated(v, at[0], at[1], float(signals[correction.reader][k]), correction, correction.predicted_var(var))
 
 
 def _linear_recursion(networks, plans, sim, est, sat, limits, start, n, linearise):

@@ -36,7 +36,8 @@ held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): sat
 published as valid, when it leaves it; a virtual sensor of ay or the yaw rate also inside its kinematic band
 around the measured partner (``kinematic_band_``, fitted from the training rows), its envelope stretched toward
 that partner where the partner lies beyond it (:func:`online_lmn.envelope.banded`). With ``observer`` (the default)
-the yaw rate's virtual sensor is corrected by the residual of the measured ay's network (:mod:`online_lmn.observer`).
+the virtual sensors of the yaw rate and vx are corrected by the residual of the measured ay's network
+(:mod:`online_lmn.observer`: the yaw rate's reported, vx's fed back).
 """
 
 from __future__ import annotations
@@ -298,8 +299,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         Widening of the training range (share of its span per side) in the plausibility envelope; the kinematic
         band is ``1 + 2 range_margin`` times the training rows' largest deviation from the partner.
     observer : bool
-        Correct the yaw rate's virtual sensor by the measured ay's network residual (:mod:`online_lmn.observer`;
-        applies where ay's regressors read the same-tick yaw rate, as the ``extended`` preset's do).
+        Correct the virtual sensors of the yaw rate and vx by the measured ay's network residual
+        (:mod:`online_lmn.observer`; each applies where ay's regressors read its same-tick value, as the
+        ``extended`` preset's do).
     mirror : {"auto", True, False}
         Train the networks of ay and the yaw rate on each drive and on its mirror image as well (left and right
         exchanged, :mod:`online_lmn.mirror`), for a car symmetric left to right. Each drive is mirrored about

@@ -152,7 +152,9 @@ ONLINE_VERSION = 5  # 3: the parallel model's estimates (online_lmn.parallel) an
 ONLINE_READS = (1, 2, 3, 4, 5)  # files before version 3 learned by equation error and resume so (the default
 # ``training``); a reader of version 2 refuses version 3 by its number (it would not know ``training``), one of
 # version 3 refuses version 4 (it would not know "both" and would drop the free-run set), one of version 4 refuses
-# version 5 (unknown parameters); files before version 5 learned without resetting and resume so
+# version 5 (unknown parameters); files before version 5 learned without resetting and resume so. A state may hold
+# ``correction_var`` (the fed-back virtual-sensor corrections' error variances, online_lmn.observer); without it (a
+# file before it; a reader before it drops it) a virtual sensor out at the save restarts its variance from 0
 _LEAF_ARRAYS = ("theta_", "P_", "seed_trace_", "lambda_", "innovation_", "n_updates_")  # LeafEstimators.ARRAYS
 _TICK_ARRAYS = ("validity_", "last_valid_", "last_estimate_")  # the online learner's own
 _STATE_ARRAYS = _LEAF_ARRAYS + _TICK_ARRAYS
@@ -277,7 +279,8 @@ def online_state_to_dict(online) -> dict:
     lags, exc = online.lags_, online.excitation_
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
-                 counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates))
+                 counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates),
+                 correction_var=_plain(online.correction_var_))
     det = online.change_
     state["change"] = {"mean_square": _plain(det.mean_square_), "alarm": list(det.alarm_),
                        "recent": _plain(det.recent_), "position": det.position_}
@@ -368,6 +371,10 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         obj.counters_ = dict(obj.counters_, **{k: int(v) for k, v in st["counters"].items()})
         if d["version"] >= 3:
             obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
+        if "correction_var" in st:
+            obj.correction_var_ = arr("correction_var", obj.correction_var_)
+            if not np.all(obj.correction_var_ >= 0.0):  # (NaN fails too)
+                raise ValueError(f"state 'correction_var' must hold variances >= 0, got {st['correction_var']!r}")
         if d["version"] >= 5:
             det, change = obj.change_, st["change"]
             det.mean_square_ = arr("mean_square", det.mean_square_, within=change).tolist()

@@ -12,8 +12,10 @@
 3. The estimates held inside their plausibility envelope (:mod:`online_lmn.envelope`: saturated, flagged
    implausible, never valid; :meth:`TickEstimator.bounded`); a virtual sensor's narrowed to the kinematic band
    where the tick measured the output's partner (``ay`` and ``vx`` for the yaw rate, ``vx`` and the yaw rate for
-   ay). The yaw rate's virtual sensor, where the tick measured ay, is reported corrected by the ay network's
-   residual (:mod:`online_lmn.observer`) and held inside them again; its uncorrected estimate is the one stored.
+   ay). The virtual sensors of the yaw rate and vx, where the tick measured ay, are reported corrected by the ay
+   network's residual (:mod:`online_lmn.observer`) and held inside them again; the yaw rate's uncorrected estimate
+   is the one stored, vx's corrected one (its correction is fed back, with an error variance that the learner
+   carries from tick to tick: :meth:`TickEstimator.bounded`).
 4. Per network, what its estimate rests on: a substituted input (``held``), an output regressor that is not a
    measurement (``virtual``), a regressor outside the training range by more than the margin (``extrapolating``).
 
@@ -31,7 +33,7 @@ import numpy as np
 
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
 from .narx import term_value
-from .observer import EPS, Correction, corrected
+from .observer import EPS, Correction, updated
 from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
@@ -68,17 +70,18 @@ class _TickCorrection(NamedTuple):
 
     correction: Correction
     reader: int  # the reader's index among the outputs
-    plan: tuple  # per reader term that reads the corrected output at the same tick: _CorrectedTerm
+    plan: tuple  # per reader term that reads a value the correction moves: _CorrectedTerm
     z: np.ndarray  # (2, all regressors): the two rows the correction evaluates, its own buffer
     rows: tuple  # its two rows, views of z
 
 
 class _CorrectedTerm(NamedTuple):
-    """A reader's term that reads the corrected output at the same tick, as :meth:`TickEstimator._corrected`
-    recomputes it: :func:`~online_lmn.narx.term_value`'s arithmetic, factor by factor in the term's order."""
+    """A reader's term that reads a value of the corrected output the correction moves (at the same tick; for a
+    fed-back correction at every lag), as :meth:`TickEstimator._corrected` recomputes it:
+    :func:`~online_lmn.narx.term_value`'s arithmetic, factor by factor in the term's order."""
 
     index: int  # in the stack's z
-    parts: tuple  # per factor: (is the corrected output at lag 0, lag, column in the history, power)
+    parts: tuple  # per factor: (whether the correction moves it, lag, column in the history, power)
     absolute: bool
     offset: float
     scale: float
@@ -125,9 +128,10 @@ class TickEstimator:
                 continue
             reader = outputs.index(fix.reader)
             base = int(np.flatnonzero(stack.term_net == reader)[0])
+            moves = lambda sig, lag, o=o, fix=fix: sig == o and (lag == 0 or fix.fed_back)  # noqa: E731
             reads = [(base + j, t) for j, t in enumerate(specs[fix.reader].terms)
-                     if any(sig == o and lag == 0 for sig, lag, _ in t.parts)]
-            plan = tuple(_CorrectedTerm(i, tuple((sig == o and lag == 0, lag, self.columns[sig], power)
+                     if any(moves(sig, lag) for sig, lag, _ in t.parts)]
+            plan = tuple(_CorrectedTerm(i, tuple((moves(sig, lag), lag, self.columns[sig], power)
                                                  for sig, lag, power in t.parts),
                                             t.absolute, float(stack.offset[i]), float(stack.scale[i]))
                          for i, t in reads)
@@ -183,29 +187,42 @@ class TickEstimator:
             extra = tuple((((z < -margin) | (z > 1 + margin)).astype(float) @ st.term_onehot.T > 0).tolist())
         return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra, theta)
 
-    def bounded(self, tick: Tick, last: list, measured: list) -> tuple[list, list, list]:
-        """Each network's estimate inside its envelope, whether it had to be saturated (implausible), and what enters
-        the history where the output is missing (:meth:`store`); a held network gives its ``last`` estimate, which
-        is inside already. A virtual sensor (its output missing from ``measured``, the outputs' measurements with
-        NaN where missing) is held inside its kinematic band as well where the tick measured the partner, and,
-        where the tick measured its reader, reported corrected (:mod:`online_lmn.observer`, with the parameters the
-        tick was estimated with) while its uncorrected estimate enters the history."""
-        values, implausible, state = [], [], []
+    def bounded(self, tick: Tick, last: list, measured: list, variance: list) -> tuple[list, list, list, list]:
+        """Each network's estimate inside its envelope, whether it had to be saturated (implausible), what enters
+        the history where the output is missing (:meth:`store`), and each correction's error variance after the
+        tick (from ``variance``, the tick before's; 0 where the output is measured); a held network gives its
+        ``last`` estimate, which is inside already, and keeps its variance. A virtual sensor (its output missing
+        from ``measured``, the outputs' measurements with NaN where missing) is held inside its kinematic band as
+        well where the tick measured the partner, and, where the tick measured its reader, reported corrected
+        (:mod:`online_lmn.observer`, with the parameters the tick was estimated with); its uncorrected estimate
+        enters the history, or for a fed-back correction the corrected one."""
+        values, implausible, state, after = [], [], [], list(variance)
         y_hat = tick.y_hat.tolist()
         for k, (lo, hi) in enumerate(self.bounds):
-            held = tick.held[k]
-            if self.bands[k] is not None and not math.isfinite(measured[k]):
+            held, missing = tick.held[k], not math.isfinite(measured[k])
+            if self.bands[k] is not None and missing:
                 lo, hi = self._banded(k, lo, hi, tick, measured)
             v = last[k] if held else y_hat[k]
             v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
-            state.append(v)
             fix = self.corrections[k]
-            if fix is not None and not held and not math.isfinite(measured[k]) and math.isfinite(measured[fix.reader]) \
-                    and not tick.held[fix.reader]:
-                v, out = saturate(self._corrected(v, fix, tick, measured, tick.theta), lo, hi)  # what is published
+            if fix is None or held:
+                state.append(v)
+            elif not missing:
+                state.append(v)
+                after[k] = 0.0
+            else:
+                var = fix.correction.predicted_var(variance[k])
+                if math.isfinite(measured[fix.reader]) and not tick.held[fix.reader]:
+                    raw = v
+                    fixed, var = self._corrected(v, fix, tick, measured, tick.theta, var)
+                    v, out = saturate(fixed, lo, hi)  # what is published
+                    state.append(v if fix.correction.fed_back else raw)
+                else:
+                    state.append(v)
+                after[k] = var
             values.append(v)
             implausible.append(out)
-        return values, implausible, state
+        return values, implausible, state, after
 
     def parallel(self, y_hat: np.ndarray, tick: Tick, measured: list, previous: np.ndarray, rows: list) -> list:
         """The parallel model's estimates (:mod:`online_lmn.parallel`) of the networks ``rows`` from their outputs
@@ -224,20 +241,23 @@ class TickEstimator:
             out[k] = v if lo <= v <= hi else saturate(v, lo, hi)[0]
         return out
 
-    def _corrected(self, v: float, fix, tick: Tick, measured: list, theta: np.ndarray) -> float:
-        """A network's estimate ``v`` corrected by its reader's residual (:func:`online_lmn.observer.corrected`):
-        the reader's network at ``v +- EPS``, its terms that read this output at the same tick recomputed from the
-        tick's history (the tick's own arrays, which the learner uses after this, stay as they are)."""
+    def _corrected(self, v: float, fix, tick: Tick, measured: list, theta: np.ndarray,
+                   var: float) -> tuple[float, float]:
+        """A network's estimate ``v`` corrected by its reader's residual and its error variance after the update
+        (:func:`online_lmn.observer.updated`, ``var`` the variance before it): the reader's network at
+        ``v +- EPS`` (for a fed-back correction with every value of this output it reads moved by ``+- EPS``), its
+        terms that read them recomputed from the tick's history (the tick's own arrays, which the learner uses after
+        this, stay as they are)."""
         values, z = tick.values, fix.z
         z[:] = tick.z
         z_plus, z_minus = fix.rows
         at_plus, at_minus = v + EPS, v - EPS
         for term in fix.plan:  # scalar arithmetic: at three terms, numpy's per-call cost is most of a tick's
             plus = minus = 1.0
-            for is_corrected, lag, column, power in term.parts:
+            for moved, lag, column, power in term.parts:
                 a = b = float(values[lag, column])
-                if is_corrected:
-                    a, b = at_plus, at_minus
+                if moved:
+                    a, b = (at_plus, at_minus) if lag == 0 else (a + EPS, a - EPS)
                 if power > 0:
                     plus, minus = plus * a, minus * b
                 else:
@@ -247,7 +267,7 @@ class TickEstimator:
             z_plus[term.index] = (plus - term.offset) / term.scale
             z_minus[term.index] = (minus - term.offset) / term.scale
         plus, minus = self.stack.outputs_of(fix.reader, z, theta).tolist()
-        return corrected(v, plus, minus, measured[fix.reader], fix.correction)
+        return updated(v, plus, minus, measured[fix.reader], fix.correction, var)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
         band, term, where = self.bands[k]

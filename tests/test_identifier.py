@@ -181,8 +181,9 @@ def test_the_training_report_gives_the_kept_networks_virtual_sensor_on_the_hold_
     lag = one.max_lag_
     n_rows = len(df) - lag
     first = lag + n_rows - one._n_val(n_rows)
-    for o in ("vx", "ay"):  # the public virtual sensor, window by window (the yaw rate's is the observer's)
-        scores = [one.score(df.iloc[start - lag:stop], "virtual-sensor")[o] for start, stop in
+    plain = VehicleIdentifier.from_dict(one.to_dict()).set_params(observer=False)  # (vx's and the yaw rate's
+    for o in ("vx", "ay", "yaw_rate"):  # published virtual sensors are corrected) the network's own, window by window
+        scores = [plain.score(df.iloc[start - lag:stop], "virtual-sensor")[o] for start, stop in
                   holdout_windows(first, len(df))]
         pooled = math.sqrt(sum(s["rmse"] ** 2 * s["n"] for s in scores) / sum(s["n"] for s in scores))
         assert one.training_report_[o]["holdout_virtual_sensor_rmse"] == pytest.approx(pooled, rel=1e-9)

@@ -1,5 +1,6 @@
-"""The yaw rate's virtual sensor corrected by the ay network's residual (online_lmn.observer): the formula, reported
-but not fed back, offline equal to online, what it corrects, and where it does not apply."""
+"""Virtual sensors corrected by the ay network's residual (online_lmn.observer): the formulas; the yaw rate's reported
+but not fed back, vx's fed back with a growing, capped variance; offline equal to online, a state resumed mid-dropout,
+what they correct, and where they do not apply."""
 
 import math
 
@@ -11,7 +12,7 @@ from online_lmn import OnlineIdentifier, VehicleIdentifier
 from online_lmn.envelope import saturate
 from online_lmn.freerun import _row_bounds
 from online_lmn.narx import narx_design
-from online_lmn.observer import EPS, Correction, corrected, corrections
+from online_lmn.observer import EPS, Correction, corrected, corrections, updated
 from online_lmn.studies import split_train_test
 
 
@@ -47,15 +48,33 @@ def test_the_update_is_one_scalar_kalman_step():
     assert corrected(0.10, math.nan, f0, measured, c) == 0.10
 
 
-def test_only_the_yaw_rate_is_corrected_and_only_where_ay_reads_it(model, drive):
+def test_the_fed_back_update_grows_its_variance_to_the_cap_and_shrinks_it_by_one_minus_k_h():
+    c = Correction("ay", prior_var=0.05, noise_var=4e-3, process_var=2e-4)
+    assert c.fed_back and not Correction("ay", 1e-4, 4e-3).fed_back
+    assert c.predicted_var(0.0) == pytest.approx(2e-4) and c.predicted_var(0.0499) == 0.05  # capped
+    assert Correction("ay", 1e-4, 4e-3).predicted_var(0.3) == 1e-4  # a fixed prior ignores the last variance
+    h, f0, measured, p = 0.3, 2.0, 2.1, 0.01  # ay's sensitivity to vx in a gentle turn (~ the yaw rate)
+    value, after = updated(20.0, f0 + h * EPS, f0 - h * EPS, measured, c, p)
+    gain = p * h / (h * h * p + 4e-3)
+    assert value == pytest.approx(20.0 + gain * (measured - f0), rel=1e-12)
+    assert after == pytest.approx((1.0 - gain * h) * p, rel=1e-9) and 0.0 < after < p
+    assert updated(20.0, math.nan, f0, measured, c, p) == (20.0, p)  # nothing finite to update from
+    assert updated(20.0, f0, f0, measured, c, p) == pytest.approx((20.0, p))  # ay blind to vx: nothing learned
+
+
+def test_the_yaw_rate_and_vx_are_corrected_and_only_where_ay_reads_them(model, drive):
     fixes = model.corrections_
-    assert list(fixes) == ["yaw_rate"] and fixes["yaw_rate"].reader == "ay"
+    assert sorted(fixes) == ["vx", "yaw_rate"] and {f.reader for f in fixes.values()} == {"ay"}
     assert fixes["yaw_rate"].prior_var == model.virtual_sensor_var_["yaw_rate"] > 0
-    assert fixes["yaw_rate"].noise_var == model.noise_var_["ay"] > 0
+    assert fixes["yaw_rate"].noise_var == fixes["vx"].noise_var == model.noise_var_["ay"] > 0
+    assert not fixes["yaw_rate"].fed_back
+    assert fixes["vx"].fed_back and fixes["vx"].process_var == model.noise_var_["vx"] > 0  # its growth a tick
+    assert fixes["vx"].prior_var == model.virtual_sensor_var_["vx"] > 0  # its cap
     assert VehicleIdentifier.from_dict(model.to_dict()).set_params(observer=False).corrections_ == {}
-    paper = VehicleIdentifier("paper").fit(drive[0])  # its ay has no same-tick yaw rate: nothing to read it by
+    paper = VehicleIdentifier("paper").fit(drive[0])  # its ay reads neither at the same tick: nothing to read by
     assert paper.virtual_sensor_var_["yaw_rate"] > 0 and paper.corrections_ == {}
-    assert corrections(model.specs_, {"yaw_rate": math.nan}, model.noise_var_) == {}
+    assert list(corrections(model.specs_, {"yaw_rate": math.nan, "vx": 0.1}, model.noise_var_)) == ["vx"]
+    assert list(corrections(model.specs_, model.virtual_sensor_var_, {"ay": 4e-3, "vx": 0.0})) == ["yaw_rate"]
 
 
 def test_the_correction_is_reported_not_fed_back(model, drive):
@@ -82,6 +101,96 @@ def test_the_correction_is_reported_not_fed_back(model, drive):
             for r, p, m, a, lo_, hi_ in zip(r_u[lag:], at[0], at[1], signals["ay"][lag:], lo, hi)]
     np.testing.assert_allclose(got[lag:], want, rtol=0, atol=1e-12)
     assert np.max(np.abs(got[lag:] - r_u[lag:])) > 1e-4  # it did correct
+
+
+def test_the_vx_correction_is_fed_back_with_its_variance_carried_from_row_to_row(model, drive):
+    """vx's published virtual sensor is its history: each row is the network's estimate from the corrected rows
+    before it, then one update whose variance grew from the row before's by ``q``, capped (0 before the dropout),
+    with ``h`` the sensitivity of ay's network to a shift of every vx it reads (this row's estimate and the
+    corrected history)."""
+    test = drive[1]
+    lag = model.max_lag_
+    got = model.predict(test, "virtual-sensor")["vx"].to_numpy()
+    signals = {c: test[c].to_numpy(float) for c in test.columns if c != "t"}
+    s = dict(signals, vx=np.concatenate((signals["vx"][:lag], got[lag:])))  # the corrected history
+    lo, hi = _row_bounds("vx", model.bounds_, model.kinematic_bands_, signals, ("vx",), lag)
+    raw = [saturate(v, a, b)[0] for v, a, b in
+           zip(model.networks_["vx"].predict(narx_design(s, model.specs_["vx"], lag)), lo, hi)]
+    net, spec, fix = model.networks_["ay"], model.specs_["ay"], model.corrections_["vx"]
+    same_tick = [j for j, t in enumerate(spec.terms) if ("vx", 0, 1) in t.parts]
+    assert same_tick  # vx(k)*yaw_rate(k) among them, and none reads an earlier vx as well:
+    assert not any(sig == "vx" and lag > 0 for j in same_tick for sig, lag, _ in spec.terms[j].parts)
+    now = np.concatenate((s["vx"][:lag], raw))  # this row's vx: the network's estimate, before the update
+    at = []
+    for step in (EPS, -EPS):
+        u = narx_design(dict(s, vx=s["vx"] + step), spec, lag)
+        u[:, same_tick] = narx_design(dict(s, vx=now + step), spec, lag)[:, same_tick]
+        at.append(net.predict(u))
+    var, want, variances = 0.0, [], []
+    for v, p, m, a, lo_, hi_ in zip(raw, at[0], at[1], signals["ay"][lag:], lo, hi):
+        fixed, var = updated(v, p, m, a, fix, fix.predicted_var(var))
+        want.append(saturate(fixed, lo_, hi_)[0])
+        variances.append(var)
+    np.testing.assert_allclose(got[lag:], want, rtol=0, atol=1e-9)
+    assert np.max(np.abs(np.asarray(want) - raw)) > 1e-3  # it did correct
+    assert variances[0] <= fix.process_var < max(variances) <= fix.prior_var  # from 0, grown, capped
+    plain = VehicleIdentifier.from_dict(model.to_dict()).set_params(observer=False)
+    assert np.max(np.abs(plain.predict(test, "virtual-sensor")["vx"].to_numpy()[lag:] - got[lag:])) > 1e-3
+
+
+def test_a_drifting_vx_network_is_pulled_back_by_the_working_ay_sensor_offline_and_online(model, drive, tmp_path):
+    """A vx network whose leaves are all off by 5 mm/s a tick (its drag's pole holds the drift to about 1 m/s, an
+    RMSE of 0.71 m/s over the 450 test rows uncorrected): the working ay sensor halves that (0.37) as the car turns
+    and the drift shows in ay; the online identifier, vx blanked, gives
+    the same estimates, all valid, and a state saved mid-dropout resumes them, variance and all, bit for bit;
+    when the sensor returns the variance is back to 0."""
+    test = drive[1]
+    lag = model.max_lag_
+    drifting = _biased(model, "vx", 0.005, drive[0])
+    truth = test["vx"].to_numpy()[lag:]
+    got = drifting.predict(test, "virtual-sensor")["vx"].to_numpy()[lag:]
+    plain = VehicleIdentifier.from_dict(drifting.to_dict()).set_params(observer=False)
+    uncorrected = plain.predict(test, "virtual-sensor")["vx"].to_numpy()[lag:]
+    rmse = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    assert rmse(uncorrected - truth) > 0.5
+    assert rmse(got - truth) < 0.6 * rmse(uncorrected - truth)
+    rows = test.to_dict("records")
+    for i in range(lag, len(rows)):
+        rows[i]["vx"] = float("nan")
+    rows += [dict(r, vx=v) for r, v in zip(test.iloc[:20].to_dict("records"), test["vx"].iloc[:20])]  # it returns
+    whole = OnlineIdentifier(drifting, learn=False)
+    est = [whole.step(r)["vx"] for r in rows]
+    np.testing.assert_allclose([e.value for e in est[lag:len(test)]], got, rtol=0, atol=1e-9)
+    assert all(e.mode == "virtual-sensor" and e.valid for e in est[lag:len(test)])
+    assert est[-1].mode == "one-step" and whole.correction_var_.tolist() == [0.0, 0.0, 0.0]
+    first = OnlineIdentifier(drifting, learn=False)
+    head = [first.step(r)["vx"] for r in rows[:400]]
+    assert first.correction_var_[first.outputs.index("vx")] > 0.0
+    first.save(tmp_path / "state.json")
+    resumed = OnlineIdentifier.load(tmp_path / "state.json", drifting)
+    assert head + [resumed.step(r)["vx"] for r in rows[400:]] == est
+
+
+def test_a_corrupt_or_missing_correction_variance_in_a_state(model, drive, tmp_path):
+    """A negative or null variance is refused, naming it; a state without one (saved before it existed) resumes
+    with the variance at 0."""
+    import json
+
+    from online_lmn import ModelFileError
+    online = OnlineIdentifier(model, learn=False)
+    for i, row in enumerate(drive[1].iloc[:30].to_dict("records")):
+        online.step(dict(row, vx=float("nan")) if i >= model.max_lag_ else row)
+    online.save(tmp_path / "state.json")
+    d = json.loads((tmp_path / "state.json").read_text())
+    assert d["state"]["correction_var"][online.outputs.index("vx")] > 0.0
+    for bad in (-1.0, None):
+        d["state"]["correction_var"][0] = bad
+        (tmp_path / "bad.json").write_text(json.dumps(d))
+        with pytest.raises(ModelFileError, match=r"bad\.json: corrupt online state.*'correction_var'"):
+            OnlineIdentifier.load(tmp_path / "bad.json", model)
+    del d["state"]["correction_var"]
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    assert OnlineIdentifier.load(tmp_path / "old.json", model).correction_var_.tolist() == [0.0, 0.0, 0.0]
 
 
 def test_a_biased_yaw_network_is_pulled_back_by_the_working_ay_sensor_offline_and_online(model, drive):
