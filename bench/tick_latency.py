@@ -14,9 +14,9 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    additions, timed before each preset) shows.
    Then the ticks that learn for free run (:mod:`online_lmn.parallel`: ``training="simulation"``, every network by
    output error; ``"auto"``, the default, the yaw rate's network with a parameter set learned each way) against
-   equation error, and a virtual-sensor tick of the ``extended`` preset (the yaw-rate sensor out, ay measured),
-   with the correction of :mod:`online_lmn.observer` and without it, and learning the yaw rate both ways, taking
-   turns the same way.
+   equation error, and the virtual-sensor ticks of the ``extended`` preset (the yaw-rate sensor out, then the vx
+   sensor, ay measured), with the corrections of :mod:`online_lmn.observer` and without them, and learning the yaw
+   rate both ways, taking turns the same way.
 2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
 """
 
@@ -215,19 +215,20 @@ def main(argv=None):
         print(f"   {kind}: {name} median {med[i]:.1f} us (p99 {p99[i]:.1f}), equation error {med[2]:.1f} us "
               f"(p99 {p99[2]:.1f}): {med[i] / med[2]:.2f}x, +{med[i] - med[2]:.1f} us | {probe:.0f} ms")
 
-    print("\n   a virtual-sensor tick (extended preset, the yaw-rate sensor out, ay measured): the correction by the "
-          "ay network's residual (online_lmn.observer) against none")
-    blank = [dict(r, yaw_rate=math.nan) for r in rows]
     plain = online_lmn.VehicleIdentifier.from_dict(ident.to_dict()).set_params(observer=False)
-    makers = [partial(learner, ident, compiled, "one-step"), partial(learner, plain, compiled, "one-step"),
-              partial(learner, ident, compiled, both)]
-    probe = probe_ms()
-    ts = time_steps([make().step for make in makers], blank, args.repeat)
-    med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
-    print(f"   {kind}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected "
-          f"{med[1]:.1f} us (p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | {probe:.0f} ms")
-    print(f"   {kind}: corrected, the yaw rate learned both ways (its free-run set estimates) median {med[2]:.1f} us "
-          f"(p99 {p99[2]:.1f}): {med[2] / med[0]:.2f}x the one-step learner's")
+    for out, what in (("yaw_rate", "reported"), ("vx", "fed back")):
+        print(f"\n   a virtual-sensor tick (extended preset, the {out} sensor out, ay measured): the correction by "
+              f"the ay network's residual (online_lmn.observer, {what}) against none")
+        blank = [dict(r, **{out: math.nan}) for r in rows]
+        makers = [partial(learner, ident, compiled, "one-step"), partial(learner, plain, compiled, "one-step"),
+                  partial(learner, ident, compiled, both)]
+        probe = probe_ms()
+        ts = time_steps([make().step for make in makers], blank, args.repeat)
+        med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
+        print(f"   {kind}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected {med[1]:.1f} us "
+              f"(p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | {probe:.0f} ms")
+        print(f"   {kind}: corrected, the yaw rate learned both ways (its free-run set estimates) median "
+              f"{med[2]:.1f} us (p99 {p99[2]:.1f}): {med[2] / med[0]:.2f}x the one-step learner's")
 
     print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, every network learned both ways: the "
           "largest state)")

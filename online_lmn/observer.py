@@ -87,11 +87,11 @@ sensor (geometric means; drives better / worse by more than 10 %; the worst):
 | the shift's | **0.737x** (51 / 6, 1.4x) | 0.711x (65 / 19, 6.7x) |
 | the same tick's | 0.816x (42 / 10, 1.7x) | 0.789x (54 / 25, 2.8x) |
 
-Capped for its fewer losses. On the check drives (seeds 0-19 of ``bench/virtual_sensor.py``, 200 simulated
-drives), measured after that choice: 0.723x (97 drives better by more than 10 %, 8 worse, the worst 2.4x, a
-friction-drop drive), the medians of ``default`` and ``highway`` no worse (``v70/highway`` 0.062 m/s either way);
-capped with the same-tick ``h`` 0.787x (79 / 23), uncapped 0.811x (104 / 62, 7x). Against the MLP baseline,
-vx's virtual sensor is 1.06x (the geometric mean; 96 of the 200 drives no worse) instead of 1.47x (59).
+Capped for its fewer losses. On the check drives (seeds 0-19 of ``bench/virtual_sensor.py``, 200 simulated drives),
+measured after that choice: 0.723x (97 drives better by more than 10 %, 8 worse, the worst 2.4x, a friction-drop
+drive), the medians of ``default`` and ``highway`` no worse by more than 1 % (``v70/highway`` 0.062 m/s either way);
+with the same-tick ``h`` capped 0.787x (79 / 23), uncapped 0.811x (104 / 62, 7x). Against the MLP baseline, vx's
+virtual sensor is 1.06x (the geometric mean; 96 of the 200 drives no worse) instead of 1.47x (59).
 
 Fed back, the correction is a loop, but one that cannot run away: each update moves the estimate by at most
 ``K e`` with ``K h < 1`` and ``P`` capped, and the corrected value is held inside the envelope and kinematic band

@@ -24,7 +24,8 @@ of :func:`online_lmn.narx.term_value`, factor by factor), the other terms as the
 output reads its history, measured where the learner learns at all. The parallel estimates are held inside the
 envelope and, where the tick measured the output's partner, the kinematic band, exactly as the virtual sensor's
 (:meth:`online_lmn.tick.TickEstimator.parallel`, as :meth:`~online_lmn.tick.TickEstimator.bounded` holds the virtual
-sensor): frozen, they are that virtual sensor's estimates (tested).
+sensor): frozen, they are that virtual sensor's estimates without :mod:`online_lmn.observer`'s corrections (tested),
+the network's own free run, which output-error learning fits (as the offline training does).
 
 O(1) state (``n_outputs x max_lag`` values); nothing here does I/O.
 """

@@ -87,6 +87,12 @@ class _CorrectedTerm(NamedTuple):
     scale: float
 
 
+def _moves(fix: Correction, output: str, signal: str, lag: int) -> bool:
+    """Whether correction ``fix`` of ``output`` moves a reader's factor ``signal(k - lag)``: the output's same-tick
+    value, and for a fed-back correction its every lag (:mod:`online_lmn.observer`)."""
+    return signal == output and (lag == 0 or fix.fed_back)
+
+
 class TickEstimator:
     """The estimates of one tick (:meth:`estimate`) for a learner whose history is ``lags`` (a
     :class:`~online_lmn.narx.LagBuffer` over ``signals``: the inputs first, then ``outputs``)."""
@@ -128,10 +134,9 @@ class TickEstimator:
                 continue
             reader = outputs.index(fix.reader)
             base = int(np.flatnonzero(stack.term_net == reader)[0])
-            moves = lambda sig, lag, o=o, fix=fix: sig == o and (lag == 0 or fix.fed_back)  # noqa: E731
             reads = [(base + j, t) for j, t in enumerate(specs[fix.reader].terms)
-                     if any(moves(sig, lag) for sig, lag, _ in t.parts)]
-            plan = tuple(_CorrectedTerm(i, tuple((moves(sig, lag), lag, self.columns[sig], power)
+                     if any(_moves(fix, o, sig, lag) for sig, lag, _ in t.parts)]
+            plan = tuple(_CorrectedTerm(i, tuple((_moves(fix, o, sig, lag), lag, self.columns[sig], power)
                                                  for sig, lag, power in t.parts),
                                             t.absolute, float(stack.offset[i]), float(stack.scale[i]))
                          for i, t in reads)
@@ -227,8 +232,8 @@ class TickEstimator:
     def parallel(self, y_hat: np.ndarray, tick: Tick, measured: list, previous: np.ndarray, rows: list) -> list:
         """The parallel model's estimates (:mod:`online_lmn.parallel`) of the networks ``rows`` from their outputs
         ``y_hat`` (NaN for the others): each held inside its envelope and, where the tick measured its partner, its
-        kinematic band, as the virtual sensor's estimate is in :meth:`bounded` (uncorrected, as the virtual sensor's
-        state); a held network gives its ``previous`` parallel estimate."""
+        kinematic band, as the virtual sensor's estimate is in :meth:`bounded` (uncorrected: the network's own free
+        run, which output-error learning fits); a held network gives its ``previous`` parallel estimate."""
         out = [math.nan] * len(self.bounds)
         for k in rows:
             lo, hi = self.bounds[k]
