@@ -63,13 +63,18 @@ class _StandardisedMLP:
 
 
 class MLPIdentifier(NARXPredictions, Hyperparameters):
-    """MLP baseline with the identifiers' ``predict`` / ``score`` in every mode. Needs scikit-learn."""
+    """MLP baseline with the identifiers' ``predict`` / ``score`` in every mode. Needs scikit-learn.
+
+    With ``observer`` (the default) its virtual sensors are corrected by the measured ay's network residual as the
+    LMN's are (:mod:`online_lmn.observer`, from its own networks' error variances on the training rows,
+    ``noise_var_`` and ``virtual_sensor_var_``), so that the two compare like for like."""
 
     _parameter_constraints = {"target": Options(("level", "delta")), "drive": Options(tuple(DRIVES)),
-                              "hidden": Interval(1), "alpha": Interval(0.0)}
+                              "hidden": Interval(1), "alpha": Interval(0.0), "observer": Options((True, False))}
 
     def __init__(self, regressors=DEFAULT_PRESET, *, drive: str = "fwd", hidden: int = 10, alpha: float = 1e-3,
-                 max_iter: int = 1000, n_seeds: int = 3, random_state: int = 0, target: str = "delta"):
+                 max_iter: int = 1000, n_seeds: int = 3, random_state: int = 0, target: str = "delta",
+                 observer: bool = True):
         self.regressors = regressors
         self.drive = drive
         self.hidden = hidden
@@ -78,6 +83,7 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
         self.n_seeds = n_seeds
         self.random_state = random_state
         self.target = target
+        self.observer = observer
 
     plausible_range = None
     range_margin = RANGE_MARGIN
@@ -85,7 +91,7 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
     def describe(self) -> str:
         return (f"MLP {self.hidden} tanh units, L-BFGS {self.max_iter} it., alpha {self.alpha:g}, standardised, "
                 f"target {'y(k) - y(k-1)' if self.target == 'delta' else 'y(k)'}, best of {self.n_seeds} seeds "
-                "by training loss")
+                f"by training loss{', virtual sensors corrected by the ay sensor' if self.observer else ''}")
 
     def fit(self, df, progress=None):
         try:
@@ -100,6 +106,7 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
         df = validate_drive(df, min_rows=lag + 20, source="training data", columns=columns)
         signals = {c: df[c].to_numpy(dtype=float) for c in columns[1:]}
         self.specs_, self.max_lag_, self.networks_, self.fit_time_ = specs, lag, {}, {}
+        self.noise_var_ = {}
         self.output_range_ = {o: (float(signals[o].min()), float(signals[o].max())) for o in specs}
         for name, spec in specs.items():
             t0 = time.perf_counter()
@@ -123,10 +130,12 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
                 loss = float(np.mean((mlp.predict(zu) - zy) ** 2))
                 if best is None or loss < best[0]:
                     best = (loss, mlp)
-            self.networks_[name] = _StandardisedMLP(best[1], mx, sx, my, sy, col)
+            self.networks_[name] = net = _StandardisedMLP(best[1], mx, sx, my, sy, col)
+            self.noise_var_[name] = float(np.mean((net.predict(u) - y) ** 2))
             self.fit_time_[name] = time.perf_counter() - t0
             if progress is not None:
                 progress(name)
+        self.virtual_sensor_var_ = self._virtual_sensor_var([signals], lag)  # the observer's priors
         self.n_train_ = len(df)
         return self
 

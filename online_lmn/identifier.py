@@ -244,6 +244,15 @@ class NARXPredictions:
             return scores
         return scores, (tables if isinstance(df, (list, tuple)) else tables[0])
 
+    def _virtual_sensor_var(self, drives, lag) -> dict:
+        """Per output, the mean square error of its uncorrected virtual sensor over the training drives' rows."""
+        bounds, bands, out = self.bounds_, self.kinematic_bands_, {}
+        for name in self.networks_:
+            e = np.concatenate([free_run(self.networks_, self.specs_, d, (name,), lag, bounds, bands=bands)
+                                .estimate[name][lag:] - d[name][lag:] for d in drives])
+            out[name] = float(np.mean(e ** 2))
+        return out
+
     @property
     def kinematic_bands_(self) -> dict:
         """The kinematic bands as the estimators apply them (:func:`online_lmn.envelope.kinematic_bands`: the
@@ -469,15 +478,6 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         if self.mirror == "auto":
             return self.training == "simulation" and self.criterion == "validation"
         return bool(self.mirror)
-
-    def _virtual_sensor_var(self, drives, lag) -> dict:
-        """Per output, the mean square error of its uncorrected virtual sensor over the training drives' rows."""
-        bounds, bands, out = self.bounds_, self.kinematic_bands_, {}
-        for name in self.networks_:
-            e = np.concatenate([free_run(self.networks_, self.specs_, d, (name,), lag, bounds, bands=bands)
-                                .estimate[name][lag:] - d[name][lag:] for d in drives])
-            out[name] = float(np.mean(e ** 2))
-        return out
 
     def _n_val(self, n: int) -> int:
         return validation_rows(n, self.criterion, self.validation_fraction)

@@ -260,3 +260,22 @@ def test_an_online_state_learned_on_a_version_3_model_resumes_on_it(model, drive
     for other in (changed, model):  # changed since it was loaded; the same fit, not loaded from that file
         with pytest.raises(ModelFileError, match="another model"):
             OnlineIdentifier.load(tmp_path / "state.json", other)
+
+
+def test_the_mlp_baseline_is_corrected_alike_from_its_own_error_variances(drive):
+    """Like for like: the MLP's virtual sensors get the same corrections, its priors its own networks' errors on the
+    training rows; ``observer=False`` runs it uncorrected."""
+    pytest.importorskip("sklearn")
+    from online_lmn.baselines import MLPIdentifier
+    train, test = drive
+    mlp = MLPIdentifier("extended", max_iter=200, n_seeds=1).fit(train)
+    fixes = mlp.corrections_
+    assert sorted(fixes) == ["vx", "yaw_rate"] and fixes["vx"].fed_back and not fixes["yaw_rate"].fed_back
+    assert fixes["vx"].prior_var == mlp.virtual_sensor_var_["vx"] > 0
+    assert fixes["vx"].process_var == mlp.noise_var_["vx"] > 0 and fixes["vx"].noise_var == mlp.noise_var_["ay"]
+    plain = MLPIdentifier("extended", max_iter=200, n_seeds=1, observer=False).fit(train)
+    assert plain.corrections_ == {} and "corrected" not in plain.describe()
+    a, b = (m.predict(test, "virtual-sensor") for m in (mlp, plain))
+    for o in ("vx", "yaw_rate"):
+        assert np.max(np.abs(a[o] - b[o])) > 1e-4, o  # it did correct
+    np.testing.assert_array_equal(a["ay"], b["ay"])  # (ay is not corrected)
