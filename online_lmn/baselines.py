@@ -89,9 +89,11 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
     range_margin = RANGE_MARGIN
 
     def describe(self) -> str:
+        fixed = sorted(self.corrections_) if hasattr(self, "networks_") else []  # (none unfitted or observer=False)
+        observer = f", the virtual sensors of {' and '.join(fixed)} corrected by the ay sensor" if fixed else ""
         return (f"MLP {self.hidden} tanh units, L-BFGS {self.max_iter} it., alpha {self.alpha:g}, standardised, "
                 f"target {'y(k) - y(k-1)' if self.target == 'delta' else 'y(k)'}, best of {self.n_seeds} seeds "
-                f"by training loss{', virtual sensors corrected by the ay sensor' if self.observer else ''}")
+                f"by training loss{observer}")
 
     def fit(self, df, progress=None):
         try:

@@ -90,8 +90,11 @@ sensor (geometric means; drives better / worse by more than 10 %; the worst):
 Capped for its fewer losses. On the check drives (seeds 0-19 of ``bench/virtual_sensor.py``, 200 simulated drives),
 measured after that choice: 0.723x (97 drives better by more than 10 %, 8 worse, the worst 2.4x, a friction-drop
 drive), the medians of ``default`` and ``highway`` no worse by more than 1 % (``v70/highway`` 0.062 m/s either way);
-with the same-tick ``h`` capped 0.787x (79 / 23), uncapped 0.811x (104 / 62, 7x). Against the MLP baseline, vx's
-virtual sensor is 1.06x (the geometric mean; 96 of the 200 drives no worse) instead of 1.47x (59).
+with the same-tick ``h`` capped 0.787x (79 / 23), uncapped 0.811x (104 / 62, 7x). Against the MLP baseline run
+uncorrected, vx's virtual sensor went from 1.47x to 1.06x (the geometric mean; 96 of the 200 drives no worse instead
+of 59), but the MLP gains as much from the same update (0.73x): with both corrected, as ``bench/virtual_sensor.py``
+runs them, the LMN's vx virtual sensor stays 1.46x the MLP's. The update takes off either network's drift where the
+car turns; it does not make the LMN's vx network drift less.
 
 Fed back, the correction is a loop, but one that cannot run away: each update moves the estimate by at most
 ``K e`` with ``K h < 1`` and ``P`` capped, and the corrected value is held inside the envelope and kinematic band

@@ -275,6 +275,7 @@ def test_the_mlp_baseline_is_corrected_alike_from_its_own_error_variances(drive)
     assert fixes["vx"].process_var == mlp.noise_var_["vx"] > 0 and fixes["vx"].noise_var == mlp.noise_var_["ay"]
     plain = MLPIdentifier("extended", max_iter=200, n_seeds=1, observer=False).fit(train)
     assert plain.corrections_ == {} and "corrected" not in plain.describe()
+    assert mlp.describe().endswith("the virtual sensors of vx and yaw_rate corrected by the ay sensor")
     a, b = (m.predict(test, "virtual-sensor") for m in (mlp, plain))
     for o in ("vx", "yaw_rate"):
         assert np.max(np.abs(a[o] - b[o])) > 1e-4, o  # it did correct
