@@ -203,7 +203,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.lags_.clear()
         self.last_valid_ = np.zeros(len(self.signals))
         self.last_estimate_ = np.full(len(self.outputs), np.nan)
-        self.correction_var_ = np.zeros(len(self.outputs))  # per network: its correction's error variance
+        self.correction_var_ = [0.0] * len(self.outputs)  # per network: its correction's error variance
         self.parallel_.reset()
         self.change_.new_drive()
 
@@ -329,9 +329,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def _estimate_and_learn(self, tick: Tick, measured: list, missing: list):
         c, n = self.counters_, len(self.outputs)
         last = self.last_estimate_.tolist()
-        values, implausible, state, variance = self.ticks_.bounded(tick, last, measured,
-                                                                   self.correction_var_.tolist())
-        self.correction_var_ = np.array(variance)
+        values, implausible, state, self.correction_var_ = self.ticks_.bounded(tick, last, measured,
+                                                                               self.correction_var_)
         excited = self.excitation_.observe(tick.z, self.ticks_.input_terms, tick.bad_inputs == 0, self.forgetting,
                                            self.min_excitation)
         update = [self.learn and not (tick.held[k] or tick.virtual[k] or missing[k]) and excited[k] for k in range(n)]
@@ -429,7 +428,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             return {o: math.nan for o in self.outputs}
         measured = [as_float(x.get(o)) for o in self.outputs]
         return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured,
-                                                          self.correction_var_.tolist())[0]))
+                                                          self.correction_var_)[0]))
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""

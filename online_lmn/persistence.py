@@ -372,9 +372,10 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         if d["version"] >= 3:
             obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
         if "correction_var" in st:
-            obj.correction_var_ = arr("correction_var", obj.correction_var_)
-            if not np.all(obj.correction_var_ >= 0.0):  # (NaN fails too)
+            var = arr("correction_var", obj.correction_var_)
+            if not np.all(var >= 0.0):  # (NaN fails too)
                 raise ValueError(f"state 'correction_var' must hold variances >= 0, got {st['correction_var']!r}")
+            obj.correction_var_ = var.tolist()
         if d["version"] >= 5:
             det, change = obj.change_, st["change"]
             det.mean_square_ = arr("mean_square", det.mean_square_, within=change).tolist()

@@ -162,7 +162,7 @@ def test_a_drifting_vx_network_is_pulled_back_by_the_working_ay_sensor_offline_a
     est = [whole.step(r)["vx"] for r in rows]
     np.testing.assert_allclose([e.value for e in est[lag:len(test)]], got, rtol=0, atol=1e-9)
     assert all(e.mode == "virtual-sensor" and e.valid for e in est[lag:len(test)])
-    assert est[-1].mode == "one-step" and whole.correction_var_.tolist() == [0.0, 0.0, 0.0]
+    assert est[-1].mode == "one-step" and whole.correction_var_ == [0.0, 0.0, 0.0]
     first = OnlineIdentifier(drifting, learn=False)
     head = [first.step(r)["vx"] for r in rows[:400]]
     assert first.correction_var_[first.outputs.index("vx")] > 0.0
@@ -190,7 +190,7 @@ def test_a_corrupt_or_missing_correction_variance_in_a_state(model, drive, tmp_p
             OnlineIdentifier.load(tmp_path / "bad.json", model)
     del d["state"]["correction_var"]
     (tmp_path / "old.json").write_text(json.dumps(d))
-    assert OnlineIdentifier.load(tmp_path / "old.json", model).correction_var_.tolist() == [0.0, 0.0, 0.0]
+    assert OnlineIdentifier.load(tmp_path / "old.json", model).correction_var_ == [0.0, 0.0, 0.0]
 
 
 def test_a_biased_yaw_network_is_pulled_back_by_the_working_ay_sensor_offline_and_online(model, drive):
