@@ -37,6 +37,20 @@ def _biased(model, output, bias, train):
     return out
 
 
+def _rmse(e) -> float:
+    return float(np.sqrt(np.mean(e ** 2)))
+
+
+def _virtual_sensors_of_a_biased(model, output, bias, train, test):
+    """``model`` with ``output``'s network off by ``bias`` (:func:`_biased`), and over ``test`` from its first
+    estimated row: the measured output, its virtual sensor as published and uncorrected (``observer=False``)."""
+    biased = _biased(model, output, bias, train)
+    lag = model.max_lag_
+    plain = VehicleIdentifier.from_dict(biased.to_dict()).set_params(observer=False)
+    return (biased, test[output].to_numpy()[lag:], biased.predict(test, "virtual-sensor")[output].to_numpy()[lag:],
+            plain.predict(test, "virtual-sensor")[output].to_numpy()[lag:])
+
+
 def test_the_update_is_one_scalar_kalman_step():
     c = Correction("ay", prior_var=1e-4, noise_var=4e-3)
     h = 15.0  # d ay_hat / d r
@@ -141,19 +155,13 @@ def test_the_vx_correction_is_fed_back_with_its_variance_carried_from_row_to_row
 def test_a_drifting_vx_network_is_pulled_back_by_the_working_ay_sensor_offline_and_online(model, drive, tmp_path):
     """A vx network whose leaves are all off by 5 mm/s a tick (its drag's pole holds the drift to about 1 m/s, an
     RMSE of 0.71 m/s over the 450 test rows uncorrected): the working ay sensor halves that (0.37) as the car turns
-    and the drift shows in ay; the online identifier, vx blanked, gives
-    the same estimates, all valid, and a state saved mid-dropout resumes them, variance and all, bit for bit;
-    when the sensor returns the variance is back to 0."""
+    and the drift shows in ay. The online identifier, vx blanked, gives the same estimates, all valid; a state saved
+    mid-dropout resumes them, variance and all, bit for bit; when the sensor returns the variance is back to 0."""
     test = drive[1]
     lag = model.max_lag_
-    drifting = _biased(model, "vx", 0.005, drive[0])
-    truth = test["vx"].to_numpy()[lag:]
-    got = drifting.predict(test, "virtual-sensor")["vx"].to_numpy()[lag:]
-    plain = VehicleIdentifier.from_dict(drifting.to_dict()).set_params(observer=False)
-    uncorrected = plain.predict(test, "virtual-sensor")["vx"].to_numpy()[lag:]
-    rmse = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
-    assert rmse(uncorrected - truth) > 0.5
-    assert rmse(got - truth) < 0.6 * rmse(uncorrected - truth)
+    drifting, truth, got, uncorrected = _virtual_sensors_of_a_biased(model, "vx", 0.005, drive[0], test)
+    assert _rmse(uncorrected - truth) > 0.5
+    assert _rmse(got - truth) < 0.6 * _rmse(uncorrected - truth)
     rows = test.to_dict("records")
     for i in range(lag, len(rows)):
         rows[i]["vx"] = float("nan")
@@ -199,14 +207,9 @@ def test_a_biased_yaw_network_is_pulled_back_by_the_working_ay_sensor_offline_an
     that off (0.0080); the online identifier, yaw-rate column blanked, gives the same estimates, all valid."""
     test = drive[1].iloc[:300].reset_index(drop=True)
     lag = model.max_lag_
-    biased = _biased(model, "yaw_rate", 0.005, drive[0])
-    truth = test["yaw_rate"].to_numpy()[lag:]
-    got = biased.predict(test, "virtual-sensor")["yaw_rate"].to_numpy()[lag:]
-    plain = VehicleIdentifier.from_dict(biased.to_dict()).set_params(observer=False)
-    uncorrected = plain.predict(test, "virtual-sensor")["yaw_rate"].to_numpy()[lag:]
-    rmse = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
-    assert rmse(uncorrected - truth) > 0.01
-    assert rmse(got - truth) < 0.7 * rmse(uncorrected - truth)
+    biased, truth, got, uncorrected = _virtual_sensors_of_a_biased(model, "yaw_rate", 0.005, drive[0], test)
+    assert _rmse(uncorrected - truth) > 0.01
+    assert _rmse(got - truth) < 0.7 * _rmse(uncorrected - truth)
     online = OnlineIdentifier(biased, learn=False)
     est = []
     for i, row in enumerate(test.to_dict("records")):
