@@ -71,11 +71,11 @@ error instead of a step with a fixed prior:
 - ``h``: the sensitivity of ay's network to a shift of *every* vx it reads (``vx(k)``, ``vx(k-1)``, its partition
   too), not of ``vx(k)`` alone: a drift is common to the estimate and the fed-back history. Through the terms of
   both ticks the network weighs the two against each other, and ``vx(k)`` alone is no measure of it: over the turns
-  (``|r| > 0.05 rad/s``) of the test parts of three drives (seed 3 ``default``, 1206 ``limit`` of the rear-wheel-drive
-  car, 1207 ``city``), the median same-tick sensitivity was ``-0.15 r``, ``0.16 r`` and
-  ``0.75 r`` where the shift's was ``0.44 r``, ``0.45 r`` and ``0.62 r`` (the physical ``ay = vx r`` gives ``r``;
-  the measured ay lags take the rest). With the same-tick ``h``, a vx network whose leaves were off by 5 mm/s a tick
-  was made worse (0.71 -> 1.00 m/s on the test part of seed 3 ``default``); with the shift's it is halved (0.37).
+  (``|r| > 0.05 rad/s``) of the test parts of three drives (seed 3 ``default``, 1206 ``limit`` of the
+  rear-wheel-drive car, 1207 ``city``), the median same-tick sensitivity was ``-0.15 r``, ``0.16 r`` and ``0.75 r``
+  where the shift's was ``0.44 r``, ``0.45 r`` and ``0.62 r`` (the physical ``ay = vx r`` gives ``r``; the measured
+  ay lags take the rest). With the same-tick ``h``, a vx network whose leaves were off by 5 mm/s a tick was made
+  worse (0.71 -> 1.00 m/s on the test part of seed 3 ``default``); with the shift's it is halved (0.37).
 
 Nothing is tuned. The cap is what makes it pay on gentle driving: uncapped, ``P`` grows through a long straight
 and the next gentle turn takes nearly all of ay's residual (its model error, not vx's) as vx's error. On the
@@ -96,10 +96,9 @@ of 59), but the MLP gains as much from the same update (0.73x): with both correc
 runs them, the LMN's vx virtual sensor stays 1.46x the MLP's. The update takes off either network's drift where the
 car turns; it does not make the LMN's vx network drift less.
 
-Fed back, the correction is a loop, but one that cannot run away: each update moves the estimate by at most
-``K e`` with ``K h < 1`` and ``P`` capped, and the corrected value is held inside the envelope and kinematic band
-again before it is fed back (flagged implausible where that binds). The yaw rate's stays reported only (its
-fed-back form ran between its bounds, above).
+Fed back, the correction is a loop, but one that cannot run away: the gain is bounded (``K h < 1``, ``P`` capped),
+and the corrected value is held inside the envelope and kinematic band again before it is fed back (flagged
+implausible where that binds). The yaw rate's stays reported only (its fed-back form ran between its bounds, above).
 
 Only while a virtual sensor's reader is measured: with both sensors out (``simulation``) there is nothing to
 correct against. Nothing here does I/O.
