@@ -209,23 +209,19 @@ class TickEstimator:
                 lo, hi = self._banded(k, lo, hi, tick, measured)
             v = last[k] if held else y_hat[k]
             v, out = (v, False) if held or lo <= v <= hi else saturate(v, lo, hi)
-            fix = self.corrections[k]
-            if fix is None or held:
-                state.append(v)
-            elif not missing:
-                state.append(v)
+            fix, published = self.corrections[k], v
+            if fix is not None and not held and not missing:
                 after[k] = 0.0
-            else:
+            elif fix is not None and not held:
                 var = fix.correction.predicted_var(variance[k])
                 if math.isfinite(measured[fix.reader]) and not tick.held[fix.reader]:
-                    raw = v
                     fixed, var = self._corrected(v, fix, tick, measured, tick.theta, var)
-                    v, out = saturate(fixed, lo, hi)  # what is published
-                    state.append(v if fix.correction.fed_back else raw)
-                else:
-                    state.append(v)
+                    published, out = saturate(fixed, lo, hi)
+                    if fix.correction.fed_back:
+                        v = published
                 after[k] = var
-            values.append(v)
+            state.append(v)
+            values.append(published)
             implausible.append(out)
         return values, implausible, state, after
 
