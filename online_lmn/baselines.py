@@ -132,8 +132,8 @@ class MLPIdentifier(NARXPredictions, Hyperparameters):
                 loss = float(np.mean((mlp.predict(zu) - zy) ** 2))
                 if best is None or loss < best[0]:
                     best = (loss, mlp)
-            self.networks_[name] = net = _StandardisedMLP(best[1], mx, sx, my, sy, col)
-            self.noise_var_[name] = float(np.mean((net.predict(u) - y) ** 2))
+            self.networks_[name] = _StandardisedMLP(best[1], mx, sx, my, sy, col)
+            self.noise_var_[name] = best[0] * sy * sy  # its training loss, in the output's units: y's residual
             self.fit_time_[name] = time.perf_counter() - t0
             if progress is not None:
                 progress(name)
