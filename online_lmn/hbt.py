@@ -53,10 +53,10 @@ import numpy as np
 
 from .exceptions import ConfigurationError
 from .network import LocalModelNetwork, Split, splitting_function
-from .stability import stable_wls
-from .wls import DEFAULT_RIDGE, information_matrix, weighted_least_squares
+from .stability import ARPart, stable_wls
+from .wls import DEFAULT_RIDGE, global_least_squares, information_matrix, weighted_least_squares
 
-__all__ = ["fit_hbt", "HBTHistory", "validation_rows", "DIVISIONS"]
+__all__ = ["fit_hbt", "HBTHistory", "validation_rows", "DIVISIONS", "globally_estimated"]
 
 # rows whose validity for the leaf being divided is below this do not change the loss: skip them (speed only)
 ACTIVE_EPS = 1e-12
@@ -402,6 +402,17 @@ def refit_leaves(net: LocalModelNetwork, z: np.ndarray, y: np.ndarray, local_fit
     phi = net.validity_scaled(z)
     theta = np.array([local_fit(r, y, phi[:, i], net.theta[i]) for i in range(net.n_leaves)])
     return net.with_theta(theta)
+
+
+def globally_estimated(net: LocalModelNetwork, u: np.ndarray, y: np.ndarray, ar_part: ARPart) -> LocalModelNetwork:
+    """``net`` with its leaves' parameters re-estimated jointly on the blended output over the rows ``u``, ``y``
+    (global estimation, :func:`~online_lmn.wls.global_least_squares`), all but the autoregressive part: each leaf's
+    own-lag coefficients keep their values (stable, :mod:`online_lmn.stability`, as fitted), so the network stays
+    stable by construction and nothing needs projecting. The partition is kept."""
+    free = np.ones(net.theta.shape[1], dtype=bool)
+    free[[1 + j for j in ar_part.columns if j >= 0]] = False
+    z = net.transform(u)
+    return net.with_theta(global_least_squares(_design(z), net.validity_scaled(z), y, net.theta, free))
 
 
 def _selected(hist: HBTHistory, criterion: str, min_improvement: float) -> int:

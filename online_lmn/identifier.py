@@ -29,7 +29,10 @@ Training (``training``):
     sensors 1.5 %, the friction-drop drives' ay 7.8 %; on the check drives nobody tuned on, 2.2 % and 10 %: see
     ``bench/virtual_sensor_history.md``.) The networks of ay and the yaw rate are fitted on each drive alone and
     on the drive with its mirror image (``mirror``, :mod:`online_lmn.mirror`), and the one with the image stays
-    unless the drive alone's does clearly better on the hold-out (:data:`~online_lmn.mirror.IMAGE_MARGIN`).
+    unless the drive alone's does clearly better on the hold-out (:data:`~online_lmn.mirror.IMAGE_MARGIN`). Last,
+    vx's leaves are re-estimated globally on every training row (``estimation``: their parameters jointly, by least
+    squares on the network's blended one-step output, all but each leaf's own lags, which keep the values and the
+    stability the fit gave them), where that lowers the hold-out's virtual-sensor error.
 
 Either way every leaf's autoregressive part is kept stable (:mod:`online_lmn.stability`), and every estimate is
 held inside its output's plausibility envelope (:mod:`online_lmn.envelope`): saturated and flagged, never
@@ -53,7 +56,7 @@ import pandas as pd
 from .envelope import RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
 from .exceptions import ConfigurationError, DataValidationError, NotFittedError, ShortDataWarning
 from .freerun import free_run
-from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, validation_rows
+from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, globally_estimated, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
 from .mirror import ODD_OUTPUTS, keeps_image, mirrored, partners, sensor_zero
 from .narx import narx_design
@@ -72,6 +75,9 @@ __all__ = ["VehicleIdentifier", "NARXPredictions", "as_drives", "holdout_windows
 
 PREDICTION_MODES = ("one-step", "simulation", "virtual-sensor")
 TRAININGS = ("one-step", "simulation")
+ESTIMATIONS = ("local", "global")
+GLOBALLY_ESTIMATED = frozenset({"vx"})
+"""The outputs ``estimation="auto"`` estimates globally when trained for free run (``estimation``)."""
 PARTITIONS = ("preset", "auto")
 MIRRORS = ("auto", True, False)
 
@@ -311,6 +317,21 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         Correct the virtual sensors of the yaw rate and vx by the measured ay's network residual
         (:mod:`online_lmn.observer`; each applies where ay's regressors read its same-tick value, as the
         ``extended`` preset's do).
+    estimation : {"auto", "local", "global"} or dict
+        How the leaves' parameters are estimated last, per output (a mapping output -> ``"local"`` or ``"global"``;
+        an output it does not name: ``"local"``). ``"local"``: as the fit left them, each leaf by its own weighted
+        least squares (eq. 4, the paper's method) or refined by output error. ``"global"``: every leaf's
+        parameters but its own-lag coefficients re-estimated jointly on every training row, by least squares on
+        the blended output (eq. 1; :func:`online_lmn.wls.global_least_squares`, Nelles' global estimation), after
+        the fit chose the tree and whether the refinement stays; the own lags keep their fitted, stable values.
+        With a hold-out (``criterion="validation"``) only where it pays there: the network as fitted without the
+        hold-out's rows, estimated so on the same rows, must lower the hold-out's virtual-sensor error (the
+        training report's ``holdout_free_run_rmse_local`` and ``_global``, and ``estimation``, what was kept).
+        Local estimation leaves the blend's one-step residual biased where the leaves overlap, and vx's free run
+        integrates that bias: a few mm/s a tick is metres per second within a minute. ``"auto"`` (the default):
+        vx's ``"global"`` with ``training="simulation"``; every other output's, and every output's with the
+        paper's ``"one-step"``, ``"local"``. (ay's and the yaw rate's virtual sensors, whose errors do not
+        integrate, were 12-14 % worse so on the development drives; see ``bench/virtual_sensor_history.md``.)
     mirror : {"auto", True, False}
         Train the networks of ay and the yaw rate on each drive and on its mirror image as well (left and right
         exchanged, :mod:`online_lmn.mirror`), for a car symmetric left to right. Each drive is mirrored about
@@ -339,7 +360,8 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         RMSE on the HBT's hold-out rows before it saw them (each hold-out window run from measured initial conditions,
         the other outputs measured; the network's own estimate, without :mod:`online_lmn.observer`'s correction):
         what to expect of its virtual sensor over outages of :data:`HOLDOUT_WINDOW` rows on driving like the
-        training drive's (a longer outage drifts further, vx's most).
+        training drive's (a longer outage drifts further, vx's most); and ``estimation``, ``"local"`` or
+        ``"global"``, what was kept.
 
     Examples
     --------
@@ -362,7 +384,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                  smoothness: float = 0.25, criterion: str = "validation", validation_fraction: float = 0.2,
                  patience: int = 3, min_improvement: float = 0.005, shrinkage: float = 0.0, stability_margin=None,
                  plausible_range=None, range_margin: float = RANGE_MARGIN, observer: bool = True,
-                 mirror="auto"):
+                 mirror="auto", estimation="auto"):
         self.regressors = regressors
         self.drive = drive
         self.training = training
@@ -380,6 +402,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.range_margin = range_margin
         self.observer = observer
         self.mirror = mirror
+        self.estimation = estimation
 
     # ------------------------------------------------------------------ fitting
     def _validate_params(self) -> None:
@@ -388,6 +411,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             if not 0.0 <= m < 1.0:
                 raise ConfigurationError(f"stability_margin of {o} must be in [0, 1), got {m}")
         check_ranges(self.plausible_range)
+        self._estimations(OUTPUTS)
 
     def fit(self, df, progress=None) -> "VehicleIdentifier":
         """Fit the three networks on a drive, or on a list of drives (every row of them trains).
@@ -424,6 +448,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.kinematic_band_ = kinematic_widths(drives, specs, self.range_margin)
         bounds = self.bounds_
         margins = stability_margins(self.stability_margin, list(specs))
+        estimations = self._estimations(list(specs))
         self.specs_, self.networks_, self.history_, self.fit_time_ = {}, {}, {}, {}
         self.leaf_information_, self.noise_var_, self.training_report_ = {}, {}, {}
         for name, spec in specs.items():
@@ -438,24 +463,32 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                 kind = "mirrored" if own is not drives else "drive"
                 report = {"leaves": net.n_leaves, "partition": [cand.names[i] for i in cand.split_terms]
                           if cand.split_terms is not None else cand.names, "mirrored": kind == "mirrored"}
+                judged = hist.selected_network if self.criterion == "validation" else None
                 if self.training == "simulation":
-                    net, noe = self._refine(cand, net, hist.selected_network, own, lag, bounds, rho, judge=drives)
+                    net, noe, judged = self._refine(cand, net, hist.selected_network, own, lag, bounds, rho,
+                                                    judge=drives)
                     report.update(noe)
-                elif self.criterion == "validation":  # the one-step network's virtual sensor on the hold-out
-                    report["holdout_score"] = self._holdout_free_run(cand, drives, lag, bounds)(hist.selected_network)
+                elif judged is not None:  # the one-step network's virtual sensor on the hold-out
+                    report["holdout_score"] = self._holdout_free_run(cand, drives, lag, bounds)(judged)
                 scores[kind] = report.pop("holdout_score", math.nan)
-                fitted[kind] = (own, cand, net, hist, report)
+                fitted[kind] = (own, cand, net, hist, report, judged)
             if len(fitted) == 1:
-                (own, spec, net, hist, report), = fitted.values()
+                (own, spec, net, hist, report, judged), = fitted.values()
             else:
-                own, spec, net, hist, report = fitted["mirrored" if keeps_image(scores["drive"], scores["mirrored"])
-                                                      else "drive"]
+                own, spec, net, hist, report, judged = fitted["mirrored" if keeps_image(scores["drive"],
+                                                                                        scores["mirrored"])
+                                                              else "drive"]
                 report["holdout_free_run_rmse_by_mirror"] = scores
             expected = scores["mirrored" if report["mirrored"] else "drive"]
             if math.isfinite(expected):  # (a fit with a hold-out: what the kept network's virtual sensor did there)
                 report["holdout_virtual_sensor_rmse"] = expected
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
                 report["mirror_zero"] = [dict(z) for z in zeros]
+            if estimations[name] == "global":
+                net, glob = self._globally_estimated(spec, net, judged, own, drives, lag, bounds)
+                report.update(glob)
+            else:
+                report["estimation"] = "local"
             u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
             self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)
@@ -478,6 +511,19 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         if self.mirror == "auto":
             return self.training == "simulation" and self.criterion == "validation"
         return bool(self.mirror)
+
+    def _estimations(self, outputs) -> dict:
+        """Each output's estimation of its leaves, ``"local"`` or ``"global"`` (``estimation``)."""
+        e = self.estimation
+        if e == "auto":
+            return {o: "global" if o in GLOBALLY_ESTIMATED and self.training == "simulation" else "local"
+                    for o in outputs}
+        if isinstance(e, str) and e in ESTIMATIONS:
+            return dict.fromkeys(outputs, e)
+        if not isinstance(e, dict) or any(o not in OUTPUTS or m not in ESTIMATIONS for o, m in e.items()):
+            raise ConfigurationError(f"estimation must be 'auto', one of {ESTIMATIONS} or a mapping output -> one of "
+                                     f"them (outputs: {list(OUTPUTS)}), got {e!r}")
+        return {o: e.get(o, "local") for o in outputs}
 
     def _n_val(self, n: int) -> int:
         return validation_rows(n, self.criterion, self.validation_fraction)
@@ -530,13 +576,12 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         ``net`` (refitted on every training row) stays (e.g. vx, whose free run integrates the slips and drifts:
         fitting the training drive's drift does not carry over). The report's ``holdout_score`` is the hold-out
         virtual-sensor error, on the drives ``judge`` (default ``drives``; the measured ones where ``drives`` hold
-        their mirror images too), of the network kept, before it saw the hold-out."""
+        their mirror images too), of the network kept, before it saw the hold-out. Returns the network, the report's
+        entries, and the network as it was judged on the hold-out, fitted without its rows (None without a
+        hold-out)."""
         report = {}
         if self.criterion == "validation":
-            fit_part = []
-            for signals in drives:
-                first = self._holdout_start(len(signals[spec.output]), lag)
-                fit_part.append({c: v[:first] for c, v in signals.items()})
+            fit_part = self._before_holdout(drives, spec.output, lag)
             trial = refine_output_error(grown, spec, fit_part, lag, bounds, rho)
             score = self._holdout_free_run(spec, drives, lag, bounds)
             judged = score if judge is None or judge is drives else self._holdout_free_run(spec, judge, lag, bounds)
@@ -545,13 +590,36 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             report.update(holdout_free_run_rmse_one_step=before, holdout_free_run_rmse_refined=after)
             if not after < before:
                 report.update(refined=False, holdout_score=judged(grown))
-                return net, report
+                return net, report, grown
             report["holdout_score"] = judged(refined)
             net = refined
         res = refine_output_error(net, spec, drives, lag, bounds, rho)
         report.update(refined=True, free_run_mse_start=res.cost_start, free_run_mse_end=res.cost_end, nfev=res.nfev,
                       projected_leaves=res.projected_leaves)
-        return net.with_theta(res.theta), report
+        return net.with_theta(res.theta), report, net if self.criterion == "validation" else None
+
+    def _before_holdout(self, drives, output, lag) -> list:
+        """Each drive's rows before its hold-out: the rows a network judged on the hold-out was fitted on."""
+        return [{c: v[:self._holdout_start(len(signals[output]), lag)] for c, v in signals.items()}
+                for signals in drives]
+
+    def _globally_estimated(self, spec, net, judged, own, drives, lag, bounds):
+        """``net``'s leaves estimated globally on every training row (``estimation``; the own lags kept), with a
+        hold-out only where that pays there: ``judged``, the network as fitted without the hold-out's rows,
+        estimated globally on the same rows, must lower the hold-out's virtual-sensor error (on the measured drives
+        ``drives``), as the output-error refinement must. Returns the network kept and the report's entries."""
+        ar = ARPart.from_spec(spec)
+        report = {}
+        if judged is not None:
+            u, y, _ = _stacked_design(self._before_holdout(own, spec.output, lag), spec, lag, lambda n: 0)
+            score = self._holdout_free_run(spec, drives, lag, bounds)
+            local, glob = score(judged), score(globally_estimated(judged, u, y, ar))
+            report.update(holdout_free_run_rmse_local=local, holdout_free_run_rmse_global=glob)
+            if not glob < local:
+                return net, report | {"estimation": "local"}
+            report["holdout_virtual_sensor_rmse"] = glob  # the network kept, before it saw the hold-out
+        u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
+        return globally_estimated(net, u, y, ar), report | {"estimation": "global"}
 
     def _holdout_free_run(self, spec, drives, lag, bounds):
         """The virtual-sensor RMSE of a candidate network on the HBT's hold-out rows, pooled over the drives and

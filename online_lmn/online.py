@@ -74,11 +74,17 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         Leaves with validity below it are not updated (anti-windup; they are not excited anyway).
     trace_factor : float
         Bound of trace(P_i) as a multiple of its seed's trace (anti-windup).
-    error : {"local", "global"}
-        The error that drives leaf i: ``"local"`` (default), ``y - f_i(x)``, makes each leaf a self-contained
-        weighted least-squares estimator (Nelles' local estimation, the online counterpart of the offline WLS of
-        eq. 4), robust and free of interaction between leaves; ``"global"``, ``y - y_hat``, fits the blended
-        output, which can interpolate better between leaves but couples their updates.
+    error : {"auto", "local", "global"}
+        The error that drives leaf i: ``"local"``, ``y - f_i(x)``, makes each leaf a self-contained weighted
+        least-squares estimator (Nelles' local estimation, the online counterpart of the offline WLS of eq. 4),
+        robust and free of interaction between leaves; ``"global"``, ``y - y_hat``, fits the blended output, which
+        can interpolate better between leaves but couples their updates. ``"auto"`` (the default): each network's
+        as the offline fit estimated its leaves (the training report's ``estimation``, ``VehicleIdentifier(
+        estimation=...)``): global for a network estimated globally (vx's, where its hold-out said so), local for
+        the others and for a model file written before global estimation. Local updates would pull a globally
+        estimated network's leaves back towards their local fits: on development seeds 1216-1220 (50 drives, the
+        protocol of ``bench/online_virtual_sensor.py``) the learner's vx virtual sensor was 0.87x the code's before
+        global estimation with the error so; on the check drives, with local updates, 1.04x.
     seed_ridge : float
         Relative ridge of the seed covariance (:func:`online_lmn.rls.seed_covariance`); it shapes the initial
         state, so it can only be changed (``set_params``) before the first update.
@@ -136,14 +142,14 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     ('one-step', True, True)
     """
 
-    _parameter_constraints = {"forgetting": Interval(0.0, 1.0, "right"), "error": Options(("local", "global")),
+    _parameter_constraints = {"forgetting": Interval(0.0, 1.0, "right"), "error": Options(("auto", "local", "global")),
                               "activity_threshold": Interval(0.0, 1.0, "neither"), "trace_factor": Interval(1.0),
                               "seed_ridge": Interval(0.0), "extrapolation_margin": Interval(0.0),
                               "min_excitation": Interval(0.0), "learn": Options((True, False)),
                               "reset_factor": Interval(1.0), "change_threshold": Interval(1.5, None, "neither")}
 
     def __init__(self, identifier: VehicleIdentifier, *, forgetting: float = 0.995,
-                 activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "local",
+                 activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "auto",
                  seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, min_excitation: float = 1e-4,
                  learn: bool = True, training: str | dict = "auto", reset_factor: float = 10.0,
                  change_threshold: float = 4.0):
@@ -225,6 +231,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.change_ = self._change_detector()
         self.parallel_ = self._parallel_model()
         self.leaves_ = self._seeded_leaves()
+        self._global_error = self._globally_learned()
         self.free_run_leaves_ = None
         self._learning_sets()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
@@ -297,6 +304,17 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         if self.free_run_leaves_ is None:
             return self.leaves_.theta_
         return self.free_run_leaves_.theta_ if self._free_run_only else self._with_free_run(self.both_)
+
+    def _globally_learned(self):
+        """Per leaf of the stack, whether the global error drives it (``error``); None where no leaf's does."""
+        if self.error == "auto":
+            report = getattr(self.identifier, "training_report_", {})
+            nets = [(report.get(o) or {}).get("estimation") == "global" for o in self.outputs]
+        else:
+            nets = [self.error == "global"] * len(self.outputs)
+        if not any(nets):
+            return None
+        return np.asarray(nets)[self.stack_.leaf_net]
 
     def _seeded_leaves(self) -> LeafEstimators:
         margins = stability_margins(getattr(self.identifier, "stability_margin", None), self.outputs)
@@ -402,7 +420,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         ``leaves`` (default: the one-step one, ``leaves_``); returns per network whether its update was rejected and
         whether a leaf was projected back to stability. A free-run set's update (``count_updates`` False) counts
         its rejected and projected leaves, not the network's update again."""
-        prediction = f if self.error == "local" else y_hat[self.stack_.leaf_net]
+        blended = self._global_error
+        prediction = f if blended is None else np.where(blended, y_hat[self.stack_.leaf_net], f)
         leaves = self.leaves_ if leaves is None else leaves
         done = leaves.update(x, measured, phi, update, self.activity_threshold, self.forgetting, self.trace_factor,
                              prediction)

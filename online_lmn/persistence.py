@@ -146,10 +146,11 @@ def load_json(path, expected_format: str, supported_versions=(1,)) -> dict:
 
 # ---------------------------------------------------------------------------------------------- online state
 ONLINE_FORMAT = "online_lmn.OnlineIdentifier"
-ONLINE_VERSION = 5  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter;
+ONLINE_VERSION = 6  # 3: the parallel model's estimates (online_lmn.parallel) and the ``training`` parameter;
 # 4: ``training="both"`` and the free-run parameter set of the networks learned so (``free_run``); 5: covariance
-# resetting (``reset_factor``, ``change_threshold``) and the change detector's state (``change``)
-ONLINE_READS = (1, 2, 3, 4, 5)  # files before version 3 learned by equation error and resume so (the default
+# resetting (``reset_factor``, ``change_threshold``) and the change detector's state (``change``); 6: ``error="auto"``
+# (a reader of version 5 would refuse the value; a file before it names its ``error`` and resumes with it)
+ONLINE_READS = (1, 2, 3, 4, 5, 6)  # files before version 3 learned by equation error and resume so (the default
 # ``training``); a reader of version 2 refuses version 3 by its number (it would not know ``training``), one of
 # version 3 refuses version 4 (it would not know "both" and would drop the free-run set), one of version 4 refuses
 # version 5 (unknown parameters); files before version 5 learned without resetting and resume so. A state may hold
@@ -165,14 +166,16 @@ def _owner(online, key: str):
 
 
 MODEL_FORMAT = "online_lmn.VehicleIdentifier"
-MODEL_VERSION = 5
-MODEL_READS = (1, 2, 3, 4, 5)  # version 1 files (no envelope, no training record) load with the physical envelope;
+MODEL_VERSION = 6
+MODEL_READS = (1, 2, 3, 4, 5, 6)  # version 1 files (no envelope, no training record) load with the physical envelope;
 # version 3 may hold absolute-value regressors ("|ay(k)|") and outputs reading each other's same-tick value, which
 # a reader of version 2 would misread: it refuses them by the version; version 4 adds the ``observer`` parameter and
 # each output's virtual-sensor error variance (online_lmn.observer), which a reader of version 3 would refuse as
 # an unknown parameter; files before it have none and run uncorrected; version 5 adds the ``mirror`` parameter
 # (online_lmn.mirror), which a reader of version 4 would refuse as unknown; files before it were fitted without
-# the mirror image and load with ``mirror=False``
+# the mirror image and load with ``mirror=False``; version 6 adds the ``estimation`` parameter (global estimation
+# of vx's leaves, online_lmn.wls.global_least_squares), which a reader of version 5 would refuse as unknown; files
+# before it were estimated locally and load with ``estimation="local"``
 
 
 def identifier_to_dict(ident) -> dict:
@@ -207,6 +210,7 @@ def identifier_from_dict(cls, d: dict, source: str = "<dict>"):
     try:
         params = dict(d["params"])
         params.setdefault("mirror", False)  # a file before version 5 was fitted on its drives alone
+        params.setdefault("estimation", "local")  # and one before version 6 estimated every leaf locally
         if isinstance(params["regressors"], dict):
             params["regressors"] = {k: RegressorSpec.from_dict(v) for k, v in params["regressors"].items()}
         obj = cls(**params)

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["weighted_least_squares", "information_matrix"]
+__all__ = ["weighted_least_squares", "information_matrix", "global_least_squares"]
 
 DEFAULT_RIDGE = 1e-8
+_CHUNK = 8192
 
 
 def _regularised(r: np.ndarray, w: np.ndarray, ridge: float) -> tuple[np.ndarray, float]:
@@ -67,3 +68,53 @@ def weighted_least_squares(r: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: f
     except np.linalg.LinAlgError:  # only for an all-zero weight vector: fall back to minimum-norm lstsq
         theta = np.linalg.lstsq(a, b, rcond=None)[0]
     return theta, a
+
+
+def global_least_squares(r: np.ndarray, phi: np.ndarray, y: np.ndarray, theta: np.ndarray, free: np.ndarray,
+                         ridge: float = DEFAULT_RIDGE) -> np.ndarray:
+    """Every leaf's parameters in the columns ``free`` estimated jointly, on the blended output: global estimation
+    (Nelles, *Nonlinear System Identification*, Springer 2001, sec. 13.2), against eq. 4's local estimation of each
+    leaf on its own.
+
+    ``min || y - sum_i Phi_i (R theta_i) ||^2`` over ``theta_i[free]``, the other columns held at ``theta``'s
+    values. Local estimation fits each leaf to the rows it is valid on, and where validities overlap the blend of
+    the leaves (eq. 1) is not the least-squares fit of the network; globally the blend is. The same relative ridge
+    on the slopes as :func:`weighted_least_squares`, here on the joint information matrix, and the same Cholesky
+    solve.
+
+    Parameters
+    ----------
+    r : ndarray, shape (n, q)
+        Regression matrix ``[1, z]`` (eq. 5).
+    phi : ndarray, shape (n, M)
+        The leaves' validities (eq. 1's weights).
+    y : ndarray, shape (n,)
+    theta : ndarray, shape (M, q)
+        The parameters to start from: the held columns keep their values.
+    free : ndarray of bool, shape (q,)
+        The columns estimated (the intercept is column 0).
+
+    Returns
+    -------
+    theta : ndarray, shape (M, q)
+    """
+    theta = np.array(theta, dtype=float)
+    free = np.asarray(free, dtype=bool)
+    n_leaves, q = phi.shape[1], int(free.sum())
+    a, b = np.zeros((n_leaves * q, n_leaves * q)), np.zeros(n_leaves * q)
+    for lo in range(0, len(y), _CHUNK):  # the normal equations by blocks of rows: memory O(chunk M q)
+        rows = slice(lo, lo + _CHUNK)
+        p = phi[rows]
+        held = np.einsum("nm,nm->n", p, r[rows][:, ~free] @ theta[:, ~free].T)
+        x = (p[:, :, None] * r[rows][:, None, free]).reshape(len(p), -1)  # leaf-major: leaf i's columns together
+        a += x.T @ x
+        b += x.T @ (y[rows] - held)
+    slopes = np.flatnonzero(np.tile(np.flatnonzero(free) > 0, n_leaves))
+    a[slopes, slopes] += ridge * max(np.trace(a) / a.shape[0], 1e-300)
+    try:
+        c = np.linalg.cholesky(a)
+        solved = np.linalg.solve(c.T, np.linalg.solve(c, b))
+    except np.linalg.LinAlgError:  # a leaf no row is valid on: minimum-norm lstsq
+        solved = np.linalg.lstsq(a, b, rcond=None)[0]
+    theta[:, free] = solved.reshape(n_leaves, q)
+    return theta

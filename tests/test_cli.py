@@ -344,3 +344,22 @@ def test_simulate_another_vehicle_and_fit_its_driven_axle(tmp_path, capsys):
     assert main(["fit", str(drive), "-o", str(model), "--regressors", "extended", "--drive", "rwd",
                  "--training", "one-step"]) == 0
     assert json.loads(model.read_text())["params"]["drive"] == "rwd"
+
+
+def test_fit_estimation_is_the_identifier_s(files, capsys, tmp_path):
+    from online_lmn import VehicleIdentifier
+    default = VehicleIdentifier.load(files / "model.json")
+    vx = default.training_report_["vx"]
+    assert default.get_params()["estimation"] == "auto"
+    assert vx["estimation"] == ("global" if vx["holdout_free_run_rmse_global"] < vx["holdout_free_run_rmse_local"]
+                                else "local")
+    local = tmp_path / "local.json"
+    capsys.readouterr()
+    assert main(["fit", str(files / "drive.csv"), "--regressors", "extended", "--estimation", "local",
+                 "-o", str(local)]) == 0
+    assert {o["estimation"] for o in json.loads(capsys.readouterr().out)["outputs"].values()} == {"local"}
+    back = VehicleIdentifier.load(local)
+    assert back.get_params()["estimation"] == "local"
+    assert {r["estimation"] for r in back.training_report_.values()} == {"local"}
+    with pytest.raises(SystemExit):
+        main(["fit", str(files / "drive.csv"), "--estimation", "both", "-o", str(local)])

@@ -196,7 +196,7 @@ def test_a_mirrored_fit_answers_the_mirror_image_of_a_drive_with_the_mirror_imag
 
 def test_the_setting_is_saved_and_an_older_file_says_it_was_fitted_without(fitted_extended):
     d = fitted_extended.to_dict()
-    assert d["version"] == 5 and d["params"]["mirror"] == "auto"
+    assert d["version"] == 6 and d["params"]["mirror"] == "auto"
     assert VehicleIdentifier.from_dict(d).get_params()["mirror"] == "auto"
     d["version"] = 4
     del d["params"]["mirror"]

@@ -222,13 +222,13 @@ def test_a_biased_yaw_network_is_pulled_back_by_the_working_ay_sensor_offline_an
 
 def test_the_virtual_sensor_variance_is_saved_and_an_older_file_runs_uncorrected(model):
     d = model.to_dict()
-    assert d["version"] == 5
+    assert d["version"] == 6
     back = VehicleIdentifier.from_dict(d)
     assert back.virtual_sensor_var_ == model.virtual_sensor_var_ and back.corrections_ == model.corrections_
     old = VehicleIdentifier.from_dict(model.to_dict())
     old_d = old.to_dict()
     old_d["version"] = 3
-    del old_d["params"]["observer"], old_d["params"]["mirror"]
+    del old_d["params"]["observer"], old_d["params"]["mirror"], old_d["params"]["estimation"]
     for o in old_d["outputs"].values():
         del o["virtual_sensor_var"]
     legacy = VehicleIdentifier.from_dict(old_d)
@@ -243,7 +243,7 @@ def test_an_online_state_learned_on_a_version_3_model_resumes_on_it(model, drive
     from online_lmn import ModelFileError
     old_d = model.to_dict()
     old_d["version"] = 3
-    del old_d["params"]["observer"], old_d["params"]["mirror"]
+    del old_d["params"]["observer"], old_d["params"]["mirror"], old_d["params"]["estimation"]
     for o in old_d["outputs"].values():
         del o["virtual_sensor_var"]
     (tmp_path / "model.json").write_text(json.dumps(old_d))

@@ -424,7 +424,7 @@ def test_a_virtual_sensor_after_learning_across_the_friction_drop_beats_the_froz
 
 
 def test_global_error_option(ident, test_rows):
-    local = OnlineIdentifier(ident).run(test_rows)
+    local = OnlineIdentifier(ident, error="local").run(test_rows)
     glob = OnlineIdentifier(ident, error="global").run(test_rows)
     assert not np.allclose(local["ay"][2:], glob["ay"][2:])
     for o in ("vx", "ay", "yaw_rate"):  # both learn; neither is far off the other on this drive

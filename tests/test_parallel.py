@@ -133,7 +133,7 @@ def test_a_state_resumes_the_parallel_model_bit_for_bit(fitted_extended, train_t
     assert np.array_equal(resumed.leaves_.theta_, whole.leaves_.theta_)
     # a state written before the parallel model (version 2) learned by equation error, and resumes so
     d = json.loads(path.read_text())
-    assert d["version"] == 5 and d["params"]["training"] == {"ay": "simulation", "yaw_rate": "simulation"}
+    assert d["version"] == 6 and d["params"]["training"] == {"ay": "simulation", "yaw_rate": "simulation"}
     assert "free_run" not in d["state"]  # no network learned both ways
     assert resumed.parallel_.learned == {"ay", "yaw_rate"}
     del d["params"]["training"], d["state"]["parallel"]

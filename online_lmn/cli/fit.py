@@ -118,6 +118,12 @@ def add_fit_arguments(p) -> None:
                         "where ay and the yaw rate disagree). auto (default): with --training simulation, fitted "
                         "with and without it, the one with it kept unless the hold-out's virtual-sensor error is "
                         f"{100 * IMAGE_MARGIN:g} %% or more higher with it; on: always; off: never")
+    p.add_argument("--estimation", choices=["auto", "local", "global"], default="auto",
+                   help="how the leaves' parameters are estimated last: local (as the fit left them: each leaf by "
+                        "its own weighted least squares, the paper's eq. 4, or refined by output error), global "
+                        "(jointly on the network's blended output, each leaf's own lags kept as fitted; with a "
+                        "hold-out only where that lowers its virtual-sensor error). auto (default): vx's global with "
+                        "--training simulation (its free run integrates the blend's one-step bias), every other local")
 
 
 def fit_options(args) -> dict:
@@ -127,7 +133,7 @@ def fit_options(args) -> dict:
             "partition": args.partition, "divisions": args.divisions, "max_leaves": args.max_leaves,
             "criterion": args.criterion, "smoothness": args.smoothness, "patience": args.patience,
             "validation_fraction": args.validation_fraction, "shrinkage": args.shrinkage, "observer": args.observer,
-            "mirror": {"auto": "auto", "on": True, "off": False}[args.mirror]}
+            "mirror": {"auto": "auto", "on": True, "off": False}[args.mirror], "estimation": args.estimation}
 
 
 def load_regressors(value: str):
@@ -189,6 +195,7 @@ def run(args) -> int:
     ident.save(args.output)
     summary = {name: {"leaves": s["leaves"], "fit_time_s": round(s["fit_time_s"], 4),
                       "refined_by_output_error": (s["training"] or {}).get("refined"),
+                      "estimation": (s["training"] or {}).get("estimation"),
                       "holdout_virtual_sensor_rmse": (s["training"] or {}).get("holdout_virtual_sensor_rmse")}
                for name, s in ident.summary().items()}
     print(json.dumps({"model": args.output, "drives": len(drives), "rows": sum(len(d) for d in drives),
