@@ -137,11 +137,12 @@ def time_steps(steps, rows, repeat):
 
 def learner(ident, compiled, training="one-step"):
     """An always-learning OnlineIdentifier (the worst case per tick), with or without the compiled kernels; by
-    equation error unless told (``training``), which is what the filterpy loop computes."""
+    equation error unless told (``training``) and every leaf by its local error (``error="local"``: the default
+    ``"auto"`` drives a globally estimated network by the blended one), which is what the filterpy loop computes."""
     old = os.environ.get("ONLINE_LMN_COMPILED")
     os.environ["ONLINE_LMN_COMPILED"] = "1" if compiled else "0"
     try:
-        return OnlineIdentifier(ident, min_excitation=0.0, training=training)
+        return OnlineIdentifier(ident, min_excitation=0.0, training=training, error="local")
     finally:
         if old is None:
             del os.environ["ONLINE_LMN_COMPILED"]
