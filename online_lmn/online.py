@@ -84,7 +84,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         the others and for a model file written before global estimation. Local updates would pull a globally
         estimated network's leaves back towards their local fits: on development seeds 1216-1220 (50 drives, the
         protocol of ``bench/online_virtual_sensor.py``) the learner's vx virtual sensor was 0.87x the code's before
-        global estimation with the error so; on the check drives, with local updates, 1.04x.
+        global estimation with the error so; on the check drives 0.97x, and 1.04x with local updates.
     seed_ridge : float
         Relative ridge of the seed covariance (:func:`online_lmn.rls.seed_covariance`); it shapes the initial
         state, so it can only be changed (``set_params``) before the first update.
