@@ -231,7 +231,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.change_ = self._change_detector()
         self.parallel_ = self._parallel_model()
         self.leaves_ = self._seeded_leaves()
-        self._global_error = self._globally_learned()
+        self._global_error = (self.error, self._globally_learned())
         self.free_run_leaves_ = None
         self._learning_sets()
         self.validity_ = np.zeros(self.stack_.n_leaves)  # validities of the last estimated tick
@@ -420,7 +420,9 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         ``leaves`` (default: the one-step one, ``leaves_``); returns per network whether its update was rejected and
         whether a leaf was projected back to stability. A free-run set's update (``count_updates`` False) counts
         its rejected and projected leaves, not the network's update again."""
-        blended = self._global_error
+        error, blended = self._global_error
+        if error != self.error:  # changed by set_params since: the rule of the new value from this tick on
+            error, blended = self._global_error = (self.error, self._globally_learned())
         prediction = f if blended is None else np.where(blended, y_hat[self.stack_.leaf_net], f)
         leaves = self.leaves_ if leaves is None else leaves
         done = leaves.update(x, measured, phi, update, self.activity_threshold, self.forgetting, self.trace_factor,

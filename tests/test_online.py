@@ -500,3 +500,14 @@ def test_new_drive_forgets_the_lags_and_keeps_what_was_learned(ident, test_rows)
     learner.new_drive()
     np.testing.assert_array_equal(learner.leaves_.theta_, theta)
     assert learner.lags_.filled == 0
+
+
+def test_the_error_can_be_changed_between_ticks(ident, test_rows):
+    rows = test_rows.to_dict("records")
+    kept, switched = OnlineIdentifier(ident, error="local"), OnlineIdentifier(ident, error="local")
+    for r in rows[:30]:
+        kept.step(r), switched.step(r)
+    switched.set_params(error="global")
+    a = [kept.step(r)["ay"].value for r in rows[30:60]]
+    b = [switched.step(r)["ay"].value for r in rows[30:60]]
+    assert a[0] == b[0] and not np.allclose(a, b)  # the new rule learns from the tick it is set before on
