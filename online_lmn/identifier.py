@@ -485,7 +485,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
                 report["mirror_zero"] = [dict(z) for z in zeros]
             if estimations[name] == "global":
-                net, glob = self._globally_estimated(spec, net, judged, own, drives, lag, bounds)
+                net, glob = self._globally_estimated(spec, net, judged, expected, own, drives, lag, bounds)
                 report.update(glob)
             else:
                 report["estimation"] = "local"
@@ -603,17 +603,18 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         return [{c: v[:self._holdout_start(len(signals[output]), lag)] for c, v in signals.items()}
                 for signals in drives]
 
-    def _globally_estimated(self, spec, net, judged, own, drives, lag, bounds):
+    def _globally_estimated(self, spec, net, judged, local, own, drives, lag, bounds):
         """``net``'s leaves estimated globally on every training row (``estimation``; the own lags kept), with a
-        hold-out only where that pays there: ``judged``, the network as fitted without the hold-out's rows,
-        estimated globally on the same rows, must lower the hold-out's virtual-sensor error (on the measured drives
-        ``drives``), as the output-error refinement must. Returns the network kept and the report's entries."""
+        hold-out only where that pays there: ``judged``, the network as fitted without the hold-out's rows, whose
+        hold-out virtual-sensor error (on the measured drives ``drives``) the fit scored as ``local``, estimated
+        globally on the same rows, must lower it, as the output-error refinement must. Returns the network kept
+        and the report's entries."""
         ar = ARPart.from_spec(spec)
         report = {}
         if judged is not None:
             u, y, _ = _stacked_design(self._before_holdout(own, spec.output, lag), spec, lag, lambda n: 0)
             score = self._holdout_free_run(spec, drives, lag, bounds)
-            local, glob = score(judged), score(globally_estimated(judged, u, y, ar))
+            glob = score(globally_estimated(judged, u, y, ar))
             report.update(holdout_free_run_rmse_local=local, holdout_free_run_rmse_global=glob)
             if not glob < local:
                 return net, report | {"estimation": "local"}
