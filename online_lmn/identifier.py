@@ -484,12 +484,12 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                 report["holdout_virtual_sensor_rmse"] = expected
             if mirror and name in ODD_OUTPUTS:  # what the images were mirrored about, kept or not: a diagnosis
                 report["mirror_zero"] = [dict(z) for z in zeros]
+            u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)  # every training row
             if estimations[name] == "global":
-                net, glob = self._globally_estimated(spec, net, judged, expected, own, drives, lag, bounds)
+                net, glob = self._globally_estimated(spec, net, judged, expected, own, drives, lag, bounds, u, y)
                 report.update(glob)
             else:
                 report["estimation"] = "local"
-            u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
             self.specs_[name], self.networks_[name], self.history_[name] = spec, net, hist
             self.leaf_information_[name], self.noise_var_[name] = leaf_information(net, u, y)
             self.fit_time_[name] = time.perf_counter() - t0
@@ -603,23 +603,21 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         return [{c: v[:self._holdout_start(len(signals[output]), lag)] for c, v in signals.items()}
                 for signals in drives]
 
-    def _globally_estimated(self, spec, net, judged, local, own, drives, lag, bounds):
+    def _globally_estimated(self, spec, net, judged, local, own, drives, lag, bounds, u, y):
         """``net``'s leaves estimated globally on every training row (``estimation``; the own lags kept), with a
         hold-out only where that pays there: ``judged``, the network as fitted without the hold-out's rows, whose
         hold-out virtual-sensor error (on the measured drives ``drives``) the fit scored as ``local``, estimated
-        globally on the same rows, must lower it, as the output-error refinement must. Returns the network kept
-        and the report's entries."""
+        globally on the same rows, must lower it, as the output-error refinement must (``u``, ``y``: every training
+        row of ``own``). Returns the network kept and the report's entries."""
         ar = ARPart.from_spec(spec)
         report = {}
         if judged is not None:
-            u, y, _ = _stacked_design(self._before_holdout(own, spec.output, lag), spec, lag, lambda n: 0)
-            score = self._holdout_free_run(spec, drives, lag, bounds)
-            glob = score(globally_estimated(judged, u, y, ar))
+            uf, yf, _ = _stacked_design(self._before_holdout(own, spec.output, lag), spec, lag, lambda n: 0)
+            glob = self._holdout_free_run(spec, drives, lag, bounds)(globally_estimated(judged, uf, yf, ar))
             report.update(holdout_free_run_rmse_local=local, holdout_free_run_rmse_global=glob)
             if not glob < local:
                 return net, report | {"estimation": "local"}
             report["holdout_virtual_sensor_rmse"] = glob  # the network kept, before it saw the hold-out
-        u, y, _ = _stacked_design(own, spec, lag, lambda n: 0)
         return globally_estimated(net, u, y, ar), report | {"estimation": "global"}
 
     def _holdout_free_run(self, spec, drives, lag, bounds):
