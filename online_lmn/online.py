@@ -306,7 +306,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         return self.free_run_leaves_.theta_ if self._free_run_only else self._with_free_run(self.both_)
 
     def _globally_learned(self):
-        """Per leaf of the stack, whether the global error drives it (``error``); None where no leaf's does."""
+        """Per leaf of the stack, whether the global error drives it (``error``): None where no leaf's does, True
+        where every leaf's does, else a mask of the leaves."""
         if self.error == "auto":
             report = getattr(self.identifier, "training_report_", {})
             nets = [(report.get(o) or {}).get("estimation") == "global" for o in self.outputs]
@@ -314,7 +315,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             nets = [self.error == "global"] * len(self.outputs)
         if not any(nets):
             return None
-        return np.asarray(nets)[self.stack_.leaf_net]
+        return True if all(nets) else np.asarray(nets)[self.stack_.leaf_net]
 
     def _seeded_leaves(self) -> LeafEstimators:
         margins = stability_margins(getattr(self.identifier, "stability_margin", None), self.outputs)
@@ -423,7 +424,12 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         error, blended = self._global_error
         if error != self.error:  # changed by set_params since: the rule of the new value from this tick on
             error, blended = self._global_error = (self.error, self._globally_learned())
-        prediction = f if blended is None else np.where(blended, y_hat[self.stack_.leaf_net], f)
+        if blended is None:
+            prediction = f
+        else:
+            prediction = y_hat[self.stack_.leaf_net]
+            if blended is not True:
+                prediction = np.where(blended, prediction, f)
         leaves = self.leaves_ if leaves is None else leaves
         done = leaves.update(x, measured, phi, update, self.activity_threshold, self.forgetting, self.trace_factor,
                              prediction)

@@ -20,13 +20,25 @@ DEFAULT_RIDGE = 1e-8
 _CHUNK = 8192
 
 
+def _ridged(a: np.ndarray, slopes: np.ndarray, ridge: float) -> float:
+    """Add the relative ridge (``ridge`` times the mean diagonal) to the slopes' diagonal of ``a``, in place."""
+    reg = ridge * max(np.trace(a) / a.shape[0], 1e-300)
+    a[slopes, slopes] += reg
+    return reg
+
+
+def _solved(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a^-1 b`` by Cholesky; minimum-norm lstsq where ``a`` is singular (rows of zero weight only)."""
+    try:
+        c = np.linalg.cholesky(a)
+        return np.linalg.solve(c.T, np.linalg.solve(c, b))
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
 def _regularised(r: np.ndarray, w: np.ndarray, ridge: float) -> tuple[np.ndarray, float]:
     a = (r * w[:, None]).T @ r
-    q = a.shape[0]
-    reg = ridge * max(np.trace(a) / q, 1e-300)
-    idx = np.arange(1, q)
-    a[idx, idx] += reg
-    return a, reg
+    return a, _ridged(a, np.arange(1, a.shape[0]), ridge)
 
 
 def information_matrix(r: np.ndarray, w: np.ndarray, ridge: float = DEFAULT_RIDGE) -> np.ndarray:
@@ -62,12 +74,7 @@ def weighted_least_squares(r: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: f
     b = r.T @ (w * y)
     if prior is not None:
         b[1:] += reg * prior[1:]
-    try:
-        c = np.linalg.cholesky(a)
-        theta = np.linalg.solve(c.T, np.linalg.solve(c, b))
-    except np.linalg.LinAlgError:  # only for an all-zero weight vector: fall back to minimum-norm lstsq
-        theta = np.linalg.lstsq(a, b, rcond=None)[0]
-    return theta, a
+    return _solved(a, b), a  # (singular only for an all-zero weight vector)
 
 
 def global_least_squares(r: np.ndarray, phi: np.ndarray, y: np.ndarray, theta: np.ndarray, free: np.ndarray,
@@ -109,12 +116,6 @@ def global_least_squares(r: np.ndarray, phi: np.ndarray, y: np.ndarray, theta: n
         x = (p[:, :, None] * r[rows][:, None, free]).reshape(len(p), -1)  # leaf-major: leaf i's columns together
         a += x.T @ x
         b += x.T @ (y[rows] - held)
-    slopes = np.flatnonzero(np.tile(np.flatnonzero(free) > 0, n_leaves))
-    a[slopes, slopes] += ridge * max(np.trace(a) / a.shape[0], 1e-300)
-    try:
-        c = np.linalg.cholesky(a)
-        solved = np.linalg.solve(c.T, np.linalg.solve(c, b))
-    except np.linalg.LinAlgError:  # a leaf no row is valid on: minimum-norm lstsq
-        solved = np.linalg.lstsq(a, b, rcond=None)[0]
-    theta[:, free] = solved.reshape(n_leaves, q)
+    _ridged(a, np.flatnonzero(np.tile(np.flatnonzero(free) > 0, n_leaves)), ridge)
+    theta[:, free] = _solved(a, b).reshape(n_leaves, q)  # (singular only for a leaf no row is valid on)
     return theta
