@@ -291,12 +291,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             theta[slices[k]] = free[slices[k]]
         return theta
 
-    def _theta(self, outputs) -> np.ndarray:
+    def _theta(self, measured: list) -> np.ndarray:
         """The leaves' parameters a tick estimates with: a network learned both ways uses its free-run set at a tick
-        its sensor is missing from ``outputs`` (its virtual sensor), its one-step set otherwise."""
+        its sensor is missing from (NaN in ``measured``, the tick's measurements of the outputs: its virtual sensor),
+        its one-step set otherwise."""
         if self.free_run_leaves_ is None:
             return self.leaves_.theta_
-        out = [k for k in self.both_ if not math.isfinite(as_float(outputs.get(self.outputs[k])))]
+        out = [k for k in self.both_ if not math.isfinite(measured[k])]
         return self._with_free_run(out) if out else self.leaves_.theta_
 
     def _parallel_theta(self) -> np.ndarray:
@@ -324,9 +325,12 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         return LeafEstimators.seeded(self.identifier, self.stack_, noise, self.seed_ridge, rho_max)
 
     # ------------------------------------------------------------------ the tick
-    def _estimate(self, sample, outputs=None) -> Tick:
-        outputs = sample if outputs is None else outputs
-        return self.ticks_.estimate(sample, outputs, self.last_valid_, self._theta(outputs), self.extrapolation_margin)
+    def _estimate(self, sample, measured: list | None = None) -> Tick:
+        """The tick of inputs ``sample`` and the outputs' measurements ``measured`` (NaN where missing; default:
+        those in ``sample``)."""
+        measured = [as_float(sample.get(o)) for o in self.outputs] if measured is None else measured
+        return self.ticks_.estimate(sample, measured, self.last_valid_, self._theta(measured),
+                                    self.extrapolation_margin)
 
     def _commit(self, tick: Tick, measured: list) -> dict:
         """Learn from the tick's measured outputs, store the history, return the estimates."""
@@ -445,21 +449,23 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         """One 10 Hz tick: estimate the outputs from the history and the tick's inputs (an output another network
         reads at the same tick: its measurement, else its estimate), then learn from the tick's measured outputs
         (any of ``vx``, ``ay``, ``yaw_rate`` in ``sample``; missing or NaN: virtual sensor)."""
-        return self._commit(self._estimate(sample), [as_float(sample.get(o)) for o in self.outputs])
+        measured = [as_float(sample.get(o)) for o in self.outputs]
+        return self._commit(self._estimate(sample, measured), measured)
 
     def predict_one(self, x) -> dict[str, float]:
         """Estimates for a tick with inputs ``x`` (mapping of the input signals; any measured output in it is
         used where another network reads it at the same tick); no state changes."""
-        tick = self._estimate(x)
+        measured = [as_float(x.get(o)) for o in self.outputs]
+        tick = self._estimate(x, measured)
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
-        measured = [as_float(x.get(o)) for o in self.outputs]
         return dict(zip(self.outputs, self.ticks_.bounded(tick, self.last_estimate_.tolist(), measured,
                                                           self.correction_var_)[0]))
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""
-        self._commit(self._estimate(x, y), [as_float(y.get(o)) for o in self.outputs])
+        measured = [as_float(y.get(o)) for o in self.outputs]
+        self._commit(self._estimate(x, measured), measured)
 
     def run(self, df, progress=None):
         """Prequential run over a drive (:func:`online_lmn.studies.prequential`)."""

@@ -143,13 +143,14 @@ class TickEstimator:
             z = np.empty((2, stack.offset.size))
             self.corrections.append(_TickCorrection(fix, reader, plan, z, (z[0], z[1])))
 
-    def estimate(self, sample, outputs, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
-        """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: where its measured outputs
-        are, for those read at the same tick), the inputs' last valid values and the leaves' parameters."""
+    def estimate(self, sample, outputs: list, last_valid: np.ndarray, theta: np.ndarray, margin: float) -> Tick:
+        """The tick's history and estimates from ``sample`` (its inputs; ``outputs``: the tick's measurements of
+        the outputs, NaN where missing, for those read at the same tick), the inputs' last valid values and the
+        leaves' parameters."""
         values, measured = self.lags.advanced()
         same_measured, refill = True, False
         for k, col, first in self.same_tick:
-            v = as_float(outputs.get(self.outputs[k]))
+            v = outputs[k]
             if math.isfinite(v):
                 values[0, col], measured[0, col] = v, True
             else:
