@@ -379,8 +379,10 @@ def test_debug_after_the_subcommand_version_help_and_progress(tmp_path, capsys):
         main(["evaluate", str(bad), str(bad), "--debug"])  # ... and the traceback with it, after the subcommand
     res = subprocess.run([sys.executable, "-m", "replay", "--version"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.startswith("lmn-replay 0.")
-    demo_help = build_parser()._subparsers._group_actions[0].choices["demo"].format_help()
-    assert "70 % train" in demo_help and "%%" not in demo_help
+    commands = build_parser()._subparsers._group_actions[0].choices
+    helps = {name: p.format_help() for name, p in commands.items()}  # every subcommand's help formats
+    assert "70 % train" in helps["demo"] and "80 % of the grip" in helps["simulate"]
+    assert not [name for name, text in helps.items() if "%%" in text]
     seen = []
     simulate(2100, seed=1, progress=seen.append)
     assert seen == [0, 1000, 2000]

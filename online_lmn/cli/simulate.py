@@ -12,7 +12,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument("-n", "--samples", type=int, default=2500, help="number of 10 Hz samples (default 2500)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--scenario", choices=sorted(SCENARIOS), default="default",
-                   help="; ".join(f"{k}: {v.description}" for k, v in SCENARIOS.items()) + " (default: default)")
+                   help="; ".join(f"{k}: {v.description}" for k, v in SCENARIOS.items()).replace("%", "%%")
+                   + " (default: default)")  # (argparse formats help with %: the descriptions' "80 %" escaped)
     p.add_argument("--vehicle", choices=sorted(VEHICLES), default="v70",
                    help="v70: front-wheel-drive estate (the default data's car); rwd: a different, rear-wheel-drive "
                         "saloon (default v70)")
