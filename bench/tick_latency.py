@@ -13,10 +13,11 @@ Run: ``python bench/tick_latency.py [--ticks 1000000]``.
    the same machine: this one's speed drifts by up to 2x within minutes, which the printed probe (10^6 Python
    additions, timed before each preset) shows.
    Then the ticks that learn for free run (:mod:`online_lmn.parallel`: ``training="simulation"``, every network by
-   output error; ``"auto"``, the default, the yaw rate's network with a parameter set learned each way) against
-   equation error, and the virtual-sensor ticks of the ``extended`` preset (the yaw-rate sensor out, then the vx
-   sensor, ay measured), with the corrections of :mod:`online_lmn.observer` and without them, and learning the yaw
-   rate both ways, taking turns the same way.
+   output error; ``"auto"``, the default, the yaw rate's network with a parameter set learned each way, and the
+   default error, vx's globally estimated network learning by the blended one) against equation error, and the
+   virtual-sensor ticks of the ``extended`` preset (the yaw-rate sensor out, then the vx sensor, ay measured),
+   with the corrections of :mod:`online_lmn.observer` and without them, and by the default learner, taking turns
+   the same way.
 2. Resident memory (``/proc/self/statm``) every 100,000 ticks over ``--ticks`` ticks: flat means bounded state.
 """
 
@@ -135,14 +136,15 @@ def time_steps(steps, rows, repeat):
     return ts * 1e6
 
 
-def learner(ident, compiled, training="one-step"):
+def learner(ident, compiled, training="one-step", error="local"):
     """An always-learning OnlineIdentifier (the worst case per tick), with or without the compiled kernels; by
-    equation error unless told (``training``) and every leaf by its local error (``error="local"``: the default
-    ``"auto"`` drives a globally estimated network by the blended one), which is what the filterpy loop computes."""
+    equation error unless told (``training``) and every leaf by its local error unless told (``error="local"``,
+    what the filterpy loop computes; the default ``"auto"`` drives a globally estimated network by the blended
+    error)."""
     old = os.environ.get("ONLINE_LMN_COMPILED")
     os.environ["ONLINE_LMN_COMPILED"] = "1" if compiled else "0"
     try:
-        return OnlineIdentifier(ident, min_excitation=0.0, training=training, error="local")
+        return OnlineIdentifier(ident, min_excitation=0.0, training=training, error=error)
     finally:
         if old is None:
             del os.environ["ONLINE_LMN_COMPILED"]
@@ -205,14 +207,14 @@ def main(argv=None):
     both = "auto"  # the default: the yaw rate both ways (online_lmn.parallel.AUTO)
     print("\n   learning for free run (online_lmn.parallel) against equation error (training='one-step'), extended "
           "preset, every sensor working")
-    makers = [partial(learner, ident, compiled, "simulation"), partial(learner, ident, compiled, both),
+    makers = [partial(learner, ident, compiled, "simulation"), partial(learner, ident, compiled, both, "auto"),
               partial(learner, ident, compiled, "one-step")]
     probe = probe_ms()
     ts = time_steps([make().step for make in makers], rows, args.repeat)
     med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
     kind = "compiled" if compiled else "numpy"
     for name, i in (("every network by output error ('simulation')", 0),
-                    ("the default, the yaw rate both ways ('auto')", 1)):
+                    ("the default learner (training and error 'auto': the yaw rate both ways)", 1)):
         print(f"   {kind}: {name} median {med[i]:.1f} us (p99 {p99[i]:.1f}), equation error {med[2]:.1f} us "
               f"(p99 {p99[2]:.1f}): {med[i] / med[2]:.2f}x, +{med[i] - med[2]:.1f} us | {probe:.0f} ms")
 
@@ -222,13 +224,13 @@ def main(argv=None):
               f"the ay network's residual (online_lmn.observer, {what}) against none")
         blank = [dict(r, **{out: math.nan}) for r in rows]
         makers = [partial(learner, ident, compiled, "one-step"), partial(learner, plain, compiled, "one-step"),
-                  partial(learner, ident, compiled, both)]
+                  partial(learner, ident, compiled, both, "auto")]
         probe = probe_ms()
         ts = time_steps([make().step for make in makers], blank, args.repeat)
         med, p99 = np.median(ts, axis=1), np.percentile(ts, 99, axis=1)
         print(f"   {kind}: corrected median {med[0]:.1f} us (p99 {p99[0]:.1f}), uncorrected {med[1]:.1f} us "
               f"(p99 {p99[1]:.1f}): {med[0] / med[1]:.2f}x, +{med[0] - med[1]:.1f} us | {probe:.0f} ms")
-        print(f"   {kind}: corrected, the yaw rate learned both ways (its free-run set estimates) median "
+        print(f"   {kind}: the default learner (training and error 'auto') median "
               f"{med[2]:.1f} us (p99 {p99[2]:.1f}): {med[2] / med[0]:.2f}x the one-step learner's")
 
     print(f"\n2. resident memory over {args.ticks:,} ticks (extended preset, every network learned both ways: the "
