@@ -47,16 +47,11 @@ def load_source(path, codec=None, allow_implausible: bool = False) -> list:
         from online_lmn.schema import read_drive_csv
         df = read_drive_csv(p, allow_missing_outputs=True, allow_implausible=allow_implausible)
         return list(drive_frames(df, codec))
-    from online_lmn.canbus.convert import sniff_table
+    from online_lmn.canbus.convert import log_frames, sniff_table
     what = sniff_table(p)
     if what is not None:  # a near-miss drive CSV would otherwise meet python-can's CSV reader ("base 16")
         raise DataValidationError(what)
-    try:
-        with can.LogReader(str(p)) as reader:
-            frames = list(reader)
-    except Exception as err:  # python-can's readers raise what their parsers raise (struct.error, ValueError...)
-        raise DataValidationError(f"{p}: cannot read CAN log: {type(err).__name__}: {err}") from err
-    return frames
+    return list(log_frames(p))
 
 
 class ReplayDaemon:

@@ -195,7 +195,7 @@ def test_convert_errors_are_clear(tmp_path, capsys):
     bad = tmp_path / "broken.blf"
     bad.write_bytes(b"garbage")
     assert main(["convert", str(bad), "-o", str(tmp_path / "x.csv")]) == 2
-    assert "broken.blf: cannot read CAN log" in capsys.readouterr().err
+    assert "broken.blf: cannot read CAN log before its first frame" in capsys.readouterr().err
     m = tmp_path / "m.toml"
     m.write_text('[signals.steer]\nmessage = "NOPE"\nsignal = "S"\nunit = "rad"\n'
                  '[signals.slip_fl]\nmessage = "NOPE"\nsignal = "A"\n'

@@ -39,11 +39,18 @@ def test_replay_encodes_a_drive_csv(tmp_path, default_df):
     assert all(codec.crc_ok(codec.by_frame_id[m.arbitration_id], m.data) for m in back)
 
 
-def test_corrupt_source_is_a_clear_error(tmp_path):
+def test_corrupt_source_is_a_clear_error(tmp_path, frames):
     p = tmp_path / "broken.blf"
     p.write_bytes(b"not a blf file at all")
-    with pytest.raises(DataValidationError, match="broken.blf: cannot read CAN log"):
+    with pytest.raises(DataValidationError, match="broken.blf: cannot read CAN log before its first frame"):
         load_source(p)
+    # a malformed line inside a candump log: the error says after which frame the reader stopped
+    log = write_can_log(tmp_path / "drive.log", frames)
+    lines = log.read_text().splitlines(keepends=True)
+    log.write_text("".join(lines[:7]) + "(1.5) can0 12#ZZ extra\n" + "".join(lines[7:]))
+    with pytest.raises(DataValidationError, match=rf"drive.log: cannot read CAN log after frame 7 "
+                                                  rf"\(timestamp {frames[6].timestamp}\): ValueError"):
+        load_source(log)
     with pytest.raises(DataValidationError, match="no such file"):
         load_source(tmp_path / "nope.asc")
 

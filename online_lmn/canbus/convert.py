@@ -12,7 +12,8 @@ from ..exceptions import DataValidationError
 from ..schema import INPUTS, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
-__all__ = ["ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc", "sniff_table"]
+__all__ = ["LogReadError", "ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc", "log_frames",
+           "sniff_table"]
 
 
 def sniff_table(path) -> str | None:
@@ -67,24 +68,39 @@ def load_map_and_dbc(map_name: str = "identity", dbc=None, frame_ids: dict | Non
     return smap, db, codec
 
 
+class LogReadError(DataValidationError):
+    """A CAN log that its python-can reader could not read to the end (the message names the file and where)."""
+
+
+def log_frames(path):
+    """Every frame of the CAN log ``path``, in turn (``can.LogReader``: any format python-can reads). A reader's
+    failure (python-can's parsers raise what they raise: ``ValueError``, ``struct.error``...) is a
+    :class:`LogReadError` that names the file and where the reader stopped: after how many frames, and the last
+    one's timestamp (a malformed line inside a text log, a file cut off inside a binary one's record)."""
+    import can
+    n, last = 0, None
+    try:
+        with can.LogReader(str(path)) as reader:
+            for msg in reader:
+                n, last = n + 1, msg.timestamp
+                yield msg
+    except Exception as err:  # noqa: BLE001 - the reader's own exceptions (the consumer's never arrive here)
+        where = f"after frame {n} (timestamp {last})" if n else "before its first frame"
+        raise LogReadError(f"{path}: cannot read CAN log {where}: {type(err).__name__}: {err}") from err
+
+
 def convert_log(path, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
     """A CAN log file (any format ``can.LogReader`` reads) to a drive table and the adapter's statistics; every
-    failure is a :class:`DataValidationError` that names the file."""
-    import can
-
-    from ..exceptions import LMNError
+    failure of the file is a :class:`DataValidationError` that names it."""
     what = sniff_table(path)
     if what is not None:
         raise DataValidationError(f"{what}; convert reads CAN logs")
     try:
-        with can.LogReader(str(path)) as reader:
-            return convert_messages(reader, signal_map, db, codec)
-    except DataValidationError as err:
-        raise DataValidationError(f"{path}: {err}") from err
-    except LMNError:
+        return convert_messages(log_frames(path), signal_map, db, codec)
+    except LogReadError:
         raise
-    except Exception as err:  # python-can's readers raise what their parsers raise (struct.error, ValueError...)
-        raise DataValidationError(f"{path}: cannot read CAN log: {type(err).__name__}: {err}") from err
+    except DataValidationError as err:  # the table's (a stale signal inside the drive, ...)
+        raise DataValidationError(f"{path}: {err}") from err
 
 
 def convert_messages(messages, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
