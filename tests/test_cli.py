@@ -203,6 +203,10 @@ def test_convert_errors_are_clear(tmp_path, capsys):
     log = tmp_path / "empty.asc"
     log.write_text("")
     assert main(["convert", str(log), "--map", str(m), "-o", str(tmp_path / "x.csv")]) == 2
+    assert "none of the messages it reads (['NOPE']) is in the DBC: is it the DBC this map is written for (--dbc" \
+        in capsys.readouterr().err  # another car's map with our DBC
+    m.write_text(m.read_text().replace('"NOPE"\nsignal = "A"', '"LMN_WHEEL_SLIP"\nsignal = "SLIP_FL"'))
+    assert main(["convert", str(log), "--map", str(m), "-o", str(tmp_path / "x.csv")]) == 2
     assert "message 'NOPE' is not in the DBC" in capsys.readouterr().err
 
 

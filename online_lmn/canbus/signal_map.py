@@ -138,6 +138,10 @@ class SignalMap:
     def check_against(self, db) -> None:
         """Every message and signal named must exist in the DBC (errors name them)."""
         where = f"{self.path or self.name}"
+        known = {m.name for m in db.messages}
+        if self.messages and not self.messages & known:  # most likely another car's DBC (or none given: ours)
+            raise ConfigurationError(f"{where}: none of the messages it reads ({sorted(self.messages)}) is in the "
+                                     f"DBC: is it the DBC this map is written for (--dbc on the command line)?")
         for msg_name in self.messages:
             try:
                 msg = db.get_message_by_name(msg_name)
