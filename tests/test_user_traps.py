@@ -307,6 +307,8 @@ def test_bus_defaults_come_from_python_can_configuration(tmp_path, monkeypatch):
         return argparse.Namespace(interface=i, channel=c)
     with pytest.raises(BusError, match="no CAN interface: give -i/--interface"):
         bus_config(ns())
+    with pytest.raises(BusError, match="unknown CAN interface 'scoketcan' .*python-can's are .*socketcan, "):
+        bus_config(ns("scoketcan"))  # a typo: named as such, with the interfaces python-can has
     assert bus_config(ns("udp_multicast")) == ("udp_multicast", "239.74.163.2",
                                                "options and python-can's configuration")
     assert bus_config(ns("virtual", "x")) == ("virtual", "x", "options")

@@ -70,7 +70,10 @@ def bus_config(args) -> tuple[str, object, str]:
     given = {k: v for k, v in (("interface", args.interface), ("channel", args.channel)) if v is not None}
     try:
         cfg = can.util.load_config(config=dict(given))
-    except Exception as err:  # CanInterfaceNotImplementedError when nothing names an interface
+    except Exception as err:  # CanInterfaceNotImplementedError when nothing names an interface, or an unknown one
+        if "interface" in given:
+            raise BusError(f"unknown CAN interface {given['interface']!r} (-i/--interface); python-can's are "
+                           f"{', '.join(sorted(can.VALID_INTERFACES))}") from err
         raise BusError("no CAN interface: give -i/--interface (e.g. -i socketcan -c can0, -i virtual) or set "
                        f"python-can's configuration (CAN_INTERFACE, ~/.canrc) ({err})") from err
     interface, channel = cfg["interface"], cfg.get("channel")
