@@ -340,17 +340,24 @@ def _resolve(regressors, drive):
             continue
         split = None
         if isinstance(spec, dict):
-            terms = [parse_term(t) for t in spec.get("terms", [])]
+            terms = [parse_term(t) for t in _term_list(spec.get("terms", []), f"{y}: terms")]
             if spec.get("split") is not None:
-                split_terms = [parse_term(t) for t in spec["split"]]
+                split_terms = [parse_term(t) for t in _term_list(spec["split"], f"{y}: split")]
                 missing = [str(t) for t in split_terms if t not in terms]
                 if missing:
                     raise ConfigurationError(f"{y}: split regressors {missing} are not among the terms")
                 split = tuple(terms.index(t) for t in split_terms)
         else:
-            terms = [parse_term(t) for t in spec]
+            terms = [parse_term(t) for t in _term_list(spec, str(y))]
         out[y] = _validated(RegressorSpec(str(y), tuple(terms), split))
     return out
+
+
+def _term_list(terms, what: str) -> list:
+    """``terms`` as a list of terms: a list or tuple; a string alone (one term, not in a list) is an error."""
+    if isinstance(terms, (list, tuple)):
+        return list(terms)
+    raise ConfigurationError(f"{what}: the terms must be a list, e.g. [\"vx(k-1)\", \"steer(k)\"], got {terms!r}")
 
 
 def max_lag(specs: dict[str, RegressorSpec]) -> int:

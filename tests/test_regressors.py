@@ -44,6 +44,14 @@ def test_bad_regressors_raise(bad):
         resolve_regressors(bad)
 
 
+@pytest.mark.parametrize("bad, what", [({"ay": "ay(k-1)"}, "ay"), ({"ay": {"terms": "ay(k-1)"}}, "ay: terms"),
+                                       ({"ay": {"terms": ["ay(k-1)"], "split": "ay(k-1)"}}, "ay: split")])
+def test_terms_that_are_not_a_list_are_named(bad, what):
+    """A term alone where a list belongs is an error that says so (iterated, its letters would be the terms)."""
+    with pytest.raises(ConfigurationError, match=rf"^{what}: the terms must be a list, .* got 'ay\(k-1\)'$"):
+        resolve_regressors(bad)
+
+
 def test_product_and_quotient_terms():
     specs = resolve_regressors({"yaw_rate": ["yaw_rate(k-1)", "ay(k-1)/vx(k-1)", "vx(k-1)*steer(k)"]})
     t = specs["yaw_rate"].terms
