@@ -196,8 +196,12 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
               "train": [e.drive for e in train], "test": [e.drive for e in test], "timings_s": timings,
               "pid": os.getpid()}
     if not train:
+        reason = ("none of its train drives could be read (their read failures say why)" if
+                  any(e.role == "train" for e in entries) else
+                  "the manifest gives it no train drive (a vehicle whose rows name no role trains on all its drives "
+                  "but the last, which tests: one drive alone needs role train)")
         failures.append({"vehicle": vehicle, "drive": None, "path": None, "stage": "fit",
-                         "reason": "no readable train drive: the vehicle is not fitted"})
+                         "reason": f"{reason}: the vehicle is not fitted"})
         return result
     t1 = time.perf_counter()
     try:

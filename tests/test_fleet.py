@@ -125,11 +125,15 @@ def test_a_vehicle_without_a_readable_train_drive_fails_alone(tmp_path, fleet_da
     folder = fleet_data.parent
     manifest = tmp_path / "m.csv"
     manifest.write_text(f"vehicle,drive\nlost,{tmp_path / 'nothing.csv'}\nlost,{folder / 'car000_drive2.csv'}\n"
-                        f"car000,{folder / 'car000_drive0.csv'}\ncar000,{folder / 'car000_drive2.csv'}\n")
+                        f"car000,{folder / 'car000_drive0.csv'}\ncar000,{folder / 'car000_drive2.csv'}\n"
+                        f"single,{folder / 'car001_drive0.csv'}\n")
     scores = run(manifest, tmp_path / "out", options=FAST, sequential=True, figure=False)
     report = json.loads((tmp_path / "out" / "fleet.json").read_text())
     assert report["vehicles"]["lost"]["status"] == "failed" and report["vehicles"]["car000"]["status"] == "fitted"
     assert set(scores["vehicle"]) == {"car000"} and not (tmp_path / "out" / "models" / "lost.json").exists()
+    why = {f["vehicle"]: f["reason"] for f in report["failures"] if f["stage"] == "fit"}
+    assert why["lost"].startswith("none of its train drives could be read")
+    assert why["single"].startswith("the manifest gives it no train drive") and "role train" in why["single"]
 
 
 def test_bad_online_options_are_refused_before_any_vehicle_is_fitted(tmp_path, fleet_data, capsys):
