@@ -341,6 +341,42 @@ def test_serve_names_its_bus_and_warns_on_silence(files, tmp_path):
     assert proc.returncode == 0, err
 
 
+def test_serve_starts_afresh_beside_a_state_it_cannot_resume_and_keeps_it(files, tmp_path):
+    """A corrupt state, or one learned on another model, must not keep the service in the car from starting, nor be
+    overwritten: it is renamed aside, named on the first line, and the service saves a state of its own."""
+    import signal
+    import subprocess
+    import sys
+
+    from online_lmn import OnlineIdentifier
+    model = VehicleIdentifier.load(files / "model.json")
+    other = tmp_path / "other.json"
+    changed = VehicleIdentifier.from_dict(model.to_dict())
+    changed.networks_["ay"] = changed.networks_["ay"].with_theta(changed.networks_["ay"].theta * 1.01)
+    changed.save(other)
+    OnlineIdentifier(changed).save(tmp_path / "of_other.json")
+    for content, why in (('{"format": "online_lmn.OnlineIdentifier", "vers', "corrupt JSON"),
+                         ((tmp_path / "of_other.json").read_text(), "learned on another model")):
+        state = tmp_path / "state.json"
+        state.write_text(content)
+        env = {**os.environ, "HOME": str(tmp_path)}
+        proc = subprocess.Popen([sys.executable, "-m", "online_lmn", "serve", "--model", str(files / "model.json"),
+                                 "-i", "virtual", "-c", "afresh", "--state", str(state), "--warn-after", "30"],
+                                stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=str(tmp_path))
+        try:
+            warning, ready = proc.stderr.readline(), proc.stderr.readline()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        aside = sorted(tmp_path.glob("state.unusable-*.json"))
+        assert len(aside) == 1 and aside[0].read_text() == content  # kept as it was
+        assert why in warning and f"kept as {aside[0]}" in warning, warning
+        assert f"fresh state: {state} could not be resumed, kept as {aside[0]};" in ready, ready
+        assert OnlineIdentifier.load(state, model).counters_["ticks"] == 0  # its own state, saved on exit
+        aside[0].unlink()
+
+
 # ---------------------------------------------------------------- 7. losses are reported; one stats layout
 def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_path, capsys):
     from online_lmn.canbus.database import LMNCodec

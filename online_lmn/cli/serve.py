@@ -22,7 +22,9 @@ def add_subparser(subparsers) -> None:
     add_map_arguments(p)
     add_bus_arguments(p)
     p.add_argument("--state", metavar="STATE.json",
-                   help="resume from this online state if it exists; save it periodically and on exit")
+                   help="resume from this online state if it exists; save it periodically and on exit. A state "
+                        "that cannot be resumed (corrupt, of another model, of an unknown version) is renamed "
+                        "aside, kept, and the service starts from the model, with a warning")
     p.add_argument("--state-interval", type=float, default=30.0, help="seconds between state saves (default 30)")
     p.add_argument("--record", metavar="EST.csv", help="write every published estimate (t, vx, ay, yaw_rate, flags)")
     p.add_argument("--stats-json", metavar="STATS.json", help="write frame and tick statistics on exit")
@@ -43,7 +45,6 @@ def add_subparser(subparsers) -> None:
 
 def run(args) -> int:
     from ..canbus.service import IdentifierService
-    from ..exceptions import ModelFileError
     from ..identifier import VehicleIdentifier
     from ..online import OnlineIdentifier
     from ..persistence import dump_json_atomic
@@ -66,16 +67,14 @@ def run(args) -> int:
     model = VehicleIdentifier.load(args.model)  # always: a state is resumed only on the model it was learned on
     given = {k: v for k, v in {"forgetting": args.forgetting, "training": args.learning,
                                "reset_factor": args.reset_factor}.items() if v is not None}
-    resumed = bool(args.state and Path(args.state).exists())
-    if resumed:
-        try:
-            online = OnlineIdentifier.load(args.state, model)
-        except ModelFileError as err:
-            raise ModelFileError(f"{err} (--model {args.model})") from err
+    online, aside = _resumed(args.state, model, args.model)
+    if online is not None:
+        start = f"resumed from {args.state}"
         if given:  # the options given replace the state's, from the first tick
             online.set_params(**given)
     else:
         online = OnlineIdentifier(model, **given)
+        start = f"fresh state: {args.state} could not be resumed, kept as {aside}" if aside else "fresh state"
     bus = open_bus(args)
     service = IdentifierService(online, smap, db, codec, bus=bus, record=args.record, state_path=args.state)
 
@@ -86,7 +85,7 @@ def run(args) -> int:
     def ready():
         learning = ", ".join(f"{o} {m}" for o, m in zip(online.outputs, online.modes_))
         print(f"serving on {args.interface} channel {args.channel} (from {args.bus_source}; {smap.name} map, "
-              f"{'resumed from ' + args.state if resumed else 'fresh state'}; learning {learning})", file=sys.stderr,
+              f"{start}; learning {learning})", file=sys.stderr,
               flush=True)
     def status(st):  # candump-style: one rewritten line on a terminal
         modes = "  ".join(f"{o} {m}" for o, m in service.last_modes.items())
@@ -115,3 +114,33 @@ def run(args) -> int:
                       "frames": fr["frames"], "rejected": fr["rejected_total"], "lost": fr["lost"],
                       "incomplete_cycles": stats["ticks"]["incomplete_cycles"]}), file=sys.stderr)
     return 0
+
+
+def _resumed(state, model, model_path):
+    """(the online state of file ``state`` resumed on ``model``, None) or, where there is none to resume,
+    (None, None). One that cannot be resumed (corrupt, learned on another model, of a version this package does not
+    read) must neither stop the service in the car nor be overwritten by its first save: it is renamed aside
+    (``STATE.unusable-<UTC time>.json``, the second item), a warning says why, and the service starts from the model.
+    Where it cannot even be renamed, its error stands (the service would overwrite it)."""
+    from ..exceptions import ModelFileError
+    from ..online import OnlineIdentifier
+    if not (state and Path(state).exists()):
+        return None, None
+    try:
+        return OnlineIdentifier.load(state, model), None
+    except ModelFileError as err:
+        import time
+        path = Path(state)
+        stamp, k = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()), 1
+        aside = path.with_name(f"{path.stem}.unusable-{stamp}{path.suffix}")
+        while aside.exists():  # (restarted within the second)
+            k += 1
+            aside = path.with_name(f"{path.stem}.unusable-{stamp}-{k}{path.suffix}")
+        try:
+            path.rename(aside)
+        except OSError as move:
+            raise ModelFileError(f"{err} (--model {model_path}); and it cannot be moved aside to start afresh "
+                                 f"({move})") from err
+        logging.getLogger(__name__).warning("cannot resume --state: %s (--model %s); kept as %s, serving from the "
+                                            "model's fresh state", err, model_path, aside)
+        return None, str(aside)
