@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import threading
 import time
 from pathlib import Path
 
@@ -79,7 +78,7 @@ class IdentifierService:
         self.counters = {"estimates_published": 0, "send_errors": 0, "ticks_processed": 0}
         self._sigma = {o: math.sqrt(v) for o, v in online.noise_var.items()}
         self._leaf_updates = online.counters_["leaf_updates"]
-        self._stop = threading.Event()
+        self._stopping = False  # a plain flag: stop() runs in signal handlers, where a lock may deadlock (below)
         self._last_estimates: dict = {}
 
     # ------------------------------------------------------------------ one tick
@@ -131,7 +130,10 @@ class IdentifierService:
         if ready is not None:
             ready()
         try:
-            while not self._stop.wait(0.02):
+            while not self._stopping:
+                time.sleep(0.02)
+                if self._stopping:
+                    break
                 self.adapter.flush()
                 st = self.adapter.stats
                 if status is not None and time.monotonic() - last_status >= status_interval:
@@ -158,8 +160,11 @@ class IdentifierService:
             self.save_state()
 
     def stop(self) -> None:
-        """Ask :meth:`serve` to return (safe from a signal handler; idempotent)."""
-        self._stop.set()
+        """Ask :meth:`serve` to return (idempotent; safe from another thread and from a signal handler). A plain
+        attribute, not a ``threading.Event``: ``Event.set`` takes the lock that ``Event.wait`` holds on its way in
+        and out, and a handler runs in the main thread, which is then the waiter: SIGTERM landing there deadlocked
+        the service (it took a ``kill -9``; seen once in the suite's real-log test over ``udp_multicast``)."""
+        self._stopping = True
 
     def save_state(self) -> None:
         if self.state_path is not None:
