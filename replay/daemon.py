@@ -12,7 +12,6 @@ as the bus takes them. ``--loop`` repeats the source, shifting timestamps so tim
 from __future__ import annotations
 
 import math
-import threading
 import time
 from pathlib import Path
 
@@ -76,14 +75,14 @@ class ReplayDaemon:
         self.rate = rate
         self.loop = loop
         self.progress = progress
-        self._stop = threading.Event()
+        self._stopping = False  # a plain flag, no lock: stop() runs in signal handlers (IdentifierService.stop)
         self.sent = 0
         self.send_errors = 0
         self.worst_lateness = 0.0
         self.loops = 0
 
     def stop(self) -> None:
-        self._stop.set()
+        self._stopping = True
 
     def __enter__(self):
         return self
@@ -98,7 +97,7 @@ class ReplayDaemon:
         t0 = self.frames[0].timestamp
         span = self.frames[-1].timestamp - t0 + 0.1
         shift = 0.0
-        while not self._stop.is_set():
+        while not self._stopping:
             for f in self.frames:
                 ts = f.timestamp - t0 + shift
                 if shift:
@@ -117,7 +116,7 @@ class ReplayDaemon:
         last_progress = start
         total = len(self.frames)
         for target, msg in paced(self._timeline(), self.rate):  # MessageSync, the original frames on the bus
-            if self._stop.is_set():
+            if self._stopping:
                 break
             now = time.perf_counter()
             if self.rate:
