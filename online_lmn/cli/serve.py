@@ -6,6 +6,7 @@ import json
 import logging
 import signal
 import sys
+import time
 from pathlib import Path
 
 from .canopts import add_bus_arguments, add_map_arguments, load_map_and_dbc, open_bus
@@ -85,8 +86,7 @@ def run(args) -> int:
     def ready():
         learning = ", ".join(f"{o} {m}" for o, m in zip(online.outputs, online.modes_))
         print(f"serving on {args.interface} channel {args.channel} (from {args.bus_source}; {smap.name} map, "
-              f"{start}; learning {learning})", file=sys.stderr,
-              flush=True)
+              f"{start}; learning {learning})", file=sys.stderr, flush=True)
     def status(st):  # candump-style: one rewritten line on a terminal
         modes = "  ".join(f"{o} {m}" for o, m in service.last_modes.items())
         sys.stderr.write(f"\rticks {st['ticks_processed']}  estimates {st['estimates_published']}  frames "
@@ -129,7 +129,6 @@ def _resumed(state, model, model_path):
     try:
         return OnlineIdentifier.load(state, model), None
     except ModelFileError as err:
-        import time
         path = Path(state)
         stamp, k = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()), 1
         aside = path.with_name(f"{path.stem}.unusable-{stamp}{path.suffix}")
