@@ -75,6 +75,8 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
     if missing:
         raise DataValidationError(f"{source}: missing column(s) {missing}; the schema needs {list(columns)}, the "
                                   f"table has {[str(c) for c in df.columns]}")
+    if len(df) == 0 and min_rows <= 1:  # no need stated: what reads the table checks its own after this
+        raise DataValidationError(f"{source}: no rows (only the header)" if in_file else f"{source}: no rows")
     if len(df) < min_rows:
         raise DataValidationError(f"{source}: {_rows(len(df))}, but at least {min_rows} are needed ({needed_for})")
     out = df.copy()

@@ -54,6 +54,10 @@ def test_non_uniform_time_reports_measured_period(drive):
 def test_too_few_rows(drive):
     with pytest.raises(DataValidationError, match=r"3 rows, but at least 10"):
         validate_drive(drive.iloc[:3], min_rows=10)
+    with pytest.raises(DataValidationError, match=r"0 rows, but at least 10"):
+        validate_drive(drive.iloc[:0], min_rows=10)
+    with pytest.raises(DataValidationError, match=r"^data: no rows$"):  # not "at least 1 are needed"
+        validate_drive(drive.iloc[:0])
 
 
 def test_csv_errors_name_the_file(tmp_path):
