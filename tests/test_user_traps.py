@@ -350,10 +350,8 @@ def test_serve_starts_afresh_beside_a_state_it_cannot_resume_and_keeps_it(files,
 
     from online_lmn import OnlineIdentifier
     model = VehicleIdentifier.load(files / "model.json")
-    other = tmp_path / "other.json"
     changed = VehicleIdentifier.from_dict(model.to_dict())
     changed.networks_["ay"] = changed.networks_["ay"].with_theta(changed.networks_["ay"].theta * 1.01)
-    changed.save(other)
     OnlineIdentifier(changed).save(tmp_path / "of_other.json")
     for content, why in (('{"format": "online_lmn.OnlineIdentifier", "vers', "corrupt JSON"),
                          ((tmp_path / "of_other.json").read_text(), "learned on another model")):
@@ -418,7 +416,7 @@ def test_debug_after_the_subcommand_version_help_and_progress(tmp_path, capsys):
     res = subprocess.run([sys.executable, "-m", "replay", "--version"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.startswith("lmn-replay 0.")
     commands = build_parser()._subparsers._group_actions[0].choices
-    helps = {name: p.format_help() for name, p in commands.items()}  # every subcommand's help formats
+    helps = {name: " ".join(p.format_help().split()) for name, p in commands.items()}  # every one formats (unwrapped)
     assert "70 % train" in helps["demo"] and "80 % of the grip" in helps["simulate"]
     assert not [name for name, text in helps.items() if "%%" in text]
     seen = []
