@@ -55,6 +55,21 @@ def test_corrupt_source_is_a_clear_error(tmp_path, frames):
         load_source(tmp_path / "nope.asc")
 
 
+def test_a_log_cut_off_mid_line_gives_every_frame_before_it(tmp_path, frames, caplog):
+    """A recording cut off mid-write (its last line incomplete) is read up to that line, with a warning; the same
+    line inside the file is an error (above)."""
+    log = write_can_log(tmp_path / "drive.log", frames)
+    text = log.read_text()
+    cut = text.rstrip("\n").rfind("\n") + 1  # the start of the last line
+    for keep in (3, 20):  # inside its timestamp, inside its id ("(4.902000) vcan0 6A")
+        log.write_text(text[:cut + keep])
+        with caplog.at_level("WARNING"):
+            back = load_source(log)
+        assert [bytes(m.data) for m in back] == [bytes(f.data) for f in frames[:-1]]
+        assert "its last line is incomplete" in caplog.text and f"after frame {len(frames) - 1}" in caplog.text
+        caplog.clear()
+
+
 def test_pacing_follows_rate_without_drift(frames, monkeypatch):
     """MessageSync sleeps towards absolute targets: at rate 10, 5 s of drive take 0.5 s (sleep patched)."""
     clock = {"t": 0.0}

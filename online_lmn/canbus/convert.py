@@ -3,6 +3,7 @@ serves in the car, so a model fitted on the table sees exactly what the service 
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -14,6 +15,12 @@ from .adapter import TickAdapter
 
 __all__ = ["LogReadError", "ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc", "log_frames",
            "sniff_table"]
+
+logger = logging.getLogger(__name__)
+
+TEXT_LOGS = (".log", ".asc", ".csv", ".trc")
+"""python-can's line-based log formats (uncompressed): the ones whose last line a recording cut off mid-write
+leaves incomplete, which :func:`log_frames` skips."""
 
 
 def sniff_table(path) -> str | None:
@@ -76,7 +83,9 @@ def log_frames(path):
     """Every frame of the CAN log ``path``, in turn (``can.LogReader``: any format python-can reads). A reader's
     failure (python-can's parsers raise what they raise: ``ValueError``, ``struct.error``...) is a
     :class:`LogReadError` that names the file and where the reader stopped: after how many frames, and the last
-    one's timestamp (a malformed line inside a text log, a file cut off inside a binary one's record)."""
+    one's timestamp (a malformed line inside a text log, a file cut off inside a binary one's record). A text log
+    whose last line alone is incomplete (:func:`_cut_off_at`: a recording cut off mid-write) gives every frame
+    before it, with a warning."""
     import can
     n, last = 0, None
     try:
@@ -85,8 +94,35 @@ def log_frames(path):
                 n, last = n + 1, msg.timestamp
                 yield msg
     except Exception as err:  # noqa: BLE001 - the reader's own exceptions (the consumer's never arrive here)
+        if n and _cut_off_at(path, n):
+            logger.warning("%s: its last line is incomplete (a recording cut off mid-write?): skipped, after frame %d "
+                           "(timestamp %s)", path, n, last)
+            return
         where = f"after frame {n} (timestamp {last})" if n else "before its first frame"
         raise LogReadError(f"{path}: cannot read CAN log {where}: {type(err).__name__}: {err}") from err
+
+
+def _cut_off_at(path, n: int) -> bool:
+    """Whether the text log ``path``, whose reader failed after ``n`` frames, failed on an incomplete last line
+    alone (no newline at the end of the file), the mark of a recording cut off mid-write: read without that line, it
+    gives those ``n`` frames and no error."""
+    import can
+    import tempfile
+    from pathlib import Path
+    p = Path(path)
+    if p.suffix.lower() not in TEXT_LOGS:
+        return False
+    data = p.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return False
+    with tempfile.TemporaryDirectory() as tmp:
+        whole = Path(tmp) / f"complete{p.suffix}"
+        whole.write_bytes(data[:data.rfind(b"\n") + 1])
+        try:
+            with can.LogReader(str(whole)) as reader:
+                return sum(1 for _ in reader) == n
+        except Exception:  # noqa: BLE001 - the failure lies before the last line: the caller's error stands
+            return False
 
 
 def convert_log(path, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
