@@ -325,10 +325,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         return LeafEstimators.seeded(self.identifier, self.stack_, noise, self.seed_ridge, rho_max)
 
     # ------------------------------------------------------------------ the tick
-    def _estimate(self, sample, measured: list | None = None) -> Tick:
-        """The tick of inputs ``sample`` and the outputs' measurements ``measured`` (NaN where missing; default:
-        those in ``sample``)."""
-        measured = [as_float(sample.get(o)) for o in self.outputs] if measured is None else measured
+    def _estimate(self, sample, measured: list) -> Tick:
+        """The tick of inputs ``sample`` and the outputs' measurements ``measured`` (NaN where missing)."""
         return self.ticks_.estimate(sample, measured, self.last_valid_, self._theta(measured),
                                     self.extrapolation_margin)
 

@@ -112,12 +112,12 @@ def test_compiled_update_discards_a_non_finite_network(monkeypatch, fitted_exten
     fast, slow = _pair(monkeypatch, fitted_extended, min_excitation=0.0)
     rows = test.to_dict("records")
     _run_both(fast, slow, rows[:40])
-    tick = fast._estimate(rows[40])
+    measured = [rows[40][o] for o in fast.outputs]
+    tick = fast._estimate(rows[40], measured)
     x = tick.x.copy()
     k_ay = fast.outputs.index("ay")
     sl = fast.stack_.leaf_slices[k_ay]
     x[sl.start, 3] = 1e300  # x' P x overflows
-    measured = [rows[40][o] for o in fast.outputs]
     learn = [True] * len(fast.outputs)
     before = [(le.theta_.copy(), le.P_.copy()) for le in (fast.leaves_, slow.leaves_)]
     da = fast.leaves_.update(x, measured, tick.phi, learn, 0.0, 0.995, 100.0, tick.f)

@@ -130,9 +130,9 @@ class IdentifierService:
         if ready is not None:
             ready()
         try:
-            while not self._stopping:
+            while True:
                 time.sleep(0.02)
-                if self._stopping:
+                if self._stopping:  # (set by stop(), as Event.wait(0.02) was: see there)
                     break
                 self.adapter.flush()
                 st = self.adapter.stats
