@@ -447,13 +447,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         """One 10 Hz tick: estimate the outputs from the history and the tick's inputs (an output another network
         reads at the same tick: its measurement, else its estimate), then learn from the tick's measured outputs
         (any of ``vx``, ``ay``, ``yaw_rate`` in ``sample``; missing or NaN: virtual sensor)."""
-        measured = [as_float(sample.get(o)) for o in self.outputs]
+        measured = self._measured(sample, "step's sample")
         return self._commit(self._estimate(sample, measured), measured)
 
     def predict_one(self, x) -> dict[str, float]:
         """Estimates for a tick with inputs ``x`` (mapping of the input signals; any measured output in it is
         used where another network reads it at the same tick); no state changes."""
-        measured = [as_float(x.get(o)) for o in self.outputs]
+        measured = self._measured(x, "predict_one's x")
         tick = self._estimate(x, measured)
         if tick.z is None:
             return {o: math.nan for o in self.outputs}
@@ -462,8 +462,19 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
 
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""
-        measured = [as_float(y.get(o)) for o in self.outputs]
+        measured = self._measured(y, "learn_one's y")
+        self._measured(x, "learn_one's x")
         self._commit(self._estimate(x, measured), measured)
+
+    def _measured(self, sample, what: str) -> list[float]:
+        """The outputs' measurements in ``sample`` (NaN where missing), before anything of the tick changes state:
+        a sample that is not a mapping (``None``, a list) is a ``TypeError`` that says so, and the learner stays as
+        it was."""
+        try:
+            return [as_float(sample.get(o)) for o in self.outputs]
+        except AttributeError:
+            raise TypeError(f"{what} must be a mapping of signal names to values (a dict, or a pandas row), "
+                            f"got {type(sample).__name__}") from None
 
     def run(self, df, progress=None):
         """Prequential run over a drive (:func:`online_lmn.studies.prequential`)."""

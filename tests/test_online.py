@@ -10,6 +10,7 @@ from online_lmn import Flags, ModelFileError, OnlineIdentifier
 from online_lmn.baselines import SingleTrackEKF
 from online_lmn.flags import OutputEstimate
 from online_lmn.narx import term_value
+from online_lmn.persistence import online_state_to_dict
 from online_lmn.rls import bound_trace, leaf_forgetting, rls_step, rls_update, seed_covariance
 from online_lmn.studies import online_virtual_sensor, prequential
 from online_lmn.wls import weighted_least_squares
@@ -252,6 +253,24 @@ def test_nan_input_holds_estimate_and_skips_update(ident, test_rows):
         online.step(r)
     assert np.isfinite(online.leaves_.theta_).all() and np.isfinite(online.leaves_.P_).all()
     assert np.isfinite(online.lags_.values).all()
+
+
+def test_a_sample_that_is_not_a_mapping_is_a_type_error_and_changes_nothing(ident, test_rows):
+    online = OnlineIdentifier(ident)
+    rows = test_rows.to_dict("records")
+    for r in rows[:20]:
+        online.step(r)
+    before = online_state_to_dict(online)
+    for call, what in ((lambda b: online.step(b), "step's sample"),
+                       (lambda b: online.predict_one(b), "predict_one's x"),
+                       (lambda b: online.learn_one(b, rows[20]), "learn_one's x"),
+                       (lambda b: online.learn_one(rows[20], b), "learn_one's y")):
+        for bad in (None, [0.1, 0.2, 0.3], 5.0):
+            with pytest.raises(TypeError, match=f"{what} must be a mapping of signal names to values.*got "
+                                                f"{type(bad).__name__}"):
+                call(bad)
+    assert json.dumps(online_state_to_dict(online), sort_keys=True) == json.dumps(before, sort_keys=True)
+    assert online.step(rows[20])["ay"].mode == "one-step"
 
 
 def test_missing_measurement_is_a_virtual_sensor(ident, test_rows):
