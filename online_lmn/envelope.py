@@ -132,6 +132,8 @@ def check_ranges(plausible) -> dict[str, tuple[float, float]]:
     if not isinstance(plausible, dict):
         raise ConfigurationError(f"plausible_range must map outputs to (low, high), got {plausible!r}")
     for name, rng in plausible.items():
+        if name not in out:
+            raise ConfigurationError(f"plausible_range: unknown output {name!r}; outputs are {list(out)}")
         try:
             lo, hi = (float(v) for v in rng)
         except (TypeError, ValueError) as err:

@@ -377,7 +377,10 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     _parameter_constraints = {"drive": Options(tuple(DRIVES)), "training": Options(TRAININGS),
                               "partition": Options(PARTITIONS), "divisions": Options(DIVISIONS),
                               "shrinkage": Interval(0.0), "observer": Options((True, False)),
-                              "mirror": Options(MIRRORS)}
+                              "mirror": Options(MIRRORS), "max_leaves": Interval(1, integer=True),
+                              "patience": Interval(1, integer=True), "smoothness": Interval(0.0, None, "neither"),
+                              "validation_fraction": Interval(0.0, 1.0, "neither"), "min_improvement": Interval(0.0),
+                              "range_margin": Interval(0.0)}
 
     def __init__(self, regressors=DEFAULT_PRESET, *, drive: str = "fwd", training: str = "simulation",
                  partition: str = "preset", divisions: str = "half", max_leaves: int = 15,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import numbers
 from dataclasses import dataclass
 
 from .exceptions import ConfigurationError
@@ -25,8 +26,11 @@ class Interval:
     low: float | None = None
     high: float | None = None
     closed: str = "both"
+    integer: bool = False  #: whole numbers only (an int or a numpy integer; not a bool, a float or a string)
 
     def __contains__(self, v) -> bool:
+        if self.integer and (isinstance(v, bool) or not isinstance(v, numbers.Integral)):
+            return False
         try:
             v = float(v)
         except (TypeError, ValueError):
@@ -40,7 +44,8 @@ class Interval:
     def __str__(self) -> str:
         lo = "-inf" if self.low is None else f"{self.low:g}"
         hi = "inf" if self.high is None else f"{self.high:g}"
-        return (("[" if self.closed in ("both", "left") and self.low is not None else "(") + f"{lo}, {hi}"
+        return (("an integer in " if self.integer else "")
+                + ("[" if self.closed in ("both", "left") and self.low is not None else "(") + f"{lo}, {hi}"
                 + ("]" if self.closed in ("both", "right") and self.high is not None else ")"))
 
 
@@ -58,7 +63,8 @@ class Options:
 
 
 def _out_of_range(name: str, value, allowed) -> ConfigurationError:
-    return ConfigurationError(f"{name} must be {'in ' if isinstance(allowed, Interval) else ''}{allowed}, "
+    plain = isinstance(allowed, Interval) and not allowed.integer
+    return ConfigurationError(f"{name} must be {'in ' if plain else ''}{allowed}, "
                               f"got {value!r}")
 
 

@@ -69,6 +69,28 @@ def test_not_fitted_and_bad_mode(train_test):
         VehicleIdentifier(training="one-step").fit(train_test[0]).predict(train_test[1], mode="free")
 
 
+@pytest.mark.parametrize("params, match", [
+    ({"max_leaves": "5"}, r"max_leaves must be an integer in \[1, inf\), got '5'"),
+    ({"max_leaves": 2.5}, r"max_leaves must be an integer in \[1, inf\), got 2.5"),
+    ({"max_leaves": True}, r"max_leaves must be an integer in \[1, inf\), got True"),
+    ({"patience": 0}, r"patience must be an integer in \[1, inf\), got 0"),
+    ({"smoothness": 0.0}, r"smoothness must be in \(0, inf\), got 0.0"),
+    ({"validation_fraction": 1.0}, r"validation_fraction must be in \(0, 1\), got 1.0"),
+    ({"min_improvement": -0.01}, r"min_improvement must be in \[0, inf\), got -0.01"),
+    ({"range_margin": -0.1}, r"range_margin must be in \[0, inf\), got -0.1"),
+    ({"plausible_range": {"yawrate": (-1.0, 1.0)}},
+     r"plausible_range: unknown output 'yawrate'; outputs are \['vx', 'ay', 'yaw_rate'\]"),
+])
+def test_hyperparameters_out_of_range_are_named_before_the_fit(train_test, params, match):
+    with pytest.raises(ConfigurationError, match=match):
+        VehicleIdentifier(training="one-step", **params).fit(train_test[0])
+
+
+def test_a_numpy_integer_is_an_integer(train_test):
+    ident = VehicleIdentifier(training="one-step", max_leaves=np.int64(2)).fit(train_test[0])
+    assert max(net.n_leaves for net in ident.networks_.values()) <= 2
+
+
 def test_paper_protocol_lmn_beats_arx_and_mlp(default_df):
     """Issue 2: with the paper preset, LMN test RMSE <= linear ARX and < MLP for every output."""
     pytest.importorskip("sklearn")
