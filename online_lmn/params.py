@@ -26,11 +26,11 @@ class Interval:
     low: float | None = None
     high: float | None = None
     closed: str = "both"
-    integer: bool = False  #: whole numbers only (an int or a numpy integer; not a bool, a float or a string)
+    integer: bool = False  #: whole numbers only (an int or a numpy integer, not a float); never a bool or a string
 
     def __contains__(self, v) -> bool:
-        if self.integer and (isinstance(v, bool) or not isinstance(v, numbers.Integral)):
-            return False
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral if self.integer else numbers.Real):
+            return False  # (a string of digits is no number, and a bool no count)
         try:
             v = float(v)
         except (TypeError, ValueError):

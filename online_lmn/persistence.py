@@ -95,6 +95,8 @@ def dump_json_atomic(obj: dict, path, *, allow_nan: bool = False) -> Path:
         _finite_only(obj)
     text = json.dumps(obj, indent=1, allow_nan=allow_nan)
     folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder: give the name of a file (in it, or elsewhere)")
     if not folder.is_dir():  # never create folders behind the caller's back (a typo would make a tree)
         raise FileNotFoundError(f"{path}: folder {folder} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)

@@ -78,12 +78,23 @@ def test_not_fitted_and_bad_mode(train_test):
     ({"validation_fraction": 1.0}, r"validation_fraction must be in \(0, 1\), got 1.0"),
     ({"min_improvement": -0.01}, r"min_improvement must be in \[0, inf\), got -0.01"),
     ({"range_margin": -0.1}, r"range_margin must be in \[0, inf\), got -0.1"),
+    ({"stability_margin": {"yaw": 0.1}},
+     r"stability_margin: unknown output 'yaw'; outputs are \['vx', 'ay', 'yaw_rate'\]"),
+    ({"shrinkage": "0.1"}, r"shrinkage must be in \[0, inf\), got '0.1'"),
     ({"plausible_range": {"yawrate": (-1.0, 1.0)}},
      r"plausible_range: unknown output 'yawrate'; outputs are \['vx', 'ay', 'yaw_rate'\]"),
 ])
 def test_hyperparameters_out_of_range_are_named_before_the_fit(train_test, params, match):
     with pytest.raises(ConfigurationError, match=match):
         VehicleIdentifier(training="one-step", **params).fit(train_test[0])
+
+
+def test_saving_onto_a_folder_says_so_and_leaves_nothing_behind(fitted_paper, tmp_path):
+    folder = tmp_path / "models"
+    folder.mkdir()
+    with pytest.raises(IsADirectoryError, match="models is a folder: give the name of a file"):
+        fitted_paper.save(folder)
+    assert folder.is_dir() and not list(folder.iterdir()) and sorted(p.name for p in tmp_path.iterdir()) == ["models"]
 
 
 def test_a_numpy_integer_is_an_integer(train_test):
