@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .exceptions import DataValidationError
+from .exceptions import ConfigurationError, DataValidationError
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
            "read_drive_csv", "write_drive_csv"]
@@ -65,6 +65,9 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
     """
     if not isinstance(df, pd.DataFrame):
         raise DataValidationError(f"{source}: expected a pandas DataFrame, got {type(df).__name__}")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0.0 <= tolerance < 1.0:
+        raise ConfigurationError(f"the time tolerance (--time-tolerance) is a share of the sample period in [0, 1), "
+                                 f"got {tolerance!r}")
     source = df.attrs.get("source") or source  # a table read from a file names the file
     tolerance = max(tolerance, float(df.attrs.get("time_tolerance", 0.0)))  # as accepted when it was read
     in_file = "source" in df.attrs

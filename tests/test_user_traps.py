@@ -473,6 +473,11 @@ def test_timestamp_jitter_can_be_accepted(files, tmp_path, capsys):
     assert main(["fit", str(tmp_path / "jit.csv"), "-o", str(tmp_path / "m.json"), "--training", "one-step",
                  "--time-tolerance", "0.05"]) == 0
     assert main(["evaluate", str(tmp_path / "m.json"), str(tmp_path / "jit.csv"), "--time-tolerance", "0.05"]) == 0
+    for bad in ("-0.05", "1", "nan"):  # a share of the period: a negative one would refuse every drive
+        assert main(["fit", str(tmp_path / "jit.csv"), "-o", str(tmp_path / "m.json"), "--training", "one-step",
+                     "--time-tolerance", bad]) == 2
+        assert "the time tolerance (--time-tolerance) is a share of the sample period in [0, 1)" in \
+            capsys.readouterr().err
 
 
 def test_a_foreign_replay_package_gets_a_clear_message(tmp_path):
