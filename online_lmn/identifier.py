@@ -63,6 +63,7 @@ from .narx import narx_design
 from .network import LocalModelNetwork
 from .noe import refine_output_error
 from .observer import corrections
+from .outage import outage_rows, outage_windows
 from .params import Hyperparameters, Interval, Options
 from .persistence import MODEL_FORMAT, MODEL_READS, JSONFile, identifier_from_dict, identifier_to_dict
 from .regressors import DEFAULT_PRESET, DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
@@ -189,12 +190,14 @@ class NARXPredictions:
         df = validate_drive(df, min_rows=min_rows, source=source, columns=columns, **check)
         return df, {c: df[c].to_numpy(dtype=float) for c in columns[1:]}
 
-    def _estimates(self, df: pd.DataFrame, mode: str, min_rows: int | None = None, **check):
+    def _estimates(self, df: pd.DataFrame, mode: str, min_rows: int | None = None, outage=None, **check):
         """Estimates and saturation marks per output (NaN / False before the first estimated row); the drive
-        needs ``min_rows`` (default ``max_lag_ + 1``)."""
+        needs ``min_rows`` (default ``max_lag_ + 1``). ``outage`` (seconds, virtual-sensor mode only): the drive
+        as consecutive outages of that length (:mod:`online_lmn.outage`)."""
         self._check_fitted()
         if mode not in PREDICTION_MODES:
             raise ConfigurationError(f"mode must be one of {PREDICTION_MODES}, got {mode!r}")
+        width = None if outage is None else outage_rows(outage, mode)
         df, signals = self._signals(df, self.max_lag_ + 1 if min_rows is None else min_rows, **check)
         lag, bounds = self.max_lag_, self.bounds_
         bands = self.kinematic_bands_
@@ -210,31 +213,39 @@ class NARXPredictions:
             est, sat = run.estimate, run.saturated
         else:
             fixes = self.corrections_
+            n = len(df)
+            windows = [(lag, n)] if width is None else outage_windows(n, lag, width)
             for name in self.networks_:
-                run = free_run(self.networks_, self.specs_, signals, (name,), lag, bounds, bands=bands,
-                               corrections=fixes)
-                est[name], sat[name] = run.estimate[name], run.saturated[name]
+                est[name], sat[name] = np.full(n, np.nan), np.zeros(n, bool)
+                for start, stop in windows:  # each outage from the measured rows before it
+                    piece = {c: v[start - lag:stop] for c, v in signals.items()}
+                    run = free_run(self.networks_, self.specs_, piece, (name,), lag, bounds, bands=bands,
+                                   corrections=fixes)
+                    est[name][start:stop], sat[name][start:stop] = run.estimate[name][lag:], run.saturated[name][lag:]
         return df, {o: est[o] for o in self.networks_}, {o: sat[o] for o in self.networks_}
 
-    def predict(self, df: pd.DataFrame, mode: str = "one-step") -> pd.DataFrame:
+    def predict(self, df: pd.DataFrame, mode: str = "one-step", *, outage=None) -> pd.DataFrame:
         """Estimates for every row of ``df``: columns ``t`` and one per output, NaN where none exists (the first
         ``max_lag_`` rows, whose regressors reach before the table). Estimates outside the envelope
-        (:attr:`bounds_`) are saturated to it."""
-        df, est, _ = self._estimates(df, mode)
+        (:attr:`bounds_`) are saturated to it. ``outage`` (seconds; ``mode="virtual-sensor"`` only): each output's
+        sensor out for that long at a time, back from the next outage's start on (:mod:`online_lmn.outage`),
+        instead of once for the whole drive."""
+        df, est, _ = self._estimates(df, mode, outage=outage)
         return _prediction_table(df, est)
 
-    def score(self, df, mode: str = "one-step", *, return_predictions: bool = False):
+    def score(self, df, mode: str = "one-step", *, outage=None, return_predictions: bool = False):
         """Per output over the rows that have an estimate: RMSE and NMSE (eqs. 15-17), ``n``, the largest
         ``|estimate|`` (``max_abs``) and how many estimates were saturated to the envelope (``saturated``).
 
         ``df`` may be a list of drives: each is run on its own (its first ``max_lag_`` rows its initial
         conditions) and the errors of all their rows are pooled (the RMSE of all rows, not a mean of RMSEs).
-        With ``return_predictions``, also the estimates that were scored (what :meth:`predict` gives; a list for a
+        ``outage``: as in :meth:`predict`, the virtual sensor over outages of that many seconds. With
+        ``return_predictions``, also the estimates that were scored (what :meth:`predict` gives; a list for a
         list of drives): ``(scores, predictions)``, one run for both."""
         self._check_fitted()
         measured, est, sat, tables = {}, {}, {}, []
         for d in as_drives(df):
-            d, e, s = self._estimates(d, mode, self.max_lag_ + MIN_SCORED_ROWS,
+            d, e, s = self._estimates(d, mode, self.max_lag_ + MIN_SCORED_ROWS, outage,
                                       needed_for=f"{self.max_lag_} of initial conditions and {MIN_SCORED_ROWS} "
                                                  f"to score")
             tables.append(_prediction_table(d, e) if return_predictions else None)

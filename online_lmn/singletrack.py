@@ -74,6 +74,7 @@ import pandas as pd
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .metrics import MIN_SCORED_ROWS, score_outputs
 from .mirror import SENSOR_ZERO_SIGNALS, sensor_zero
+from .outage import outage_rows, outage_windows
 from .params import Hyperparameters, Interval, Options
 from .persistence import JSONFile
 from .schema import SAMPLE_PERIOD, validate_drive
@@ -198,16 +199,32 @@ class FreeRunScores:
 
     warmup: int
 
-    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, return_predictions: bool = False):
-        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later; with
-        ``return_predictions`` also the run that was scored: ``(scores, predictions)``."""
+    def score(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, outage=None,
+              return_predictions: bool = False):
+        """RMSE, NMSE, n and max |estimate| of ay and yaw_rate, rows ``warmup`` and later (``outage``: over outages of
+        that many seconds, as in ``predict``); with ``return_predictions`` also the run that was scored:
+        ``(scores, predictions)``."""
         df = validate_drive(df, min_rows=self.warmup + MIN_SCORED_ROWS, source="data", columns=COLUMNS,
                             needed_for=f"{self.warmup} of warm-up and {MIN_SCORED_ROWS} to score")
-        pred = self.predict(df, mode)
+        pred = self.predict(df, mode, outage=outage)
         rows = slice(self.warmup, None)
         scores = score_outputs({o: df[o].to_numpy(float)[rows] for o in OUTPUTS},
                                {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
         return (scores, pred) if return_predictions else scores
+
+    def _over_outages(self, df: pd.DataFrame, mode: str, outage) -> pd.DataFrame:
+        """``predict(df, mode)`` over consecutive outages of ``outage`` seconds (:mod:`online_lmn.outage`): each
+        its own run, from the ``warmup`` rows before it; NaN before the first."""
+        width = outage_rows(outage, mode)
+        df = validate_drive(df, min_rows=self.warmup + 1, source="data", columns=COLUMNS,
+                            needed_for=f"{self.warmup} of warm-up and an outage")
+        n, w = len(df), self.warmup
+        out = {o: np.full(n, np.nan) for o in OUTPUTS}
+        for start, stop in outage_windows(n, w, width):
+            run = self.predict(df.iloc[start - w:stop].reset_index(drop=True), mode)
+            for o in OUTPUTS:
+                out[o][start:stop] = run[o].to_numpy(float)[w:]
+        return pd.DataFrame({"t": df["t"].to_numpy(), **out})
 
 
 _RES_MAX = 1e6  # largest normalised residual of a trial step (a sane fit's are of order 1)
@@ -309,14 +326,18 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
         if not hasattr(self, "params_"):
             raise NotFittedError("this SingleTrack is not fitted yet: call fit(df) or load(path) first")
 
-    def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> pd.DataFrame:
+    def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, outage=None) -> pd.DataFrame:
         """``t, ay, yaw_rate`` of the model's free run over ``df`` (which needs ``steer`` and ``vx``; ``yaw_rate``
         only for the initial condition, taken as straight ahead when absent). ``virtual-sensor`` and ``simulation``
-        are the same run: the model never reads a measured ay or yaw rate. It has no one-step mode."""
+        are the same run: the model never reads a measured ay or yaw rate. It has no one-step mode. ``outage``
+        (seconds, ``virtual-sensor``): a run per outage of that length, each from the ``warmup`` rows before it
+        (:mod:`online_lmn.outage`), NaN before the first."""
         self._check_fitted()
         if mode not in ("virtual-sensor", "simulation"):
             raise ConfigurationError(f"SingleTrack runs free only: mode must be 'virtual-sensor' or 'simulation', "
                                      f"got {mode!r}")
+        if outage is not None:
+            return self._over_outages(df, mode, outage)
         cols = ("t", "steer", "vx") + (("yaw_rate",) if "yaw_rate" in df.columns else ())
         df = validate_drive(df, min_rows=1, source="data", columns=cols)
         offsets = getattr(self, "offsets_", NO_OFFSETS)

@@ -70,6 +70,7 @@ import pandas as pd
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
 from .params import Hyperparameters, Interval
 from .persistence import JSONFile
+from .outage import outage_rows, outage_windows
 from .schema import SAMPLE_PERIOD, validate_drive
 from .singletrack import (COLUMNS, NO_OFFSETS, OFFSETS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack,
                           continuous_matrices, lateral_acceleration, zoh_exponential)
@@ -364,14 +365,19 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         out.insert(0, "t", df["t"].to_numpy())
         return out
 
-    def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor") -> pd.DataFrame:
+    def predict(self, df: pd.DataFrame, mode: str = "virtual-sensor", *, outage=None) -> pd.DataFrame:
         """``t, ay, yaw_rate`` over ``df``. ``virtual-sensor``: each output from its own run with that output's
         sensor blanked after ``warmup`` rows and the other measured; ``simulation``: both blanked (the filter then
-        only predicts, and its factors stay where the warm-up left them)."""
+        only predicts, and its factors stay where the warm-up left them). ``outage`` (seconds, ``virtual-sensor``):
+        each output's sensor out for that long at a time (:mod:`online_lmn.outage`): one filter runs over ``df``
+        with both sensors, and at each outage's start a copy of it runs the outage with that output's sensor out,
+        so every outage meets the filter as both sensors left it; NaN before the first."""
         self._check_fitted()
         if mode not in MODES:
             raise ConfigurationError(f"SingleTrackEKF estimates an output without its sensor: mode must be one of "
                                      f"{list(MODES)}, got {mode!r}")
+        if outage is not None:
+            return self._over_outages(df, mode, outage)
         df = validate_drive(df, min_rows=1, source="data", columns=COLUMNS)
         if mode == "simulation":
             run = self.run(df, measured=(), after=self.warmup)
@@ -380,6 +386,34 @@ class SingleTrackEKF(FreeRunScores, Hyperparameters, JSONFile):
         for o in OUTPUTS:
             out[o] = self.run(df, measured=tuple(x for x in OUTPUTS if x != o), after=self.warmup)[o].to_numpy()
         return pd.DataFrame(out)
+
+    def _over_outages(self, df: pd.DataFrame, mode: str, outage) -> pd.DataFrame:
+        """The virtual sensors over outages of ``outage`` seconds, each from the filter as it stands at its start
+        with both sensors until then (an adapting filter's outage, unlike a fixed model's, depends on what came
+        before it); the filter's own state is left as it was."""
+        width = outage_rows(outage, mode)
+        df = validate_drive(df, min_rows=self.warmup + 1, source="data", columns=COLUMNS,
+                            needed_for=f"{self.warmup} of warm-up and an outage")
+        n = len(df)
+        ends = dict(outage_windows(n, self.warmup, width))
+        cols = {c: df[c].to_numpy(float) for c in ("steer", "vx", *OUTPUTS)}
+        out = {o: np.full(n, np.nan) for o in OUTPUTS}
+        saved = (self._kf, self._held, self.counts_)
+        try:
+            first = float(cols["yaw_rate"][0])
+            self.reset(first if math.isfinite(first) else self.offsets_["yaw_rate"])
+            for k in range(n):
+                if k in ends:
+                    both = self.get_state()
+                    for o in OUTPUTS:
+                        self.set_state(both)
+                        for j in range(k, ends[k]):
+                            out[o][j] = self.step({c: v[j] for c, v in cols.items() if c != o})[o]
+                    self.set_state(both)
+                self.step({c: v[k] for c, v in cols.items()})
+        finally:
+            self._kf, self._held, self.counts_ = saved
+        return pd.DataFrame({"t": df["t"].to_numpy(), **out})
 
     # ------------------------------------------------------------------ persistence
     def get_state(self) -> dict:

@@ -41,6 +41,11 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--resume", metavar="STATE.json",
                    help="with --online: start from this saved state (what the learner learned on earlier drives; "
                         "DATA is a new drive, so its lag history starts afresh)")
+    p.add_argument("--outage", type=float, default=None, metavar="SECONDS",
+                   help="score the virtual sensor over sensor outages of this length instead of one for the whole "
+                        "drive: the drive is cut into consecutive outages, each from the measured rows before it "
+                        "(the sensor returns at the next one's start); vx's error grows with the outage, since its "
+                        "free run integrates the slips (not with --online)")
     p.add_argument("--json", action="store_true", help="print the scores as JSON on stdout")
     p.add_argument("--predictions", metavar="PRED.csv",
                    help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
@@ -88,6 +93,9 @@ def _check(args, model, other) -> tuple[str, str | None]:
                                      "virtual-sensor) with each output's sensor out in turn: drop --mode simulation")
         if args.mode == "virtual-sensor" and args.state:
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
+        if args.outage is not None:
+            raise ConfigurationError("--outage scores a frozen model's virtual sensor; --online learns through the "
+                                     "drive, with each output's sensor out once: drop one of them")
         mode = "online" if args.mode in (None, "one-step") else "online virtual-sensor"
         beside = "online virtual-sensor" if args.mode is None else None
     else:
@@ -99,6 +107,9 @@ def _check(args, model, other) -> tuple[str, str | None]:
         beside = "one-step" if args.mode is None and not single_track else None
         if single_track and mode == "one-step":
             raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
+        if args.outage is not None and mode != "virtual-sensor":
+            raise ConfigurationError(f"--outage is a virtual sensor's: it applies with --mode virtual-sensor (the "
+                                     f"default), not {mode}")
     if mode in ("one-step", "online") and isinstance(other, (SingleTrack, SingleTrackEKF)):
         raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
                                  "without its sensor: add --mode virtual-sensor")
@@ -180,28 +191,30 @@ def run(args) -> int:
             extra["beside"] = {"mode": beside, "outputs": theirs, "counters": more["counters"]}
     else:
         df = read_drive_csv(args.data, **rows)
-        scores, pred = model.score(df, mode, return_predictions=True)  # one run for both
+        scores, pred = model.score(df, mode, outage=args.outage, return_predictions=True)  # one run for both
         extra = {} if beside is None else {"beside": {"mode": beside, "outputs": model.score(df, beside)}}
     if other is not None:
-        theirs = other.score(df, {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode))
+        theirs = other.score(df, {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode),
+                             outage=args.outage)
         extra["compare"] = {"model": str(args.compare), "outputs": theirs,
                             "rmse_ratio": {o: scores[o]["rmse"] / theirs[o]["rmse"] for o in scores
                                            if o in theirs and theirs[o]["rmse"] > 0}}
     if args.predictions:
         write_predictions(pred[["t"] + list(model.outputs)], args.predictions)
     report = {"model": str(args.model), "data": str(args.data), "mode": mode, "rows": len(df),
-              "outputs": scores, **extra}
+              **({} if args.outage is None else {"outage_s": args.outage}), "outputs": scores, **extra}
     if args.json:
         json.dump(report, sys.stdout)
         sys.stdout.write("\n")
         return 0
     learned = extra.get("learning", {})
-    _print_table(scores, f"{mode}, {len(df)} rows", learned)
+    outages = "" if args.outage is None else f", outages of {args.outage:g} s"
+    _print_table(scores, f"{mode}{outages}, {len(df)} rows", learned)
     if "beside" in extra:
         print()
         _print_table(extra["beside"]["outputs"], f"beside it: {extra['beside']['mode']}", learned)
     if "compare" in extra:
-        print(f"\nagainst {args.compare} ({mode}):")
+        print(f"\nagainst {args.compare} ({mode}{outages}):")
         for o, r in extra["compare"]["rmse_ratio"].items():
             print(f"{o:<9} {extra['compare']['outputs'][o]['rmse']:>10.5f}   RMSE ratio {r:.3f}")
     return 0
