@@ -87,6 +87,23 @@ def format_virtual_sensor_table(study: dict, preset: str = "extended", noise_std
     return "\n".join(lines)
 
 
+def format_outage_table(outages: dict, noise_std: dict | None = None) -> str:
+    """:func:`online_lmn.studies.outage_study`'s virtual sensors by outage length: RMSE (and / noise std) per model,
+    one column per length."""
+    labels = list(next(iter(outages.values())))
+    head = f"{'output':<9} {'model':<8} | " + " ".join(f"{label:>15}" for label in labels)
+    lines = [head, "-" * len(head)]
+    for out in ("ay", "yaw_rate", "vx"):
+        sd = (noise_std or {}).get(out)
+        for name, by in outages.items():
+            if out not in by[labels[0]]:
+                continue
+            cells = [by[label][out]["rmse"] for label in labels]
+            lines.append(f"{out:<9} {name:<8} | " + " ".join(
+                f"{f'{v:.3g} ({v / sd:.1f})' if sd else f'{v:.4g}':>15}" for v in cells))
+    return "\n".join(lines)
+
+
 def plot_paper_figures(study: dict, out_dir, preset: str = "paper", mode: str = "one-step") -> list[Path]:
     """The paper's figures: fig. 5 (inputs and outputs of the data set), figs. 6-11 (per output: estimate vs
     actual, and estimation error, LMN vs MLP, on the test data). Returns the PNG paths."""

@@ -161,6 +161,22 @@ def offline_study(df: pd.DataFrame, presets=("paper", "extended"), with_mlp: boo
     return study
 
 
+DEMO_OUTAGES = (1.0, 2.0, 5.0, 10.0, 30.0, None)
+"""The outage lengths (s) of the demo's table; None: one outage as long as the test part (the plain virtual sensor)."""
+
+
+def outage_study(study: dict, preset: str = "extended", outages=DEMO_OUTAGES) -> dict:
+    """The virtual sensors of :func:`offline_study`'s LMN of ``preset`` (trained for free run), single-track model and
+    filter over sensor outages of each length (:mod:`online_lmn.outage`) on its test part:
+    ``{model: {label: scores}}``, the label ``"whole"`` for None."""
+    models = {"LMN": study["models"][preset]["LMN-sim"]}
+    for key, name in (("single_track", "1-track"), ("single_track_ekf", "EKF")):
+        if key in study:
+            models[name] = study[key]["model"]
+    return {name: {("whole" if s is None else f"{s:g} s"): model.score(study["test"], "virtual-sensor", outage=s)
+                   for s in outages} for name, model in models.items()}
+
+
 def _score(test: pd.DataFrame, pred: pd.DataFrame, rows: slice = slice(None)) -> dict:
     """RMSE, NMSE, n of every output over ``rows``."""
     return score_outputs({c: test[c].to_numpy()[rows] for c in OUTPUTS}, {c: pred[c].to_numpy()[rows] for c in OUTPUTS})

@@ -186,6 +186,12 @@ def test_demo_runs_and_writes_report(tmp_path, capsys):
     assert "FAIL" not in text and "Tables 2-4" in text
     report = json.loads((out / "report.json").read_text())
     assert all(c["ok"] for c in report["checks"])
+    assert "over sensor outages of each length" in text
+    outages = report["outages"]  # the whole test part as one outage is the virtual-sensor table's run
+    assert outages["LMN"]["whole"] == report["offline"]["extended"]["LMN-sim"]["scores"]["virtual-sensor"]
+    assert outages["1-track"]["whole"] == report["single_track"]["scores"]["virtual-sensor"]
+    vx = [outages["LMN"][label]["vx"]["rmse"] for label in ("1 s", "10 s", "whole")]
+    assert vx == sorted(vx)
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert len(pngs) >= 7 and pngs[0].startswith("fig05")
     assert (out / "model_paper.json").exists()

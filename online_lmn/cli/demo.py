@@ -63,8 +63,8 @@ def offline_checks(study: dict, noise_std: dict) -> list[tuple[str, bool]]:
 def offline_section(df, with_mlp, bar):
     """The paper's study (LMN vs ARX vs MLP, both presets) in every mode, and the virtual sensors against the
     single-track model."""
-    from ..report import format_offline_table, format_virtual_sensor_table
-    from ..studies import offline_study
+    from ..report import format_offline_table, format_outage_table, format_virtual_sensor_table
+    from ..studies import offline_study, outage_study
     noise = df.attrs["noise_std"]
     study = offline_study(df, with_mlp=with_mlp, progress=bar.step)
     print()
@@ -81,6 +81,10 @@ def offline_section(df, with_mlp, bar):
     print("single-track model: " + ", ".join(f"{k} {v:.4g}" for k, v in p.items()) + " (cf, cr: C/m in 1/s^2; a, b: "
           "m; kappa: m/J in 1/m^2; g: steering gain); zero errors: ay "
           f"{zero['ay']:.3g} m/s^2, yaw rate {zero['yaw_rate']:.3g} rad/s, steering {zero['steer']:.3g} rad")
+    study["outages"] = outage_study(study)
+    print("\nVirtual sensors over sensor outages of each length (the test part cut into consecutive outages, each from "
+          "the measured rows before it; 'whole': one outage, the table above), RMSE (RMSE / sigma):")
+    print(format_outage_table(study["outages"], noise))
     return study, offline_checks(study, noise)
 
 
@@ -212,6 +216,7 @@ def _run(args, final: Path, out: Path, t_start: float, bar) -> None:
                                                 if k in ("parameters", "offsets", "scores", "fit_time_s")}),
               "single_track_ekf": jsonable_results({k: v for k, v in study["single_track_ekf"].items()
                                                     if k in ("scores", "fit_time_s")}),
+              "outages": jsonable_results(study["outages"]),
               "online": jsonable_results(online_report),
               "bus": jsonable_results({k: v for k, v in trip.items()
                                        if k not in ("estimates", "status", "reference")}),
