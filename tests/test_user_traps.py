@@ -480,6 +480,20 @@ def test_timestamp_jitter_can_be_accepted(files, tmp_path, capsys):
             capsys.readouterr().err
 
 
+def test_output_into_a_pipe_whose_reader_left_ends_quietly(files):
+    """`online-lmn evaluate ... | head`: the reader goes, the command ends as a shell expects (141, nothing on stderr),
+    not with 'error: [Errno 32] Broken pipe' and a failed flush at exit."""
+    import subprocess
+    import sys
+    read, write = os.pipe()
+    proc = subprocess.Popen([sys.executable, "-m", "online_lmn", "evaluate", str(files / "model.json"),
+                             str(files / "drive.csv")], stdout=write, stderr=subprocess.PIPE)
+    os.close(write)
+    os.close(read)  # before the command has written anything: its first print meets a closed pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and err == ""
+
+
 def test_a_foreign_replay_package_gets_a_clear_message(tmp_path):
     import subprocess
     import sys

@@ -7,6 +7,8 @@ Errors print as ``error: ...`` and exit 2 (bad input) or 1; ``--debug`` shows th
 from __future__ import annotations
 
 import argparse
+import os
+import select
 import sys
 import warnings
 
@@ -44,6 +46,22 @@ def _shown(show):
     return showwarning
 
 
+def _stdout_closed() -> bool:
+    """Whether our standard output is a pipe whose reader has gone (poll reports an error on its end; where poll
+    cannot tell, taken as so); if so it is pointed at the null device, so that Python's flush at exit does not fail
+    on it again."""
+    try:
+        fd = sys.stdout.fileno()
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        gone = any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (AttributeError, OSError, ValueError):
+        gone, fd = True, None
+    if gone and fd is not None:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+    return gone
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -57,6 +75,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError as err:
+        if not _stdout_closed():  # another pipe (a socket, a child's): an error like any other
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        return 141  # what a shell reports for a program its pipe's reader left (`| head`): 128 + SIGPIPE
     except (LMNError, OSError) as err:
         if args.debug:
             raise
