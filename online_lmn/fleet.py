@@ -372,7 +372,9 @@ def run(manifest, out, client=None, *, options: dict | None = None, online_optio
     from .online import OnlineIdentifier
     options = dict(options or {})
     online_options = dict(online_options or {})
-    OnlineIdentifier.check_params(online_options, exclude=("identifier",))  # before any vehicle is fitted
+    from .identifier import VehicleIdentifier
+    VehicleIdentifier(**options).check()  # before any vehicle is fitted: a bad option fails once, not per vehicle
+    OnlineIdentifier.check_params(online_options, exclude=("identifier",))
     entries = read_manifest(manifest)
     groups = _groups(entries)
     out = Path(out)

@@ -521,6 +521,13 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         self.n_drives_ = len(drives)
         return self
 
+    def check(self) -> "VehicleIdentifier":
+        """Check every hyperparameter, the regressors included, without fitting: what ``fit`` would refuse, refused
+        before any data is read (a fleet checks its options once, not once per vehicle). Returns ``self``."""
+        self._validate_params()
+        resolve_regressors(self.regressors, self.drive)
+        return self
+
     def _mirrors(self) -> bool:
         """Whether the fit trains on the mirror images too (``mirror``). ``"auto"``: with free-run training and a
         hold-out to judge by, where each odd output's network is fitted both ways and the one with the image stays

@@ -64,8 +64,9 @@ class Options:
 
 def _out_of_range(name: str, value, allowed) -> ConfigurationError:
     plain = isinstance(allowed, Interval) and not allowed.integer
-    return ConfigurationError(f"{name} must be {'in ' if plain else ''}{allowed}, "
-                              f"got {value!r}")
+    err = ConfigurationError(f"{name} must be {'in ' if plain else ''}{allowed}, got {value!r}")
+    err.parameter = name  # (the command line names its option for it: online_lmn.cli)
+    return err
 
 
 class Hyperparameters:

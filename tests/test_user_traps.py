@@ -480,6 +480,23 @@ def test_timestamp_jitter_can_be_accepted(files, tmp_path, capsys):
             capsys.readouterr().err
 
 
+def test_a_bad_fit_option_fails_once_before_any_work_naming_its_option(files, tmp_path, capsys):
+    manifest = tmp_path / "fleet.csv"
+    manifest.write_text(f"vehicle,drive\nA,{files / 'drive.csv'}\nB,{files / 'drive.csv'}\n")
+    out = tmp_path / "fleet"
+    # before: every vehicle's fit failed on it in turn, and the fleet wrote its outputs of no model
+    assert main(["fleet", str(manifest), "-o", str(out), "--sequential", "--max-leaves", "0"]) == 2
+    assert capsys.readouterr().err == "error: --max-leaves must be an integer in [1, inf), got 0\n"
+    assert not out.exists()
+    assert main(["fit", str(files / "drive.csv"), "-o", str(tmp_path / "m.json"), "--patience=0"]) == 2
+    assert capsys.readouterr().err == "error: --patience must be an integer in [1, inf), got 0\n"
+    assert main(["evaluate", str(files / "model.json"), str(files / "drive.csv"), "--online",
+                 "--forgetting", "1.5"]) == 2
+    assert capsys.readouterr().err == "error: --forgetting must be in (0, 1], got 1.5\n"
+    with pytest.raises(ConfigurationError, match="^max_leaves must be"):  # the API names its parameter
+        VehicleIdentifier(max_leaves=0).check()
+
+
 def test_output_into_a_pipe_whose_reader_left_ends_quietly(files):
     """`online-lmn evaluate ... | head`: the reader goes, the command ends as a shell expects (141, nothing on stderr),
     not with 'error: [Errno 32] Broken pipe' and a failed flush at exit."""

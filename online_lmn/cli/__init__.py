@@ -62,6 +62,17 @@ def _stdout_closed() -> bool:
     return gone
 
 
+def _as_option(err: Exception, argv) -> str:
+    """The error's message, a hyperparameter's name in it (``max_leaves must be ...``) replaced by the option the
+    command line gave it with (``--max-leaves must be ...``)."""
+    text, name = str(err), getattr(err, "parameter", None)
+    if name and text.startswith(name):
+        flag = "--" + name.replace("_", "-")
+        if any(a == flag or a.startswith(flag + "=") for a in map(str, argv)):
+            return flag + text[len(name):]
+    return text
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -83,7 +94,7 @@ def main(argv=None) -> int:
     except (LMNError, OSError) as err:
         if args.debug:
             raise
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_as_option(err, sys.argv[1:] if argv is None else argv)}", file=sys.stderr)
         return 2
     return int(rc or 0)
 

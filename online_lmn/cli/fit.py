@@ -186,6 +186,7 @@ def run(args) -> int:
     from ..identifier import VehicleIdentifier
     from ..regressors import resolve_regressors, signals_used
     options = fit_options(args)
+    VehicleIdentifier(**options).check()  # before the drives are read
     columns = ("t",) + signals_used(resolve_regressors(options["regressors"], args.drive))
     drives = [read_drive_csv(path, columns=columns, allow_implausible=args.allow_implausible,
                              tolerance=args.time_tolerance) for path in args.data]
