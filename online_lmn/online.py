@@ -202,6 +202,17 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self._learning_sets(old["training"] if "training" in params else self.training)
         return self
 
+    def __deepcopy__(self, memo) -> "OnlineIdentifier":
+        """A learner in this one's state, rebuilt from the state's plain data (:meth:`to_dict`) around a copy of the
+        model. Some of a learner's arrays are views of others (a correction's two rows of its buffer, the tick's
+        arrays in the stack's), which ``copy.deepcopy`` would copy apart: the copy would then go on from a state
+        that is not this one's (its virtual sensors of vx and the yaw rate, corrected by ay, drifted from this
+        learner's by up to 0.015 m/s and 0.0015 rad/s over the default test part)."""
+        import copy
+        twin = type(self).from_dict(self.to_dict(), copy.deepcopy(self.identifier, memo))
+        memo[id(self)] = twin
+        return twin
+
     def new_drive(self) -> None:
         """A new drive starts (ignition on, or a gap in the data): the lag history and the held values are
         forgotten, so no regressor reaches into the last drive; what was learned (parameters, covariances,

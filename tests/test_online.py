@@ -326,6 +326,23 @@ def test_predict_one_does_not_change_state_and_learn_one_equals_step(ident, test
     assert c.get_params() == a.get_params() and c.counters_["ticks"] == 0
 
 
+def test_a_deep_copy_goes_on_as_the_learner_would(ident, test_rows):
+    """The studies run each output's virtual sensor on a copy of a learner. The learner's corrections keep two rows as
+    views of one buffer, which copy.deepcopy copied apart, so the copy's corrected virtual sensors (vx's and the yaw
+    rate's) drifted from the learner's by up to 0.015 m/s and 0.0015 rad/s over these rows."""
+    rows = test_rows.to_dict("records")
+    blanked = [dict(r, vx=float("nan"), yaw_rate=float("nan")) for r in rows[300:]]
+    learner, reference, again = OnlineIdentifier(ident), OnlineIdentifier(ident), OnlineIdentifier(ident)
+    for r in rows[:300]:
+        for one in (learner, reference, again):
+            one.step(r)
+    twin = copy.deepcopy(learner)
+    assert twin.identifier is not learner.identifier
+    assert [twin.step(r) for r in blanked] == [reference.step(r) for r in blanked]
+    assert learner.counters_["ticks"] == 300  # what the copy did is its own: the learner goes on as before
+    assert [learner.step(r) for r in blanked] == [again.step(r) for r in blanked]
+
+
 def test_save_resume_is_bit_identical(ident, test_rows, tmp_path):
     rows = test_rows.to_dict("records")
     whole = OnlineIdentifier(ident, forgetting=0.99)
