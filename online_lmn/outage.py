@@ -9,6 +9,10 @@ conditions, or a single-track model's warm-up), runs the output's virtual sensor
 outputs measured, and its sensor returns at the next outage's start. The rows after the first outage's start are
 all estimated, each by the outage it falls in; a last outage shorter than the others ends with the drive.
 
+An adapting model meets each outage as it stands at its start: the single-track filter and the online learner
+(:func:`online_lmn.studies.online_outages`) run with every sensor, and a copy of each runs each outage and is
+dropped.
+
 Scored so, the error is the mean over many starts of what an outage of that length costs, the figure to compare
 with how long a sensor may be out in the car (the fit's hold-out is scored the same way, over
 :data:`online_lmn.identifier.HOLDOUT_WINDOW` rows). Nothing here does I/O.

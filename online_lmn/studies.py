@@ -21,6 +21,7 @@ from .baselines import MLPIdentifier, SingleTrack, SingleTrackEKF, linear_arx
 from .flags import Flags
 from .identifier import PREDICTION_MODES, VehicleIdentifier
 from .metrics import score_outputs
+from .outage import outage_rows, outage_windows
 from .schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD, validate_drive
 
 __all__ = ["ACCEPTANCE", "split_train_test", "prequential", "online_virtual_sensor", "offline_study",
@@ -99,6 +100,49 @@ def online_virtual_sensor(make, df: pd.DataFrame, progress=None) -> tuple[pd.Dat
         else:
             out[[name, f"{name}_mode", f"{name}_flags"]] = run[[name, f"{name}_mode", f"{name}_flags"]]
         counters[name] = dict(online.counters_)
+    return out, counters
+
+
+def online_outages(online, df: pd.DataFrame, outage, progress=None) -> tuple[pd.DataFrame, dict]:
+    """Each output's virtual sensor over sensor outages of ``outage`` seconds (:mod:`online_lmn.outage`) as the
+    online learner runs them: ``online`` runs :func:`prequential` over ``df`` with every sensor, learning; at each
+    outage's start a copy of it runs the outage's rows once per output, that output's measurement blanked and the
+    others measured (their networks learning, in the copy), and is dropped, so every outage meets the learner as
+    every sensor left it. Returns the table of the learner's run, each output's columns (estimate, mode, flags)
+    those of its outages (NaN over the first ``max_lag`` rows, the initial conditions), and per output what its
+    outages' copies counted, summed. ``progress(i)`` is told the rows done over all the runs (``(1 + outputs) *
+    len(df)``)."""
+    width = outage_rows(outage)
+    names, lag = online.outputs, online.max_lag
+    parts, outs = [], {o: [] for o in names}
+    counters = {o: dict.fromkeys(online.counters_, 0) for o in names}
+    done = [0]
+
+    def step(learner, rows):
+        run = prequential(learner, rows)
+        done[0] += len(rows)
+        if progress is not None:
+            progress(done[0])
+        return run
+
+    cuts = [(0, lag)] + outage_windows(len(df), lag, width)
+    for start, stop in cuts:
+        rows = df.iloc[start:stop]
+        if start >= lag:
+            for o in names:
+                learner, blanked = copy.deepcopy(online), rows.copy()
+                blanked[o] = np.nan
+                before = dict(learner.counters_)
+                outs[o].append(step(learner, blanked)[[o, f"{o}_mode", f"{o}_flags"]])
+                for key, v in learner.counters_.items():
+                    counters[o][key] += v - before[key]
+        parts.append(step(online, rows))
+    out = pd.concat(parts, ignore_index=True)
+    for o in names:
+        cols = [o, f"{o}_mode", f"{o}_flags"]
+        mine = pd.concat(outs[o], ignore_index=True)
+        out.loc[out.index[lag:], cols] = mine.to_numpy()
+        out.loc[out.index[:lag], o] = np.nan
     return out, counters
 
 

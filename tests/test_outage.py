@@ -6,12 +6,14 @@ import json
 import numpy as np
 import pytest
 
-from online_lmn import ConfigurationError
+from online_lmn import ConfigurationError, OnlineIdentifier
 from online_lmn.baselines import SingleTrack, SingleTrackEKF
 from online_lmn.cli import main
 from online_lmn.metrics import score_outputs
 from online_lmn.outage import outage_rows, outage_windows
+from online_lmn.persistence import online_state_to_dict
 from online_lmn.schema import write_drive_csv
+from online_lmn.studies import online_outages, online_virtual_sensor, prequential
 
 
 @pytest.fixture(scope="module")
@@ -106,8 +108,49 @@ def test_evaluate_scores_outages_beside_the_single_track_model(fitted_extended, 
     assert report["beside"]["mode"] == "one-step"  # the one-step scores beside it, as without --outage
     assert main(["evaluate", str(model), str(data), "--outage", "10"]) == 0
     assert "(virtual-sensor, outages of 10 s," in capsys.readouterr().out
-    for extra, message in ((["--online"], "--outage scores a frozen model's virtual sensor"),
-                           (["--mode", "one-step"], "--outage is a virtual sensor's"),
+    for extra, message in ((["--mode", "one-step"], "--outage is a virtual sensor's"),
                            (["--outage", "0"], "outage must be at least one sample")):
         assert main(["evaluate", str(model), str(data), "--outage", "10", *extra]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_learners_outages_each_meet_it_as_every_sensor_left_it(fitted_extended, train_test):
+    test = train_test[1].iloc[:160].reset_index(drop=True)
+    lag = fitted_extended.max_lag_
+    online = OnlineIdentifier(fitted_extended)
+    pred, counters = online_outages(online, test, 5.0)
+    plain = OnlineIdentifier(fitted_extended)
+    prequential(plain, test)  # the outages leave the learner as every sensor made it
+    assert online_state_to_dict(online) == online_state_to_dict(plain)
+    for start, stop in outage_windows(len(test), lag, 50)[1:3]:
+        for o in ("vx", "yaw_rate"):
+            alone = OnlineIdentifier(fitted_extended)
+            prequential(alone, test.iloc[:start])
+            blanked = test.iloc[start:stop].copy()
+            blanked[o] = np.nan
+            run = prequential(alone, blanked)
+            np.testing.assert_array_equal(pred[o].to_numpy()[start:stop], run[o].to_numpy())
+            assert (pred[f"{o}_mode"].iloc[start:stop] == "virtual-sensor").all()
+    assert pred[list(fitted_extended.outputs)].iloc[:lag].isna().all().all()
+    assert counters["vx"]["missing_outputs"] == len(test) - lag  # every outage row of vx ran without its sensor
+    once, _ = online_outages(OnlineIdentifier(fitted_extended), test, 60.0)  # longer than the drive
+    whole, _ = online_virtual_sensor(lambda: OnlineIdentifier(fitted_extended), test)
+    for o in fitted_extended.outputs:
+        np.testing.assert_array_equal(once[o].to_numpy(), whole[o].to_numpy())
+
+
+def test_evaluate_online_scores_the_learners_outages(fitted_extended, train_test, tmp_path, capsys):
+    model, data = tmp_path / "m.json", tmp_path / "test.csv"
+    fitted_extended.save(model)
+    test = train_test[1].iloc[:200].reset_index(drop=True)
+    write_drive_csv(test, data)
+    assert main(["evaluate", str(model), str(data), "--online", "--outage", "5", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"] == "online" and report["beside"]["mode"] == "online virtual-sensor"
+    pred, _ = online_outages(OnlineIdentifier(fitted_extended), test, 5.0)
+    want = score_outputs({o: test[o].to_numpy() for o in fitted_extended.outputs},
+                         {o: pred[o].to_numpy(float) for o in fitted_extended.outputs})
+    for o in fitted_extended.outputs:
+        assert report["beside"]["outputs"][o]["rmse"] == pytest.approx(want[o]["rmse"], rel=1e-12)
+    assert main(["evaluate", str(model), str(data), "--online", "--mode", "one-step", "--outage", "5"]) == 2
+    assert "with --online it applies to each sensor's run" in capsys.readouterr().err

@@ -45,7 +45,8 @@ def add_subparser(subparsers) -> None:
                    help="score the virtual sensor over sensor outages of this length instead of one for the whole "
                         "drive: the drive is cut into consecutive outages, each from the measured rows before it "
                         "(the sensor returns at the next one's start); vx's error grows with the outage, since its "
-                        "free run integrates the slips (not with --online)")
+                        "free run integrates the slips. With --online the learner runs with every sensor, and each "
+                        "outage is run by a copy of it as every sensor left it")
     p.add_argument("--json", action="store_true", help="print the scores as JSON on stdout")
     p.add_argument("--predictions", metavar="PRED.csv",
                    help="write t and the estimates, one row per input row (empty: no estimate); in virtual-sensor "
@@ -93,9 +94,10 @@ def _check(args, model, other) -> tuple[str, str | None]:
                                      "virtual-sensor) with each output's sensor out in turn: drop --mode simulation")
         if args.mode == "virtual-sensor" and args.state:
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
-        if args.outage is not None:
-            raise ConfigurationError("--outage scores a frozen model's virtual sensor; --online learns through the "
-                                     "drive, with each output's sensor out once: drop one of them")
+        if args.outage is not None and args.mode == "one-step":
+            raise ConfigurationError("--outage is a virtual sensor's: with --online it applies to each sensor's run "
+                                     "(--mode virtual-sensor, or the default, beside the learner one step ahead), "
+                                     "not to --mode one-step")
         mode = "online" if args.mode in (None, "one-step") else "online virtual-sensor"
         beside = "online virtual-sensor" if args.mode is None else None
     else:
@@ -136,12 +138,13 @@ def _print_table(scores: dict, title: str, learned: dict) -> None:
               + (f"   {learned[c]}" if c in learned else ""))
 
 
-def _online(model, online, learner, df, mode):
+def _online(model, online, learner, df, mode, outage=None):
     """The learner ``online`` over ``df``: one step ahead, prequentially (``mode`` "online"), or once per output
     with that output's sensor out after the first rows (each run on a learner from ``learner()``, the first on
-    ``online``). Returns the scores, the estimates and what the report adds (counters, learning, modes)."""
+    ``online``), or over outages of ``outage`` seconds (:func:`online_lmn.studies.online_outages`, on ``online``).
+    Returns the scores, the estimates and what the report adds (counters, learning, modes)."""
     from ..metrics import score_outputs
-    from ..studies import online_virtual_sensor, prequential
+    from ..studies import online_outages, online_virtual_sensor, prequential
     from .progress import Progress
     learning = dict(zip(online.outputs, online.modes_))
     if mode == "online":
@@ -149,6 +152,10 @@ def _online(model, online, learner, df, mode):
             pred = prequential(online, df, progress=bar.update)
             bar.update(len(df))
         counters = dict(online.counters_)
+    elif outage is not None:
+        with Progress((1 + len(model.outputs)) * len(df), f"online, outages of {outage:g} s") as bar:
+            pred, counters = online_outages(online, df, outage, progress=bar.update)
+            bar.update((1 + len(model.outputs)) * len(df))
     else:
         with Progress(len(model.outputs) * len(df), "online, each sensor out in turn") as bar:
             unused = [online]  # the first output's learner: the one already built, not a second build
@@ -181,21 +188,21 @@ def run(args) -> int:
         def learner():
             return _learner(model, args.resume, {k: v for k, v in given.items() if v is not None})
         online = learner()  # (the first run's learner; every further run builds its own alike)
-        scores, pred, extra = _online(model, online, learner, df, mode)
+        scores, pred, extra = _online(model, online, learner, df, mode, args.outage)
         if args.resume:
             extra["resumed"] = str(args.resume)
         if args.state:
             online.save(args.state)
         if beside is not None:
-            theirs, _, more = _online(model, learner(), learner, df, beside)
+            theirs, _, more = _online(model, learner(), learner, df, beside, args.outage)
             extra["beside"] = {"mode": beside, "outputs": theirs, "counters": more["counters"]}
     else:
         df = read_drive_csv(args.data, **rows)
         scores, pred = model.score(df, mode, outage=args.outage, return_predictions=True)  # one run for both
         extra = {} if beside is None else {"beside": {"mode": beside, "outputs": model.score(df, beside)}}
     if other is not None:
-        theirs = other.score(df, {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode),
-                             outage=args.outage)
+        theirs_mode = {"online": "one-step", "online virtual-sensor": "virtual-sensor"}.get(mode, mode)
+        theirs = other.score(df, theirs_mode, outage=args.outage if theirs_mode == "virtual-sensor" else None)
         extra["compare"] = {"model": str(args.compare), "outputs": theirs,
                             "rmse_ratio": {o: scores[o]["rmse"] / theirs[o]["rmse"] for o in scores
                                            if o in theirs and theirs[o]["rmse"] > 0}}
@@ -208,13 +215,15 @@ def run(args) -> int:
         sys.stdout.write("\n")
         return 0
     learned = extra.get("learning", {})
-    outages = "" if args.outage is None else f", outages of {args.outage:g} s"
-    _print_table(scores, f"{mode}{outages}, {len(df)} rows", learned)
+    def outages(m: str) -> str:
+        return "" if args.outage is None or "virtual-sensor" not in m else f", outages of {args.outage:g} s"
+    _print_table(scores, f"{mode}{outages(mode)}, {len(df)} rows", learned)
     if "beside" in extra:
         print()
-        _print_table(extra["beside"]["outputs"], f"beside it: {extra['beside']['mode']}", learned)
+        _print_table(extra["beside"]["outputs"], f"beside it: {extra['beside']['mode']}"
+                     f"{outages(extra['beside']['mode'])}", learned)
     if "compare" in extra:
-        print(f"\nagainst {args.compare} ({mode}{outages}):")
+        print(f"\nagainst {args.compare} ({mode}{outages(mode)}):")
         for o, r in extra["compare"]["rmse_ratio"].items():
             print(f"{o:<9} {extra['compare']['outputs'][o]['rmse']:>10.5f}   RMSE ratio {r:.3f}")
     return 0
