@@ -74,7 +74,7 @@ def test_evaluate_online_json_predictions_and_state(files, capsys, tmp_path):
     off = OnlineIdentifier.load(state, VehicleIdentifier.load(files / "model.json"))
     assert off.reset_factor == 1.0 and off.counters_["covariance_resets"] == 0
     assert main(["evaluate", str(files / "model.json"), str(data), "--online", "--reset-factor", "0.5"]) == 2
-    assert "reset_factor must be in [1, inf)" in capsys.readouterr().err
+    assert "error: --reset-factor must be in [1, inf), got 0.5" in capsys.readouterr().err
 
 
 def test_evaluate_online_virtual_sensor_from_a_learned_state(files, capsys, tmp_path):

@@ -143,7 +143,8 @@ def test_bad_online_options_are_refused_before_any_vehicle_is_fitted(tmp_path, f
             run(fleet_data, tmp_path / "out", options=FAST, online_options=online, sequential=True, figure=False)
         assert not (tmp_path / "out").exists()
     assert main(["fleet", str(fleet_data), "-o", str(tmp_path / "o"), "--sequential", "--reset-factor", "0.5"]) == 2
-    assert "reset_factor must be in [1, inf)" in capsys.readouterr().err and not (tmp_path / "o").exists()
+    assert "error: --reset-factor must be in [1, inf), got 0.5" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_manifest_roles_and_errors(tmp_path):
