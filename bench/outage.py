@@ -1,6 +1,6 @@
 """How long a virtual sensor can stand in for its sensor: the error against the length of the outage.
 
-Run: ``python bench/outage.py [--seeds 0-4] [--jobs 2] [--out outage.csv]`` (about 6 minutes on this 2-core machine
+Run: ``python bench/outage.py [--seeds 0-4] [--jobs 2] [--out outage.csv]`` (about 7 minutes on this 2-core machine
 with the defaults and the drives cached by ``bench/virtual_sensor.py``). Needs ``../shared/real`` beside the
 repository for the real logs (skipped with a note otherwise).
 
