@@ -10,7 +10,9 @@ The manifest (CSV) has one row per drive: ``vehicle,drive`` and optionally ``dbc
 
 Per vehicle (one Dask task, :func:`vehicle_task`): its drives are read, a
 :class:`~online_lmn.identifier.VehicleIdentifier` is fitted on the train drives (no lag crosses a drive
-boundary), and each test drive is scored in ``one-step`` and ``virtual-sensor`` mode and run prequentially
+boundary), and each test drive is scored in ``one-step`` and ``virtual-sensor`` mode, as a virtual sensor over
+outages of :data:`FLEET_OUTAGE` seconds (``virtual-sensor-10s``: what a sensor dropout of that length costs, the same
+on a short drive as on a long one, where the whole drive's vx drifts further the longer it is), and run prequentially
 through the :class:`~online_lmn.online.OnlineIdentifier` (``online``; its lag history restarts at every drive,
 what it learned carries on). A vehicle whose online RMSE falls far below the offline one-step RMSE
 (ratio < :data:`DRIFT_RATIO` on any output, pooled over its test drives) has changed since its training drives:
@@ -45,14 +47,18 @@ from .persistence import dump_json_atomic
 from .schema import OUTPUTS
 
 __all__ = ["run", "read_manifest", "DriveEntry", "vehicle_task", "simulated_fleet", "local_cluster", "WORKER_CONFIG",
-           "DRIFT_RATIO", "SCORE_MODES", "SCORE_COLUMNS"]
+           "DRIFT_RATIO", "FLEET_OUTAGE", "SCORE_MODES", "SCORE_COLUMNS"]
 
 FORMAT = "online_lmn.fleet"
 VERSION = 1
 DRIFT_RATIO = 0.75
 """A vehicle whose online / offline one-step RMSE falls below this on an output has drifted (the drift study's
 threshold, :data:`online_lmn.studies.ACCEPTANCE` ``drift_after``)."""
-SCORE_MODES = ("one-step", "virtual-sensor", "online")
+FLEET_OUTAGE = 10.0
+"""Seconds of each outage of the fleet's ``virtual-sensor-10s`` scores (:mod:`online_lmn.outage`): the fit's hold-out
+windows' length (:data:`online_lmn.identifier.HOLDOUT_WINDOW` rows)."""
+OUTAGE_MODE = f"virtual-sensor-{FLEET_OUTAGE:g}s"
+SCORE_MODES = ("one-step", "virtual-sensor", OUTAGE_MODE, "online")
 SCORE_COLUMNS = ["vehicle", "drive", "output", "mode", "rmse", "nmse", "n"]
 ROLES = ("train", "test")
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -219,6 +225,7 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
         df = drives[e.drive]
         try:
             scores = {mode: ident.score(df, mode) for mode in ("one-step", "virtual-sensor")}
+            scores[OUTAGE_MODE] = ident.score(df, "virtual-sensor", outage=FLEET_OUTAGE)
             online.new_drive()
             run = prequential(online, df)
             scores["online"] = score_outputs({o: df[o].to_numpy(float) for o in ident.outputs},
@@ -252,10 +259,12 @@ def _summary(res: dict) -> dict:
         ratio[o] = on / off if np.isfinite(on) and np.isfinite(off) and off > 0 else None
     drifted = [o for o, r in ratio.items() if r is not None and r < DRIFT_RATIO]
     vs = {o: _pooled_rmse(rows, "virtual-sensor", o) for o in OUTPUTS}
+    outage = {o: _pooled_rmse(rows, OUTAGE_MODE, o) for o in OUTPUTS}
+    finite = lambda d: {o: (v if np.isfinite(v) else None) for o, v in d.items()}  # noqa: E731
     return {"status": "fitted" if res["model"] is not None else "failed", "train": res["train"],
             "test": res["test"], "leaves": res.get("leaves"),
             "online_offline_rmse_ratio": ratio, "drifted": bool(drifted), "drifted_outputs": drifted,
-            "virtual_sensor_rmse": {o: (v if np.isfinite(v) else None) for o, v in vs.items()},
+            "virtual_sensor_rmse": finite(vs), f"virtual_sensor_rmse_outages_{FLEET_OUTAGE:g}s": finite(outage),
             "timings_s": res["timings_s"], "worker_pid": res["pid"], "peak_rss_mib": res["peak_rss_mib"]}
 
 

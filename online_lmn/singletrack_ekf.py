@@ -68,9 +68,9 @@ import numpy as np
 import pandas as pd
 
 from .exceptions import ConfigurationError, ModelFileError, NotFittedError
+from .outage import outage_rows, outage_windows
 from .params import Hyperparameters, Interval
 from .persistence import JSONFile
-from .outage import outage_rows, outage_windows
 from .schema import SAMPLE_PERIOD, validate_drive
 from .singletrack import (COLUMNS, NO_OFFSETS, OFFSETS, OUTPUTS, PARAMETERS, V_MIN, FreeRunScores, SingleTrack,
                           continuous_matrices, lateral_acceleration, zoh_exponential)

@@ -66,8 +66,8 @@ def test_fleet_on_a_cluster_equals_a_sequential_run_bit_for_bit(client, fleet_da
     assert list(par.columns) == SCORE_COLUMNS
     pd.testing.assert_frame_equal(par, seq, check_exact=True)
     assert _files(tmp_path / "dask") == _files(tmp_path / "seq")  # models and scores, byte for byte
-    assert len(par) == 3 * 3 * 3  # 3 vehicles x 1 test drive x 3 outputs x 3 modes
-    assert set(par["mode"]) == {"one-step", "virtual-sensor", "online"}
+    assert len(par) == 3 * 3 * 4  # 3 vehicles x 1 test drive x 3 outputs x 4 modes
+    assert set(par["mode"]) == {"one-step", "virtual-sensor", "virtual-sensor-10s", "online"}
     assert (par["n"] > 400).all()
     assert "car001_drive2.log" in set(par["drive"])  # the CAN log was decoded and scored
     report = json.loads((tmp_path / "dask" / "fleet.json").read_text())
@@ -195,7 +195,7 @@ def test_cli_against_a_scheduler_and_worker_started_as_processes(tmp_path, fleet
         assert report["cluster"] == {"engine": "dask", "scheduler": address, "workers": 1}
         seq = run(fleet_data, tmp_path / "seq", options=FAST, sequential=True, figure=False)
         assert (out / "scores.csv").read_bytes() == (tmp_path / "seq" / "scores.csv").read_bytes()
-        assert len(seq) == 27
+        assert len(seq) == 36  # 3 vehicles x 3 outputs x 4 modes
     finally:
         for p in (worker, sched):
             if p is not None:
