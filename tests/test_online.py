@@ -329,7 +329,7 @@ def test_predict_one_does_not_change_state_and_learn_one_equals_step(ident, test
 def test_a_deep_copy_goes_on_as_the_learner_would(ident, test_rows):
     """The studies run each output's virtual sensor on a copy of a learner. The learner's corrections keep two rows as
     views of one buffer, which copy.deepcopy copied apart, so the copy's corrected virtual sensors (vx's and the yaw
-    rate's) drifted from the learner's by up to 0.015 m/s and 0.0015 rad/s over these rows."""
+    rate's) drifted from the learner's, by up to 0.015 m/s and 0.0015 rad/s over the default test part."""
     rows = test_rows.to_dict("records")
     blanked = [dict(r, vx=float("nan"), yaw_rate=float("nan")) for r in rows[300:]]
     learner, reference, again = OnlineIdentifier(ident), OnlineIdentifier(ident), OnlineIdentifier(ident)
