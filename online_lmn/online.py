@@ -213,6 +213,12 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         memo[id(self)] = twin
         return twin
 
+    def __reduce__(self):
+        """Pickled (and ``copy.copy``-ed) the same way, through the state's plain data with the model: pickling
+        the arrays themselves would part the views as a deep copy did. A copy (``copy.copy``) is a learner of its
+        own on the same model, not one sharing this one's arrays."""
+        return _from_state, (type(self), self.to_dict(), self.identifier)
+
     def new_drive(self) -> None:
         """A new drive starts (ignition on, or a gap in the data): the lag history and the held values are
         forgotten, so no regressor reaches into the last drive; what was learned (parameters, covariances,
@@ -543,3 +549,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             theta = self.network_parameters(o, free_run and self.modes_[k] == "both")
             ident.networks_[o] = ident.networks_[o].with_theta(theta)
         return ident
+
+
+def _from_state(cls, state: dict, identifier: VehicleIdentifier) -> OnlineIdentifier:
+    """A learner from its state's plain data and its model (:meth:`OnlineIdentifier.__reduce__`)."""
+    return cls.from_dict(state, identifier)

@@ -1,6 +1,7 @@
 import copy
 import json
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -340,7 +341,11 @@ def test_a_deep_copy_goes_on_as_the_learner_would(ident, test_rows):
     assert twin.identifier is not learner.identifier
     assert [twin.step(r) for r in blanked] == [reference.step(r) for r in blanked]
     assert learner.counters_["ticks"] == 300  # what the copy did is its own: the learner goes on as before
-    assert [learner.step(r) for r in blanked] == [again.step(r) for r in blanked]
+    pickled, shallow = pickle.loads(pickle.dumps(learner)), copy.copy(learner)  # (which parted the views too)
+    assert shallow.identifier is learner.identifier and shallow.leaves_.theta_ is not learner.leaves_.theta_
+    want = [again.step(r) for r in blanked]
+    assert [pickled.step(r) for r in blanked] == want and [shallow.step(r) for r in blanked] == want
+    assert [learner.step(r) for r in blanked] == want
 
 
 def test_save_resume_is_bit_identical(ident, test_rows, tmp_path):
