@@ -378,10 +378,10 @@ def run(manifest, out, client=None, *, options: dict | None = None, online_optio
         Write ``fleet.png`` (needs matplotlib).
     """
     from .cli.progress import Progress
+    from .identifier import VehicleIdentifier
     from .online import OnlineIdentifier
     options = dict(options or {})
     online_options = dict(online_options or {})
-    from .identifier import VehicleIdentifier
     VehicleIdentifier(**options).check()  # before any vehicle is fitted: a bad option fails once, not per vehicle
     OnlineIdentifier.check_params(online_options, exclude=("identifier",))
     entries = read_manifest(manifest)

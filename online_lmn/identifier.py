@@ -421,10 +421,9 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
     # ------------------------------------------------------------------ fitting
     def _validate_params(self) -> None:
         super()._validate_params()
-        if isinstance(self.stability_margin, dict) and set(self.stability_margin) - set(OUTPUTS):
-            raise ConfigurationError(f"stability_margin: unknown output "
-                                     f"{sorted(set(self.stability_margin) - set(OUTPUTS))[0]!r}; outputs are "
-                                     f"{list(OUTPUTS)}")
+        unknown = sorted(set(self.stability_margin) - set(OUTPUTS)) if isinstance(self.stability_margin, dict) else []
+        if unknown:
+            raise ConfigurationError(f"stability_margin: unknown output {unknown[0]!r}; outputs are {list(OUTPUTS)}")
         for o, m in stability_margins(self.stability_margin, OUTPUTS).items():
             if not 0.0 <= m < 1.0:
                 raise ConfigurationError(f"stability_margin of {o} must be in [0, 1), got {m}")

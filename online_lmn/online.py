@@ -202,21 +202,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self._learning_sets(old["training"] if "training" in params else self.training)
         return self
 
-    def __deepcopy__(self, memo) -> "OnlineIdentifier":
-        """A learner in this one's state, rebuilt from the state's plain data (:meth:`to_dict`) around a copy of the
-        model. Some of a learner's arrays are views of others (a correction's two rows of its buffer, the tick's
-        arrays in the stack's), which ``copy.deepcopy`` would copy apart: the copy would then go on from a state
-        that is not this one's (its virtual sensors of vx and the yaw rate, corrected by ay, drifted from this
-        learner's by up to 0.015 m/s and 0.0015 rad/s over the default test part)."""
-        import copy
-        twin = type(self).from_dict(self.to_dict(), copy.deepcopy(self.identifier, memo))
-        memo[id(self)] = twin
-        return twin
-
     def __reduce__(self):
-        """Pickled (and ``copy.copy``-ed) the same way, through the state's plain data with the model: pickling
-        the arrays themselves would part the views as a deep copy did. A copy (``copy.copy``) is a learner of its
-        own on the same model, not one sharing this one's arrays."""
+        """Copied (``copy.copy``, ``copy.deepcopy``) and pickled through the state's plain data (:meth:`to_dict`)
+        with the model (a deep copy copies it too). Some of a learner's arrays are views of others (a correction's
+        two rows of its buffer), which copying or pickling the arrays themselves would part: the copy would then go on
+        from a state that is not this one's (its virtual sensors of vx and the yaw rate, corrected by ay, drifted
+        from this learner's by up to 0.015 m/s and 0.0015 rad/s over the default test part), and a shallow copy
+        would share this one's arrays. A copy is a learner of its own, as a save and a load give."""
         return _from_state, (type(self), self.to_dict(), self.identifier)
 
     def new_drive(self) -> None:

@@ -212,20 +212,6 @@ class FreeRunScores:
                                {o: pred[o].to_numpy()[rows] for o in OUTPUTS})
         return (scores, pred) if return_predictions else scores
 
-    def _over_outages(self, df: pd.DataFrame, mode: str, outage) -> pd.DataFrame:
-        """``predict(df, mode)`` over consecutive outages of ``outage`` seconds (:mod:`online_lmn.outage`): each
-        its own run, from the ``warmup`` rows before it; NaN before the first."""
-        width = outage_rows(outage, mode)
-        df = validate_drive(df, min_rows=self.warmup + 1, source="data", columns=COLUMNS,
-                            needed_for=f"{self.warmup} of warm-up and an outage")
-        n, w = len(df), self.warmup
-        out = {o: np.full(n, np.nan) for o in OUTPUTS}
-        for start, stop in outage_windows(n, w, width):
-            run = self.predict(df.iloc[start - w:stop].reset_index(drop=True), mode)
-            for o in OUTPUTS:
-                out[o][start:stop] = run[o].to_numpy(float)[w:]
-        return pd.DataFrame({"t": df["t"].to_numpy(), **out})
-
 
 _RES_MAX = 1e6  # largest normalised residual of a trial step (a sane fit's are of order 1)
 
@@ -342,9 +328,27 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
         df = validate_drive(df, min_rows=1, source="data", columns=cols)
         offsets = getattr(self, "offsets_", NO_OFFSETS)
         r_first = float(df["yaw_rate"].iloc[0]) if "yaw_rate" in df.columns else offsets["yaw_rate"]
-        ay, r = _measured_run(np.array([self.params_[k] for k in PARAMETERS]), offsets, df["vx"].to_numpy(float),
-                              df["steer"].to_numpy(float), r_first, SAMPLE_PERIOD)
+        ay, r = self._run(df["vx"].to_numpy(float), df["steer"].to_numpy(float), r_first)
         return pd.DataFrame({"t": df["t"].to_numpy(), "ay": ay, "yaw_rate": r})
+
+    def _run(self, vx: np.ndarray, steer: np.ndarray, r_first: float) -> tuple[np.ndarray, np.ndarray]:
+        """The measured-signal run of the fitted model (ay, yaw rate) from the yaw rate ``r_first``."""
+        return _measured_run(np.array([self.params_[k] for k in PARAMETERS]), getattr(self, "offsets_", NO_OFFSETS),
+                             vx, steer, r_first, SAMPLE_PERIOD)
+
+    def _over_outages(self, df: pd.DataFrame, mode: str, outage) -> pd.DataFrame:
+        """:meth:`predict` over consecutive outages of ``outage`` seconds (:mod:`online_lmn.outage`): each its own
+        run, from the measured yaw rate ``warmup`` rows before it; NaN before the first."""
+        width = outage_rows(outage, mode)
+        df = validate_drive(df, min_rows=self.warmup + 1, source="data", columns=COLUMNS,
+                            needed_for=f"{self.warmup} of warm-up and an outage")
+        n, w = len(df), self.warmup
+        vx, steer, yaw = (df[c].to_numpy(float) for c in ("vx", "steer", "yaw_rate"))
+        out = {o: np.full(n, np.nan) for o in OUTPUTS}
+        for start, stop in outage_windows(n, w, width):
+            ay, r = self._run(vx[start - w:stop], steer[start - w:stop], float(yaw[start - w]))
+            out["ay"][start:stop], out["yaw_rate"][start:stop] = ay[w:], r[w:]
+        return pd.DataFrame({"t": df["t"].to_numpy(), **out})
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:

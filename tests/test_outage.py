@@ -153,4 +153,4 @@ def test_evaluate_online_scores_the_learners_outages(fitted_extended, train_test
     for o in fitted_extended.outputs:
         assert report["beside"]["outputs"][o]["rmse"] == pytest.approx(want[o]["rmse"], rel=1e-12)
     assert main(["evaluate", str(model), str(data), "--online", "--mode", "one-step", "--outage", "5"]) == 2
-    assert "with --online it applies to each sensor's run" in capsys.readouterr().err
+    assert "--outage is a virtual sensor's: it applies with --mode virtual-sensor" in capsys.readouterr().err

@@ -94,10 +94,6 @@ def _check(args, model, other) -> tuple[str, str | None]:
                                      "virtual-sensor) with each output's sensor out in turn: drop --mode simulation")
         if args.mode == "virtual-sensor" and args.state:
             raise ConfigurationError("--state saves one learner; --online --mode virtual-sensor runs one per output")
-        if args.outage is not None and args.mode == "one-step":
-            raise ConfigurationError("--outage is a virtual sensor's: with --online it applies to each sensor's run "
-                                     "(--mode virtual-sensor, or the default, beside the learner one step ahead), "
-                                     "not to --mode one-step")
         mode = "online" if args.mode in (None, "one-step") else "online virtual-sensor"
         beside = "online virtual-sensor" if args.mode is None else None
     else:
@@ -109,9 +105,9 @@ def _check(args, model, other) -> tuple[str, str | None]:
         beside = "one-step" if args.mode is None and not single_track else None
         if single_track and mode == "one-step":
             raise ConfigurationError(f"{args.model}: the single-track model runs free only: use --mode virtual-sensor")
-        if args.outage is not None and mode != "virtual-sensor":
-            raise ConfigurationError(f"--outage is a virtual sensor's: it applies with --mode virtual-sensor (the "
-                                     f"default), not {mode}")
+    if args.outage is not None and not any(m and "virtual-sensor" in m for m in (mode, beside)):
+        raise ConfigurationError(f"--outage is a virtual sensor's: it applies with --mode virtual-sensor (or the "
+                                 f"default, which scores one beside the learner with --online), not --mode {args.mode}")
     if mode in ("one-step", "online") and isinstance(other, (SingleTrack, SingleTrackEKF)):
         raise ConfigurationError(f"--compare {args.compare}: the single-track models estimate an output only "
                                  "without its sensor: add --mode virtual-sensor")
