@@ -4,20 +4,34 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
+from pathlib import Path
 
 from online_lmn.cli.canopts import add_bus_arguments, open_bus, parse_frame_ids
-from online_lmn.exceptions import LMNError
+from online_lmn.exceptions import ConfigurationError, LMNError
 
-from .daemon import ReplayDaemon, load_source
+from .daemon import ReplayDaemon, is_drive_csv, load_source
+
+ENCODING_OPTIONS = ("--dbc", "--map", "--frame-id", "--allow-implausible")  # what encodes a drive CSV
+
+
+def _rate(text: str) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a number, got {text!r}") from None
+    if not (math.isfinite(rate) and rate >= 0):
+        raise argparse.ArgumentTypeError(f"a finite number >= 0 (0: no pacing), got {text!r}")
+    return rate
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lmn-replay", description="Replay a CAN log or a drive CSV onto a CAN bus.")
     p.add_argument("source", help="CAN log (asc, blf, log, csv, trc, .gz) or a drive CSV in online_lmn's schema")
     add_bus_arguments(p)
-    p.add_argument("--rate", type=float, default=1.0,
+    p.add_argument("--rate", type=_rate, default=1.0,
                    help="speed factor (default 1: real time; 2 = twice real time; 0 = no pacing, which loses frames "
                         "on udp_multicast: up to 200 loses none here, see bench/udp_rate.py)")
     p.add_argument("--loop", action="store_true", help="repeat the source until stopped")
@@ -32,6 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
     from online_lmn import __version__
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     return p
+
+
+def _check_encoding_options(args) -> None:
+    """The options that encode a drive CSV, refused for a CAN log, which is replayed as recorded: given with one they
+    would change nothing."""
+    given = [o for o in ENCODING_OPTIONS if getattr(args, o[2:].replace("-", "_"))]
+    source = Path(args.source)
+    if given and source.is_file() and not is_drive_csv(source):
+        raise ConfigurationError(f"{', '.join(given)}: {source} is a CAN log, replayed as recorded; "
+                                 f"{'they apply' if len(given) > 1 else 'it applies'} to a drive CSV, which is encoded")
 
 
 def main(argv=None) -> int:
@@ -49,13 +73,13 @@ def main(argv=None) -> int:
     try:
         try:
             from online_lmn.canbus.database import LMNCodec, load_dbc
+            _check_encoding_options(args)
             frame_ids = {}
-            if args.map:
+            if args.map:  # where our messages sit on that bus (its ids of the car's own messages: not ours to send)
                 from online_lmn.canbus.signal_map import load_signal_map
-                frame_ids.update(load_signal_map(args.map).frame_ids)
-            frame_ids.update(parse_frame_ids(args.frame_id))
-            codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None,
-                             frame_ids={k: v for k, v in frame_ids.items() if k.startswith("LMN_")})
+                frame_ids.update({k: v for k, v in load_signal_map(args.map).frame_ids.items() if k.startswith("LMN_")})
+            frame_ids.update(parse_frame_ids(args.frame_id))  # (a message that is not ours: the codec refuses it)
+            codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None, frame_ids=frame_ids)
             frames = load_source(args.source, codec, allow_implausible=args.allow_implausible)
             bus = open_bus(args)
         except (LMNError, OSError, ValueError) as err:

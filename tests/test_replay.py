@@ -121,3 +121,69 @@ def test_lmn_replay_cli_runs_and_stops_on_sigterm(tmp_path, default_df):
     bad = subprocess.run([sys.executable, "-m", "replay", str(tmp_path / "missing.asc"), "-i", "virtual"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.startswith("error:") and "missing.asc" in bad.stderr
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--rate", "-1"], "argument --rate: a finite number >= 0"),
+    (["--rate", "nan"], "argument --rate: a finite number >= 0"),
+    (["--rate", "inf"], "argument --rate: a finite number >= 0"),
+    (["--rate", "fast"], "argument --rate: a number, got 'fast'"),
+    (["-b", "-500000"], "argument -b/--bitrate: a positive number of bit/s"),
+])
+def test_lmn_replay_refuses_a_bad_rate_or_bitrate_before_anything_is_sent(tmp_path, default_df, capsys, extra,
+                                                                         message):
+    """Before, ``--rate -1`` (or nan, inf) loaded the source and opened the bus, then ended in a traceback (exit 1)
+    from the daemon's own check."""
+    from replay.cli import main
+    path = tmp_path / "drive.csv"
+    online_lmn.write_drive_csv(default_df.iloc[:20], path)
+    with pytest.raises(SystemExit) as stop:
+        main([str(path), "-i", "virtual", "-c", "rate", *extra])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_lmn_replay_refuses_options_that_would_change_nothing(tmp_path, default_df, frames, capsys):
+    """A frame id for a message that is not ours was dropped without a word (its frames went out at the DBC's ids),
+    and so were ``--frame-id``, ``--dbc``, ``--map`` and ``--allow-implausible`` given with a CAN log, which is sent
+    as recorded; an id beyond 11 bits went out as a standard frame no CAN controller sends. All are errors now."""
+    from replay.cli import main
+    drive = tmp_path / "drive.csv"
+    online_lmn.write_drive_csv(default_df.iloc[:20], drive)
+    log = write_can_log(tmp_path / "drive.asc", frames)
+    for args, message in [
+        ([str(drive), "--frame-id", "WheelSlip=0x100"], "frame ids given for ['WheelSlip'], which are not "
+                                                         "online_lmn's messages (LMN_WHEEL_SLIP, "),
+        ([str(drive), "--frame-id", "LMN_WHEEL_SLIP=0x900"], "frame ids {'LMN_WHEEL_SLIP': '0x900'}: online_lmn's "
+                                                              "messages are standard CAN frames"),
+        ([str(log), "--frame-id", "LMN_WHEEL_SLIP=0x100"], f"--frame-id: {log} is a CAN log, replayed as recorded; "
+                                                            "it applies to a drive CSV"),
+        ([str(log), "--map", "toyota_rav4", "--allow-implausible"], "--map, --allow-implausible: "),
+    ]:
+        assert main([*args, "-i", "virtual", "-c", "opts", "-q"]) == 2
+        assert message in capsys.readouterr().err
+    # what is ours is moved; a map's ids for the car's own messages are not ours to send, and not an error
+    with can.Bus(interface="virtual", channel="opts") as rx:
+        assert main([str(drive), "--frame-id", "LMN_WHEEL_SLIP=0x100", "--map", "toyota_rav4", "-i", "virtual",
+                     "-c", "opts", "--rate", "0", "-q"]) == 0
+        ids = {m.arbitration_id for m in iter(lambda: rx.recv(0.05), None)}
+    assert ids == {0x100, 0x6A1, 0x6A2}
+
+
+def test_a_log_with_no_frame_or_a_folder_is_a_clear_error(tmp_path, capsys):
+    """Before, an empty log or one of text no line of which is a frame was "replayed" (0 frames sent, exit 0), and
+    ``convert`` said no tick had every signal; a folder got python-can's 'No read support for unknown log format'."""
+    from online_lmn.cli import main as lmn
+    from replay.cli import main
+    empty, junk = tmp_path / "empty.asc", tmp_path / "junk.asc"
+    empty.write_bytes(b"")
+    junk.write_text("this is not\na CAN log\n")
+    for path in (empty, junk):
+        with pytest.raises(DataValidationError, match=f"{path.name}: python-can's reader found no CAN frame in it"):
+            load_source(path)
+        assert main([str(path), "-i", "virtual", "-c", "none", "-q"]) == 2
+        assert lmn(["convert", str(path), "-o", str(tmp_path / "out.csv")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("found no CAN frame in it") == 2, err
+    assert main([str(tmp_path), "-i", "virtual", "-c", "none", "-q"]) == 2
+    assert f"{tmp_path}: a folder, not a CAN log" in capsys.readouterr().err
+    assert not (tmp_path / "out.csv").exists()

@@ -104,6 +104,7 @@ def test_an_output_never_overwrites_an_input(files, tmp_path, capsys):
     (["--frame-id", "NOSUCH=0x100"], "frame id given for \\['NOSUCH'\\]"),
     (["--frame-id", "LMN_ESTIMATE=0x20000000"], "not a frame id in 0 .. 0x1FFFFFFF"),
     (["--frame-id", "LMN_ESTIMATE=zz"], "is not a frame id"),
+    (["--frame-id", "LMN_ESTIMATE=0x800"], "online_lmn's messages are standard CAN frames, whose ids are 11-bit"),
 ])
 def test_bad_serve_options_are_errors(files, capsys, extra, message):
     import re

@@ -85,8 +85,12 @@ def log_frames(path):
     :class:`LogReadError` that names the file and where the reader stopped: after how many frames, and the last
     one's timestamp (a malformed line inside a text log, a file cut off inside a binary one's record). A text log
     whose last line alone is incomplete (:func:`_cut_off_at`: a recording cut off mid-write) gives every frame
-    before it, with a warning."""
+    before it, with a warning. A log with no frame at all (an empty file, or text that none of the reader's lines
+    parse as a frame) is a :class:`LogReadError` too: there is nothing to replay or convert."""
     import can
+    from pathlib import Path
+    if Path(path).is_dir():
+        raise LogReadError(f"{path}: a folder, not a CAN log")
     n, last = 0, None
     try:
         with can.LogReader(str(path)) as reader:
@@ -100,6 +104,8 @@ def log_frames(path):
             return
         where = f"after frame {n} (timestamp {last})" if n else "before its first frame"
         raise LogReadError(f"{path}: cannot read CAN log {where}: {type(err).__name__}: {err}") from err
+    if not n:
+        raise LogReadError(f"{path}: python-can's reader found no CAN frame in it (is it a CAN log of that format?)")
 
 
 def _cut_off_at(path, n: int) -> bool:

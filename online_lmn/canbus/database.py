@@ -23,6 +23,7 @@ __all__ = ["load_dbc", "default_dbc_path", "LMNCodec", "INPUT_MESSAGES", "OUTPUT
 
 INPUT_MESSAGES = ("LMN_WHEEL_SLIP", "LMN_STEERING", "LMN_MOTION")
 OUTPUT_MESSAGES = ("LMN_ESTIMATE", "LMN_STATUS")
+MAX_STANDARD_ID = 0x7FF  # 11-bit identifiers: our messages are standard frames (sent so, and read only so)
 
 
 def default_dbc_path() -> Path:
@@ -103,7 +104,12 @@ class LMNCodec:
             self.data_id[name] = msg.frame_id
             self.frame_id[name] = int(frame_ids.pop(name, msg.frame_id))
         if frame_ids:
-            raise ConfigurationError(f"frame ids given for unknown messages {sorted(frame_ids)}")
+            raise ConfigurationError(f"frame ids given for {sorted(frame_ids)}, which are not online_lmn's messages "
+                                     f"({', '.join(INPUT_MESSAGES + OUTPUT_MESSAGES)})")
+        wide = {name: f"0x{fid:X}" for name, fid in self.frame_id.items() if fid > MAX_STANDARD_ID}
+        if wide:  # our messages are sent and read as standard frames, whose ids have 11 bits
+            raise ConfigurationError(f"frame ids {wide}: online_lmn's messages are standard CAN frames, whose ids "
+                                     f"are 11-bit (0 .. 0x7FF)")
         if len(set(self.frame_id.values())) != len(self.frame_id):
             raise ConfigurationError(f"frame ids collide: {self.frame_id}")
         self.by_frame_id = {fid: name for name, fid in self.frame_id.items()}

@@ -14,9 +14,19 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-c", "--channel", default=None,
                    help="channel of the interface; default: python-can's configuration (CAN_CHANNEL, ...), for "
                         "udp_multicast its default group 239.74.163.2")
-    p.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s")
+    p.add_argument("-b", "--bitrate", type=_bitrate, default=None, help="bitrate in bit/s")
     p.add_argument("--bus-kwargs", nargs="+", default=[], metavar="KEY=VALUE",
                    help="further keyword arguments of can.Bus, e.g. receive_own_messages=False")
+
+
+def _bitrate(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a whole number of bit/s, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"a positive number of bit/s, got {text!r}")
+    return value
 
 
 def add_map_arguments(p: argparse.ArgumentParser, dbc_required: bool = False) -> None:
