@@ -472,18 +472,15 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
     def learn_one(self, x, y) -> None:
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""
         measured = self._measured(y, "learn_one's y")
-        self._measured(x, "learn_one's x")
+        _mapping(x, "learn_one's x")
         self._commit(self._estimate(x, measured), measured)
 
     def _measured(self, sample, what: str) -> list[float]:
         """The outputs' measurements in ``sample`` (NaN where missing), before anything of the tick changes state:
         a sample that is not a mapping (``None``, a list) is a ``TypeError`` that says so, and the learner stays as
         it was."""
-        try:
-            return [as_float(sample.get(o)) for o in self.outputs]
-        except AttributeError:
-            raise TypeError(f"{what} must be a mapping of signal names to values (a dict, or a pandas row), "
-                            f"got {type(sample).__name__}") from None
+        _mapping(sample, what)
+        return [as_float(sample.get(o)) for o in self.outputs]
 
     def run(self, df, progress=None):
         """Prequential run over a drive (:func:`online_lmn.studies.prequential`)."""
@@ -541,6 +538,13 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             theta = self.network_parameters(o, free_run and self.modes_[k] == "both")
             ident.networks_[o] = ident.networks_[o].with_theta(theta)
         return ident
+
+
+def _mapping(sample, what: str) -> None:
+    """A tick's sample must be a mapping (its ``get`` reads a signal): a ``TypeError`` that says so otherwise."""
+    if not callable(getattr(sample, "get", None)):
+        raise TypeError(f"{what} must be a mapping of signal names to values (a dict, or a pandas row), "
+                        f"got {type(sample).__name__}")
 
 
 def _from_state(cls, state: dict, identifier: VehicleIdentifier) -> OnlineIdentifier:
