@@ -9,8 +9,8 @@ scikit-learn, matplotlib or the identification code they do not need.
 
 from importlib import import_module
 
-from .exceptions import (BusError, ConfigurationError, DataValidationError, LMNError, LMNWarning, ModelFileError,
-                         NotFittedError, ShortDataWarning)
+from .exceptions import (BusError, ConfigurationError, ConstantSignalWarning, DataValidationError, LMNError,
+                         LMNWarning, ModelFileError, NotFittedError, ShortDataWarning)
 
 __version__ = "0.1.0"
 
@@ -23,7 +23,8 @@ _LAZY = {
 }
 
 __all__ = sorted(_LAZY) + ["LMNError", "DataValidationError", "ModelFileError", "NotFittedError",
-                           "ConfigurationError", "BusError", "LMNWarning", "ShortDataWarning", "__version__"]
+                           "ConfigurationError", "BusError", "LMNWarning", "ShortDataWarning", "ConstantSignalWarning",
+                           "__version__"]
 
 
 def __getattr__(name: str):

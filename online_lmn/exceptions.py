@@ -14,6 +14,7 @@ and one of warnings, rooted at :class:`LMNWarning` (a ``UserWarning``)::
 
     LMNWarning
      +-- ShortDataWarning                   a fit had fewer rows than its networks' parameters need
+     +-- ConstantSignalWarning              a signal the networks read never changed over the training rows
 """
 
 from __future__ import annotations
@@ -51,3 +52,9 @@ class ShortDataWarning(LMNWarning):
     """A fit had fewer rows than :data:`online_lmn.hbt.MIN_SAMPLES_PER_PARAMETER` per parameter of a network's local
     model: the model is fitted (a tiny ridge keeps the least squares solvable), but poorly determined, and its
     hold-out short."""
+
+
+class ConstantSignalWarning(LMNWarning):
+    """A signal the networks read (an input, or an output) has one value over every training row: the fit cannot
+    tell how the outputs depend on it, and a constant output's plausibility envelope is that value widened by a little
+    (:func:`online_lmn.envelope.output_bounds`): estimates beyond it are saturated and flagged implausible."""

@@ -54,7 +54,8 @@ import numpy as np
 import pandas as pd
 
 from .envelope import RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
-from .exceptions import ConfigurationError, DataValidationError, NotFittedError, ShortDataWarning
+from .exceptions import (ConfigurationError, ConstantSignalWarning, DataValidationError, NotFittedError,
+                         ShortDataWarning)
 from .freerun import free_run
 from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, globally_estimated, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
@@ -134,6 +135,24 @@ def _warn_if_short(specs: dict, drives: list, lag: int, source: str) -> None:
                       f"{MIN_SAMPLES_PER_PARAMETER:g} per parameter of a local model: the networks of {needs} are "
                       "poorly determined and will not hold up as virtual sensors; fit on a longer drive or with "
                       "fewer regressors", ShortDataWarning, stacklevel=3)
+
+
+def _warn_if_constant(specs: dict, drives: list, source: str) -> None:
+    """A :class:`ConstantSignalWarning` naming each signal the networks read that has one value over every row of
+    ``drives`` (a straight line's steering, ay and yaw rate; a rig's zero slips)."""
+    used = signals_used(specs)
+    flat = {c: float(drives[0][c][0]) for c in used
+            if min(float(d[c].min()) for d in drives) == max(float(d[c].max()) for d in drives)}
+    if flat:
+        values = ", ".join(f"{c} = {v:g}" for c, v in flat.items())
+        them = "it" if len(flat) == 1 else "them"
+        held = [c for c in flat if c in specs]
+        warnings.warn(f"{source}: {values} on every row: the networks cannot learn how the outputs depend on {them}"
+                      + (f"; {', '.join(held)} {'is' if len(held) == 1 else 'are'} held near that value (the "
+                         "envelope, the training range widened: beyond it saturated and flagged implausible)"
+                         if held else "")
+                      + f"; fit on drives where {'it moves' if len(flat) == 1 else 'they move'}",
+                      ConstantSignalWarning, stacklevel=3)
 
 
 def _stacked_design(drives: list, spec: RegressorSpec, lag: int, n_val) -> tuple[np.ndarray, np.ndarray, int]:
@@ -451,8 +470,10 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
                                needed_for=f"{lag} of initial conditions and 20 to fit"
                                + (" (the mirror image needs both wheels of an axle)" if mirror else ""))
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
-        _warn_if_short(specs, drives, lag, (frames[0].attrs.get("source") or "training data") if len(frames) == 1
-                       else f"{len(frames)} training drives")
+        source = (frames[0].attrs.get("source") or "training data") if len(frames) == 1 \
+            else f"{len(frames)} training drives"
+        _warn_if_short(specs, drives, lag, source)
+        _warn_if_constant(specs, drives, source)
         # with the mirror, the odd outputs' networks may see each drive and its image (mirrored about its own
         # sensors' zero, online_lmn.mirror.sensor_zero), and the training range holds both (the envelope of ay and
         # the yaw rate is symmetric about zero anyway); the bands come from the drives alone, the images'

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import kernels
-from .rls import rls_step, seed_covariance
+from .rls import MIN_NOISE_VAR, rls_step, seed_covariance
 from .stability import project_posterior, unstable_rows
 
 __all__ = ["LeafEstimators", "LeafUpdate"]
@@ -67,7 +67,7 @@ class LeafEstimators:
         self.P_ = p
         self.seed_trace_ = np.einsum("mii->m", p)
         self._bound = (None, None, None)
-        self.noise_var = np.asarray(noise_var, dtype=float)  # per network
+        self.noise_var = np.maximum(np.asarray(noise_var, dtype=float), MIN_NOISE_VAR)  # per network
         self.r = self.noise_var[stack.leaf_net]  # measurement-noise variance per leaf
         self.rho_max = np.asarray(rho_max, dtype=float)  # spectral-radius bound per leaf
         self.rho_max_list = self.rho_max.tolist()
@@ -87,6 +87,7 @@ class LeafEstimators:
         ``1e3 sigma^2 I`` for a model saved without its information matrices)."""
         theta = np.zeros((stack.n_leaves, stack.q))
         p = np.zeros((stack.n_leaves, stack.q, stack.q))
+        noise_var = np.maximum(np.asarray(noise_var, dtype=float), MIN_NOISE_VAR)
         for k, o in enumerate(stack.outputs):
             net = identifier.networks_[o]
             info = getattr(identifier, "leaf_information_", {}).get(o)

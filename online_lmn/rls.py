@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-__all__ = ["rls_step", "rls_update", "leaf_forgetting", "bound_trace", "seed_covariance"]
+__all__ = ["rls_step", "rls_update", "leaf_forgetting", "bound_trace", "seed_covariance", "MIN_NOISE_VAR"]
 
 
 def leaf_forgetting(phi: np.ndarray, lam: float) -> np.ndarray:
@@ -123,6 +123,14 @@ def bound_trace(p: np.ndarray, trace_max: np.ndarray) -> np.ndarray:
     p = p.copy()
     p[over] *= (trace_max[over] / tr[over])[:, None, None]
     return p
+
+
+MIN_NOISE_VAR = 1e-12
+"""Floor of a leaf's measurement-noise variance ``r`` (squared SI units: a standard deviation of 1e-6, far below any
+sensor's noise or resolution). A fit that predicts its training rows exactly (an output that never moved, as ay on a
+straight line, or noiseless signals) has a residual variance of zero, which would make the gain's denominator
+``w x'Px + r lambda`` zero (its seed covariance is ``r`` times a matrix, zero too) and the update a division by
+zero. At the floor the leaf stays as confident as that fit was, and finite."""
 
 
 def seed_covariance(info: np.ndarray, noise_var: float, ridge: float = 1e-4) -> np.ndarray:

@@ -3,6 +3,7 @@ destroy inputs, contradictory or ignored options, too few rows, folders created 
 permissions, strict DBCs, error wording."""
 
 import json
+import math
 import os
 import stat
 import warnings
@@ -157,6 +158,36 @@ def test_a_fit_too_short_for_its_parameters_warns_and_says_how_many_rows(files, 
         ext.fit([df.iloc[:40], df.iloc[40:80]])  # the drives' rows count together: 76 after their initial ones
     with pytest.warns(ShortDataWarning, match=r"^2 training drives: 66 rows"):
         ext.fit([df.iloc[:35], df.iloc[35:70]])
+
+
+def test_a_signal_that_never_moves_warns_and_its_learner_runs(monkeypatch):
+    """A straight line without noise: steering, ay and the yaw rate are 0 on every row. The fit predicts ay and the
+    yaw rate exactly, so their residual variance is 0, and the online learner's first update divided by it
+    (``ZeroDivisionError`` from the compiled RLS: the process down). Now the fit warns, naming the signals, and
+    the learner runs on this drive and on a drive that turns, with the networks of the constant outputs held to
+    their training range, flagged implausible."""
+    from online_lmn import ConstantSignalWarning, OnlineIdentifier, kernels, simulate
+    drive = simulate(500, seed=5, noise=False)
+    drive[["steer", "ay", "yaw_rate"]] = 0.0
+    with pytest.warns(ConstantSignalWarning, match=r"^training data: steer = 0, ay = 0, yaw_rate = 0 on every row: "
+                                                   r"the networks cannot learn how the outputs depend on them; ay, "
+                                                   r"yaw_rate are held near that value") as record:
+        ident = VehicleIdentifier("paper", training="one-step").fit(drive)
+    assert len(record) == 1 and ident.noise_var_["ay"] == ident.noise_var_["yaw_rate"] == 0.0
+    turning = simulate(300, seed=6)
+    for compiled in ((True, False) if kernels.available() else (False,)):
+        monkeypatch.setenv("ONLINE_LMN_COMPILED", "1" if compiled else "0")
+        for rows in (drive, turning):
+            online = OnlineIdentifier(ident, min_excitation=0.0)
+            assert online.leaves_.compiled == compiled
+            out = [online.step(r) for r in rows.to_dict("records")]
+            assert all(math.isfinite(e[o].value) for e in out[5:] for o in ("vx", "ay", "yaw_rate"))
+            assert np.isfinite(online.leaves_.theta_).all() and online.counters_["updates"] > 0
+        lo, hi = ident.bounds_["ay"]  # 0 +- 0.075 m/s^2: a quarter of 1 % of the physical range
+        assert hi < 0.1 and all(lo <= e["ay"].value <= hi for e in out[5:]) and online.counters_["implausible"] > 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConstantSignalWarning)
+        VehicleIdentifier("paper", training="one-step").fit(turning)  # nothing constant: no warning
 
 
 # ---------------------------------------------------------------- 10. folders and permissions
