@@ -15,8 +15,12 @@ outages of :data:`FLEET_OUTAGE` seconds (``virtual-sensor-10s``: what a sensor d
 on a short drive as on a long one, where the whole drive's vx drifts further the longer it is), and run prequentially
 through the :class:`~online_lmn.online.OnlineIdentifier` (``online``; its lag history restarts at every drive,
 what it learned carries on). A vehicle whose online RMSE falls far below the offline one-step RMSE
-(ratio < :data:`DRIFT_RATIO` on any output, pooled over its test drives) has changed since its training drives:
-it is flagged as drifted.
+(ratio < :data:`DRIFT_RATIO` on any output, pooled over its test drives) is flagged as drifted: online learning
+gained that much on its test drives, so its model no longer fits how the car behaves and is driven now. With the
+default regressors that means the car or road has changed since the training drives (tested: a road that turns wet
+is flagged, vx's ratio about 0.2, an unchanged car is not, 0.99-1.00). A model that underfits gains as much from
+learning on an unchanged car: with ``regressors="paper"`` 11 of the 16 unchanged cars of ``bench/fleet.py`` are
+flagged (ay's and the yaw rate's ratios down to 0.45). Either way the flag says the same: refit on recent drives.
 
 A drive that cannot be read (missing file, corrupt log, wrong schema) is reported with its path and the reason and
 never stops the fleet; its vehicle is fitted on the rest. Each task gets paths and small arguments, reads its own

@@ -217,3 +217,27 @@ def test_gzipped_drive_csvs_and_python_can_csv_logs_are_told_apart(tmp_path):
     report = json.loads((tmp_path / "out" / "fleet.json").read_text())
     assert report["failures"] == [] and set(scores["drive"]) == {"car000_drive2_can.csv"}
     assert report["vehicles"]["car000"]["train"] == ["car000_drive0.csv", "car000_drive1.csv.gz"]
+
+
+def test_a_vehicle_whose_road_turned_wet_is_flagged_and_an_unchanged_one_is_not(tmp_path):
+    """The drift flag, on the default preset: two cars of one build, each trained on three ordinary drives; one
+    tests on an ordinary drive, the other on one whose road turns wet half-way (the simulator's ``drift``: friction
+    1.0 -> 0.45). The online learner follows the wet road's traction (vx's online / offline one-step RMSE 0.22, ay's
+    0.71, when this was written) and the car is flagged; the unchanged car's ratios stay at 0.996-1.00."""
+    from online_lmn import simulate, write_drive_csv
+    from online_lmn.simulator import vehicle_variant
+    params = vehicle_variant("v70", seed=3)
+    lines = ["vehicle,drive,role"]
+    for car, scenario in (("dry", "default"), ("wet", "drift")):
+        for d in range(3):
+            write_drive_csv(simulate(1200, seed=40 + d, params=params), tmp_path / f"{car}{d}.csv")
+            lines.append(f"{car},{car}{d}.csv,train")
+        write_drive_csv(simulate(1200, seed=47, params=params, scenario=scenario), tmp_path / f"{car}_test.csv")
+        lines.append(f"{car},{car}_test.csv,test")
+    (tmp_path / "manifest.csv").write_text("\n".join(lines) + "\n")
+    run(tmp_path / "manifest.csv", tmp_path / "out", options={"training": "one-step"}, sequential=True, figure=False)
+    summary = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    dry, wet = summary["vehicles"]["dry"], summary["vehicles"]["wet"]
+    assert summary["drifted"] == ["wet"] and "vx" in wet["drifted_outputs"]
+    assert wet["online_offline_rmse_ratio"]["vx"] < 0.5
+    assert not dry["drifted"] and min(dry["online_offline_rmse_ratio"].values()) > 0.9
