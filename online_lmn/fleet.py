@@ -47,7 +47,7 @@ import numpy as np
 import pandas as pd
 
 from .exceptions import ConfigurationError, DataValidationError
-from .persistence import dump_json_atomic
+from .persistence import dump_json_atomic, json_safe
 from .schema import OUTPUTS
 
 __all__ = ["run", "read_manifest", "DriveEntry", "vehicle_task", "simulated_fleet", "local_cluster", "WORKER_CONFIG",
@@ -457,19 +457,8 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
         except ImportError:
             print("fleet: matplotlib is not installed: no fleet.png (pip install 'online-lmn[fleet]')",
                   file=sys.stderr)
-    dump_json_atomic(_clean(report), out / "fleet.json")
+    dump_json_atomic(json_safe(report), out / "fleet.json")
     return scores
-
-
-def _clean(v):
-    """JSON-safe: NaN and inf become null."""
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    return v
 
 
 def _figure(scores: pd.DataFrame, vehicles: dict, path: Path) -> None:

@@ -54,8 +54,7 @@ import numpy as np
 import pandas as pd
 
 from .envelope import RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
-from .exceptions import (ConfigurationError, ConstantSignalWarning, DataValidationError, NotFittedError,
-                         ShortDataWarning)
+from .exceptions import ConfigurationError, DataValidationError, NotFittedError, ShortDataWarning
 from .freerun import free_run
 from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, globally_estimated, validation_rows
 from .metrics import MIN_SCORED_ROWS, score_outputs
@@ -68,7 +67,7 @@ from .outage import outage_rows, outage_windows
 from .params import Hyperparameters, Interval, Options
 from .persistence import MODEL_FORMAT, MODEL_READS, JSONFile, identifier_from_dict, identifier_to_dict
 from .regressors import DEFAULT_PRESET, DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
-from .schema import OUTPUTS, validate_drive
+from .schema import OUTPUTS, validate_drive, warn_if_constant
 from .stability import ARPart, stability_margins
 from .wls import information_matrix
 
@@ -135,24 +134,6 @@ def _warn_if_short(specs: dict, drives: list, lag: int, source: str) -> None:
                       f"{MIN_SAMPLES_PER_PARAMETER:g} per parameter of a local model: the networks of {needs} are "
                       "poorly determined and will not hold up as virtual sensors; fit on a longer drive or with "
                       "fewer regressors", ShortDataWarning, stacklevel=3)
-
-
-def _warn_if_constant(specs: dict, drives: list, source: str) -> None:
-    """A :class:`ConstantSignalWarning` naming each signal the networks read that has one value over every row of
-    ``drives`` (a straight line's steering, ay and yaw rate; a rig's zero slips)."""
-    used = signals_used(specs)
-    flat = {c: float(drives[0][c][0]) for c in used
-            if min(float(d[c].min()) for d in drives) == max(float(d[c].max()) for d in drives)}
-    if flat:
-        values = ", ".join(f"{c} = {v:g}" for c, v in flat.items())
-        them = "it" if len(flat) == 1 else "them"
-        held = [c for c in flat if c in specs]
-        warnings.warn(f"{source}: {values} on every row: the networks cannot learn how the outputs depend on {them}"
-                      + (f"; {', '.join(held)} {'is' if len(held) == 1 else 'are'} held near that value (the "
-                         "envelope, the training range widened: beyond it saturated and flagged implausible)"
-                         if held else "")
-                      + f"; fit on drives where {'it moves' if len(flat) == 1 else 'they move'}",
-                      ConstantSignalWarning, stacklevel=3)
 
 
 def _stacked_design(drives: list, spec: RegressorSpec, lag: int, n_val) -> tuple[np.ndarray, np.ndarray, int]:
@@ -473,7 +454,7 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         source = (frames[0].attrs.get("source") or "training data") if len(frames) == 1 \
             else f"{len(frames)} training drives"
         _warn_if_short(specs, drives, lag, source)
-        _warn_if_constant(specs, drives, source)
+        warn_if_constant(drives, signals_used(specs), specs, source, "networks")
         # with the mirror, the odd outputs' networks may see each drive and its image (mirrored about its own
         # sensors' zero, online_lmn.mirror.sensor_zero), and the training range holds both (the envelope of ay and
         # the yaw rate is symmetric about zero anyway); the bands come from the drives alone, the images'

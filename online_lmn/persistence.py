@@ -14,11 +14,13 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from .exceptions import LMNError, ModelFileError
 
-__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "load_json", "model_fingerprint", "MODEL_FORMAT",
-           "identifier_to_dict", "identifier_from_dict", "online_state_to_dict", "online_state_from_dict",
-           "dump_online_state", "load_online_state"]
+__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "json_safe", "load_json", "model_fingerprint",
+           "MODEL_FORMAT", "identifier_to_dict", "identifier_from_dict", "online_state_to_dict",
+           "online_state_from_dict", "dump_online_state", "load_online_state"]
 
 
 class JSONFile:
@@ -72,6 +74,19 @@ def _finite_only(obj):
     elif isinstance(obj, (list, tuple)):
         for v in obj:
             _finite_only(v)
+
+
+def json_safe(obj):
+    """``obj`` with every NaN and inf float (numpy's too) as None: a report's JSON then has ``null`` where a figure is
+    undefined (the NMSE of an output that never varied, a score of no rows), which every JSON parser reads; Python's
+    own ``NaN`` and ``Infinity`` tokens are not JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def _umask() -> int:

@@ -17,13 +17,15 @@ Optional: ``slip_rl``, ``slip_rr``. Other columns are kept and ignored.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pandas as pd
 
-from .exceptions import ConfigurationError, DataValidationError
+from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidationError
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
-           "read_drive_csv", "write_drive_csv"]
+           "read_drive_csv", "write_drive_csv", "warn_if_constant"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -47,6 +49,25 @@ SAMPLE_PERIOD = 0.1
 
 def _rows(n: int) -> str:
     return f"{n} row" if n == 1 else f"{n} rows"
+
+
+def warn_if_constant(drives: list, signals, held=(), source: str = "training data", model: str = "model") -> None:
+    """A :class:`~online_lmn.exceptions.ConstantSignalWarning` naming each of ``signals`` that has one value on every
+    row of ``drives`` (mappings signal -> ndarray; a straight line's steering, ay and yaw rate, a rig's zero slips):
+    nothing can be learned about how the outputs depend on it. Those among ``held`` (outputs an envelope keeps
+    inside the training range) are said to be held near that value. Issued for the caller of the caller."""
+    flat = {c: float(drives[0][c][0]) for c in signals
+            if min(float(np.min(d[c])) for d in drives) == max(float(np.max(d[c])) for d in drives)}
+    if not flat:
+        return
+    values = ", ".join(f"{c} = {v:g}" for c, v in flat.items())
+    one = len(flat) == 1
+    held = [c for c in flat if c in held]
+    warnings.warn(f"{source}: {values} on every row: the {model} cannot learn how the outputs depend on "
+                  f"{'it' if one else 'them'}"
+                  + (f"; {', '.join(held)} {'is' if len(held) == 1 else 'are'} held near that value (the envelope, "
+                     "the training range widened: beyond it saturated and flagged implausible)" if held else "")
+                  + f"; fit on drives where {'it moves' if one else 'they move'}", ConstantSignalWarning, stacklevel=3)
 
 
 def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPLE_PERIOD,

@@ -77,7 +77,7 @@ from .mirror import SENSOR_ZERO_SIGNALS, sensor_zero
 from .outage import outage_rows, outage_windows
 from .params import Hyperparameters, Interval, Options
 from .persistence import JSONFile
-from .schema import SAMPLE_PERIOD, validate_drive
+from .schema import SAMPLE_PERIOD, validate_drive, warn_if_constant
 
 __all__ = ["SingleTrack", "PARAMETERS", "OFFSETS", "expm_batch", "zoh_exponential", "continuous_matrices",
            "lateral_acceleration"]
@@ -278,6 +278,8 @@ class SingleTrack(FreeRunScores, Hyperparameters, JSONFile):
         if set(start) != set(PARAMETERS) or not all(float(v) > 0 for v in start.values()):
             raise ConfigurationError(f"initial must give positive values of {list(PARAMETERS)}, got {start}")
         df, vx, steer, ay, r = self._drive(df, "training data")
+        warn_if_constant([{"steer": steer, "vx": vx, "ay": ay, "yaw_rate": r}], ("steer", "vx", "ay", "yaw_rate"),
+                         source=df.attrs.get("source") or "training data", model="single-track model")
         sa, sr = float(np.std(ay)) or 1.0, float(np.std(r)) or 1.0
         n = len(PARAMETERS)
         zero = (sensor_zero({c: df[c].to_numpy(float) for c in SENSOR_ZERO_SIGNALS if c in df.columns})

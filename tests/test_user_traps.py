@@ -188,6 +188,38 @@ def test_a_signal_that_never_moves_warns_and_its_learner_runs(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConstantSignalWarning)
         VehicleIdentifier("paper", training="one-step").fit(turning)  # nothing constant: no warning
+    from online_lmn.baselines import SingleTrack
+    with pytest.warns(ConstantSignalWarning, match=r"^training data: steer = 0, ay = 0, yaw_rate = 0 on every row: "
+                                                   r"the single-track model cannot learn .*; fit on drives where they "
+                                                   r"move$"):
+        SingleTrack().fit(drive)
+
+
+def test_json_reports_say_null_where_a_figure_is_undefined(tmp_path, capsys):
+    """The NMSE of an output that never varied is undefined (inf here); ``evaluate --json`` wrote it as Python's
+    ``Infinity``, and a score of no rows as ``NaN``: tokens that are not JSON, which jq or a browser refuse. Every
+    report the commands print or write now has ``null`` there, and parses with a strict parser."""
+    from online_lmn import ConstantSignalWarning, simulate
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda token: pytest.fail(f"not JSON: {token}"))
+    drive = simulate(300, seed=5, noise=False)
+    drive[["steer", "ay", "yaw_rate"]] = 0.0
+    write_drive_csv(drive, tmp_path / "straight.csv")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConstantSignalWarning)
+        assert main(["fit", str(tmp_path / "straight.csv"), "-o", str(tmp_path / "m.json"), "--training",
+                     "one-step"]) == 0
+        strict(capsys.readouterr().out)
+        assert main(["fit", str(tmp_path / "straight.csv"), "-o", str(tmp_path / "st.json"), "--model",
+                     "single-track"]) == 0
+        strict(capsys.readouterr().out)
+    for mode in ("one-step", "virtual-sensor"):
+        assert main(["evaluate", str(tmp_path / "m.json"), str(tmp_path / "straight.csv"), "--mode", mode,
+                     "--json"]) == 0
+        report = strict(capsys.readouterr().out)
+        assert report["outputs"]["ay"]["nmse"] is None and report["outputs"]["ay"]["rmse"] == 0.0
+        assert math.isfinite(report["outputs"]["vx"]["nmse"])
 
 
 # ---------------------------------------------------------------- 10. folders and permissions
