@@ -220,6 +220,11 @@ def test_json_reports_say_null_where_a_figure_is_undefined(tmp_path, capsys):
         report = strict(capsys.readouterr().out)
         assert report["outputs"]["ay"]["nmse"] is None and report["outputs"]["ay"]["rmse"] == 0.0
         assert math.isfinite(report["outputs"]["vx"]["nmse"])
+    drive["yaw_rate"] = np.nan  # no yaw-rate sensor at all: the online score of that output has no rows
+    write_drive_csv(drive, tmp_path / "no_yaw.csv")
+    assert main(["evaluate", str(tmp_path / "m.json"), str(tmp_path / "no_yaw.csv"), "--online", "--json"]) == 0
+    yaw = strict(capsys.readouterr().out)["outputs"]["yaw_rate"]
+    assert yaw == {"rmse": None, "nmse": None, "n": 0, "max_abs": None}
 
 
 # ---------------------------------------------------------------- 10. folders and permissions
