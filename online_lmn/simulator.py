@@ -96,6 +96,14 @@ at the rear (wider rear tyres: it understeers at the limit, as a road car is set
 drive slip to 3 %, brakes 65/35, a limited-slip differential's smaller left/right slip difference)."""
 
 
+def _seed(seed) -> int:
+    """A drive's or a variant's seed: a whole number >= 0 (numpy's generators take no other), else a
+    ConfigurationError that says so."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigurationError(f"seed must be a whole number >= 0, got {seed!r}")
+    return int(seed)
+
+
 def vehicle_variant(base: VehicleParameters | str = "v70", seed: int = 0, spread: float = 0.1) -> VehicleParameters:
     """Another car of ``base``'s platform: mass, yaw inertia, weight distribution and tyre stiffness and shape each
     drawn uniformly within ``spread`` (share) of the base's, reproducibly from ``seed`` (a fleet of one model
@@ -111,7 +119,7 @@ def vehicle_variant(base: VehicleParameters | str = "v70", seed: int = 0, spread
         base = VEHICLES[base]
     if not 0.0 <= spread < 0.5:
         raise ConfigurationError(f"spread must be in [0, 0.5), got {spread}")
-    rng = np.random.default_rng([int(seed), 104729])
+    rng = np.random.default_rng([_seed(seed), 104729])
     f = (1.0 + spread * rng.uniform(-1.0, 1.0, 6)).tolist()
     wheelbase = base.wheelbase
     a = min(max(base.a * f[2], 0.3 * wheelbase), 0.7 * wheelbase)
@@ -278,7 +286,7 @@ def sensor_noise(n_samples: int, seed: int) -> dict[str, np.ndarray]:
     >>> bool(np.allclose(df["ay"] - sensor_noise(30, 4)["ay"], clean["ay"], rtol=0, atol=1e-12))
     True
     """
-    nrng = np.random.default_rng([int(seed), 7919])
+    nrng = np.random.default_rng([_seed(seed), 7919])
     return {col: nrng.normal(0.0, sd, int(n_samples)) for col, sd in NOISE_STD.items()}
 
 
@@ -316,9 +324,9 @@ def simulate(n_samples: int = 2500, seed: int = 0, scenario: str = "default",
     """
     if scenario not in SCENARIOS:
         raise ConfigurationError(f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIOS)}")
-    if int(n_samples) < 1:
-        raise ConfigurationError(f"n_samples must be at least 1, got {n_samples}")
-    n_samples = int(n_samples)
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ConfigurationError(f"n_samples must be a whole number of at least 1, got {n_samples!r}")
+    n_samples, seed = int(n_samples), _seed(seed)
     sc = SCENARIOS[scenario]
     if isinstance(params, str):
         if params not in VEHICLES:

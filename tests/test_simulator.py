@@ -63,6 +63,25 @@ def test_unknown_scenario():
         simulate(10, scenario="snow")
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    ({"seed": -3}, "seed must be a whole number >= 0, got -3"),  # was numpy's 'expected non-negative integer'
+    ({"seed": 1.5}, "seed must be a whole number >= 0, got 1.5"),  # was the drive of seed 1
+    ({"n_samples": 2.5}, "n_samples must be a whole number of at least 1, got 2.5"),  # was 2 rows
+    ({"n_samples": 0}, "n_samples must be a whole number of at least 1, got 0"),
+])
+def test_a_bad_seed_or_length_is_a_clear_error(kwargs, message, capsys, tmp_path):
+    from online_lmn.cli import main
+    from online_lmn.simulator import vehicle_variant
+    with pytest.raises(ConfigurationError, match=message):
+        simulate(**({"n_samples": 10} | kwargs))
+    if "seed" in kwargs:
+        with pytest.raises(ConfigurationError, match=message):
+            vehicle_variant("v70", seed=kwargs["seed"])
+    assert len(simulate(10, seed=np.int64(3))) == 10  # numpy's integers are whole numbers too
+    assert main(["simulate", "-n", "20", "--seed", "-3", "-o", str(tmp_path / "d.csv")]) == 2
+    assert "error: seed must be a whole number >= 0, got -3" in capsys.readouterr().err
+
+
 def test_default_dataset_is_the_documented_simulation(default_df):
     assert len(default_df) == 2500
     fresh = simulate(2500, seed=0, scenario="default")
