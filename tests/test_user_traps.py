@@ -530,6 +530,27 @@ def test_an_interrupted_demo_leaves_its_folder_as_it_was(tmp_path, monkeypatch, 
     assert main(["demo", "--out", str(out)]) == 130
     assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]  # no partial files, no temporary folder
     assert "nothing was written" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "new")]) == 130
+    assert not (tmp_path / "new").exists()  # a folder it made is gone again: as it was (an empty one was left)
+
+
+def test_the_demo_without_its_extras_says_what_to_install_before_any_work(tmp_path, monkeypatch, capsys):
+    """Installed without the ``report`` extra, the demo fitted for three seconds and then ended in an ImportError's
+    traceback (exit 1), leaving an empty output folder. It now checks first, names the option that skips each part,
+    and writes nothing."""
+    import importlib.util
+
+    import online_lmn.cli.demo as demo
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name in ("sklearn", "matplotlib")
+                        else real(name, *a))
+    monkeypatch.setattr(demo, "offline_section", lambda *a: pytest.fail("the demo started its work"))
+    assert main(["demo", "--out", str(tmp_path / "d")]) == 2
+    assert ("error: the demo: the MLP baseline needs scikit-learn (or run with --no-mlp); the figures need "
+            "matplotlib (or run with --no-figures): pip install 'online-lmn[report]'") in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "d"), "--no-mlp"]) == 2
+    assert "the MLP" not in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
 
 
 def test_timestamp_jitter_can_be_accepted(files, tmp_path, capsys):

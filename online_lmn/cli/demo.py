@@ -164,6 +164,20 @@ def bus_section(study, bar):
                    "of the API's online run", ok)]
 
 
+def _check_extras(args) -> None:
+    """What the demo's parts need beyond the in-vehicle runtime, checked before any work: the MLP baseline
+    scikit-learn, the figures matplotlib (the ``report`` extra), each with the option that skips it."""
+    from importlib.util import find_spec
+
+    from ..exceptions import ConfigurationError
+    parts = (("the MLP baseline needs", "scikit-learn", "sklearn", "--no-mlp", args.no_mlp),
+             ("the figures need", "matplotlib", "matplotlib", "--no-figures", args.no_figures))
+    missing = [f"{what} {package} (or run with {option})" for what, package, module, option, skipped in parts
+               if not skipped and find_spec(module) is None]
+    if missing:
+        raise ConfigurationError(f"the demo: {'; '.join(missing)}: pip install 'online-lmn[report]'")
+
+
 def run(args) -> int:
     import shutil
     import tempfile
@@ -175,6 +189,8 @@ def run(args) -> int:
     bar = Progress(label="demo")
     final = Path(args.out)
     check_outputs({}, {}, folders={"--out": final})
+    _check_extras(args)
+    created = not final.exists()
     final.mkdir(exist_ok=True)
     # everything is written into a temporary folder beside it and moved in at the end: an interrupted or failed
     # demo leaves the output folder as it was, never half-written
@@ -183,6 +199,11 @@ def run(args) -> int:
         _run(args, final, out, t_start, bar)
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
+        if created:  # as it was: not there (unless something else has been put in it meanwhile)
+            try:
+                final.rmdir()
+            except OSError:
+                pass
         print(f"demo did not finish: nothing was written to {final}/", file=sys.stderr)
         raise
     for f in sorted(out.iterdir()):
