@@ -159,6 +159,12 @@ def read_drive_csv(path, allow_implausible: bool = False, **kwargs) -> pd.DataFr
         df = pd.read_csv(path)
     except (OSError, ValueError, pd.errors.ParserError) as err:
         raise DataValidationError(f"{path}: cannot read CSV: {err}") from err
+    if len(df.columns) == 1:  # a spreadsheet's export with another separator reads as one column
+        sep = next((c for c in (";", "\t", "|") if c in str(df.columns[0])), None)
+        if sep is not None:
+            raise DataValidationError(f"{path}: its columns are separated by {sep!r}, not by commas: a drive CSV is "
+                                      "comma-separated, with '.' as the decimal point (from a spreadsheet, export "
+                                      "CSV with ',' as the separator)")
     df.attrs["source"] = str(path)
     if "tolerance" in kwargs:
         df.attrs["time_tolerance"] = float(kwargs["tolerance"])

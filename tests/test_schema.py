@@ -81,3 +81,13 @@ def test_drive_csv_round_trips_exactly_in_short_text(tmp_path):
     back = read_drive_csv(p)
     assert np.array_equal(back[list(df.columns)].to_numpy(), df.to_numpy())
     assert p.read_text().splitlines()[2].startswith("0.1,")
+
+
+@pytest.mark.parametrize("sep, decimal, shown", [(";", ",", "';'"), (";", ".", "';'"), ("\t", ".", "'\\\\t'")])
+def test_a_spreadsheet_export_with_another_separator_says_so(tmp_path, drive, sep, decimal, shown):
+    """A spreadsheet in a German or French locale exports ';'-separated CSV with decimal commas; it read as one
+    column, and the error listed every schema column as missing."""
+    path = tmp_path / "export.csv"
+    drive.to_csv(path, index=False, sep=sep, decimal=decimal)
+    with pytest.raises(DataValidationError, match=f"export.csv: its columns are separated by {shown}, not by commas"):
+        read_drive_csv(path)
