@@ -227,6 +227,18 @@ def test_json_reports_say_null_where_a_figure_is_undefined(tmp_path, capsys):
     assert yaw == {"rmse": None, "nmse": None, "n": 0, "max_abs": None}
 
 
+def test_a_dash_for_an_output_is_refused_not_made_a_file(files, tmp_path, capsys, monkeypatch):
+    """``--predictions -`` (the Unix habit for standard output) wrote a file named '-' beside the user's data."""
+    monkeypatch.chdir(tmp_path)
+    model, drive = str(files / "model.json"), str(files / "drive.csv")
+    for args, opt in ((["evaluate", model, drive, "--predictions", "-"], "--predictions"),
+                      (["fit", drive, "-o", "-"], "-o"), (["simulate", "-n", "5", "-o", "-"], "-o"),
+                      (["serve", "--model", model, "--record", "-"], "--record"), (["demo", "--out", "-"], "--out")):
+        assert main(args) == 2
+        assert f"error: {opt} -: standard output is not one of this command's outputs" in capsys.readouterr().err
+    assert not (tmp_path / "-").exists()
+
+
 # ---------------------------------------------------------------- 10. folders and permissions
 def test_outputs_need_an_existing_folder_and_follow_the_umask(files, tmp_path, capsys):
     missing = tmp_path / "no" / "such"

@@ -31,6 +31,10 @@ def check_outputs(inputs: dict, outputs: dict, folders: dict | None = None) -> N
     ins = {k: Path(v) for k, v in inputs.items() if v}
     outs = {k: Path(v) for k, v in outputs.items() if v}
     dirs = {k: Path(v) for k, v in (folders or {}).items() if v}
+    for opt, path in {**outs, **dirs}.items():
+        if str(path) == "-":  # the Unix habit; it would make a file named '-'
+            raise ConfigurationError(f"{opt} -: standard output is not one of this command's outputs (it prints its "
+                                     "summary there): give a file name")
     for opt, path in outs.items():
         for iopt, ipath in ins.items():
             if _same(path, ipath):
