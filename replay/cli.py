@@ -12,7 +12,7 @@ from pathlib import Path
 from online_lmn.cli.canopts import add_bus_arguments, open_bus, parse_frame_ids
 from online_lmn.exceptions import ConfigurationError, LMNError
 
-from .daemon import ReplayDaemon, is_drive_csv, load_source
+from .daemon import ReplayDaemon, is_drive_csv, load_source, missing_rear_slips
 
 ENCODING_OPTIONS = ("--dbc", "--map", "--frame-id", "--allow-implausible")  # what encodes a drive CSV
 
@@ -81,6 +81,7 @@ def main(argv=None) -> int:
             frame_ids.update(parse_frame_ids(args.frame_id))  # (a message that is not ours: the codec refuses it)
             codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None, frame_ids=frame_ids)
             frames = load_source(args.source, codec, allow_implausible=args.allow_implausible)
+            rear = missing_rear_slips(args.source) if is_drive_csv(args.source) else []
             bus = open_bus(args)
         except (LMNError, OSError, ValueError) as err:
             if args.debug:
@@ -98,6 +99,9 @@ def main(argv=None) -> int:
         print(f"replaying {len(frames)} frames of {args.source} on {args.interface} channel {args.channel} "
               f"(from {args.bus_source}; rate {args.rate:g}{', looped' if args.loop else ''})", file=sys.stderr,
               flush=True)
+        if rear:  # (after the first line, which says which bus it opened)
+            print(f"replay: {args.source} has no {' or '.join(rear)}: LMN_WHEEL_SLIP carries 0 there, which a "
+                  "model of a rear- or all-wheel-drive car reads as measured", file=sys.stderr, flush=True)
         summary = daemon.run()
     finally:
         for s, h in old.items():

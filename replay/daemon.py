@@ -19,18 +19,28 @@ import can
 
 from online_lmn.canbus.pacing import paced
 
-__all__ = ["ReplayDaemon", "load_source", "is_drive_csv"]
+__all__ = ["ReplayDaemon", "load_source", "is_drive_csv", "missing_rear_slips"]
+
+
+def _header(path) -> list[str]:
+    p = Path(path)
+    if not p.name.lower().endswith((".csv", ".csv.gz")):
+        return []
+    import gzip
+    opener = gzip.open if p.name.lower().endswith(".gz") else open
+    with opener(p, "rt", encoding="utf-8-sig", errors="replace") as fh:
+        return fh.readline().strip().split(",")
 
 
 def is_drive_csv(path) -> bool:
-    p = Path(path)
-    if not p.name.lower().endswith((".csv", ".csv.gz")):
-        return False
-    import gzip
-    opener = gzip.open if p.name.lower().endswith(".gz") else open
-    with opener(p, "rt", encoding="utf-8", errors="replace") as fh:
-        header = fh.readline().strip().split(",")
-    return {"t", "slip_fl", "slip_fr", "steer"} <= set(header)
+    return {"t", "slip_fl", "slip_fr", "steer"} <= set(_header(path))
+
+
+def missing_rear_slips(path) -> list[str]:
+    """The rear slips a drive CSV lacks (our DBC's slip frame carries all four: those go out as 0, which a model of
+    a rear- or all-wheel-drive car on the bus reads as measured)."""
+    header = set(_header(path))
+    return [c for c in ("slip_rl", "slip_rr") if c not in header]
 
 
 def load_source(path, codec=None, allow_implausible: bool = False) -> list:

@@ -36,7 +36,7 @@ def sniff_table(path) -> str | None:
         return None
     try:
         opener = gzip.open if name.endswith(".gz") else open
-        with opener(p, "rt", encoding="utf-8", errors="replace") as fh:
+        with opener(p, "rt", encoding="utf-8-sig", errors="replace") as fh:
             header = fh.readline().strip()
     except OSError as err:
         return f"{p}: cannot read: {err}"

@@ -2,7 +2,8 @@
 
 Each row is one 100 ms cycle: LMN_WHEEL_SLIP, LMN_STEERING and LMN_MOTION, sharing the alive counter (row number
 modulo 16), 1 ms apart. A NaN measured output is sent with its validity bit 0; a NaN input drops that frame (a lost
-frame: the receiver sees the signal go stale, and the next frame's counter jump).
+frame: the receiver sees the signal go stale, and the next frame's counter jump). A table without the rear slips
+(a front-wheel-drive car's) sends 0 for them: the slip frame carries all four, and has no validity bits.
 """
 
 from __future__ import annotations
