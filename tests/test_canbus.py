@@ -83,9 +83,35 @@ def test_shipped_maps_load(tmp_path):
     assert steer.value({"STEER_ANGLE": 16.88, "STEER_FRACTION": 0.0}) == pytest.approx(math.radians(1.0))
     assert rav4.sources["ay"].value({"ACCEL_Y": 2.0}) == -2.0  # Toyota's ACCEL_Y is positive to the right
     assert rav4.sources["yaw_rate"].value({"YAW_RATE": 10.0}) == pytest.approx(math.radians(10.0))
-    fl, fr = rav4.slip.values({"WHEEL_SPEED_FL": 101.0, "WHEEL_SPEED_FR": 99.0, "WHEEL_SPEED_RL": 100.0,
-                               "WHEEL_SPEED_RR": 100.0})
-    assert fl == pytest.approx(0.01) and fr == pytest.approx(-0.01)
+    slips = rav4.slip.values({"WHEEL_SPEED_FL": 101.0, "WHEEL_SPEED_FR": 99.0, "WHEEL_SPEED_RL": 100.0,
+                              "WHEEL_SPEED_RR": 100.0})
+    assert slips == pytest.approx({"slip_fl": 0.01, "slip_fr": -0.01})  # the rear axle is the reference
+
+
+def test_a_rear_wheel_drive_cars_slips_come_from_wheel_speeds_and_through_convert(tmp_path, codec):
+    """Issue 7, point 6: the maps derive the rear slips from wheel speeds too (``reference = "front"``: the undriven
+    axle of a rear-wheel-drive car), and ``convert`` keeps the rear slips a map gives: it wrote the front slips
+    alone, so no converted log could train a ``--drive rwd`` model."""
+    from online_lmn.canbus.convert import convert_messages
+    text = load_signal_map("toyota_rav4").path.read_text().replace("v_min = 1.0\n",
+                                                                   'v_min = 1.0\nreference = "front"\n')
+    (tmp_path / "rwd.toml").write_text(text)
+    rwd = load_signal_map(tmp_path / "rwd.toml")
+    assert rwd.slip.reference == "front" and {"slip_rl", "slip_rr"} <= rwd.provides
+    slips = rwd.slip.values({"WHEEL_SPEED_FL": 100.0, "WHEEL_SPEED_FR": 100.0, "WHEEL_SPEED_RL": 103.0,
+                             "WHEEL_SPEED_RR": 101.0})
+    assert slips == pytest.approx({"slip_fl": 0.0, "slip_fr": 0.0, "slip_rl": 0.03, "slip_rr": 0.01})
+    assert load_signal_map("toyota_rav4").provides.isdisjoint({"slip_rl", "slip_rr"})  # (front-wheel drive)
+    (tmp_path / "bad.toml").write_text(text.replace('reference = "front"', 'reference = "left"'))
+    with pytest.raises(ConfigurationError, match=r"\[slip\]: reference must be 'rear' .* or 'front' .*, got 'left'"):
+        load_signal_map(tmp_path / "bad.toml")
+    # our own DBC carries the rear slips: a rear-wheel-drive drive, sent and converted back, keeps them
+    drive = online_lmn.simulate(60, seed=3, params="rwd")
+    table, _ = convert_messages(list(drive_frames(drive, codec)), load_signal_map("identity"), codec.db, codec)
+    assert {"slip_rl", "slip_rr"} <= set(table.columns)
+    for c in ("slip_rl", "slip_rr"):  # to the DBC's resolution
+        assert np.abs(table[c].to_numpy() - drive[c].to_numpy()[:len(table)]).max() <= 0.000125 / 2 + 1e-12
+    online_lmn.VehicleIdentifier("paper", training="one-step", drive="rwd").fit(table)
 
 
 @pytest.mark.parametrize("text, match", [

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from ..exceptions import DataValidationError
-from ..schema import INPUTS, OUTPUTS, SAMPLE_PERIOD
+from ..schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
 __all__ = ["LogReadError", "ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc", "log_frames",
@@ -29,7 +29,7 @@ def sniff_table(path) -> str | None:
     import gzip
     from pathlib import Path
 
-    from ..schema import OPTIONAL, REQUIRED
+    from ..schema import REQUIRED
     p = Path(path)
     name = p.name.lower()
     if not name.endswith((".csv", ".csv.gz")):
@@ -157,7 +157,7 @@ def ticks_to_frame(ticks, signal_map) -> pd.DataFrame:
     """Rows of our signals, ``t`` rebased to start at 0 on the uniform 10 Hz grid. Leading and trailing ticks that
     miss a signal (before every signal has been seen, after one stops) are dropped; a gap inside is an error that
     names the rows."""
-    cols = [c for c in INPUTS + OUTPUTS if c in signal_map.provides]
+    cols = [c for c in INPUTS + OUTPUTS + OPTIONAL if c in signal_map.provides]  # the rear slips where the map has them
     missing_cols = [c for c in INPUTS + OUTPUTS if c not in signal_map.provides]
     if missing_cols:
         raise DataValidationError(f"the signal map provides no {missing_cols}: cannot make a drive table")

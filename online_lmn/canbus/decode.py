@@ -108,7 +108,7 @@ class FrameDecoder:
                 self.timeout[s.name] = signal_timeout(msg, s.signals[0], tick_period)
                 self.cycle_time[s.name] = cycle
             if slip is not None:
-                for name in ("slip_fl", "slip_fr"):
+                for name in slip.provides:
                     self.timeout[name] = signal_timeout(msg, slip.fl, tick_period)
                     self.cycle_time[name] = cycle
         own = frozenset(codec.frame_id[n] for n in ("LMN_ESTIMATE", "LMN_STATUS")) if codec else frozenset()
@@ -160,8 +160,7 @@ class FrameDecoder:
                 return Rejected("range", f"{h.name}: {src.name} = {v:g} outside [{src.lo:g}, {src.hi:g}]", lost)
             values[src.name] = v
         if h.slip is not None:
-            fl, fr = h.slip.values(decoded)
-            for name, v in (("slip_fl", fl), ("slip_fr", fr)):
+            for name, v in h.slip.values(decoded).items():
                 if not h.slip.lo <= v <= h.slip.hi:
                     return Rejected("range", f"{h.name}: {name} = {v:g} outside [{h.slip.lo:g}, {h.slip.hi:g}]",
                                     lost)

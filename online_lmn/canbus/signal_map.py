@@ -23,14 +23,17 @@ A map is a TOML file (read with ``tomllib``)::
     valid = "STEER_VALID"     # optional: a bit that is 1 when the value is valid
     range = [-1.0, 1.0]       # optional: plausible range in our units; a frame outside it is rejected
 
-    [slip]                    # optional: front slips from wheel speeds, as the paper's data set was made:
-    message = "WHEEL_SPEEDS"  # s = (v_wheel - v_ref) / max(v_ref, v_min), v_ref = mean of the rear wheels
+    [slip]                    # optional: the four slips from wheel speeds, as the paper's data set was made:
+    message = "WHEEL_SPEEDS"  # s = (v_wheel - v_ref) / max(v_ref, v_min), v_ref = mean of the reference axle
     fl = "WHEEL_SPEED_FL"
     fr = "WHEEL_SPEED_FR"
     rl = "WHEEL_SPEED_RL"
     rr = "WHEEL_SPEED_RR"
     unit = "km/h"
     v_min = 1.0               # m/s
+    reference = "rear"        # the undriven axle: "rear" (default) for a front-wheel-drive car, giving the front
+                              # slips; "front" for a rear-wheel-drive one, giving the rear slips (and the front ones,
+                              # against their own mean: a turn's left/right difference, near 0)
 
     [frame_ids]               # optional: where our own messages sit on this bus (DBC ids otherwise)
     LMN_ESTIMATE = 0x6B0
@@ -86,9 +89,17 @@ class SignalSource:
         return self.factor * total + self.offset
 
 
+SLIPS = ("slip_fl", "slip_fr", "slip_rl", "slip_rr")
+REFERENCES = ("rear", "front")
+
+
 @dataclass(frozen=True)
 class SlipSource:
-    """Front slips from the four wheel speeds of one message."""
+    """Slips from the four wheel speeds of one message, each against the mean speed of the reference axle (the
+    undriven one): ``s = (v_wheel - v_ref) / max(v_ref, v_min)``. With the rear axle as reference (a front-wheel-drive
+    car, the paper's data) the front slips; with the front axle (a rear-wheel-drive car) the rear slips and the front
+    ones too, which a drive table must have: the front wheels against their own mean, only a turn's left/right
+    difference, near 0."""
 
     message: str
     fl: str
@@ -99,12 +110,20 @@ class SlipSource:
     v_min: float = 1.0
     lo: float = -1.0  # plausible slip range
     hi: float = 1.0
+    reference: str = "rear"  # one of REFERENCES
 
-    def values(self, decoded: dict) -> tuple[float, float]:
+    @property
+    def provides(self) -> tuple[str, ...]:
+        return SLIPS[:2] if self.reference == "rear" else SLIPS
+
+    def values(self, decoded: dict) -> dict[str, float]:
+        """The slips of one decoded frame (:attr:`provides`)."""
         f = self.factor
-        v_ref = 0.5 * (decoded[self.rl] + decoded[self.rr]) * f
+        a, b = (self.rl, self.rr) if self.reference == "rear" else (self.fl, self.fr)
+        v_ref = 0.5 * (decoded[a] + decoded[b]) * f
         den = max(v_ref, self.v_min)
-        return (decoded[self.fl] * f - v_ref) / den, (decoded[self.fr] * f - v_ref) / den
+        wheels = (self.fl, self.fr, self.rl, self.rr)
+        return {name: (decoded[w] * f - v_ref) / den for name, w in zip(self.provides, wheels)}
 
 
 @dataclass
@@ -132,7 +151,7 @@ class SignalMap:
     def provides(self) -> set[str]:
         out = set(self.sources)
         if self.slip is not None:
-            out |= {"slip_fl", "slip_fr"}
+            out |= set(self.slip.provides)
         return out
 
     def check_against(self, db) -> None:
@@ -301,7 +320,7 @@ def load_signal_map(path) -> SignalMap:
         missing = [k for k in ("message", "fl", "fr", "rl", "rr") if k not in t]
         if missing:
             raise ConfigurationError(f"{where}: missing key(s) {missing}")
-        unknown = set(t) - {"message", "fl", "fr", "rl", "rr", "unit", "v_min", "range"}
+        unknown = set(t) - {"message", "fl", "fr", "rl", "rr", "unit", "v_min", "range", "reference"}
         if unknown:
             raise ConfigurationError(f"{where}: unknown key(s) {sorted(unknown)}")
         unit = t.get("unit", "m/s")
@@ -312,10 +331,15 @@ def load_signal_map(path) -> SignalMap:
         v_min = _number(where, t, "v_min", 1.0)
         if not v_min > 0:
             raise ConfigurationError(f"{where}: v_min must be positive (m/s), got {v_min}")
+        reference = t.get("reference", "rear")
+        if reference not in REFERENCES:
+            raise ConfigurationError(f"{where}: reference must be 'rear' (the undriven axle of a front-wheel-drive "
+                                     f"car) or 'front' (of a rear-wheel-drive one), got {reference!r}")
         slip = SlipSource(*(_text(where, t, k) for k in ("message", "fl", "fr", "rl", "rr")),
-                          UNIT_FACTORS["m/s"][unit], v_min, lo, hi)
-        if {"slip_fl", "slip_fr"} & set(sources):
-            raise ConfigurationError(f"{p}: slip_fl / slip_fr come either from [signals] or from [slip], not both")
+                          UNIT_FACTORS["m/s"][unit], v_min, lo, hi, reference)
+        both = sorted(set(slip.provides) & set(sources))
+        if both:
+            raise ConfigurationError(f"{p}: {', '.join(both)} come either from [signals] or from [slip], not both")
     ids = {str(k): frame_id(f"{p}: [frame_ids]", k, v) for k, v in raw.get("frame_ids", {}).items()}
     delta = bus.get("max_delta_counter", 2)
     if isinstance(delta, bool) or not isinstance(delta, int) or not 1 <= delta <= 15:
