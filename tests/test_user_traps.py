@@ -113,6 +113,34 @@ def test_bad_serve_options_are_errors(files, capsys, extra, message):
     assert re.search(message, capsys.readouterr().err)
 
 
+def test_serve_refuses_a_map_that_does_not_give_the_models_inputs(tmp_path, capsys):
+    """A rear-wheel-drive model served with a map without ``slip_rl`` started, and then held its estimates on every
+    tick (an input never arrives), publishing nothing valid. It is an error now, before a state is touched or a bus
+    opened; the service's own constructor checks the same for the Python API."""
+    from online_lmn import OnlineIdentifier, simulate
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.service import IdentifierService
+    drive = simulate(300, seed=3, params="rwd")
+    model = tmp_path / "rwd.json"
+    VehicleIdentifier("paper", training="one-step", drive="rwd").fit(drive).save(model)
+    text = load_signal_map("identity").path.read_text().replace('name = "identity"', 'name = "norl"')
+    (tmp_path / "norl.toml").write_text(text.replace('[signals.slip_rl]\nmessage = "LMN_WHEEL_SLIP"\nsignal = '
+                                                     '"SLIP_RL"\n', ""))
+    state = tmp_path / "state.json"
+    state.write_text("{}")  # unusable: a service that started would have renamed it aside
+    assert main(["serve", "--model", str(model), "--map", str(tmp_path / "norl.toml"), "-i", "virtual", "-c",
+                 "inputs", "--state", str(state), "--max-ticks", "1"]) == 2
+    assert ("error: the model reads slip_rl, which the signal map 'norl' does not give (it gives ay, slip_fl, "
+            "slip_fr, slip_rr, steer, vx, yaw_rate); a rear-wheel-drive car's rear slips come from its wheel speeds "
+            'with [slip] reference = "front"') in capsys.readouterr().err
+    assert state.read_text() == "{}" and sorted(p.name for p in tmp_path.iterdir()) == ["norl.toml", "rwd.json",
+                                                                                        "state.json"]
+    codec = LMNCodec()
+    with pytest.raises(ConfigurationError, match="the model reads slip_rl"):
+        IdentifierService(OnlineIdentifier(VehicleIdentifier.load(model)), load_signal_map(tmp_path / "norl.toml"),
+                          codec.db, codec)
+
+
 # ---------------------------------------------------------------- 9. too few rows: one rule, one message
 def test_too_few_rows_one_rule_one_message(files, tmp_path, capsys):
     df = pd.read_csv(files / "drive.csv")

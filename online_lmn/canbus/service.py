@@ -15,12 +15,13 @@ from pathlib import Path
 
 import can
 
+from ..exceptions import ConfigurationError
 from ..online import OnlineIdentifier
 from .adapter import REJECT_REASONS, Tick, TickAdapter, frame_report
 from .database import LMNCodec
 from .publish import EST_SIGNALS, estimate_signals, status_signals
 
-__all__ = ["IdentifierService", "EST_SIGNALS"]
+__all__ = ["IdentifierService", "EST_SIGNALS", "check_inputs"]
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +49,17 @@ class _Recorder:
             self.fh.close()
 
 
+def check_inputs(inputs, signal_map) -> None:
+    """A ``ConfigurationError`` naming the model's ``inputs`` that ``signal_map`` does not give: every tick would miss
+    them, and the service hold its estimates, never publishing one as valid."""
+    missing = [sig for sig in inputs if sig not in signal_map.provides]
+    if missing:
+        raise ConfigurationError(f"the model reads {', '.join(missing)}, which the signal map {signal_map.name!r} "
+                                 f"does not give (it gives {', '.join(sorted(signal_map.provides))})"
+                                 + ("; a rear-wheel-drive car's rear slips come from its wheel speeds with [slip] "
+                                    'reference = "front"' if {"slip_rl", "slip_rr"} & set(missing) else ""))
+
+
 class IdentifierService:
     """Decode, tick, estimate, learn, publish.
 
@@ -68,6 +80,7 @@ class IdentifierService:
 
     def __init__(self, online: OnlineIdentifier, signal_map, db, codec: LMNCodec | None = None, bus=None,
                  record=None, state_path=None, on_estimate=None):
+        check_inputs([sig for sig in online.signals if sig not in online.outputs], signal_map)
         self.online = online
         self.codec = codec or LMNCodec()
         self.bus = bus

@@ -45,10 +45,11 @@ def add_subparser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..canbus.service import IdentifierService
+    from ..canbus.service import IdentifierService, check_inputs
     from ..identifier import VehicleIdentifier
     from ..online import OnlineIdentifier
     from ..persistence import dump_json_atomic
+    from ..regressors import signals_used
 
     from ..exceptions import ConfigurationError
     from .paths import check_outputs
@@ -66,6 +67,7 @@ def run(args) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     smap, db, codec = load_map_and_dbc(args)
     model = VehicleIdentifier.load(args.model)  # always: a state is resumed only on the model it was learned on
+    check_inputs([s for s in signals_used(model.specs_) if s not in model.networks_], smap)  # before anything moves
     given = {k: v for k, v in {"forgetting": args.forgetting, "training": args.learning,
                                "reset_factor": args.reset_factor}.items() if v is not None}
     online, aside = _resumed(args.state, model, args.model)
