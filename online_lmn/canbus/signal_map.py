@@ -23,7 +23,7 @@ A map is a TOML file (read with ``tomllib``)::
     valid = "STEER_VALID"     # optional: a bit that is 1 when the value is valid
     range = [-1.0, 1.0]       # optional: plausible range in our units; a frame outside it is rejected
 
-    [slip]                    # optional: the four slips from wheel speeds, as the paper's data set was made:
+    [slip]                    # optional: slips from wheel speeds, as the paper's data set was made:
     message = "WHEEL_SPEEDS"  # s = (v_wheel - v_ref) / max(v_ref, v_min), v_ref = mean of the reference axle
     fl = "WHEEL_SPEED_FL"
     fr = "WHEEL_SPEED_FR"
