@@ -263,12 +263,11 @@ def _summary(res: dict) -> dict:
         ratio[o] = on / off if np.isfinite(on) and np.isfinite(off) and off > 0 else None
     drifted = [o for o, r in ratio.items() if r is not None and r < DRIFT_RATIO]
     vs = {o: _pooled_rmse(rows, "virtual-sensor", o) for o in OUTPUTS}
-    outage = {o: _pooled_rmse(rows, OUTAGE_MODE, o) for o in OUTPUTS}
-    finite = lambda d: {o: (v if np.isfinite(v) else None) for o, v in d.items()}  # noqa: E731
+    outage = {o: _pooled_rmse(rows, OUTAGE_MODE, o) for o in OUTPUTS}  # (NaN: null in fleet.json, json_safe)
     return {"status": "fitted" if res["model"] is not None else "failed", "train": res["train"],
             "test": res["test"], "leaves": res.get("leaves"),
             "online_offline_rmse_ratio": ratio, "drifted": bool(drifted), "drifted_outputs": drifted,
-            "virtual_sensor_rmse": finite(vs), f"virtual_sensor_rmse_outages_{FLEET_OUTAGE:g}s": finite(outage),
+            "virtual_sensor_rmse": vs, f"virtual_sensor_rmse_outages_{FLEET_OUTAGE:g}s": outage,
             "timings_s": res["timings_s"], "worker_pid": res["pid"], "peak_rss_mib": res["peak_rss_mib"]}
 
 

@@ -23,13 +23,8 @@ __all__ = ["ReplayDaemon", "load_source", "is_drive_csv", "missing_rear_slips"]
 
 
 def _header(path) -> list[str]:
-    p = Path(path)
-    if not p.name.lower().endswith((".csv", ".csv.gz")):
-        return []
-    import gzip
-    opener = gzip.open if p.name.lower().endswith(".gz") else open
-    with opener(p, "rt", encoding="utf-8-sig", errors="replace") as fh:
-        return fh.readline().strip().split(",")
+    from online_lmn.canbus.convert import csv_header
+    return csv_header(path) or []
 
 
 def is_drive_csv(path) -> bool:

@@ -13,8 +13,8 @@ from ..exceptions import DataValidationError
 from ..schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
-__all__ = ["LogReadError", "ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc", "log_frames",
-           "sniff_table"]
+__all__ = ["LogReadError", "csv_header", "ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc",
+           "log_frames", "sniff_table"]
 
 logger = logging.getLogger(__name__)
 
@@ -23,27 +23,37 @@ TEXT_LOGS = (".log", ".asc", ".csv", ".trc")
 leaves incomplete, which :func:`log_frames` skips."""
 
 
-def sniff_table(path) -> str | None:
-    """For a ``.csv`` (or ``.csv.gz``) file that is not a python-can CSV log, what it looks like instead (a
-    message naming the file, for an error); None for python-can's CSV logs and for files of other formats."""
+def csv_header(path) -> list[str] | None:
+    """The first line of a ``.csv`` or ``.csv.gz`` file split at its commas (a byte-order mark dropped); None for a
+    file of another suffix."""
     import gzip
     from pathlib import Path
-
-    from ..schema import REQUIRED
     p = Path(path)
     name = p.name.lower()
     if not name.endswith((".csv", ".csv.gz")):
         return None
+    opener = gzip.open if name.endswith(".gz") else open
+    with opener(p, "rt", encoding="utf-8-sig", errors="replace") as fh:
+        return fh.readline().strip().split(",")
+
+
+def sniff_table(path) -> str | None:
+    """For a ``.csv`` (or ``.csv.gz``) file that is not a python-can CSV log, what it looks like instead (a
+    message naming the file, for an error); None for python-can's CSV logs and for files of other formats."""
+    from pathlib import Path
+
+    from ..schema import REQUIRED
+    p = Path(path)
     try:
-        opener = gzip.open if name.endswith(".gz") else open
-        with opener(p, "rt", encoding="utf-8-sig", errors="replace") as fh:
-            header = fh.readline().strip()
+        fields = csv_header(p)
     except OSError as err:
         return f"{p}: cannot read: {err}"
-    cols = [c.strip() for c in header.split(",")]
+    if fields is None:
+        return None
+    cols = [c.strip() for c in fields]
     if cols[:2] == ["timestamp", "arbitration_id"]:
         return None  # python-can's CSV log format
-    if ";" in header and "," not in header:
+    if len(fields) == 1 and ";" in fields[0]:
         return (f"{p}: a ';'-separated table; drive CSVs (our schema) and python-can CSV logs are "
                 f"comma-separated")
     if set(cols) & set(REQUIRED + OPTIONAL):
