@@ -201,6 +201,61 @@ def test_missing_measurement_bit_means_virtual_sensor(default_df, ident, codec):
     assert est[25]["vx"].flags & Flags.VIRTUAL and not est[25]["vx"].flags & Flags.OUTPUT_MISSING
 
 
+def test_a_cycle_lost_whole_keeps_its_tick_and_a_longer_loss_is_a_gap(default_df, codec):
+    frames = list(drive_frames(default_df.iloc[:40], LMNCodec()))  # three frames per cycle
+    adapter, ticks = _adapter(codec)
+    adapter.feed(f for i, f in enumerate(frames) if i // 3 != 10)  # every frame of cycle 10
+    # the counters step by 2, within the tolerance: cycle 10 still gets its tick, nothing fresh in it (held within
+    # the timeout), so the rows stay one per 100 ms and staleness counts that cycle
+    assert len(ticks) == 40 and [t.counter for t in ticks] == [k % 16 for k in range(40)]
+    assert not ticks[10].complete and ticks[10].sample == ticks[9].sample and not any(t.gap for t in ticks)
+    assert ticks[9].t < ticks[10].t < ticks[11].t
+    assert adapter.stats["incomplete_cycles"] == 1 and adapter.stats["gaps"] == 0
+    adapter, ticks = _adapter(codec)
+    adapter.feed(f for i, f in enumerate(frames) if not 10 <= i // 3 < 15)  # cycles 10-14: beyond the tolerance
+    # cycle 15's frames are wrong sequences (rejected); the next tick, cycle 16's, follows an unknown gap
+    assert [t.counter for t in ticks[9:11]] == [9, 0] and ticks[10].gap and ticks[10].complete
+    assert sum(t.gap for t in ticks) == 1 and adapter.stats["gaps"] == 1 and len(ticks) == 40 - 6
+    # a pause of frame time with the counters in step (a whole number of counter periods, or a log's time cut)
+    late = [f if i < 60 else can.Message(timestamp=f.timestamp + 120.0, arbitration_id=f.arbitration_id,
+                                         data=f.data, is_extended_id=False) for i, f in enumerate(frames)]
+    adapter, ticks = _adapter(codec)
+    adapter.feed(late)
+    assert len(ticks) == 40 and [t.index for t in ticks if t.gap] == [20]
+
+
+def test_a_long_pause_of_frame_time_is_a_gap_on_the_grid(default_df, codec, tmp_path):
+    m = tmp_path / "grid.toml"
+    m.write_text(load_signal_map("identity").path.read_text().replace('timing = "cycle"', 'timing = "resample"'))
+    smap = load_signal_map(m)
+    assert smap.timing == "resample"
+    frames = list(drive_frames(default_df.iloc[:40], LMNCodec()))
+    ticks = []
+    adapter = TickAdapter(smap, codec.db, ticks.append, codec=codec)
+    adapter.feed([f if i < 60 else can.Message(timestamp=f.timestamp + 90.0, arbitration_id=f.arbitration_id,
+                                               data=f.data, is_extended_id=False) for i, f in enumerate(frames)])
+    gaps = [t for t in ticks if t.gap]
+    assert len(gaps) == 1 and adapter.stats["gaps"] == 1 and gaps[0].t - ticks[gaps[0].index - 1].t > 90.0
+    assert not any(t.stale for t in ticks)  # no stale tick for every 100 ms of the pause
+
+
+def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog):
+    df = default_df.iloc[1700:1760].reset_index(drop=True)
+    frames = list(drive_frames(df, LMNCodec()))
+    est = []
+    service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db,
+                                LMNCodec(), on_estimate=lambda t, e: est.append(e))
+    with caplog.at_level("WARNING", logger="online_lmn.canbus.service"):
+        service.process(f for i, f in enumerate(frames) if not 30 <= i // 3 < 35)
+    lag = service.online.max_lag
+    # cycles 30-35 are missing (the frames of 35 rejected as wrong sequences): 54 ticks, the one after it warming up
+    assert len(est) == 54 and service.stats()["ticks"]["gaps"] == 1
+    assert [e["ay"].mode for e in est[30:30 + lag + 1]] == ["warmup"] * lag + ["one-step"]
+    assert est[29]["ay"].mode == "one-step" and "a gap before it" in caplog.text
+    # without the gap the same ticks would have read lags from before it: the learner's counters say warm-up
+    assert service.online.counters_["warmup"] == 2 * lag
+
+
 def test_wall_clock_deadline_flushes_a_silent_bus(default_df, codec):
     adapter, ticks = _adapter(codec)
     frames = list(drive_frames(default_df.iloc[:3], LMNCodec()))

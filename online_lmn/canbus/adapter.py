@@ -6,7 +6,8 @@ Two timings, chosen by the signal map:
     Every input message carries an alive counter; a tick is one 100 ms cycle: it is complete when the slip,
     steering and motion frames with the same counter value have arrived, and it is emitted then. An incomplete cycle
     is emitted (with what it has) when a newer cycle completes, when a frame two or more cycles newer arrives, or,
-    on a silent bus, when its wall-clock deadline passes (:meth:`TickAdapter.flush`). Staleness counts cycles, not
+    on a silent bus, when its wall-clock deadline passes (:meth:`TickAdapter.flush`). A cycle lost whole (every input
+    frame of it; the counters step by 2) still gets its tick, with no fresh value. Staleness counts cycles, not
     seconds, so a replay at any speed gives the same ticks, hence the same estimates, as one in real time (this
     matters on ``udp_multicast``, which stamps frames on receipt).
 ``resample`` (a car's DBC, frames at their own rates)
@@ -19,6 +20,9 @@ Two timings, chosen by the signal map:
 A signal with no fresh value in a tick keeps its last value until its timeout (the DBC's ``GenSigTimeoutTime``,
 else 2.5 cycle times of its message, else 250 ms); after that it is *stale*: NaN in the tick's sample, which the
 online identifier treats as a missing input (estimates held, no update) or a missing measurement (virtual sensor).
+A tick after a gap that no tick stands for (the counters jumping beyond the tolerated step, frame time pausing for
+over a minute: :mod:`~online_lmn.canbus.ticks`) is marked (:attr:`Tick.gap`, counted in ``gaps``): the service
+starts the learner's lag history afresh there, ``convert`` cuts the drive there.
 
 Bad frames never raise: unknown ids are counted and dropped after one dictionary lookup; wrong length, undecodable
 payloads, out-of-range values, a wrong counter step or CRC are counted by reason and logged at most once per second
@@ -62,6 +66,10 @@ class Tick:
     stale: tuple
     complete: bool = True  #: cycle timing: all input frames of the cycle arrived
     counter: int | None = None  #: cycle timing: the alive counter of the cycle
+    #: the tick does not follow the one before it (alive counters jumped beyond the tolerated step, or frame time
+    #: paused for over a minute): an unknown stretch of time is missing, so no lag history may reach across it
+    #: (:mod:`online_lmn.canbus.ticks`)
+    gap: bool = False
 
 
 def frame_report(stats: dict) -> dict:
@@ -107,7 +115,7 @@ class TickAdapter(can.Listener):
         self.stats = {"frames": 0, "decoded": 0, "unknown": 0, "own": 0, "not_data": 0,
                       **{f"rejected_{r}": 0 for r in REJECT_REASONS},
                       "frames_lost": 0, "recv_errors": 0, "sink_errors": 0, "internal_errors": 0, "ticks": 0,
-                      "incomplete_cycles": 0, "stale_signals": 0}
+                      "incomplete_cycles": 0, "stale_signals": 0, "gaps": 0}
         self._last_log: dict[str, float] = {}
         self._since_log: dict[str, int] = {}
         self._stopped = False
@@ -125,7 +133,8 @@ class TickAdapter(can.Listener):
         signals = sorted(signal_map.provides)
         if self.cycle_timing:
             self.assembler = CycleAssembler(signals, self.decoder.messages, self.decoder.timeout,
-                                            self.decoder.cycle_time, wall_deadline, self._deliver)
+                                            self.decoder.cycle_time, wall_deadline, self._deliver,
+                                            signal_map.max_delta_counter)
         else:
             self.assembler = GridAssembler(signals, self.decoder.timeout, signal_map.reduce, TICK_PERIOD,
                                            self._deliver)
@@ -219,11 +228,12 @@ class TickAdapter(can.Listener):
             receive(msg)
         self.finish()
 
-    def _deliver(self, t: float, sample: dict, stale: tuple, complete: bool, counter) -> None:
-        tick = Tick(self._tick_index, t, sample, stale, complete, counter)
+    def _deliver(self, t: float, sample: dict, stale: tuple, complete: bool, counter, gap: bool = False) -> None:
+        tick = Tick(self._tick_index, t, sample, stale, complete, counter, gap)
         self._tick_index += 1
         self.stats["ticks"] += 1
         self.stats["stale_signals"] += len(stale)
+        self.stats["gaps"] += gap
         if not complete:
             self.stats["incomplete_cycles"] += 1
         try:

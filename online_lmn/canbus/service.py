@@ -93,9 +93,19 @@ class IdentifierService:
         self._leaf_updates = online.counters_["leaf_updates"]
         self._stopping = False  # a plain flag: stop() runs in signal handlers, where a lock may deadlock (below)
         self._last_estimates: dict = {}
+        self._gap_logged, self._gaps_unlogged = -math.inf, 0
 
     # ------------------------------------------------------------------ one tick
     def _on_tick(self, tick: Tick) -> None:
+        if tick.gap:  # time is missing before this tick that no tick stands for: no lag may reach across it
+            self.online.new_drive()
+            self._gaps_unlogged += 1
+            now = time.monotonic()
+            if now - self._gap_logged >= 1.0:  # at most a line a second (a lossy bus may gap every few ticks)
+                n, self._gaps_unlogged, self._gap_logged = self._gaps_unlogged, 0, now
+                logger.warning("tick %d: a gap before it (the alive counters jumped, or no frame for over a minute): "
+                               "the lag history starts afresh (warm-up estimates for %d ticks)%s", tick.index,
+                               self.online.max_lag, f"; {n - 1} more gap(s) since the last such line" if n > 1 else "")
         est = self.online.step(tick.sample)
         self._last_estimates = est
         self.counters["ticks_processed"] += 1

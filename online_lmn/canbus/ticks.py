@@ -3,9 +3,23 @@
 :class:`CycleAssembler` (``cycle``, our DBC): a tick is one alive-counter cycle; staleness counts cycles.
 :class:`GridAssembler` (``resample``, a car's DBC): ticks on a 100 ms grid of frame time; staleness counts seconds.
 
-Both call ``emit(t, sample, stale, complete, counter)`` for every tick, in order. A signal without a fresh value is
-held until its timeout, then stale (NaN in the sample, named in ``stale``). No I/O, no locks: the adapter holds
-the lock around every call.
+Both call ``emit(t, sample, stale, complete, counter, gap)`` for every tick, in order. A signal without a fresh value
+is held until its timeout, then stale (NaN in the sample, named in ``stale``). ``gap`` marks a tick that does not
+follow the one before it: an unknown stretch of time is missing in between, which no tick stands for, so no lag
+history may reach across it:
+
+- cycle timing: the alive counters of consecutive cycles jump beyond the tolerated step (``max_delta``, AUTOSAR E2E's
+  MaxDeltaCounter; every input message's frames lost for longer, or the bus silent, which the decoder also counts as a
+  wrong sequence). A step within the tolerance is cycles lost whole (every input frame of them): one tick is emitted
+  for each, with no fresh value (held until the timeout, then stale), so the ticks stay one per 100 ms cycle. A
+  silence of a whole number of counter periods (16 cycles, 1.6 s) shows the counters in step again, which counters
+  cannot tell, as E2E's cannot: frame time pausing for more than :data:`LONG_PAUSE` is a gap too (a shorter pause
+  is not looked for in frame time, which is a replay's pace: staleness counts cycles, so that a replay at any speed
+  gives the same ticks);
+- grid timing: frame time pausing for more than :data:`LONG_PAUSE` (a shorter pause gives stale ticks, one per
+  100 ms, as the timeouts run out).
+
+No I/O, no locks: the adapter holds the lock around every call.
 """
 
 from __future__ import annotations
@@ -13,9 +27,13 @@ from __future__ import annotations
 import math
 import time
 
-from .e2e import COUNTER_MODULO
+from .e2e import COUNTER_MODULO, MAX_DELTA_COUNTER
 
-__all__ = ["CycleAssembler", "GridAssembler"]
+__all__ = ["CycleAssembler", "GridAssembler", "LONG_PAUSE"]
+
+LONG_PAUSE = 60.0
+"""A pause of frame time longer than this (s) is a gap: grid timing starts a new grid there, its first tick marked,
+rather than emitting a stale tick for every 100 ms of it; cycle timing marks the first cycle after it."""
 
 
 class _Cycle:
@@ -28,12 +46,14 @@ class _Cycle:
 class CycleAssembler:
     """A tick per cycle: complete when every required message with the cycle's counter value has arrived, emitted
     then; an incomplete one when a newer cycle completes, when a frame two or more cycles newer arrives, or when
-    its wall-clock deadline passes (:meth:`flush`, for a silent bus)."""
+    its wall-clock deadline passes (:meth:`flush`, for a silent bus). Cycles lost whole within ``max_delta`` and
+    jumps beyond it: the module's docstring."""
 
-    def __init__(self, signals, required, timeout: dict, cycle_time: dict, wall_deadline: float, emit):
+    def __init__(self, signals, required, timeout: dict, cycle_time: dict, wall_deadline: float, emit,
+                 max_delta: int = MAX_DELTA_COUNTER):
         self.signals, self.required = list(signals), frozenset(required)
         self.timeout, self.cycle_time = timeout, cycle_time
-        self.wall_deadline, self.emit = wall_deadline, emit
+        self.wall_deadline, self.emit, self.max_delta = wall_deadline, emit, int(max_delta)
         self.reset()
 
     def reset(self) -> None:
@@ -41,6 +61,7 @@ class CycleAssembler:
         self._value = {s: math.nan for s in self.signals}
         self._value_tick = {s: -(10 ** 9) for s in self.signals}
         self._tick = 0
+        self._last = None  # the last emitted cycle's (counter, frame time)
 
     def add(self, message: str, values: dict, counter: int, t: float) -> None:
         cyc = self._pending.get(counter)
@@ -81,6 +102,21 @@ class CycleAssembler:
                 break
 
     def _emit(self, cyc: _Cycle, complete: bool) -> None:
+        gap = False
+        if self._last is not None:
+            counter, t = self._last
+            step = (cyc.counter - counter) % COUNTER_MODULO
+            if 2 <= step <= self.max_delta:  # cycles lost whole: a tick each, without fresh values
+                for i in range(1, step):
+                    self._emit_one(_Cycle((counter + i) % COUNTER_MODULO, t + (cyc.t - t) * i / step, None), False,
+                                   False)
+            elif step != 1:  # beyond the tolerance (or a whole counter period: the same counter again)
+                gap = True
+            gap = gap or cyc.t - t > LONG_PAUSE  # counters in step across a long pause of frame time
+        self._emit_one(cyc, complete, gap)
+
+    def _emit_one(self, cyc: _Cycle, complete: bool, gap: bool) -> None:
+        self._last = (cyc.counter, cyc.t)
         k = self._tick
         fresh = {}
         for values in cyc.frames.values():
@@ -97,7 +133,7 @@ class CycleAssembler:
                 sample[s] = math.nan
                 stale.append(s)
         self._tick += 1
-        self.emit(cyc.t, sample, tuple(stale), complete, cyc.counter)
+        self.emit(cyc.t, sample, tuple(stale), complete, cyc.counter, gap)
 
 
 class GridAssembler:
@@ -114,13 +150,14 @@ class GridAssembler:
         self._value_time = {s: -math.inf for s in self.signals}
         self._acc = {s: [0.0, 0, math.nan] for s in self.signals}
         self._t_next = None
+        self._gap = False  # the next tick follows a long pause
 
     def add(self, values: dict, t: float) -> None:
         if self._t_next is None:
             self._t_next = t + self.period
-        elif t > self._t_next + 60.0:  # a long pause in the log: start a new grid rather than 600 stale ticks
+        elif t > self._t_next + LONG_PAUSE:  # a long pause: a new grid, not a stale tick per 100 ms of it
             self._emit(self._t_next)
-            self._t_next = t + self.period
+            self._t_next, self._gap = t + self.period, True
         while t > self._t_next:
             self._emit(self._t_next)
             self._t_next += self.period
@@ -153,4 +190,5 @@ class GridAssembler:
             else:
                 sample[s] = math.nan
                 stale.append(s)
-        self.emit(t, sample, tuple(stale), True, None)
+        gap, self._gap = self._gap, False
+        self.emit(t, sample, tuple(stale), True, None, gap)

@@ -108,13 +108,15 @@ def run(args) -> int:
     if args.stats_json:
         dump_json_atomic(stats, args.stats_json)
     fr = stats["frames"]
-    if fr["lost"] or stats["ticks"]["incomplete_cycles"]:  # the receiver sees what the sender cannot: say it
+    gaps = stats["ticks"]["gaps"]
+    if fr["lost"] or stats["ticks"]["incomplete_cycles"] or gaps:  # the receiver sees what the sender cannot: say it
         print(f"serve: {fr['lost']} input frame(s) lost (alive-counter gaps), "
-              f"{stats['ticks']['incomplete_cycles']} incomplete cycle(s): the sender ran faster than the bus or this "
-              f"process carried, or frames were dropped", file=sys.stderr)
+              f"{stats['ticks']['incomplete_cycles']} incomplete cycle(s), {gaps} gap(s) that no tick stands for "
+              "(the lag history started afresh after each): the sender ran faster than the bus or this process "
+              "carried, or frames were dropped", file=sys.stderr)
     print(json.dumps({"ticks": stats["ticks_processed"], "estimates_published": stats["estimates_published"],
                       "frames": fr["frames"], "rejected": fr["rejected_total"], "lost": fr["lost"],
-                      "incomplete_cycles": stats["ticks"]["incomplete_cycles"]}), file=sys.stderr)
+                      "incomplete_cycles": stats["ticks"]["incomplete_cycles"], "gaps": gaps}), file=sys.stderr)
     return 0
 
 
