@@ -144,10 +144,24 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
         off = np.abs(dt - period) > tolerance * period
         if off.any():
             row = int(np.flatnonzero(off)[0]) + 1
+            step = float(dt[row - 1])
+            if abs(measured - period) <= tolerance * period and step > 1.5 * period:  # a 10 Hz drive with a gap
+                gaps = int(np.count_nonzero(dt > 1.5 * period))
+                raise DataValidationError(
+                    f"{source}: column 't', {at(row)}: a gap of {step:.6g} s in a {1 / period:g} Hz drive (time "
+                    f"{float(t[row - 1]):g} -> {float(t[row]):g}; {gaps} gap(s) in all): a drive is one "
+                    f"uninterrupted stretch, since a lag would reach across. Cut it at each gap into drives of their "
+                    f"own, which fit takes together (a CAN log: convert --split)")
+            scale = next(((u, f) for u, f in (("milliseconds", 1e3), ("microseconds", 1e6), ("nanoseconds", 1e9))
+                          if abs(measured / (period * f) - 1) <= 0.05), None)
+            if scale:
+                raise DataValidationError(
+                    f"{source}: column 't': its median step is {measured:.6g}, so t looks like {scale[0]}: the "
+                    f"schema's t is in seconds ({period} s apart at {1 / period:g} Hz); divide it by {scale[1]:g}")
             raise DataValidationError(
                 f"{source}: column 't', {at(row)}: the sample period must be uniform {period} s "
                 f"({1 / period:g} Hz); measured median period {measured:.6g} s, step at row {row} is "
-                f"{dt[row - 1]:.6g} s. Resample the drive to {1 / period:g} Hz first, or accept the jitter: "
+                f"{step:.6g} s. Resample the drive to {1 / period:g} Hz first, or accept the jitter: "
                 f"--time-tolerance (a share of the period; now {tolerance:g})")
     return out
 

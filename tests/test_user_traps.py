@@ -509,6 +509,66 @@ def test_lost_frames_are_counted_and_convert_reports_as_serve_does(files, tmp_pa
     assert set(out["ticks"]) == set(st["ticks"])
 
 
+def test_an_interrupted_log_is_not_glued_convert_says_where_and_split_cuts_it(files, tmp_path, capsys):
+    """A log whose frames stop for a while (a logger's dropout: the alive counters jump) or whose time pauses (a
+    log cut and joined) converted to one table glued the stretches together, a lag reaching across, without a
+    word. Now: an error saying where and why; --split writes each stretch, on the drive's time grid."""
+    import can
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    df = pd.read_csv(files / "drive.csv").iloc[:400]
+    frames = list(drive_frames(df, LMNCodec()))  # three per cycle
+    kept = [f if i < 3 * 300 else can.Message(timestamp=f.timestamp + 100.0, arbitration_id=f.arbitration_id,
+                                               data=f.data, is_extended_id=False)
+            for i, f in enumerate(frames) if not 150 <= i // 3 < 200 and i // 3 != 250]
+    log = write_can_log(tmp_path / "cut.log", kept)
+    out = tmp_path / "d.csv"
+    assert main(["convert", str(log), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "interrupted 2 times inside, at 14.9-20.1 s (frames lost: the alive counters jump" in err
+    assert "29.9-130 s (no frame for 100 s)" in err and "convert --split" in err and not out.exists()
+    assert main(["convert", str(log), "-o", str(out), "--split"]) == 0  # a stretch under 10 s is not written
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert report["output"] == [str(tmp_path / f"d.{n}.csv") for n in (1, 2)] and not (tmp_path / "d.3.csv").exists()
+    assert report["skipped"] == [{"start": 20.1, "rows": 99}] and "from 20.1 s (99 rows) is shorter" in captured.err
+    assert main(["convert", str(log), "-o", str(out), "--split", "--min-duration", "5"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    parts = [read_drive_csv(tmp_path / f"d.{n}.csv") for n in (1, 2, 3)]
+    assert [len(d) for d in parts] == [150, 99, 100] and report["rows"] == 349 and report["skipped"] == []
+    assert [d["t"].iloc[0] for d in parts] == [0.0, 20.1, 130.0]  # the first complete tick's time grid
+    # within a stretch the rows are the drive's own, cycle 250 (lost whole) a held row of its own
+    assert np.allclose(parts[1]["vx"].to_numpy()[:49], df["vx"].to_numpy()[201:250], atol=0.01)
+    assert parts[1]["vx"].iloc[49] == parts[1]["vx"].iloc[48]
+    assert [it["gap"] for it in report["interruptions"]] == [True, True] and report["ticks"]["gaps"] == 2
+    # the stretches train one model together
+    assert main(["fit", *(str(tmp_path / f"d.{n}.csv") for n in (1, 2, 3)), "-o", str(tmp_path / "m.json"),
+                 "--training", "one-step"]) == 0
+    capsys.readouterr()
+    assert main(["convert", str(log), "-o", str(out), "--split", "--min-duration", "12"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["skipped"] == [{"start": 20.1, "rows": 99}, {"start": 130.0, "rows": 100}]
+    assert "d.2.csv is not one of this conversion's stretches" in captured.err
+    assert main(["convert", str(log), "-o", str(out), "--min-duration", "5"]) == 2
+    assert "--min-duration is for --split" in capsys.readouterr().err
+
+
+def test_a_drive_csv_with_a_gap_or_in_milliseconds_is_named_so(files, tmp_path):
+    df = read_drive_csv(files / "drive.csv")
+    gap = df.copy()
+    gap.loc[200:, "t"] += 4.0
+    write_drive_csv(gap, tmp_path / "gap.csv")
+    with pytest.raises(DataValidationError, match=r"row 200 \(line 202 of the file\): a gap of 4.1 s in a 10 Hz drive "
+                                                  r"\(time 19.9 -> 24; 1 gap\(s\) in all\).*convert --split"):
+        read_drive_csv(tmp_path / "gap.csv")
+    ms = df.copy()
+    ms["t"] = (ms["t"] * 1000).round()
+    write_drive_csv(ms, tmp_path / "ms.csv")
+    with pytest.raises(DataValidationError, match="t looks like milliseconds: the schema's t is in seconds .*divide "
+                                                  "it by 1000"):
+        read_drive_csv(tmp_path / "ms.csv")
+
+
 # ---------------------------------------------------------------- rough edges
 def test_debug_after_the_subcommand_version_help_and_progress(tmp_path, capsys):
     import subprocess

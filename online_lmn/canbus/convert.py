@@ -12,9 +12,10 @@ import pandas as pd
 from ..exceptions import DataValidationError
 from ..schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
+from .ticks import LONG_PAUSE
 
-__all__ = ["LogReadError", "csv_header", "ticks_to_frame", "convert_messages", "convert_log", "load_map_and_dbc",
-           "log_frames", "sniff_table"]
+__all__ = ["LogReadError", "csv_header", "ticks_to_frame", "drive_stretches", "interrupted", "convert_messages",
+           "convert_log", "convert_log_stretches", "load_map_and_dbc", "log_frames", "sniff_table"]
 
 logger = logging.getLogger(__name__)
 
@@ -143,16 +144,28 @@ def _cut_off_at(path, n: int) -> bool:
 
 def convert_log(path, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
     """A CAN log file (any format ``can.LogReader`` reads) to a drive table and the adapter's statistics; every
-    failure of the file is a :class:`DataValidationError` that names it."""
+    failure of the file is a :class:`DataValidationError` that names it, an interrupted drive too
+    (:func:`drive_stretches`; :func:`convert_log_stretches` gives its stretches)."""
+    tables, interruptions, stats = convert_log_stretches(path, signal_map, db, codec)
+    if interruptions:
+        raise DataValidationError(f"{path}: {interrupted(interruptions)}")
+    return tables[0], stats
+
+
+def convert_log_stretches(path, signal_map, db, codec=None) -> tuple[list[pd.DataFrame], list[dict], dict]:
+    """A CAN log file to its uninterrupted stretches (:func:`drive_stretches`: the tables, what interrupts them) and
+    the adapter's statistics; a failure of the file is a :class:`DataValidationError` that names it."""
     what = sniff_table(path)
     if what is not None:
         raise DataValidationError(f"{what}; convert reads CAN logs")
+    ticks = []
+    adapter = TickAdapter(signal_map, db, ticks.append, codec=codec)
+    adapter.feed(log_frames(path))
     try:
-        return convert_messages(log_frames(path), signal_map, db, codec)
-    except LogReadError:
-        raise
-    except DataValidationError as err:  # the table's (a stale signal inside the drive, ...)
+        tables, interruptions = drive_stretches(ticks, signal_map)
+    except DataValidationError as err:  # the table's (no tick with every signal, ...)
         raise DataValidationError(f"{path}: {err}") from err
+    return tables, interruptions, dict(adapter.stats)
 
 
 def convert_messages(messages, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
@@ -164,23 +177,76 @@ def convert_messages(messages, signal_map, db, codec=None) -> tuple[pd.DataFrame
 
 
 def ticks_to_frame(ticks, signal_map) -> pd.DataFrame:
-    """Rows of our signals, ``t`` rebased to start at 0 on the uniform 10 Hz grid. Leading and trailing ticks that
-    miss a signal (before every signal has been seen, after one stops) are dropped; a gap inside is an error that
-    names the rows."""
+    """Rows of our signals, ``t`` rebased to start at 0 on the uniform 10 Hz grid (:func:`drive_stretches`); a drive
+    interrupted inside (stale signals, a gap) is an error that says where and why."""
+    tables, interruptions = drive_stretches(ticks, signal_map)
+    if interruptions:
+        raise DataValidationError(interrupted(interruptions))
+    return tables[0]
+
+
+def drive_stretches(ticks, signal_map) -> tuple[list[pd.DataFrame], list[dict]]:
+    """The uninterrupted stretches of ``ticks`` as drive tables, and what interrupts them.
+
+    Leading and trailing ticks that miss a signal (before every signal has been seen, after one stops) are dropped.
+    Inside, the drive is interrupted by ticks that miss a signal (stale) and by a gap that no tick stands for
+    (:attr:`online_lmn.canbus.adapter.Tick.gap`: the alive counters jumped, or frame time paused for over a
+    minute). A drive table is one uninterrupted 10 Hz stretch (a lag reaching across would read another moment of the
+    drive), so each stretch is a table of its own. ``t`` is on the 10 Hz grid from the first complete tick: the first
+    stretch starts at 0, a later one at its first tick's frame time from there (to the 0.1 s). Per interruption: its
+    ``start`` and ``end`` (s, the last complete tick before it and the first after it), the ticks it spans
+    (``ticks``, those missing a signal; 0 for a gap alone), the ``stale`` signals and whether a ``gap`` is in it."""
     cols = [c for c in INPUTS + OUTPUTS + OPTIONAL if c in signal_map.provides]  # the rear slips where the map has them
     missing_cols = [c for c in INPUTS + OUTPUTS if c not in signal_map.provides]
     if missing_cols:
         raise DataValidationError(f"the signal map provides no {missing_cols}: cannot make a drive table")
+    ticks = list(ticks)
     data = np.array([[t.sample.get(c, math.nan) for c in cols] for t in ticks], dtype=float).reshape(-1, len(cols))
     good = np.isfinite(data).all(axis=1)
     if not good.any():
         raise DataValidationError("no tick has every signal: is it the right DBC and map for this log?")
     first, last = int(np.argmax(good)), len(good) - int(np.argmax(good[::-1]))
-    inner = ~good[first:last]
-    if inner.any():
-        bad = (np.flatnonzero(inner) + first).tolist()
-        raise DataValidationError(f"ticks {bad[:10]}{' ...' if len(bad) > 10 else ''} miss a signal (stale) "
-                                  f"inside the drive ({len(bad)} of {last - first})")
-    df = pd.DataFrame(data[first:last], columns=cols)
-    df.insert(0, "t", np.round(np.arange(len(df)) * SAMPLE_PERIOD, 6))
+    t0 = ticks[first].t
+    tables, interruptions, start, i = [], [], first, first + 1
+    while True:
+        if i < last and good[i] and not ticks[i].gap:
+            i += 1
+            continue
+        tables.append(_table(data[start:i], cols, ticks[start].t - t0 if tables else 0.0))  # ticks start .. i - 1
+        if i == last:
+            break
+        j = i  # ticks i .. j - 1 miss a signal (none for a gap alone); j resumes (good: tick last - 1 is)
+        while not good[j]:
+            j += 1
+        interruptions.append({"start": round(ticks[i - 1].t - t0, 3), "end": round(ticks[j].t - t0, 3),
+                              "ticks": j - i, "first_tick": i,
+                              "stale": [c for k, c in enumerate(cols) if not np.isfinite(data[i:j, k]).all()],
+                              "gap": any(ticks[k].gap for k in range(i, j + 1))})
+        start, i = j, j + 1
+    return tables, interruptions
+
+
+def _table(rows: np.ndarray, cols: list, start: float) -> pd.DataFrame:
+    df = pd.DataFrame(rows, columns=cols)
+    df.insert(0, "t", np.round(round(start, 1) + np.arange(len(df)) * SAMPLE_PERIOD, 6))
     return df
+
+
+def interrupted(interruptions: list[dict], shown: int = 5) -> str:
+    """What interrupts a drive (:func:`drive_stretches`), for an error: where (s from its first complete tick) and
+    why, and what to do."""
+    parts = []
+    for it in interruptions[:shown]:
+        why = []
+        if it["stale"]:
+            why.append(f"{', '.join(it['stale'])} stale for {it['ticks']} tick(s) from tick {it['first_tick']}")
+        if it["gap"] and it["end"] - it["start"] > LONG_PAUSE:
+            why.append(f"no frame for {it['end'] - it['start']:.0f} s")
+        elif it["gap"]:
+            why.append("frames lost: the alive counters jump beyond the tolerated step")
+        parts.append(f"{it['start']:g}-{it['end']:g} s ({'; '.join(why)})")
+    more = f" and {len(interruptions) - shown} more" if len(interruptions) > shown else ""
+    n = len(interruptions)
+    return (f"the drive is interrupted {n} time{'s' if n > 1 else ''} inside, at {', '.join(parts)}{more}: a drive "
+            "table is one uninterrupted 10 Hz stretch (a lag would reach across); convert --split writes each "
+            "stretch as a drive of its own, which fit takes together")
