@@ -5,7 +5,8 @@ with ``unshare -n`` with loopback alone, so that nothing leaves the machine; abo
 
 For each rate, ``lmn-replay TEST.csv -i udp_multicast --rate R`` sends the default data's test part (750 cycles,
 2,250 frames) to ``online-lmn serve`` in its own process (``tests/netns_helper.py`` runs the pair); the serve's stats
-tell how many input frames arrived, how many were lost (alive-counter gaps) and how many ticks were complete.
+tell how many input frames arrived, how many were lost (alive-counter gaps), how many ticks were complete and after
+how many the lag history started afresh (``gaps``: losses beyond what the counters tolerate).
 Rate 0 is no pacing at all. The highest rate with nothing lost is the one to document.
 """
 
@@ -52,8 +53,8 @@ def main() -> int:
         subprocess.run(["unshare", "-n", "bash", "-c", NETNS, "_", sys.executable, str(HELPER), str(d / "spec.json"),
                         str(d / "result.json")], check=True, timeout=900, cwd=str(ROOT))
         results = json.loads((d / "result.json").read_text())
-        print(f"{'rate':>6} {'sent':>6} {'arrived':>8} {'lost':>6} {'ticks':>6} {'incomplete':>10}   (of "
-              f"{3 * len(test)} frames, {len(test)} cycles)")
+        print(f"{'rate':>6} {'sent':>6} {'arrived':>8} {'lost':>6} {'ticks':>6} {'incomplete':>10} {'gaps':>5}   "
+              f"(of {3 * len(test)} frames, {len(test)} cycles)")
         best = None
         for k, (rate, res) in enumerate(zip(rates, results)):
             st = json.loads((d / f"stats{k}.json").read_text())
@@ -61,7 +62,7 @@ def main() -> int:
             arrived = st["frames"]["decoded"] + sum(st["frames"]["rejected"].values())
             lost = 3 * len(test) - arrived
             print(f"{rate:>6g} {sent:>6} {arrived:>8} {lost:>6} {st['ticks_processed']:>6} "
-                  f"{st['ticks']['incomplete_cycles']:>10}")
+                  f"{st['ticks']['incomplete_cycles']:>10} {st['ticks'].get('gaps', 0):>5}")
             if lost == 0 and st["ticks"]["incomplete_cycles"] == 0 and rate > 0:
                 best = rate if best is None else max(best, rate)
         print(f"\nhighest rate with nothing lost: {best:g}x real time" if best else "\nframes lost at every rate")
