@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--rate", type=_rate, default=1.0,
                    help="speed factor (default 1: real time; 2 = twice real time; 0 = no pacing, which loses frames "
-                        "on udp_multicast: up to 200 loses none here, see bench/udp_rate.py)")
+                        "on udp_multicast: up to 100 loses none here, see bench/udp_rate.py)")
     p.add_argument("--loop", action="store_true", help="repeat the source until stopped")
     p.add_argument("--dbc", help="DBC to encode a drive CSV (default: online_lmn's vehicle_dynamics.dbc)")
     p.add_argument("--map", help="signal map whose [frame_ids] place our messages (drive CSV only)")
