@@ -99,6 +99,10 @@ def main(argv=None) -> int:
         print(f"replaying {len(frames)} frames of {args.source} on {args.interface} channel {args.channel} "
               f"(from {args.bus_source}; rate {args.rate:g}{', looped' if args.loop else ''})", file=sys.stderr,
               flush=True)
+        if 0 < args.rate < 1 / 16:  # (our DBC's cycle timing: online_lmn.canbus.ticks)
+            print(f"replay: at --rate {args.rate:g} two 100 ms cycles are more than a counter period (1.6 s) apart, "
+                  "which a receiver of our DBC's cycles reads as a gap after every cycle (it starts its lag history "
+                  "afresh): use --rate 0.0625 (1/16) or more", file=sys.stderr, flush=True)
         if rear:  # (after the first line, which says which bus it opened)
             print(f"replay: {args.source} has no {' or '.join(rear)}: LMN_WHEEL_SLIP carries 0 there, which a "
                   "model of a rear- or all-wheel-drive car reads as measured", file=sys.stderr, flush=True)

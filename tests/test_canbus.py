@@ -216,12 +216,16 @@ def test_a_cycle_lost_whole_keeps_its_tick_and_a_longer_loss_is_a_gap(default_df
     # cycle 15's frames are wrong sequences (rejected); the next tick, cycle 16's, follows an unknown gap
     assert [t.counter for t in ticks[9:11]] == [9, 0] and ticks[10].gap and ticks[10].complete
     assert sum(t.gap for t in ticks) == 1 and adapter.stats["gaps"] == 1 and len(ticks) == 40 - 6
-    # a pause of frame time with the counters in step (a whole number of counter periods, or a log's time cut)
-    late = [f if i < 60 else can.Message(timestamp=f.timestamp + 120.0, arbitration_id=f.arbitration_id,
+    # a pause of frame time with the counters in step (two counter periods, 3.2 s: they cannot tell it)
+    late = [f if i < 60 else can.Message(timestamp=f.timestamp + 3.2, arbitration_id=f.arbitration_id,
                                          data=f.data, is_extended_id=False) for i, f in enumerate(frames)]
     adapter, ticks = _adapter(codec)
     adapter.feed(late)
     assert len(ticks) == 40 and [t.index for t in ticks if t.gap] == [20]
+    adapter, ticks = _adapter(codec)  # a replay at 1/16 of real time: 1.6 s between cycles, no gap
+    adapter.feed(can.Message(timestamp=16 * f.timestamp, arbitration_id=f.arbitration_id, data=f.data,
+                             is_extended_id=False) for f in frames)
+    assert len(ticks) == 40 and not any(t.gap for t in ticks)
 
 
 def test_a_long_pause_of_frame_time_is_a_gap_on_the_grid(default_df, codec, tmp_path):

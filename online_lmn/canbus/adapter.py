@@ -8,8 +8,9 @@ Two timings, chosen by the signal map:
     is emitted (with what it has) when a newer cycle completes, when a frame two or more cycles newer arrives, or,
     on a silent bus, when its wall-clock deadline passes (:meth:`TickAdapter.flush`). A cycle lost whole (every input
     frame of it; the counters step by 2) still gets its tick, with no fresh value. Staleness counts cycles, not
-    seconds, so a replay at any speed gives the same ticks, hence the same estimates, as one in real time (this
-    matters on ``udp_multicast``, which stamps frames on receipt).
+    seconds, so a replay at any speed (from 1/16 of real time up: :mod:`~online_lmn.canbus.ticks`) gives the same
+    ticks, hence the same estimates, as one in real time (this matters on ``udp_multicast``, which stamps frames on
+    receipt).
 ``resample`` (a car's DBC, frames at their own rates)
     Ticks follow the frames' timestamps on a 100 ms grid from the first relevant frame: tick k holds the frames in
     (t_k - 0.1 s, t_k], each signal reduced to one value by the map's ``reduce``: ``mean`` (default: averages the
@@ -21,8 +22,8 @@ A signal with no fresh value in a tick keeps its last value until its timeout (t
 else 2.5 cycle times of its message, else 250 ms); after that it is *stale*: NaN in the tick's sample, which the
 online identifier treats as a missing input (estimates held, no update) or a missing measurement (virtual sensor).
 A tick after a gap that no tick stands for (the counters jumping beyond the tolerated step, frame time pausing for
-over a minute: :mod:`~online_lmn.canbus.ticks`) is marked (:attr:`Tick.gap`, counted in ``gaps``): the service
-starts the learner's lag history afresh there, ``convert`` cuts the drive there.
+longer than the counters can tell: :mod:`~online_lmn.canbus.ticks`) is marked (:attr:`Tick.gap`, counted in
+``gaps``): the service starts the learner's lag history afresh there, ``convert`` cuts the drive there.
 
 Bad frames never raise: unknown ids are counted and dropped after one dictionary lookup; wrong length, undecodable
 payloads, out-of-range values, a wrong counter step or CRC are counted by reason and logged at most once per second
@@ -67,8 +68,8 @@ class Tick:
     complete: bool = True  #: cycle timing: all input frames of the cycle arrived
     counter: int | None = None  #: cycle timing: the alive counter of the cycle
     #: the tick does not follow the one before it (alive counters jumped beyond the tolerated step, or frame time
-    #: paused for over a minute): an unknown stretch of time is missing, so no lag history may reach across it
-    #: (:mod:`online_lmn.canbus.ticks`)
+    #: paused for longer than a counter period, on the grid a minute): an unknown stretch of time is missing, so no
+    #: lag history may reach across it (:mod:`online_lmn.canbus.ticks`)
     gap: bool = False
 
 
@@ -134,7 +135,7 @@ class TickAdapter(can.Listener):
         if self.cycle_timing:
             self.assembler = CycleAssembler(signals, self.decoder.messages, self.decoder.timeout,
                                             self.decoder.cycle_time, wall_deadline, self._deliver,
-                                            signal_map.max_delta_counter)
+                                            signal_map.max_delta_counter, TICK_PERIOD)
         else:
             self.assembler = GridAssembler(signals, self.decoder.timeout, signal_map.reduce, TICK_PERIOD,
                                            self._deliver)

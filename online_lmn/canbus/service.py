@@ -103,7 +103,7 @@ class IdentifierService:
             now = time.monotonic()
             if now - self._gap_logged >= 1.0:  # at most a line a second (a lossy bus may gap every few ticks)
                 n, self._gaps_unlogged, self._gap_logged = self._gaps_unlogged, 0, now
-                logger.warning("tick %d: a gap before it (the alive counters jumped, or no frame for over a minute): "
+                logger.warning("tick %d: a gap before it (the alive counters jumped, or the frames paused): "
                                "the lag history starts afresh (warm-up estimates for %d ticks)%s", tick.index,
                                self.online.max_lag, f"; {n - 1} more gap(s) since the last such line" if n > 1 else "")
         est = self.online.step(tick.sample)

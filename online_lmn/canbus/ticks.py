@@ -12,10 +12,10 @@ history may reach across it:
   MaxDeltaCounter; every input message's frames lost for longer, or the bus silent, which the decoder also counts as a
   wrong sequence). A step within the tolerance is cycles lost whole (every input frame of them): one tick is emitted
   for each, with no fresh value (held until the timeout, then stale), so the ticks stay one per 100 ms cycle. A
-  silence of a whole number of counter periods (16 cycles, 1.6 s) shows the counters in step again, which counters
-  cannot tell, as E2E's cannot: frame time pausing for more than :data:`LONG_PAUSE` is a gap too (a shorter pause
-  is not looked for in frame time, which is a replay's pace: staleness counts cycles, so that a replay at any speed
-  gives the same ticks);
+  silence of a whole number of counter periods (16 cycles, 1.6 s) shows the counters in step again, which they
+  cannot tell (E2E leaves that to a timeout): so frame time pausing for longer than a counter period between two
+  cycles is a gap too. Staleness still counts cycles, not seconds, so a replay at any speed from 1/16 of real time
+  up gives the same ticks (a slower one pauses longer than a counter period between every two cycles);
 - grid timing: frame time pausing for more than :data:`LONG_PAUSE` (a shorter pause gives stale ticks, one per
   100 ms, as the timeouts run out).
 
@@ -32,8 +32,8 @@ from .e2e import COUNTER_MODULO, MAX_DELTA_COUNTER
 __all__ = ["CycleAssembler", "GridAssembler", "LONG_PAUSE"]
 
 LONG_PAUSE = 60.0
-"""A pause of frame time longer than this (s) is a gap: grid timing starts a new grid there, its first tick marked,
-rather than emitting a stale tick for every 100 ms of it; cycle timing marks the first cycle after it."""
+"""Grid timing: a pause of frame time longer than this (s) is a gap: a new grid starts there, its first tick marked,
+rather than a stale tick for every 100 ms of it."""
 
 
 class _Cycle:
@@ -50,10 +50,13 @@ class CycleAssembler:
     jumps beyond it: the module's docstring."""
 
     def __init__(self, signals, required, timeout: dict, cycle_time: dict, wall_deadline: float, emit,
-                 max_delta: int = MAX_DELTA_COUNTER):
+                 max_delta: int = MAX_DELTA_COUNTER, period: float = 0.1):
         self.signals, self.required = list(signals), frozenset(required)
         self.timeout, self.cycle_time = timeout, cycle_time
         self.wall_deadline, self.emit, self.max_delta = wall_deadline, emit, int(max_delta)
+        # frame time between two cycles beyond which the counters cannot tell: a counter period, and half a cycle
+        # (16 cycles lost whole put the next 1.7 s after the last; a replay at 1/16 of real time, 1.6 s)
+        self.pause = (COUNTER_MODULO + 0.5) * period
         self.reset()
 
     def reset(self) -> None:
@@ -112,7 +115,7 @@ class CycleAssembler:
                                    False)
             elif step != 1:  # beyond the tolerance (or a whole counter period: the same counter again)
                 gap = True
-            gap = gap or cyc.t - t > LONG_PAUSE  # counters in step across a long pause of frame time
+            gap = gap or cyc.t - t > self.pause  # counters in step again across a pause of a counter period
         self._emit_one(cyc, complete, gap)
 
     def _emit_one(self, cyc: _Cycle, complete: bool, gap: bool) -> None:

@@ -32,7 +32,7 @@ def add_subparser(subparsers) -> None:
                                           "trc, .gz) with a DBC and a signal map into a drive CSV, through the "
                                           "same adapter as 'serve'. A drive interrupted inside (signals stale, "
                                           "or a gap: frames lost beyond what the alive counters tolerate, a pause "
-                                          "of over a minute) is an error that says where; --split writes each "
+                                          "in the frames) is an error that says where; --split writes each "
                                           "uninterrupted stretch as a drive of its own.")
     p.add_argument("log", help="CAN log file")
     add_map_arguments(p)
