@@ -23,7 +23,11 @@ learning on an unchanged car: with ``regressors="paper"`` 11 of the 16 unchanged
 flagged (ay's and the yaw rate's ratios down to 0.45). Either way the flag says the same: refit on recent drives.
 
 A drive that cannot be read (missing file, corrupt log, wrong schema) is reported with its path and the reason and
-never stops the fleet; its vehicle is fitted on the rest. Each task gets paths and small arguments, reads its own
+never stops the fleet; its vehicle is fitted on the rest. A CAN log interrupted inside (signals stale for a while,
+frames lost beyond what the alive counters tolerate, a pause: :func:`online_lmn.canbus.convert.drive_stretches`) is
+its uninterrupted stretches of at least 10 s, each a drive of its own (no lag reaches across an interruption): all
+train a train drive's vehicle, a test drive's are scored as ``<drive>.1``, ``<drive>.2``, ... (``split_drives`` in
+``fleet.json`` and a line on stderr say what was cut). Each task gets paths and small arguments, reads its own
 files and returns the model as a JSON dict: nothing large travels through the scheduler, and a worker holds one
 vehicle at a time (one thread per worker process). Every vehicle's result depends only on its own drives, so the
 scores are the same to the last bit whatever the number of workers and the order of completion.
@@ -136,17 +140,27 @@ def read_manifest(path) -> list[DriveEntry]:
 
 
 # ---------------------------------------------------------------------------------------------- one vehicle (task)
-def _read_drive(entry: DriveEntry) -> pd.DataFrame:
+def _read_drive(entry: DriveEntry) -> tuple[list[pd.DataFrame], dict | None]:
+    """A drive's tables: a drive CSV's one; a CAN log's uninterrupted stretches of at least
+    :data:`~online_lmn.canbus.convert.MIN_STRETCH` (one, unless the log is interrupted inside:
+    :func:`~online_lmn.canbus.convert.drive_stretches`), and for an interrupted log what was cut (else None)."""
     from .schema import read_drive_csv
     if not Path(entry.path).exists():
         raise DataValidationError(f"{entry.path}: no such file")
-    from .canbus.convert import convert_log, load_map_and_dbc, sniff_table
+    from .canbus.convert import MIN_STRETCH, convert_log_stretches, interrupted, load_map_and_dbc, sniff_table
     if entry.path.lower().endswith((".csv", ".csv.gz")) and sniff_table(entry.path) is not None:
-        return read_drive_csv(entry.path)  # a drive CSV (python-can's CSV logs, header timestamp,..., go below)
+        return [read_drive_csv(entry.path)], None  # a drive CSV (python-can's CSV logs, header timestamp,..., below)
     smap, db, codec = load_map_and_dbc(entry.map or "identity", entry.dbc)
-    df, _ = convert_log(entry.path, smap, db, codec)
-    from .schema import validate_drive
-    return validate_drive(df, source=entry.path)
+    tables, interruptions, _ = convert_log_stretches(entry.path, smap, db, codec)
+    from .schema import SAMPLE_PERIOD, validate_drive
+    kept = [validate_drive(df, source=entry.path) for df in tables if len(df) * SAMPLE_PERIOD >= MIN_STRETCH - 1e-9]
+    if not interruptions:
+        return [validate_drive(tables[0], source=entry.path)], None
+    if not kept:
+        raise DataValidationError(f"{entry.path}: {interrupted(interruptions)}; and no stretch lasts "
+                                  f"{MIN_STRETCH:g} s")
+    return kept, {"vehicle": None, "drive": entry.drive, "path": entry.path, "stretches": len(kept),
+                  "skipped": len(tables) - len(kept), "interruptions": interruptions}
 
 
 def _peak_rss_mib() -> float:
@@ -192,17 +206,19 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
 
     entries = [DriveEntry(**e) for e in entries]
     t0 = time.perf_counter()
-    timings, failures, drives = {}, [], {}
+    timings, failures, drives, split = {}, [], {}, []
     for e in entries:
         try:
-            drives[e.drive] = _read_drive(e)
+            drives[e.drive], cut = _read_drive(e)
+            if cut is not None:
+                split.append({**cut, "vehicle": vehicle})
         except (DataValidationError, ConfigurationError, OSError, ValueError) as err:
             failures.append({"vehicle": vehicle, "drive": e.drive, "path": e.path, "stage": "read",
                              "reason": str(err)})
     timings["read_s"] = time.perf_counter() - t0
     train = [e for e in entries if e.role == "train" and e.drive in drives]
     test = [e for e in entries if e.role == "test" and e.drive in drives]
-    result = {"vehicle": vehicle, "model": None, "scores": [], "failures": failures,
+    result = {"vehicle": vehicle, "model": None, "scores": [], "failures": failures, "split": split,
               "train": [e.drive for e in train], "test": [e.drive for e in test], "timings_s": timings,
               "pid": os.getpid()}
     if not train:
@@ -215,7 +231,7 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
         return result
     t1 = time.perf_counter()
     try:
-        ident = VehicleIdentifier(**options).fit([drives[e.drive] for e in train])
+        ident = VehicleIdentifier(**options).fit([df for e in train for df in drives[e.drive]])
     except (DataValidationError, ConfigurationError, ValueError, np.linalg.LinAlgError) as err:
         failures.append({"vehicle": vehicle, "drive": None, "path": None, "stage": "fit", "reason": str(err)})
         return result
@@ -225,8 +241,9 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
     t2 = time.perf_counter()
     online = OnlineIdentifier(ident, **(online_options or {}))
     rows = []
-    for e in test:
-        df = drives[e.drive]
+    stretches = [(entry, k, df) for entry in test for k, df in enumerate(drives[entry.drive], 1)]
+    for e, k, df in stretches:
+        name = e.drive if len(drives[e.drive]) == 1 else f"{e.drive}.{k}"  # an interrupted log's stretch k
         try:
             scores = {mode: ident.score(df, mode) for mode in ("one-step", "virtual-sensor")}
             scores[OUTAGE_MODE] = ident.score(df, "virtual-sensor", outage=FLEET_OUTAGE)
@@ -235,13 +252,13 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
             scores["online"] = score_outputs({o: df[o].to_numpy(float) for o in ident.outputs},
                                              {o: run[o].to_numpy(float) for o in ident.outputs})
         except (DataValidationError, ConfigurationError, ValueError) as err:
-            failures.append({"vehicle": vehicle, "drive": e.drive, "path": e.path, "stage": "score",
+            failures.append({"vehicle": vehicle, "drive": name, "path": e.path, "stage": "score",
                              "reason": str(err)})
             continue
         for mode in SCORE_MODES:
             for o in ident.outputs:
                 s = scores[mode][o]
-                rows.append({"vehicle": vehicle, "drive": e.drive, "output": o, "mode": mode, "rmse": s["rmse"],
+                rows.append({"vehicle": vehicle, "drive": name, "output": o, "mode": mode, "rmse": s["rmse"],
                              "nmse": s["nmse"], "n": s["n"]})
     timings["score_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t0
@@ -419,13 +436,16 @@ def run(manifest, out, client=None, *, options: dict | None = None, online_optio
 
 def _write(out: Path, manifest, groups, results, options, cluster_info, wall, figure) -> pd.DataFrame:
     import sys
+
+    from .canbus.convert import MIN_STRETCH
     out.mkdir(parents=True, exist_ok=True)
     (out / "models").mkdir(exist_ok=True)
-    rows, failures, vehicles, taken = [], [], {}, set()
+    rows, failures, split, vehicles, taken = [], [], [], {}, set()
     for vehicle in groups:  # manifest order, whatever the order of completion
         res = results[vehicle]
         rows += res["scores"]
         failures += res["failures"]
+        split += res.get("split", [])
         summary = _summary(res)
         if res["model"] is not None:
             name = _model_name(vehicle, taken)
@@ -434,6 +454,11 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
         vehicles[vehicle] = summary
     for f in failures:
         print(f"fleet: {f['vehicle']}: {f['stage']} failed: {f['reason']}", file=sys.stderr)  # reasons name files
+    for c in split:
+        short = f"; {c['skipped']} shorter than {MIN_STRETCH:g} s left out" if c["skipped"] else ""
+        print(f"fleet: {c['vehicle']}: {c['path']} is interrupted {len(c['interruptions'])} time(s) inside: its "
+              f"{c['stretches']} stretch(es) are drives of their own (a test drive's scored as {c['drive']}.1, ...)"
+              f"{short}", file=sys.stderr)
     scores = pd.DataFrame(rows, columns=SCORE_COLUMNS)
     tmp = out / ".scores.csv.tmp"
     scores.to_csv(tmp, index=False)
@@ -445,7 +470,7 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
     report = {"format": FORMAT, "version": VERSION, "manifest": str(manifest), "options": options,
               "cluster": cluster_info, "drift_ratio_threshold": DRIFT_RATIO,
               "vehicles": vehicles, "drifted": [v for v, s in vehicles.items() if s["drifted"]],
-              "failures": failures, "n_vehicles": len(vehicles),
+              "failures": failures, "split_drives": split, "n_vehicles": len(vehicles),
               "n_fitted": sum(s["status"] == "fitted" for s in vehicles.values()),
               "timings_s": {"wall": wall, "tasks": sum(s["timings_s"].get("total_s", 0.0) for s in vehicles.values())},
               "peak_rss_mib_per_worker": peak, "figure": None}

@@ -136,6 +136,27 @@ def test_a_vehicle_without_a_readable_train_drive_fails_alone(tmp_path, fleet_da
     assert why["single"].startswith("the manifest gives it no train drive") and "role train" in why["single"]
 
 
+def test_an_interrupted_log_is_its_stretches_each_a_drive(tmp_path, fleet_data, capsys):
+    """A CAN log with a dropout inside was one drive glued across it; the fleet now takes its stretches (of 10 s
+    or more) as drives: all of a train drive's train, a test drive's are scored one by one."""
+    folder = fleet_data.parent
+    frames = list(drive_frames(pd.read_csv(folder / "car000_drive2.csv"), LMNCodec()))  # 500 cycles, 3 frames each
+    write_can_log(tmp_path / "cut.log", [f for i, f in enumerate(frames) if not 200 <= i // 3 < 230])
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"vehicle,drive,role\ncar000,{folder / 'car000_drive0.csv'},train\n"
+                        f"car000,{folder / 'car000_drive1.csv'},train\ncar000,{tmp_path / 'cut.log'},test\n")
+    scores = run(manifest, tmp_path / "out", options=FAST, sequential=True, figure=False)
+    report = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    cut = str(tmp_path / "cut.log")
+    assert report["failures"] == [] and report["vehicles"]["car000"]["status"] == "fitted"
+    assert set(scores["drive"]) == {f"{cut}.1", f"{cut}.2"}
+    n = scores[scores["mode"] == "one-step"].groupby("drive")["n"].max()
+    assert n[f"{cut}.1"] < 200 < n[f"{cut}.1"] + 10 and 250 < n[f"{cut}.2"] < 270  # 200 and 269 rows, less warm-up
+    (c,) = report["split_drives"]
+    assert c["vehicle"] == "car000" and c["stretches"] == 2 and c["skipped"] == 0 and c["interruptions"][0]["gap"]
+    assert "cut.log is interrupted 1 time(s) inside" in capsys.readouterr().err
+
+
 def test_bad_online_options_are_refused_before_any_vehicle_is_fitted(tmp_path, fleet_data, capsys):
     for online, match in (({"reset_factor": 0.5}, r"reset_factor must be in \[1, inf\), got 0.5"),
                           ({"forgeting": 0.99}, "invalid parameter 'forgeting' for OnlineIdentifier")):

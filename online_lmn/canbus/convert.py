@@ -15,9 +15,13 @@ from .adapter import TickAdapter
 from .ticks import LONG_PAUSE
 
 __all__ = ["LogReadError", "csv_header", "ticks_to_frame", "drive_stretches", "interrupted", "convert_messages",
-           "convert_log", "convert_log_stretches", "load_map_and_dbc", "log_frames", "sniff_table"]
+           "convert_log", "convert_log_stretches", "load_map_and_dbc", "log_frames", "sniff_table", "MIN_STRETCH"]
 
 logger = logging.getLogger(__name__)
+
+MIN_STRETCH = 10.0
+"""Seconds: the shortest stretch of an interrupted drive kept as a drive of its own (``convert --split``'s default
+``--min-duration``, and the fleet's)."""
 
 TEXT_LOGS = (".log", ".asc", ".csv", ".trc")
 """python-can's line-based log formats (uncompressed): the ones whose last line a recording cut off mid-write

@@ -8,11 +8,8 @@ import math
 import sys
 from pathlib import Path
 
+from ..canbus.convert import MIN_STRETCH
 from .canopts import add_map_arguments, load_map_and_dbc
-
-
-MIN_DURATION = 10.0
-"""``--split``: the shortest stretch written (s), by default."""
 
 
 def _seconds(text: str) -> float:
@@ -44,7 +41,7 @@ def add_subparser(subparsers) -> None:
                         "them together; no lag reaches across an interruption)")
     p.add_argument("--min-duration", type=_seconds, default=None, metavar="SECONDS",
                    help="with --split: a stretch shorter than this is not written (reported as skipped; "
-                        "default 10 s)")
+                        f"default {MIN_STRETCH:g} s)")
     p.set_defaults(func=run)
 
 
@@ -64,7 +61,7 @@ def run(args) -> int:
     if args.min_duration is not None and not args.split:
         from ..exceptions import ConfigurationError
         raise ConfigurationError("--min-duration is for --split")
-    shortest = MIN_DURATION if args.min_duration is None else args.min_duration
+    shortest = MIN_STRETCH if args.min_duration is None else args.min_duration
     smap, db, codec = load_map_and_dbc(args)
     if not args.split:
         df, stats = convert_log(args.log, smap, db, codec)
