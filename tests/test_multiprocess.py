@@ -109,14 +109,17 @@ def test_serve_saves_state_on_sigterm_and_resumes(tmp_path, model_and_data):
     resumed = online_lmn.OnlineIdentifier.load(state, online_lmn.VehicleIdentifier.load(d / "model.json"))
     assert resumed.counters_["ticks"] == 500  # the second run continued the first one's state
     assert resumed.training == "simulation"  # learning for free run (--learning), kept in the state
-    # and the resumed run equals one uninterrupted run over both parts (the drive's alive counters restart at
-    # the second file, which the adapter accepts as a new first frame after the restart)
+    # and the resumed run equals one learner run over both parts with a new drive between them: what was learned
+    # carries over, the lag history (the last session's) does not (the drive's alive counters restart at the
+    # second file, which the adapter accepts as a new first frame after the restart)
     est_b = pd.read_csv(tmp_path / "est_b.csv")
     ref = online_lmn.OnlineIdentifier(ident, training="simulation")
-    q = quantised_drive(pd.concat([first, second], ignore_index=True), LMNCodec())
-    ref_run = ref.run(q)
+    ref.run(quantised_drive(first, LMNCodec()))
+    ref.new_drive()
+    ref_run = ref.run(quantised_drive(second, LMNCodec()))
     for o in ("vx", "ay", "yaw_rate"):
-        np.testing.assert_array_equal(est_b[o].to_numpy(), ref_run[o].to_numpy()[300:])
+        np.testing.assert_array_equal(est_b[o].to_numpy(), ref_run[o].to_numpy())
+    assert est_b["ay_mode"].iloc[:ident.max_lag_].eq("warmup").all()
 
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"

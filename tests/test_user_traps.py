@@ -450,6 +450,24 @@ def test_serve_names_its_bus_and_warns_on_silence(files, tmp_path):
     assert proc.returncode == 0, err
 
 
+def test_serve_resumes_what_was_learned_but_not_the_last_sessions_lags(files, tmp_path):
+    """A state saved by the last run of serve (the car's last trip) kept its lag history, and the next run read
+    those lags as this tick's measured past, and learned from them: a resumed state starts a new drive."""
+    import numpy as np
+
+    from online_lmn import OnlineIdentifier
+    from online_lmn.cli.serve import _resumed
+    model = VehicleIdentifier.load(files / "model.json")
+    learner = OnlineIdentifier(model)
+    learner.run(pd.read_csv(files / "drive.csv").iloc[:100])
+    learner.save(tmp_path / "state.json")
+    resumed, aside = _resumed(tmp_path / "state.json", model, files / "model.json")
+    assert aside is None and resumed.lags_.filled == 0 and resumed.counters_ == learner.counters_
+    assert np.array_equal(resumed.leaves_.theta_, learner.leaves_.theta_)
+    sample = pd.read_csv(files / "drive.csv").iloc[100].to_dict()
+    assert resumed.step(sample)["ay"].mode == "warmup"
+
+
 def test_serve_starts_afresh_beside_a_state_it_cannot_resume_and_keeps_it(files, tmp_path):
     """A corrupt state, or one learned on another model, must not keep the service in the car from starting, nor be
     overwritten: it is renamed aside, named on the first line, and the service saves a state of its own."""

@@ -121,8 +121,10 @@ def run(args) -> int:
 
 
 def _resumed(state, model, model_path):
-    """(the online state of file ``state`` resumed on ``model``, None) or, where there is none to resume,
-    (None, None). One that cannot be resumed (corrupt, learned on another model, of a version this package does not
+    """(the online state of file ``state`` resumed on ``model`` at the start of a new drive, None) or, where there is
+    none to resume, (None, None). The learned state is kept, the lag history is not: a new process is a new session
+    on the bus (the car started again, maybe hours later), and a lag of the last one read as measured would be
+    learned from. One that cannot be resumed (corrupt, learned on another model, of a version this package does not
     read) must neither stop the service in the car nor be overwritten by its first save: it is renamed aside
     (``STATE.unusable-<UTC time>.json``, the second item), a warning says why, and the service starts from the model.
     Where it cannot even be renamed, its error stands (the service would overwrite it)."""
@@ -131,7 +133,7 @@ def _resumed(state, model, model_path):
     if not (state and Path(state).exists()):
         return None, None
     try:
-        return OnlineIdentifier.load(state, model), None
+        online = OnlineIdentifier.load(state, model)
     except ModelFileError as err:
         path = Path(state)
         stamp, k = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()), 1
@@ -147,3 +149,5 @@ def _resumed(state, model, model_path):
         logging.getLogger(__name__).warning("cannot resume --state: %s (--model %s); kept as %s, serving from the "
                                             "model's fresh state", err, model_path, aside)
         return None, str(aside)
+    online.new_drive()
+    return online, None
