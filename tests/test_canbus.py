@@ -228,19 +228,27 @@ def test_a_cycle_lost_whole_keeps_its_tick_and_a_longer_loss_is_a_gap(default_df
     assert len(ticks) == 40 and not any(t.gap for t in ticks)
 
 
-def test_a_long_pause_of_frame_time_is_a_gap_on_the_grid(default_df, codec, tmp_path):
+def test_a_pause_of_the_frames_is_a_gap_on_the_grid_not_a_burst_of_stale_ticks(default_df, codec, tmp_path):
     m = tmp_path / "grid.toml"
     m.write_text(load_signal_map("identity").path.read_text().replace('timing = "cycle"', 'timing = "resample"'))
     smap = load_signal_map(m)
     assert smap.timing == "resample"
     frames = list(drive_frames(default_df.iloc[:40], LMNCodec()))
-    ticks = []
-    adapter = TickAdapter(smap, codec.db, ticks.append, codec=codec)
-    adapter.feed([f if i < 60 else can.Message(timestamp=f.timestamp + 90.0, arbitration_id=f.arbitration_id,
-                                               data=f.data, is_extended_id=False) for i, f in enumerate(frames)])
+
+    def paused(seconds):
+        ticks = []
+        adapter = TickAdapter(smap, codec.db, ticks.append, codec=codec)
+        adapter.feed([f if i < 60 else can.Message(timestamp=f.timestamp + seconds, arbitration_id=f.arbitration_id,
+                                                   data=f.data, is_extended_id=False) for i, f in enumerate(frames)])
+        return ticks, adapter.stats
+    # 5 s without a frame: every signal would be stale after its 250 ms timeout; rather than 50 stale ticks, all
+    # emitted (and published) at once when the frames return, the grid starts anew after a gap
+    ticks, stats = paused(5.0)
     gaps = [t for t in ticks if t.gap]
-    assert len(gaps) == 1 and adapter.stats["gaps"] == 1 and gaps[0].t - ticks[gaps[0].index - 1].t > 90.0
-    assert not any(t.stale for t in ticks)  # no stale tick for every 100 ms of the pause
+    assert len(gaps) == 1 and stats["gaps"] == 1 and gaps[0].t - ticks[gaps[0].index - 1].t > 5.0
+    assert len(ticks) == 40 and not any(t.stale for t in ticks)
+    ticks, stats = paused(0.1)  # within the timeouts: a tick more, held, and no gap
+    assert len(ticks) == 41 and stats["gaps"] == 0 and not any(t.stale for t in ticks)
 
 
 def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog):

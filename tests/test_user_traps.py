@@ -543,8 +543,9 @@ def test_an_interrupted_log_is_not_glued_convert_says_where_and_split_cuts_it(fi
     out = tmp_path / "d.csv"
     assert main(["convert", str(log), "-o", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "interrupted 2 times inside, at 14.9-20.1 s (frames lost: the alive counters jump" in err
-    assert "29.9-130 s (no frame for 100 s)" in err and "convert --split" in err and not out.exists()
+    assert "interrupted 2 times inside, at 14.9-20.1 s (no tick for 5.2 s: frames lost or paused)" in err
+    assert "29.9-130.0 s (no tick for 100 s: frames lost or paused)" in err and "convert --split" in err
+    assert not out.exists()
     assert main(["convert", str(log), "-o", str(out), "--split"]) == 0  # a stretch under 10 s is not written
     captured = capsys.readouterr()
     report = json.loads(captured.out)

@@ -12,7 +12,6 @@ import pandas as pd
 from ..exceptions import DataValidationError
 from ..schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
-from .ticks import LONG_PAUSE
 
 __all__ = ["LogReadError", "csv_header", "ticks_to_frame", "drive_stretches", "interrupted", "convert_messages",
            "convert_log", "convert_log_stretches", "load_map_and_dbc", "log_frames", "sniff_table", "MIN_STRETCH"]
@@ -244,11 +243,9 @@ def interrupted(interruptions: list[dict], shown: int = 5) -> str:
         why = []
         if it["stale"]:
             why.append(f"{', '.join(it['stale'])} stale for {it['ticks']} tick(s) from tick {it['first_tick']}")
-        if it["gap"] and it["end"] - it["start"] > LONG_PAUSE:
-            why.append(f"no frame for {it['end'] - it['start']:.0f} s")
-        elif it["gap"]:
-            why.append("frames lost: the alive counters jump beyond the tolerated step")
-        parts.append(f"{it['start']:g}-{it['end']:g} s ({'; '.join(why)})")
+        if it["gap"]:
+            why.append(f"no tick for {it['end'] - it['start']:.3g} s: frames lost or paused")
+        parts.append(f"{it['start']:.1f}-{it['end']:.1f} s ({'; '.join(why)})")
     more = f" and {len(interruptions) - shown} more" if len(interruptions) > shown else ""
     n = len(interruptions)
     return (f"the drive is interrupted {n} time{'s' if n > 1 else ''} inside, at {', '.join(parts)}{more}: a drive "

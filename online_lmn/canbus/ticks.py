@@ -16,8 +16,10 @@ history may reach across it:
   cannot tell (E2E leaves that to a timeout): so frame time pausing for longer than a counter period between two
   cycles is a gap too. Staleness still counts cycles, not seconds, so a replay at any speed from 1/16 of real time
   up gives the same ticks (a slower one pauses longer than a counter period between every two cycles);
-- grid timing: frame time pausing for more than :data:`LONG_PAUSE` (a shorter pause gives stale ticks, one per
-  100 ms, as the timeouts run out).
+- grid timing: no frame of the map's for longer than the longest signal timeout, after which every signal would be
+  stale: the grid starts anew at the next frame, its first tick marked, rather than emitting a stale tick for every
+  100 ms of the pause, which would all reach the bus in one burst when the frames return (a 30-s pause: 300 ticks,
+  600 frames of estimates and status at once). A shorter pause gives held and stale ticks as the timeouts run out.
 
 No I/O, no locks: the adapter holds the lock around every call.
 """
@@ -29,11 +31,7 @@ import time
 
 from .e2e import COUNTER_MODULO, MAX_DELTA_COUNTER
 
-__all__ = ["CycleAssembler", "GridAssembler", "LONG_PAUSE"]
-
-LONG_PAUSE = 60.0
-"""Grid timing: a pause of frame time longer than this (s) is a gap: a new grid starts there, its first tick marked,
-rather than a stale tick for every 100 ms of it."""
+__all__ = ["CycleAssembler", "GridAssembler"]
 
 
 class _Cycle:
@@ -146,6 +144,7 @@ class GridAssembler:
     def __init__(self, signals, timeout: dict, reduce: str, period: float, emit):
         self.signals, self.timeout, self.mean, self.period, self.emit = list(signals), timeout, reduce == "mean", \
             period, emit
+        self.pause = max((timeout[s] for s in self.signals), default=0.0)  # beyond it, every signal is stale
         self.reset()
 
     def reset(self) -> None:
@@ -158,7 +157,7 @@ class GridAssembler:
     def add(self, values: dict, t: float) -> None:
         if self._t_next is None:
             self._t_next = t + self.period
-        elif t > self._t_next + LONG_PAUSE:  # a long pause: a new grid, not a stale tick per 100 ms of it
+        elif t > self._t_next + self.pause:  # a pause: a new grid, not a burst of stale ticks when frames return
             self._emit(self._t_next)
             self._t_next, self._gap = t + self.period, True
         while t > self._t_next:
