@@ -153,14 +153,14 @@ def _read_drive(entry: DriveEntry) -> tuple[list[pd.DataFrame], dict | None]:
     smap, db, codec = load_map_and_dbc(entry.map or "identity", entry.dbc)
     tables, interruptions, _ = convert_log_stretches(entry.path, smap, db, codec)
     from .schema import SAMPLE_PERIOD, validate_drive
-    kept = [validate_drive(df, source=entry.path) for df in tables if len(df) * SAMPLE_PERIOD >= MIN_STRETCH - 1e-9]
     if not interruptions:
         return [validate_drive(tables[0], source=entry.path)], None
+    kept = [validate_drive(df, source=entry.path) for df in tables if len(df) * SAMPLE_PERIOD >= MIN_STRETCH - 1e-9]
     if not kept:
         raise DataValidationError(f"{entry.path}: {interrupted(interruptions)}; and no stretch lasts "
                                   f"{MIN_STRETCH:g} s")
     return kept, {"vehicle": None, "drive": entry.drive, "path": entry.path, "stretches": len(kept),
-                  "skipped": len(tables) - len(kept), "interruptions": interruptions}
+                  "too_short": len(tables) - len(kept), "interruptions": interruptions}
 
 
 def _peak_rss_mib() -> float:
@@ -455,7 +455,7 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
     for f in failures:
         print(f"fleet: {f['vehicle']}: {f['stage']} failed: {f['reason']}", file=sys.stderr)  # reasons name files
     for c in split:
-        short = f"; {c['skipped']} shorter than {MIN_STRETCH:g} s left out" if c["skipped"] else ""
+        short = f"; {c['too_short']} shorter than {MIN_STRETCH:g} s left out" if c["too_short"] else ""
         print(f"fleet: {c['vehicle']}: {c['path']} is interrupted {len(c['interruptions'])} time(s) inside: its "
               f"{c['stretches']} stretch(es) are drives of their own (a test drive's scored as {c['drive']}.1, ...)"
               f"{short}", file=sys.stderr)

@@ -153,7 +153,7 @@ def test_an_interrupted_log_is_its_stretches_each_a_drive(tmp_path, fleet_data, 
     n = scores[scores["mode"] == "one-step"].groupby("drive")["n"].max()
     assert n[f"{cut}.1"] < 200 < n[f"{cut}.1"] + 10 and 250 < n[f"{cut}.2"] < 270  # 200 and 269 rows, less warm-up
     (c,) = report["split_drives"]
-    assert c["vehicle"] == "car000" and c["stretches"] == 2 and c["skipped"] == 0 and c["interruptions"][0]["gap"]
+    assert c["vehicle"] == "car000" and c["stretches"] == 2 and c["too_short"] == 0 and c["interruptions"][0]["gap"]
     assert "cut.log is interrupted 1 time(s) inside" in capsys.readouterr().err
 
 

@@ -193,9 +193,9 @@ def drive_stretches(ticks, signal_map) -> tuple[list[pd.DataFrame], list[dict]]:
 
     Leading and trailing ticks that miss a signal (before every signal has been seen, after one stops) are dropped.
     Inside, the drive is interrupted by ticks that miss a signal (stale) and by a gap that no tick stands for
-    (:attr:`online_lmn.canbus.adapter.Tick.gap`: the alive counters jumped, or frame time paused for over a
-    minute). A drive table is one uninterrupted 10 Hz stretch (a lag reaching across would read another moment of the
-    drive), so each stretch is a table of its own. ``t`` is on the 10 Hz grid from the first complete tick: the first
+    (:attr:`online_lmn.canbus.adapter.Tick.gap`: the alive counters jumped, or the frames paused). A drive table is
+    one uninterrupted 10 Hz stretch (a lag reaching across would read another moment of the drive), so each stretch
+    is a table of its own. ``t`` is on the 10 Hz grid from the first complete tick: the first
     stretch starts at 0, a later one at its first tick's frame time from there (to the 0.1 s). Per interruption: its
     ``start`` and ``end`` (s, the last complete tick before it and the first after it), the ticks it spans
     (``ticks``, those missing a signal; 0 for a gap alone), the ``stale`` signals and whether a ``gap`` is in it."""
