@@ -222,6 +222,10 @@ def test_a_cycle_lost_whole_keeps_its_tick_and_a_longer_loss_is_a_gap(default_df
     adapter, ticks = _adapter(codec)
     adapter.feed(late)
     assert len(ticks) == 40 and [t.index for t in ticks if t.gap] == [20]
+    adapter, ticks = _adapter(codec)  # frame time going back (two logs joined), the counters in step
+    adapter.feed([f if i < 48 else can.Message(timestamp=f.timestamp - 30.0, arbitration_id=f.arbitration_id,
+                                               data=f.data, is_extended_id=False) for i, f in enumerate(frames)])
+    assert len(ticks) == 40 and [t.index for t in ticks if t.gap] == [16]
     adapter, ticks = _adapter(codec)  # a replay at 1/16 of real time: 1.6 s between cycles, no gap
     adapter.feed(can.Message(timestamp=16 * f.timestamp, arbitration_id=f.arbitration_id, data=f.data,
                              is_extended_id=False) for f in frames)
@@ -249,6 +253,10 @@ def test_a_pause_of_the_frames_is_a_gap_on_the_grid_not_a_burst_of_stale_ticks(d
     assert len(ticks) == 40 and not any(t.stale for t in ticks)
     ticks, stats = paused(0.1)  # within the timeouts: a tick more, held, and no gap
     assert len(ticks) == 41 and stats["gaps"] == 0 and not any(t.stale for t in ticks)
+    # time going back (two logs joined): every frame until time caught up again went into one tick
+    ticks, stats = paused(-30.0)
+    assert len(ticks) == 40 and stats["gaps"] == 1 and ticks[20].gap and not ticks[20].stale
+    assert abs(ticks[21].sample["vx"] - ticks[20].sample["vx"]) < 0.1  # the drive's own rows, one per tick
 
 
 def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog):

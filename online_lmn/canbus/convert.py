@@ -243,7 +243,9 @@ def interrupted(interruptions: list[dict], shown: int = 5) -> str:
         why = []
         if it["stale"]:
             why.append(f"{', '.join(it['stale'])} stale for {it['ticks']} tick(s) from tick {it['first_tick']}")
-        if it["gap"]:
+        if it["gap"] and it["end"] < it["start"]:
+            why.append(f"frame time goes back {it['start'] - it['end']:.3g} s: two logs joined, or a clock reset")
+        elif it["gap"]:
             why.append(f"no tick for {it['end'] - it['start']:.3g} s: frames lost or paused")
         parts.append(f"{it['start']:.1f}-{it['end']:.1f} s ({'; '.join(why)})")
     more = f" and {len(interruptions) - shown} more" if len(interruptions) > shown else ""

@@ -21,6 +21,10 @@ history may reach across it:
   100 ms of the pause, which would all reach the bus in one burst when the frames return (a 30-s pause: 300 ticks,
   600 frames of estimates and status at once). A shorter pause gives held and stale ticks as the timeouts run out.
 
+Frame time going back by more than that, with either timing (two logs joined, a clock reset), is a gap too: on the
+grid every frame until time caught up again went into one tick (a 60-s log joined to itself converted to the first
+copy's ticks and one more, the mean of the whole second copy).
+
 No I/O, no locks: the adapter holds the lock around every call.
 """
 
@@ -113,7 +117,8 @@ class CycleAssembler:
                                    False)
             elif step != 1:  # beyond the tolerance (or a whole counter period: the same counter again)
                 gap = True
-            gap = gap or cyc.t - t > self.pause  # counters in step again across a pause of a counter period
+            gap = gap or abs(cyc.t - t) > self.pause  # a pause of a counter period (counters in step again), or time
+            # going back (two logs joined)
         self._emit_one(cyc, complete, gap)
 
     def _emit_one(self, cyc: _Cycle, complete: bool, gap: bool) -> None:
@@ -157,7 +162,9 @@ class GridAssembler:
     def add(self, values: dict, t: float) -> None:
         if self._t_next is None:
             self._t_next = t + self.period
-        elif t > self._t_next + self.pause:  # a pause: a new grid, not a burst of stale ticks when frames return
+        elif t > self._t_next + self.pause or t < self._t_next - self.period - self.pause:
+            # a pause: a new grid, not a burst of stale ticks when the frames return; or time going back (two logs
+            # joined, a clock reset), whose frames would all have gone into the current tick
             self._emit(self._t_next)
             self._t_next, self._gap = t + self.period, True
         while t > self._t_next:
