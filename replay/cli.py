@@ -103,6 +103,11 @@ def main(argv=None) -> int:
             print(f"replay: at --rate {args.rate:g} two 100 ms cycles are more than a counter period (1.6 s) apart, "
                   "which a receiver of our DBC's cycles reads as a gap after every cycle (it starts its lag history "
                   "afresh): use --rate 0.0625 (1/16) or more", file=sys.stderr, flush=True)
+        channels = sorted({str(f.channel) for f in frames if f.channel is not None})
+        if len(channels) > 1:  # a log of several buses, all sent on one: a receiver cannot tell them apart
+            print(f"replay: {args.source} holds frames of {len(channels)} channels ({', '.join(channels[:5])}), "
+                  "all sent on this one bus: where they share ids, a receiver reads them as one", file=sys.stderr,
+                  flush=True)
         if rear:  # (after the first line, which says which bus it opened)
             print(f"replay: {args.source} has no {' or '.join(rear)}: LMN_WHEEL_SLIP carries 0 there, which a "
                   "model of a rear- or all-wheel-drive car reads as measured", file=sys.stderr, flush=True)

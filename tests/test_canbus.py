@@ -163,7 +163,7 @@ def test_cycle_ticks_and_lost_frames(default_df, codec):
     assert all(math.isnan(ticks[k].sample["slip_fl"]) and "slip_fl" in ticks[k].stale for k in (22, 23, 24))
     assert ticks[25].complete and not math.isnan(ticks[25].sample["slip_fl"])
     st = adapter.stats
-    assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + sum(
+    assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + st["other_channel"] + sum(
         st[f"rejected_{r}"] for r in ("length", "decode", "range", "counter", "duplicate", "crc"))
 
 
@@ -352,7 +352,7 @@ def test_fuzz_100k_random_frames(ident, default_df):
     st = service.adapter.stats
     assert st["frames"] == n
     rejected = sum(st[f"rejected_{r}"] for r in REJECT_REASONS)
-    assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + rejected
+    assert st["frames"] == st["decoded"] + st["unknown"] + st["own"] + st["not_data"] + st["other_channel"] + rejected
     assert st["sink_errors"] == 0 and st["internal_errors"] == 0
     assert st["rejected_length"] > 0 and st["rejected_crc"] > 0 and st["rejected_counter"] > 0
     assert st["ticks"] > 0 and len(published) == 2 * st["ticks"]

@@ -205,3 +205,21 @@ def test_a_drive_csv_with_a_bom_replays_and_one_without_rear_slips_says_what_it_
     online_lmn.write_drive_csv(online_lmn.simulate(20, seed=2, params="rwd"), tmp_path / "rwd.csv")
     assert main([str(tmp_path / "rwd.csv"), "-i", "virtual", "-c", "bom", "--rate", "0", "-q"]) == 0
     assert "has no slip" not in capsys.readouterr().err
+
+
+def test_a_log_of_several_buses_replayed_on_one_is_said_so(tmp_path, frames, capsys):
+    from replay.cli import main
+    two = [can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False,
+                       channel=f"can{k % 2}") for k, f in enumerate(frames[:30])]
+    log = tmp_path / "two.log"
+    with can.Logger(str(log)) as writer:
+        for f in two:
+            writer.on_message_received(f)
+    assert main([str(log), "-i", "virtual", "-c", "two", "--rate", "0", "-q"]) == 0
+    assert "two.log holds frames of 2 channels (can0, can1), all sent on this one bus" in capsys.readouterr().err
+    one = tmp_path / "one.log"
+    with can.Logger(str(one)) as writer:
+        for f in frames[:30]:
+            writer.on_message_received(f)
+    assert main([str(one), "-i", "virtual", "-c", "two", "--rate", "0", "-q"]) == 0
+    assert "channels" not in capsys.readouterr().err

@@ -572,6 +572,40 @@ def test_an_interrupted_log_is_not_glued_convert_says_where_and_split_cuts_it(fi
     assert "--min-duration is for --split" in capsys.readouterr().err
 
 
+def test_a_log_of_two_buses_is_not_mixed_convert_asks_which(files, tmp_path, capsys):
+    """A log of several buses (candump -l any, a Vector log of two channels) whose messages share ids was decoded
+    as one bus, the two interleaved. Now the first channel that carries the map's messages is read and the others
+    counted; convert asks which bus to read, and --log-channel (or [bus] channel in the map) says it."""
+    import can
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    df = pd.read_csv(files / "drive.csv").iloc[:200]
+    other = df.assign(vx=df["vx"] + 5.0)  # the same messages on a second bus, another car's values
+    frames = []
+    for a, b in zip(drive_frames(df, LMNCodec()), drive_frames(other, LMNCodec())):
+        frames += [can.Message(timestamp=m.timestamp, arbitration_id=m.arbitration_id, data=m.data,
+                               is_extended_id=False, channel=ch) for m, ch in ((a, "can0"), (b, "can1"))]
+    log = write_can_log(tmp_path / "two.log", frames)
+    out = tmp_path / "d.csv"
+    assert main(["convert", str(log), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "the map's messages are on more than one channel: can0 (600 frames decoded) and can1 (600 frames)" in err
+    assert "--log-channel" in err and not out.exists()
+    for channel, shift in (("can0", 0.0), ("can1", 5.0)):
+        assert main(["convert", str(log), "-o", str(out), "--log-channel", channel]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["rows"] == 200 and report["frames"]["other_channel"] == 600
+        assert np.allclose(read_drive_csv(out)["vx"], df["vx"] + shift, atol=0.0026)  # the DBC's resolution
+    assert main(["convert", str(log), "-o", str(out), "--log-channel", "can7"]) == 2
+    assert "came on channel(s) can0 (600 frames), can1 (600 frames), not on can7" in capsys.readouterr().err
+    bad = tmp_path / "m.toml"
+    bad.write_text(load_signal_map("identity").path.read_text().replace("[bus]", "[bus]\nchannel = []"))
+    with pytest.raises(ConfigurationError, match=r"\[bus\] channel must be a channel as the log names it"):
+        load_signal_map(bad)
+    bad.write_text(load_signal_map("identity").path.read_text().replace("[bus]", "[bus]\nchannel = 1"))
+    assert load_signal_map(bad).channel == "1"
+
+
 def test_a_drive_csv_with_a_gap_or_in_milliseconds_is_named_so(files, tmp_path):
     df = read_drive_csv(files / "drive.csv")
     gap = df.copy()

@@ -25,9 +25,11 @@ A tick after a gap that no tick stands for (the counters jumping beyond the tole
 longer than the counters can tell: :mod:`~online_lmn.canbus.ticks`) is marked (:attr:`Tick.gap`, counted in
 ``gaps``): the service starts the learner's lag history afresh there, ``convert`` cuts the drive there.
 
-Bad frames never raise: unknown ids are counted and dropped after one dictionary lookup; wrong length, undecodable
+Frames of the map's messages on another channel than the one read (the map's ``[bus] channel``, else the first that
+carries them: a log of several buses) are counted (``other_channel``) and dropped, with a log line. Bad frames never
+raise: unknown ids are counted and dropped after one dictionary lookup; wrong length, undecodable
 payloads, out-of-range values, a wrong counter step or CRC are counted by reason and logged at most once per second
-per reason. ``frames == decoded + unknown + own + not_data + sum(rejected)`` holds at all times.
+per reason. ``frames == decoded + unknown + own + not_data + other_channel + sum(rejected)`` holds at all times.
 
 The parts: :class:`~online_lmn.canbus.decode.FrameDecoder` (frame -> values or a rejection, pure),
 :mod:`~online_lmn.canbus.ticks` (values -> ticks, one assembler per timing) and :class:`TickAdapter` here, the
@@ -78,7 +80,7 @@ def frame_report(stats: dict) -> dict:
     ``rejected`` by reason, ``rejected_total``, ``lost``, errors) and ``ticks``."""
     st = dict(stats)
     rejected = {r: st.pop(f"rejected_{r}") for r in REJECT_REASONS}
-    frames = {k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "not_data")}
+    frames = {k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "not_data", "other_channel")}
     frames.update(rejected=rejected, rejected_total=sum(rejected.values()), lost=st.pop("frames_lost"),
                   recv_errors=st.pop("recv_errors"), sink_errors=st.pop("sink_errors"),
                   internal_errors=st.pop("internal_errors"))
@@ -115,6 +117,7 @@ class TickAdapter(can.Listener):
         self._lock = threading.RLock()
         self.stats = {"frames": 0, "decoded": 0, "unknown": 0, "own": 0, "not_data": 0,
                       **{f"rejected_{r}": 0 for r in REJECT_REASONS},
+                      "other_channel": 0,
                       "frames_lost": 0, "recv_errors": 0, "sink_errors": 0, "internal_errors": 0, "ticks": 0,
                       "incomplete_cycles": 0, "stale_signals": 0, "gaps": 0}
         self._last_log: dict[str, float] = {}
@@ -140,6 +143,10 @@ class TickAdapter(can.Listener):
             self.assembler = GridAssembler(signals, self.decoder.timeout, signal_map.reduce, TICK_PERIOD,
                                            self._deliver)
         self._tick_index = 0
+        # the channel read (the map's, else the first that carries its messages) and the map's messages seen on
+        # others: frames per channel
+        self.channel = signal_map.channel
+        self.other_channels: dict[str, int] = {}
 
     def reset_timing(self) -> None:
         """Forget pending cycles, the resampling grid, the last values and counters (e.g. before a new drive)."""
@@ -180,6 +187,16 @@ class TickAdapter(can.Listener):
         if msg.arbitration_id not in self._handled:  # most of a car's bus: counted without a call (10 % of the rate)
             st["own" if msg.arbitration_id in self.decoder.own_ids else "unknown"] += 1
             return
+        if msg.channel is not None and str(msg.channel) != self.channel:  # (a log of several buses)
+            if self.channel is None:
+                self.channel = str(msg.channel)
+            else:
+                other = str(msg.channel)
+                st["other_channel"] += 1
+                self.other_channels[other] = self.other_channels.get(other, 0) + 1
+                self._report("other_channel", f"0x{msg.arbitration_id:X} on channel {other}: only channel "
+                                              f"{self.channel}'s frames are read ([bus] channel in the map)")
+                return
         out = self._decode(msg)
         kind = out.__class__
         if kind is str:  # "not_data", or an extended id that shares a handled standard id

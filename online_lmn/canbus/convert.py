@@ -164,10 +164,17 @@ def convert_log_stretches(path, signal_map, db, codec=None) -> tuple[list[pd.Dat
     ticks = []
     adapter = TickAdapter(signal_map, db, ticks.append, codec=codec)
     adapter.feed(log_frames(path))
+    channels = ", ".join(f"{c} ({n} frames)" for c, n in sorted(adapter.other_channels.items()))
+    if channels and signal_map.channel is None:  # a log of several buses: which one is the car's we map?
+        raise DataValidationError(f"{path}: the map's messages are on more than one channel: {adapter.channel} "
+                                  f"({adapter.stats['decoded']} frames decoded) and {channels}, a log of several "
+                                  "buses; say which to read: convert --log-channel, or [bus] channel in the map")
     try:
         tables, interruptions = drive_stretches(ticks, signal_map)
     except DataValidationError as err:  # the table's (no tick with every signal, ...)
-        raise DataValidationError(f"{path}: {err}") from err
+        where = f" (the map's messages came on channel(s) {channels}, not on {signal_map.channel})" if (
+            channels and not adapter.stats["decoded"]) else ""
+        raise DataValidationError(f"{path}: {err}{where}") from err
     return tables, interruptions, dict(adapter.stats)
 
 

@@ -138,6 +138,10 @@ class SignalMap:
     slip: SlipSource | None = None
     frame_ids: dict[str, int] = field(default_factory=dict)
     path: Path | None = None
+    # the channel whose frames are read, as python-can's reader gives it (``can0`` in a candump log, a number in an
+    # ASC or BLF one); None: the first that carries the map's messages (a log of several buses is then an error of
+    # convert, and a warning of serve)
+    channel: str | None = None
 
     @property
     def messages(self) -> set[str]:
@@ -209,6 +213,14 @@ def _flag(where: str, table: dict, key: str, default: bool) -> bool:
     if not isinstance(v, bool):
         raise ConfigurationError(f"{where}: {key} must be true or false, got {v!r}")
     return v
+
+
+def check_channel(where: str, value) -> str:
+    """A channel name from a map or an option: a non-empty string or a whole number >= 0, as text."""
+    if isinstance(value, bool) or not (isinstance(value, str) and value.strip()
+                                       or isinstance(value, int) and value >= 0):
+        raise ConfigurationError(f"{where} must be a channel as the log names it (can0, or a number), got {value!r}")
+    return str(value).strip()
 
 
 def frame_id(where: str, name: str, value) -> int:
@@ -286,7 +298,7 @@ def load_signal_map(path) -> SignalMap:
         if section in raw and not isinstance(raw[section], dict):
             raise ConfigurationError(f"{p}: [{section}] must be a table, got {raw[section]!r}")
     bus = raw.get("bus", {})
-    unknown_bus = set(bus) - {"timing", "reduce", "strict", "check_ranges", "max_delta_counter"}
+    unknown_bus = set(bus) - {"timing", "reduce", "strict", "check_ranges", "max_delta_counter", "channel"}
     if unknown_bus:
         raise ConfigurationError(f"{p}: [bus] unknown key(s) {sorted(unknown_bus)}")
     timing = bus.get("timing", "cycle")
@@ -347,7 +359,8 @@ def load_signal_map(path) -> SignalMap:
     m = SignalMap(name=str(raw.get("name", p.stem)), timing=timing, reduce=reduce,
                   strict=_flag(f"{p}: [bus]", bus, "strict", True),
                   check_ranges=_flag(f"{p}: [bus]", bus, "check_ranges", True), max_delta_counter=delta,
-                  sources=sources, slip=slip, frame_ids=ids, path=p)
+                  sources=sources, slip=slip, frame_ids=ids, path=p,
+                  channel=check_channel(f"{p}: [bus] channel", bus["channel"]) if "channel" in bus else None)
     missing = [s for s in INPUTS if s not in m.provides]
     if missing:
         raise ConfigurationError(f"{p}: the map does not provide the input(s) {missing}")

@@ -36,6 +36,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("-o", "--output", required=True,
                    help="drive CSV to write (with --split: OUTPUT's name numbered, drive.csv -> drive.1.csv, "
                         "drive.2.csv, ...)")
+    p.add_argument("--log-channel", metavar="CH",
+                   help="read the frames of this channel of a log of several buses, as python-can's reader names it "
+                        "(can0 in a candump log, a number in an ASC or BLF one; default: the map's [bus] channel)")
     p.add_argument("--split", action="store_true",
                    help="write each uninterrupted stretch of the drive as a drive CSV of its own ('fit' takes "
                         "them together; no lag reaches across an interruption)")
@@ -63,6 +66,9 @@ def run(args) -> int:
         raise ConfigurationError("--min-duration is for --split")
     shortest = MIN_STRETCH if args.min_duration is None else args.min_duration
     smap, db, codec = load_map_and_dbc(args)
+    if args.log_channel is not None:
+        from ..canbus.signal_map import check_channel
+        smap.channel = check_channel("--log-channel", args.log_channel)
     if not args.split:
         df, stats = convert_log(args.log, smap, db, codec)
         write_drive_csv(df, args.output)
