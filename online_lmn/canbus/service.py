@@ -169,9 +169,11 @@ class IdentifierService:
                                        "channel, and is anything sending?", where, warn_after)
                     elif st["frames"] >= 20 and st["decoded"] == 0 and "undecoded" not in warned:
                         warned.add("undecoded")
-                        logger.warning("%d frames received on %s, none decoded (%d of unknown ids, %d rejected): "
-                                       "the right DBC, signal map and frame ids?", st["frames"], where,
-                                       st["unknown"], sum(st[f"rejected_{r}"] for r in REJECT_REASONS))
+                        logger.warning("%d frames received on %s, none decoded (%d of unknown ids, %d rejected, %d "
+                                       "on another channel than the map's %s): the right DBC, signal map and frame "
+                                       "ids?", st["frames"], where, st["unknown"],
+                                       sum(st[f"rejected_{r}"] for r in REJECT_REASONS), st["other_channel"],
+                                       self.adapter.channel)
                 if max_ticks is not None and self.counters["ticks_processed"] >= max_ticks:
                     break
                 if self.state_path and time.monotonic() - last_save >= state_interval:
