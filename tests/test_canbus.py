@@ -259,14 +259,17 @@ def test_a_pause_of_the_frames_is_a_gap_on_the_grid_not_a_burst_of_stale_ticks(d
     assert abs(ticks[21].sample["vx"] - ticks[20].sample["vx"]) < 0.1  # the drive's own rows, one per tick
 
 
-def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog):
+def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog, tmp_path):
     df = default_df.iloc[1700:1760].reset_index(drop=True)
     frames = list(drive_frames(df, LMNCodec()))
     est = []
     service = IdentifierService(online_lmn.OnlineIdentifier(ident), load_signal_map("identity"), codec.db,
-                                LMNCodec(), on_estimate=lambda t, e: est.append(e))
+                                LMNCodec(), on_estimate=lambda t, e: est.append(e), record=tmp_path / "rec.csv")
     with caplog.at_level("WARNING", logger="online_lmn.canbus.service"):
         service.process(f for i, f in enumerate(frames) if not 30 <= i // 3 < 35)
+    service.close()
+    import pandas as pd
+    assert pd.read_csv(tmp_path / "rec.csv")["gap"].tolist() == [0] * 30 + [1] + [0] * 23  # --record says where
     lag = service.online.max_lag
     # cycles 30-35 are missing (the frames of 35 rejected as wrong sequences): 54 ticks, the one after it warming up
     assert len(est) == 54 and service.stats()["ticks"]["gaps"] == 1

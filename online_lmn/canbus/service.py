@@ -36,13 +36,13 @@ class _Recorder:
         self.outputs = outputs
         self.writer = csv.writer(self.fh)
         self.writer.writerow(["t", "tick", "counter", *outputs, *(f"{o}_mode" for o in outputs),
-                              *(f"{o}_flags" for o in outputs), "complete", "stale"])
+                              *(f"{o}_flags" for o in outputs), "complete", "stale", "gap"])
 
     def write(self, tick: Tick, est: dict) -> None:
         vals = ["" if math.isnan(est[o].value) else repr(est[o].value) for o in self.outputs]
         self.writer.writerow([repr(tick.t), tick.index, "" if tick.counter is None else tick.counter, *vals,
                               *(est[o].mode for o in self.outputs), *(est[o].flags for o in self.outputs),
-                              int(tick.complete), " ".join(tick.stale)])
+                              int(tick.complete), " ".join(tick.stale), int(tick.gap)])
 
     def close(self) -> None:
         if not self.fh.closed:
