@@ -69,9 +69,9 @@ class Tick:
     stale: tuple
     complete: bool = True  #: cycle timing: all input frames of the cycle arrived
     counter: int | None = None  #: cycle timing: the alive counter of the cycle
-    #: the tick does not follow the one before it (alive counters jumped beyond the tolerated step, or frame time
-    #: paused for longer than a counter period, on the grid a minute): an unknown stretch of time is missing, so no
-    #: lag history may reach across it (:mod:`online_lmn.canbus.ticks`)
+    #: the tick does not follow the one before it (alive counters jumped beyond the tolerated step; frame time paused
+    #: for longer than a counter period, on the grid longer than the signals' timeouts; or went back): an unknown
+    #: stretch of time is missing, so no lag history may reach across it (:mod:`online_lmn.canbus.ticks`)
     gap: bool = False
 
 

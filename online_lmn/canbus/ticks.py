@@ -111,14 +111,13 @@ class CycleAssembler:
         if self._last is not None:
             counter, t = self._last
             step = (cyc.counter - counter) % COUNTER_MODULO
-            if 2 <= step <= self.max_delta:  # cycles lost whole: a tick each, without fresh values
+            # beyond the tolerance (0: a whole counter period, the same counter again); a pause of a counter period,
+            # the counters in step again; time going back (two logs joined)
+            gap = not 1 <= step <= self.max_delta or abs(cyc.t - t) > self.pause
+            if not gap:  # cycles lost whole (a step of 2 ..): a tick each, without fresh values
                 for i in range(1, step):
                     self._emit_one(_Cycle((counter + i) % COUNTER_MODULO, t + (cyc.t - t) * i / step, None), False,
                                    False)
-            elif step != 1:  # beyond the tolerance (or a whole counter period: the same counter again)
-                gap = True
-            gap = gap or abs(cyc.t - t) > self.pause  # a pause of a counter period (counters in step again), or time
-            # going back (two logs joined)
         self._emit_one(cyc, complete, gap)
 
     def _emit_one(self, cyc: _Cycle, complete: bool, gap: bool) -> None:
@@ -157,7 +156,7 @@ class GridAssembler:
         self._value_time = {s: -math.inf for s in self.signals}
         self._acc = {s: [0.0, 0, math.nan] for s in self.signals}
         self._t_next = None
-        self._gap = False  # the next tick follows a long pause
+        self._gap = False  # the next tick follows a pause, or time went back
 
     def add(self, values: dict, t: float) -> None:
         if self._t_next is None:
