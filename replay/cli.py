@@ -41,11 +41,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-implausible", action="store_true",
                    help="encode a drive CSV whose values are beyond the plausible physical limits (refused by "
                         "default as a likely unit mix-up; values beyond the DBC's ranges are clamped and counted)")
+    p.add_argument("--log-channel", metavar="CH",
+                   help="of a CAN log of several buses, send only this channel's frames, as python-can's reader "
+                        "names it (can0 in a candump log, a number in an ASC or BLF one)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     from online_lmn import __version__
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     return p
+
+
+def _one_channel(args, frames: list, channels: list) -> list:
+    """The frames of ``--log-channel`` alone (a CAN log's; a drive CSV has one bus)."""
+    from online_lmn.canbus.signal_map import check_channel
+    if is_drive_csv(args.source):
+        raise ConfigurationError(f"--log-channel: {args.source} is a drive CSV, encoded for one bus; it applies to a "
+                                 "CAN log of several")
+    want = check_channel("--log-channel", args.log_channel)
+    mine = [f for f in frames if f.channel is not None and str(f.channel) == want]
+    if not mine:
+        raise ConfigurationError(f"--log-channel {want}: {args.source} has no frame of that channel (its channels: "
+                                 f"{', '.join(channels) or 'none named'})")
+    return mine
 
 
 def _check_encoding_options(args) -> None:
@@ -81,6 +98,10 @@ def main(argv=None) -> int:
             frame_ids.update(parse_frame_ids(args.frame_id))  # (a message that is not ours: the codec refuses it)
             codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None, frame_ids=frame_ids)
             frames = load_source(args.source, codec, allow_implausible=args.allow_implausible)
+            channels = sorted({str(f.channel) for f in frames if f.channel is not None})
+            if args.log_channel is not None:
+                frames = _one_channel(args, frames, channels)
+                channels = [args.log_channel]
             rear = missing_rear_slips(args.source) if is_drive_csv(args.source) else []
             bus = open_bus(args)
         except (LMNError, OSError, ValueError) as err:
@@ -103,11 +124,10 @@ def main(argv=None) -> int:
             print(f"replay: at --rate {args.rate:g} two 100 ms cycles are more than a counter period (1.6 s) apart, "
                   "which a receiver of our DBC's cycles reads as a gap after every cycle (it starts its lag history "
                   "afresh): use --rate 0.0625 (1/16) or more", file=sys.stderr, flush=True)
-        channels = sorted({str(f.channel) for f in frames if f.channel is not None})
         if len(channels) > 1:  # a log of several buses, all sent on one: a receiver cannot tell them apart
             print(f"replay: {args.source} holds frames of {len(channels)} channels ({', '.join(channels[:5])}), "
-                  "all sent on this one bus: where they share ids, a receiver reads them as one", file=sys.stderr,
-                  flush=True)
+                  "all sent on this one bus: where they share ids, a receiver reads them as one (--log-channel sends "
+                  "one)", file=sys.stderr, flush=True)
         if rear:  # (after the first line, which says which bus it opened)
             print(f"replay: {args.source} has no {' or '.join(rear)}: LMN_WHEEL_SLIP carries 0 there, which a "
                   "model of a rear- or all-wheel-drive car reads as measured", file=sys.stderr, flush=True)

@@ -217,6 +217,15 @@ def test_a_log_of_several_buses_replayed_on_one_is_said_so(tmp_path, frames, cap
             writer.on_message_received(f)
     assert main([str(log), "-i", "virtual", "-c", "two", "--rate", "0", "-q"]) == 0
     assert "two.log holds frames of 2 channels (can0, can1), all sent on this one bus" in capsys.readouterr().err
+    with can.Bus(interface="virtual", channel="two1", receive_own_messages=False) as rx:
+        assert main([str(log), "-i", "virtual", "-c", "two1", "--rate", "0", "-q", "--log-channel", "can1"]) == 0
+        got = [rx.recv(1.0) for _ in range(15)]
+        assert rx.recv(0.2) is None  # the other channel's 15 frames were not sent
+    assert [bytes(m.data) for m in got] == [bytes(f.data) for f in two[1::2]]
+    assert "channels" not in capsys.readouterr().err
+    assert main([str(log), "-i", "virtual", "-c", "two", "--rate", "0", "-q", "--log-channel", "can3"]) == 2
+    err = capsys.readouterr().err
+    assert "--log-channel can3: " in err and "no frame of that channel (its channels: can0, can1)" in err
     one = tmp_path / "one.log"
     with can.Logger(str(one)) as writer:
         for f in frames[:30]:
