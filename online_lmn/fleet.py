@@ -147,15 +147,16 @@ def _read_drive(entry: DriveEntry) -> tuple[list[pd.DataFrame], dict | None]:
     from .schema import read_drive_csv
     if not Path(entry.path).exists():
         raise DataValidationError(f"{entry.path}: no such file")
-    from .canbus.convert import MIN_STRETCH, convert_log_stretches, interrupted, load_map_and_dbc, sniff_table
+    from .canbus.convert import (MIN_STRETCH, convert_log_stretches, interrupted, load_map_and_dbc, long_enough,
+                                 sniff_table)
     if entry.path.lower().endswith((".csv", ".csv.gz")) and sniff_table(entry.path) is not None:
         return [read_drive_csv(entry.path)], None  # a drive CSV (python-can's CSV logs, header timestamp,..., below)
     smap, db, codec = load_map_and_dbc(entry.map or "identity", entry.dbc)
     tables, interruptions, _ = convert_log_stretches(entry.path, smap, db, codec)
-    from .schema import SAMPLE_PERIOD, validate_drive
+    from .schema import validate_drive
     if not interruptions:
         return [validate_drive(tables[0], source=entry.path)], None
-    kept = [validate_drive(df, source=entry.path) for df in tables if len(df) * SAMPLE_PERIOD >= MIN_STRETCH - 1e-9]
+    kept = [validate_drive(df, source=entry.path) for df, ok in zip(tables, long_enough(tables)) if ok]
     if not kept:
         raise DataValidationError(f"{entry.path}: {interrupted(interruptions)}; and no stretch lasts "
                                   f"{MIN_STRETCH:g} s")

@@ -18,8 +18,8 @@ import numpy as np
 
 from .exceptions import LMNError, ModelFileError
 
-__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "json_safe", "load_json", "model_fingerprint",
-           "MODEL_FORMAT", "identifier_to_dict", "identifier_from_dict", "online_state_to_dict",
+__all__ = ["JSONFile", "OnlineStateFile", "dump_json_atomic", "json_safe", "report_json", "load_json",
+           "model_fingerprint", "MODEL_FORMAT", "identifier_to_dict", "identifier_from_dict", "online_state_to_dict",
            "online_state_from_dict", "dump_online_state", "load_online_state"]
 
 
@@ -87,6 +87,11 @@ def json_safe(obj):
     if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
         return None
     return obj
+
+
+def report_json(obj, **kwargs) -> str:
+    """A report as JSON text, ``null`` where a figure is undefined (:func:`json_safe`; ``kwargs`` to ``json.dumps``)."""
+    return json.dumps(json_safe(obj), allow_nan=False, **kwargs)
 
 
 def _umask() -> int:

@@ -52,11 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _one_channel(args, frames: list, channels: list) -> list:
-    """The frames of ``--log-channel`` alone (a CAN log's; a drive CSV has one bus)."""
+    """The frames of ``--log-channel`` alone (of a CAN log: a drive CSV, refused before, has one bus)."""
     from online_lmn.canbus.signal_map import check_channel
-    if is_drive_csv(args.source):
-        raise ConfigurationError(f"--log-channel: {args.source} is a drive CSV, encoded for one bus; it applies to a "
-                                 "CAN log of several")
     want = check_channel("--log-channel", args.log_channel)
     mine = [f for f in frames if f.channel is not None and str(f.channel) == want]
     if not mine:
@@ -97,12 +94,16 @@ def main(argv=None) -> int:
                 frame_ids.update({k: v for k, v in load_signal_map(args.map).frame_ids.items() if k.startswith("LMN_")})
             frame_ids.update(parse_frame_ids(args.frame_id))  # (a message that is not ours: the codec refuses it)
             codec = LMNCodec(load_dbc(args.dbc) if args.dbc else None, frame_ids=frame_ids)
+            drive = is_drive_csv(args.source)
+            if drive and args.log_channel is not None:
+                raise ConfigurationError(f"--log-channel: {args.source} is a drive CSV, encoded for one bus; it "
+                                         "applies to a CAN log of several")
             frames = load_source(args.source, codec, allow_implausible=args.allow_implausible)
             channels = sorted({str(f.channel) for f in frames if f.channel is not None})
             if args.log_channel is not None:
                 frames = _one_channel(args, frames, channels)
                 channels = [args.log_channel]
-            rear = missing_rear_slips(args.source) if is_drive_csv(args.source) else []
+            rear = missing_rear_slips(args.source) if drive else []
             bus = open_bus(args)
         except (LMNError, OSError, ValueError) as err:
             if args.debug:

@@ -207,7 +207,7 @@ def test_a_drive_csv_with_a_bom_replays_and_one_without_rear_slips_says_what_it_
     assert "has no slip" not in capsys.readouterr().err
 
 
-def test_a_log_of_several_buses_replayed_on_one_is_said_so(tmp_path, frames, capsys):
+def test_a_log_of_several_buses_replayed_on_one_is_said_so(tmp_path, frames, capsys, default_df):
     from replay.cli import main
     two = [can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False,
                        channel=f"can{k % 2}") for k, f in enumerate(frames[:30])]
@@ -226,6 +226,9 @@ def test_a_log_of_several_buses_replayed_on_one_is_said_so(tmp_path, frames, cap
     assert main([str(log), "-i", "virtual", "-c", "two", "--rate", "0", "-q", "--log-channel", "can3"]) == 2
     err = capsys.readouterr().err
     assert "--log-channel can3: " in err and "no frame of that channel (its channels: can0, can1)" in err
+    online_lmn.write_drive_csv(default_df.iloc[:20], tmp_path / "d.csv")  # one bus: refused before it is encoded
+    assert main([str(tmp_path / "d.csv"), "-i", "virtual", "-c", "two", "--log-channel", "can0", "-q"]) == 2
+    assert "is a drive CSV, encoded for one bus" in capsys.readouterr().err
     one = tmp_path / "one.log"
     with can.Logger(str(one)) as writer:
         for f in frames[:30]:

@@ -14,7 +14,8 @@ from ..schema import INPUTS, OPTIONAL, OUTPUTS, SAMPLE_PERIOD
 from .adapter import TickAdapter
 
 __all__ = ["LogReadError", "csv_header", "ticks_to_frame", "drive_stretches", "interrupted", "convert_messages",
-           "convert_log", "convert_log_stretches", "load_map_and_dbc", "log_frames", "sniff_table", "MIN_STRETCH"]
+           "convert_log", "convert_log_stretches", "load_map_and_dbc", "log_frames", "sniff_table", "MIN_STRETCH",
+           "long_enough"]
 
 logger = logging.getLogger(__name__)
 
@@ -161,9 +162,7 @@ def convert_log_stretches(path, signal_map, db, codec=None) -> tuple[list[pd.Dat
     what = sniff_table(path)
     if what is not None:
         raise DataValidationError(f"{what}; convert reads CAN logs")
-    ticks = []
-    adapter = TickAdapter(signal_map, db, ticks.append, codec=codec)
-    adapter.feed(log_frames(path))
+    ticks, adapter = _ticks(log_frames(path), signal_map, db, codec)
     channels = ", ".join(f"{c} ({n} frames)" for c, n in sorted(adapter.other_channels.items()))
     if channels and signal_map.channel is None:  # a log of several buses: which one is the car's we map?
         raise DataValidationError(f"{path}: the map's messages are on more than one channel: {adapter.channel} "
@@ -178,12 +177,23 @@ def convert_log_stretches(path, signal_map, db, codec=None) -> tuple[list[pd.Dat
     return tables, interruptions, dict(adapter.stats)
 
 
+def _ticks(messages, signal_map, db, codec) -> tuple[list, TickAdapter]:
+    """Every tick of ``messages`` through the service's adapter, and the adapter (its statistics, its channels)."""
+    ticks = []
+    adapter = TickAdapter(signal_map, db, ticks.append, codec=codec)
+    adapter.feed(messages)
+    return ticks, adapter
+
+
 def convert_messages(messages, signal_map, db, codec=None) -> tuple[pd.DataFrame, dict]:
     """Decode ``messages`` into one row per tick; returns the table and the adapter's statistics."""
-    rows = []
-    adapter = TickAdapter(signal_map, db, rows.append, codec=codec)
-    adapter.feed(messages)
-    return ticks_to_frame(rows, signal_map), dict(adapter.stats)
+    ticks, adapter = _ticks(messages, signal_map, db, codec)
+    return ticks_to_frame(ticks, signal_map), dict(adapter.stats)
+
+
+def long_enough(tables: list, seconds: float = MIN_STRETCH) -> list[bool]:
+    """Per stretch (:func:`drive_stretches`), whether it lasts ``seconds`` or more."""
+    return [len(df) * SAMPLE_PERIOD >= seconds - 1e-9 for df in tables]
 
 
 def ticks_to_frame(ticks, signal_map) -> pd.DataFrame:

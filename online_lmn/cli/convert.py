@@ -56,7 +56,7 @@ def numbered(output, n: int) -> Path:
 
 def run(args) -> int:
     from ..canbus.adapter import frame_report
-    from ..canbus.convert import convert_log, convert_log_stretches
+    from ..canbus.convert import convert_log, convert_log_stretches, long_enough
     from ..schema import SAMPLE_PERIOD, write_drive_csv
     from .paths import check_outputs
     inputs = {"LOG": args.log, "--dbc": args.dbc, "--map": args.map}
@@ -75,9 +75,9 @@ def run(args) -> int:
         print(json.dumps({"rows": len(df), "output": args.output, **frame_report(stats)}))  # serve's layout
         return 0
     tables, interruptions, stats = convert_log_stretches(args.log, smap, db, codec)
-    long_enough = [len(df) * SAMPLE_PERIOD >= shortest - 1e-9 for df in tables]
-    kept = [df for df, ok in zip(tables, long_enough) if ok]
-    skipped = [{"start": float(df["t"].iloc[0]), "rows": len(df)} for df, ok in zip(tables, long_enough) if not ok]
+    ok = long_enough(tables, shortest)
+    kept = [df for df, keep in zip(tables, ok) if keep]
+    skipped = [{"start": float(df["t"].iloc[0]), "rows": len(df)} for df, keep in zip(tables, ok) if not keep]
     paths = [numbered(args.output, n) for n in range(1, len(kept) + 1)]
     check_outputs(inputs, {f"-o (stretch {n})": p for n, p in enumerate(paths, 1)})
     for df, p in zip(kept, paths):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -248,7 +247,7 @@ def _run(args, final: Path, out: Path, t_start: float, bar) -> None:
         models["LMN"].save(out / f"model_{preset}_one_step.json")
     study["single_track"]["model"].save(out / "model_single_track.json")
     study["single_track_ekf"]["model"].save(out / "model_single_track_ekf.json")
-    from ..persistence import json_safe
-    (out / "report.json").write_text(json.dumps(json_safe(report), indent=1, allow_nan=False) + "\n")
+    from ..persistence import report_json
+    (out / "report.json").write_text(report_json(report, indent=1) + "\n")
     print(f"\nwrote {len(figures)} figures, models and report.json to {final}/ in "
           f"{time.perf_counter() - t_start:.1f} s")

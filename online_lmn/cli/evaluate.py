@@ -207,9 +207,8 @@ def run(args) -> int:
     report = {"model": str(args.model), "data": str(args.data), "mode": mode, "rows": len(df),
               **({} if args.outage is None else {"outage_s": args.outage}), "outputs": scores, **extra}
     if args.json:
-        from ..persistence import json_safe
-        json.dump(json_safe(report), sys.stdout, allow_nan=False)  # (null where a figure is undefined)
-        sys.stdout.write("\n")
+        from ..persistence import report_json
+        sys.stdout.write(report_json(report) + "\n")  # (null where a figure is undefined)
         return 0
     learned = extra.get("learning", {})
     def outages(m: str) -> str:

@@ -179,8 +179,8 @@ def run(args) -> int:
         report = {"model": args.output, "rows": len(df), "single_track": st.params_, "zero_errors": st.offsets_}
         if model is not st:
             report |= {"measurement_noise": model.noise_, "q_scale": model.q_scale_}
-        from ..persistence import json_safe
-        print(json.dumps(json_safe(report), allow_nan=False))
+        from ..persistence import report_json
+        print(report_json(report))
         return 0
     if args.zero_errors is not None or args.prior_std is not None or args.initial:
         raise ConfigurationError("--no-zero-errors, --prior-std and --initial only apply with --model single-track "
@@ -201,7 +201,7 @@ def run(args) -> int:
                       "estimation": (s["training"] or {}).get("estimation"),
                       "holdout_virtual_sensor_rmse": (s["training"] or {}).get("holdout_virtual_sensor_rmse")}
                for name, s in ident.summary().items()}
-    from ..persistence import json_safe
-    print(json.dumps(json_safe({"model": args.output, "drives": len(drives), "rows": sum(len(d) for d in drives),
-                                "training": args.training, "outputs": summary}), allow_nan=False))
+    from ..persistence import report_json
+    print(report_json({"model": args.output, "drives": len(drives), "rows": sum(len(d) for d in drives),
+                       "training": args.training, "outputs": summary}))
     return 0
