@@ -169,20 +169,25 @@ def network_outputs(z_rows, feature, center, steepness, paths, leaf_x, theta, le
         out[r] = y
 
 
-def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r, trace_max, ar_inv, ar_scale, used,
-        rho, leaf_net, n_nets, lambda_, innovation_, n_updates_, status):  # pragma: no cover
+def rls(theta, p, x, measured, f, y_hat, blended, phi, learn, threshold, forgetting, r, trace_max, ar_inv, ar_scale,
+        used, rho, leaf_net, n_nets, lambda_, innovation_, n_updates_, status):  # pragma: no cover
     """:meth:`LeafEstimators.update <online_lmn.leaves.LeafEstimators.update>`: of the active leaves (validity
     ``phi >= threshold``, in a network that may ``learn``), the error of their network's ``measured`` output
-    against ``prediction``, the forgetting ``1 - (1 - forgetting) Phi_i``, one RLS step
+    against the prediction (the leaf's own output ``f``, or where ``blended`` its network's ``y_hat``), the
+    forgetting ``1 - (1 - forgetting) Phi_i``, one RLS step
     (:func:`online_lmn.rls.rls_step`: the update, the trace bound), the finite check (one leaf with a non-finite
     result discards its network's update), the stability test of the AR part (orders 1 and 2, the triangle of
     :func:`online_lmn.stability.is_stable`) and the projection of an unstable one
     (:func:`online_lmn.stability.project_posterior`); ``lambda_``, ``innovation_`` and ``n_updates_`` of the
-    updated leaves are written in place, and so are ``theta`` and ``p`` (a discarded leaf gets its own back).
+    updated leaves are written in place, and so are ``theta`` and ``p`` (a discarded leaf gets its own back). A
+    leaf's arithmetic runs up to its last ``used`` slot (the stacked layout's padding after it has ``x = 0`` and
+    rows and columns of ``P`` that are 0, which the update leaves as they are): the same numbers, without it.
 
     ``status`` receives per leaf: 0 not updated (inactive, or its error not finite), 1 updated, 2 updated and
     projected back to stability, 3 a non-finite result, 4 discarded with its network. Returns the number of
-    leaves updated (status 1 or 2) and the largest status."""
+    leaves updated (status 1 or 2), of leaves with a non-finite result (3) and of leaves projected (2), and the
+    networks with such leaves, as bits (network k: bit k): those whose update was discarded, and those with a leaf
+    projected."""
     m, q = theta.shape
     order = ar_inv.shape[1]
     th, pn = theta, p  # updated in place; the old values of each updated leaf kept until its network is known good
@@ -196,44 +201,48 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
     for i in range(m):
         if not learn[leaf_net[i]] or not phi[i] >= threshold:
             continue
-        e = measured[leaf_net[i]] - prediction[i]
+        e = measured[leaf_net[i]] - (y_hat[leaf_net[i]] if blended[i] else f[i])
         if not math.isfinite(e):  # never expected (an active leaf's output is measured)
             continue
         wi = phi[i]
         lam = 1.0 - (1.0 - forgetting) * wi
         lam_new[i], err[i] = lam, e
+        # up to the leaf's last slot alone: the padding after it has x = 0 and rows and columns of P that are 0,
+        # which the update keeps (so do unused slots before it, which the loops run over)
+        n = 0
         for a in range(q):
-            th_old[i, a] = th[i, a]
-            for b in range(q):
-                p_old[i, a, b] = pn[i, a, b]
+            if used[i, a]:
+                n = a + 1
         s = 0.0
-        for a in range(q):
+        for a in range(n):
+            th_old[i, a] = th[i, a]
             acc = 0.0
-            for b in range(q):
-                acc += p_old[i, a, b] * x[i, b]
+            for b in range(n):
+                v = pn[i, a, b]
+                p_old[i, a, b] = v
+                acc += v * x[i, b]
             px[a] = acc
             s += x[i, a] * acc
         g = wi / (wi * s + r[i] * lam)
         ge = g * e
         inv_lam = 1.0 / lam
         tr = 0.0
-        for a in range(q):
-            th[i, a] = th_old[i, a] + px[a] * ge
-            for b in range(q):
-                pn[i, a, b] = (px[a] * px[b] * (-g) + p_old[i, a, b]) * inv_lam
+        nan = 0.0  # the sum of v - v over the results: 0 where all are finite, NaN where one is not
+        for a in range(n):
+            t = th_old[i, a] + px[a] * ge
+            th[i, a] = t
+            nan += t - t
+            for b in range(n):
+                v = (px[a] * px[b] * (-g) + p_old[i, a, b]) * inv_lam
+                pn[i, a, b] = v
+                nan += v - v
             tr += pn[i, a, a]
-        if tr > trace_max[i]:
+        finite = nan == 0.0
+        if finite and tr > trace_max[i]:  # (a finite P scaled by a factor in (0, 1) stays finite)
             c = trace_max[i] / tr
-            for a in range(q):
-                for b in range(q):
+            for a in range(n):
+                for b in range(n):
                     pn[i, a, b] *= c
-        finite = True
-        for a in range(q):
-            if not math.isfinite(th[i, a]):
-                finite = False
-            for b in range(q):
-                if not math.isfinite(pn[i, a, b]):
-                    finite = False
         if not finite:
             status[i] = 3
             bad_net[leaf_net[i]] = True
@@ -284,24 +293,33 @@ def rls(theta, p, x, measured, prediction, phi, learn, threshold, forgetting, r,
         if has2:
             th[i, 2] = t2
         status[i] = 2
-    n_updated, worst = 0, 0
+    n_updated = n_bad = n_projected = rejected_bits = projected_bits = 0
     for i in range(m):
         if status[i] == 0:
             continue
         if bad_net[leaf_net[i]]:  # discarded: the leaf keeps its parameters and covariance
-            if status[i] != 3:
+            if status[i] == 3:
+                n_bad += 1
+            else:
                 status[i] = 4
+            rejected_bits |= 1 << leaf_net[i]
+            n = 0
             for a in range(q):
+                if used[i, a]:
+                    n = a + 1
+            for a in range(n):
                 th[i, a] = th_old[i, a]
-                for b in range(q):
+                for b in range(n):
                     pn[i, a, b] = p_old[i, a, b]
         else:
+            if status[i] == 2:
+                n_projected += 1
+                projected_bits |= 1 << leaf_net[i]
             lambda_[i] = lam_new[i]
             innovation_[i] = err[i]
             n_updates_[i] += 1
             n_updated += 1
-        worst = max(worst, int(status[i]))
-    return n_updated, worst
+    return n_updated, n_bad, n_projected, rejected_bits, projected_bits
 
 
 def excitation(z_all, idx, mean, var, lam, group, threshold, update, excited):  # pragma: no cover
@@ -331,7 +349,7 @@ def _warm_up(k: SimpleNamespace) -> None:
               np.zeros((1, 1)), ip, np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.zeros(1))
     k.network_outputs(np.zeros((2, 1)), ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp),
                       np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1)), ip, 0, np.zeros(2))
-    k.rls(np.zeros((1, 3)), np.eye(3)[None].copy(), np.ones((1, 3)), one, one, one, yes, 0.01, 0.995, one, one,
-          np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), one, ip, 1, np.ones(1), np.ones(1),
+    k.rls(np.zeros((1, 3)), np.eye(3)[None].copy(), np.ones((1, 3)), one, one, one, yes, one, yes, 0.01, 0.995, one,
+          one, np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), one, ip, 1, np.ones(1), np.ones(1),
           np.zeros(1, np.int64), np.zeros(1, np.int8))
     k.excitation(one, ip, np.ones(1), np.ones(1), 0.995, ip, 1e-4, True, np.zeros(1, dtype=np.bool_))

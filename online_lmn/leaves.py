@@ -76,6 +76,11 @@ class LeafEstimators:
         self._none = (False,) * stack.n_nets
         self._leaf_net = stack.leaf_net.tolist()
         m = stack.n_leaves
+        # the compiled update's arguments from the caller's lists, kept (a handful of patterns, met tick after tick)
+        self._masks = {}  # networks that learn (tuple of bool) -> their bool array
+        self._networks = {}  # bits of networks (online_lmn.kernels.rls) -> per network, bool
+        self._local = np.zeros(m, dtype=bool)  # every leaf's prediction its own output
+        self._no_y_hat = np.zeros(stack.n_nets)
         self._status = np.zeros(m, dtype=np.int8)  # the compiled update's per-leaf outcome (online_lmn.kernels.rls)
         self.lambda_ = np.ones(m)
         self.innovation_ = np.full(m, np.nan)
@@ -97,18 +102,22 @@ class LeafEstimators:
             p[stack.leaf_slices[k]] = stack.covariance_to_stacked(k, seed)
         return cls(stack, theta, p, noise_var, rho_max)
 
-    def update(self, x: np.ndarray, measured: list, phi: np.ndarray, learn: list, threshold: float,
-               forgetting: float, trace_factor: float, prediction: np.ndarray) -> LeafUpdate:
+    def update(self, x: np.ndarray, measured, phi: np.ndarray, learn: list, threshold: float, forgetting: float,
+               trace_factor: float, f: np.ndarray, y_hat: np.ndarray | None = None,
+               blended: np.ndarray | None = None) -> LeafUpdate:
         """Update the active leaves, those with validity ``phi >= threshold`` in the networks that ``learn``, from
-        regressors ``x`` (m, q), their network's ``measured`` output and the prediction the error is measured
-        against (each leaf's own output for the local error, its network's for the global one).
+        regressors ``x`` (m, q), their network's ``measured`` output (per network, a list or an array) and the
+        prediction the error is measured against: each leaf's own output ``f`` (the local error) or, for the leaves
+        where ``blended`` (m,) is true, its network's output ``y_hat`` (the global one).
 
         Every leaf goes through :func:`~online_lmn.rls.rls_step` (a fixed handful of vector operations, whatever
         is active) with the inactive ones at weight 0, which leaves them exactly as they are: cheaper than
         gathering and scattering the active ones, and the same arithmetic for each leaf."""
         st = self.stack
         if self.compiled:
-            return self._update_compiled(x, measured, phi, learn, threshold, forgetting, trace_factor, prediction)
+            return self._update_compiled(x, measured, phi, learn, threshold, forgetting, trace_factor, f, y_hat,
+                                         blended)
+        prediction = f if blended is None else np.where(blended, y_hat[st.leaf_net], f)
         active = phi >= threshold
         if not all(learn):
             active &= np.asarray(learn)[st.leaf_net]
@@ -148,25 +157,33 @@ class LeafEstimators:
         self.n_updates_ += keep
         return LeafUpdate(rejected, projected, int(np.count_nonzero(keep)), n_bad, n_proj)
 
-    def _update_compiled(self, x, measured, phi, learn, threshold, forgetting, trace_factor,
-                         prediction) -> LeafUpdate:
+    def _update_compiled(self, x, measured, phi, learn, threshold, forgetting, trace_factor, f, y_hat,
+                         blended) -> LeafUpdate:
         """:meth:`update` in one compiled loop (:func:`online_lmn.kernels.rls`)."""
         st = self.stack
-        bound = self.trace_bound(trace_factor)
-        n_updated, worst = self._kernels.rls(  # theta_ and P_ updated in place
-            self.theta_, self.P_, x, np.array(measured, dtype=float), prediction, phi, np.array(learn, dtype=bool),
-            float(threshold), float(forgetting), self.r, bound, st.ar_inv_scale, st.ar_scale, st.used, self.rho_max,
-            st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_, self._status)
-        if worst <= 1:  # the common case: nothing discarded or projected
+        key = tuple(learn)
+        mask = self._masks.get(key)
+        if mask is None:
+            mask = self._masks[key] = np.array(key, dtype=bool)
+        if blended is None:
+            blended, y_hat = self._local, self._no_y_hat
+        n_updated, n_rejected, n_projected, rejected, projected = self._kernels.rls(  # theta_, P_ updated in place
+            self.theta_, self.P_, x, np.asarray(measured, dtype=float), f, y_hat, blended, phi, mask,
+            float(threshold), float(forgetting), self.r, self.trace_bound(trace_factor), st.ar_inv_scale, st.ar_scale,
+            st.used, self.rho_max, st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_,
+            self._status)
+        if not (rejected or projected):  # the common case: nothing discarded or projected
             return LeafUpdate(self._none, self._none, n_updated)
-        status = self._status.tolist()  # (common where leaves learn toward their margin, as vx's toward the integrator)
-        rejected, projected = [False] * st.n_nets, [False] * st.n_nets
-        for s, k in zip(status, self._leaf_net):
-            if s == 3:
-                rejected[k] = True
-            elif s == 2:
-                projected[k] = True
-        return LeafUpdate(tuple(rejected), tuple(projected), n_updated, status.count(3), status.count(2))
+        # (projections are common where leaves learn toward their margin, as vx's toward the integrator)
+        return LeafUpdate(self._per_network(rejected), self._per_network(projected), n_updated, n_rejected,
+                          n_projected)
+
+    def _per_network(self, bits: int) -> tuple:
+        """Networks given as bits (network k: bit k) as a bool per network."""
+        out = self._networks.get(bits)
+        if out is None:
+            out = self._networks[bits] = tuple(bool(bits >> k & 1) for k in range(self.stack.n_nets))
+        return out
 
     def inflate(self, networks: list, factor: float, trace_factor: float) -> None:
         """Covariance resetting: the leaves of the ``networks`` (per network, bool) get ``P_i`` multiplied by

@@ -276,9 +276,10 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
                 if was[o] == "both" and modes[o] == "simulation":
                     self.leaves_.take(free, k)
         # what learns where (_learn_parallel): per network whether it learns by equation error, and the parameter sets
-        # that learn on the parallel model, each with its networks
+        # that learn on the parallel model, each with its networks (a set with none is left out)
         self._on_tick = tuple(m != "simulation" for m in self.modes_)
-        self._on_parallel = [(self.leaves_, tuple(m == "simulation" for m in self.modes_), True)]
+        simulation = tuple(m == "simulation" for m in self.modes_)
+        self._on_parallel = [(self.leaves_, simulation, True)] if any(simulation) else []
         if not self.both_:
             self.free_run_leaves_ = None
             return
@@ -315,9 +316,9 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             return self.leaves_.theta_
         return self.free_run_leaves_.theta_ if self._free_run_only else self._with_free_run(self.both_)
 
-    def _globally_learned(self):
-        """Per leaf of the stack, whether the global error drives it (``error``): None where no leaf's does, True
-        where every leaf's does, else a mask of the leaves."""
+    def _globally_learned(self) -> np.ndarray | None:
+        """Per leaf of the stack, whether the global error drives it (``error``): None where no leaf's does, else a
+        mask of the leaves."""
         if self.error == "auto":
             report = getattr(self.identifier, "training_report_", {})
             nets = [(report.get(o) or {}).get("estimation") == "global" for o in self.outputs]
@@ -325,7 +326,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             nets = [self.error == "global"] * len(self.outputs)
         if not any(nets):
             return None
-        return True if all(nets) else np.asarray(nets)[self.stack_.leaf_net]
+        return np.asarray(nets)[self.stack_.leaf_net]
 
     def _seeded_leaves(self) -> LeafEstimators:
         margins = stability_margins(getattr(self.identifier, "stability_margin", None), self.outputs)
@@ -411,21 +412,23 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
             par.start(tick.values, self.ticks_.output_columns)
         rejected = projected = (False,) * len(update)
         which = [u and m for u, m in zip(update, self._on_tick)]
+        outputs = np.array(measured)  # (the measurements for both updates, as the compiled one takes them)
         if any(which):
-            rejected, projected = self._learn(tick.x, tick.phi, tick.f, tick.y_hat, measured, which)
+            rejected, projected = self._learn(tick.x, tick.phi, tick.f, tick.y_hat, outputs, which)
         z = par.regressors(tick.z, tick.values)
         phi, x, f, y_hat = self.stack_.forward(z, self._parallel_theta())  # (overwrites the tick's arrays, compiled)
         estimates = self.ticks_.parallel(y_hat, tick, measured, par.estimates[:, 0], par.rows)
         for leaves, networks, count in self._on_parallel:
             which = [u and m for u, m in zip(update, networks)]
             if any(which):
-                r, p = self._learn(x, phi, f, y_hat, measured, which, leaves, count)
-                rejected = tuple(a or b for a, b in zip(rejected, r))
-                projected = tuple(a or b for a, b in zip(projected, p))
+                r, p = self._learn(x, phi, f, y_hat, outputs, which, leaves, count)
+                if any(r) or any(p):
+                    rejected = tuple(a or b for a, b in zip(rejected, r))
+                    projected = tuple(a or b for a, b in zip(projected, p))
         par.advance(estimates)
         return rejected, projected
 
-    def _learn(self, x, phi, f, y_hat, measured: list, update: list, leaves=None,
+    def _learn(self, x, phi, f, y_hat, measured, update: list, leaves=None,
                count_updates: bool = True) -> tuple[tuple, tuple]:
         """RLS on the active leaves (validity ``phi`` >= ``activity_threshold``) of the networks in ``update``, from
         regressors ``x`` and the leaves' and networks' outputs ``f``, ``y_hat`` there, of the parameter set
@@ -435,20 +438,16 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         error, blended = self._global_error
         if error != self.error:  # changed by set_params since: the rule of the new value from this tick on
             error, blended = self._global_error = (self.error, self._globally_learned())
-        if blended is None:
-            prediction = f
-        else:
-            prediction = y_hat[self.stack_.leaf_net]
-            if blended is not True:
-                prediction = np.where(blended, prediction, f)
         leaves = self.leaves_ if leaves is None else leaves
         done = leaves.update(x, measured, phi, update, self.activity_threshold, self.forgetting, self.trace_factor,
-                             prediction)
+                             f, y_hat, blended)
         c = self.counters_
-        c["rejected_updates"] += done.n_rejected
-        c["projected_updates"] += done.n_projected
+        if done.n_rejected or done.n_projected:
+            c["rejected_updates"] += done.n_rejected
+            c["projected_updates"] += done.n_projected
         if count_updates:
-            c["updates"] += sum(u and not r for u, r in zip(update, done.rejected))
+            c["updates"] += (sum(u and not r for u, r in zip(update, done.rejected)) if done.n_rejected
+                             else update.count(True))
             c["leaf_updates"] += done.n_updated
         return done.rejected, done.projected
 
