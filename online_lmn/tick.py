@@ -32,7 +32,6 @@ from typing import NamedTuple
 import numpy as np
 
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
-from .narx import term_value
 from .observer import EPS, Correction, updated
 from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
 
@@ -100,12 +99,11 @@ class TickEstimator:
     def __init__(self, specs: dict, outputs: list, signals: tuple, lags, stack, bounds: list,
                  bands: dict | None = None, corrections: dict | None = None):
         self.outputs, self.signals, self.lags, self.stack, self.bounds = outputs, signals, lags, stack, bounds
-        # per network: its kinematic band (online_lmn.envelope.KinematicBand), its partner term and where the
-        # partner's signals are (name, whether an output, its index in the measured outputs or column in the
-        # history), or None
-        self.bands = [(bands[o], KINEMATIC_PARTNER[o],
-                       [(s, True, outputs.index(s)) if s in outputs else (s, False, signals.index(s))
-                        for s in partner_signals(o)])
+        # per network: its kinematic band (online_lmn.envelope.KinematicBand), its partner term's factors (whether
+        # an output, its index in the measured outputs or column in the history, power) and whether the term is an
+        # absolute value, or None
+        self.bands = [(bands[o], tuple((s in outputs, outputs.index(s) if s in outputs else signals.index(s), power)
+                                       for s, _, power in KINEMATIC_PARTNER[o].parts), KINEMATIC_PARTNER[o].absolute)
                       if bands and o in bands and set(partner_signals(o)) <= set(signals) else None
                       for o in outputs]
         self.n_inputs = len(signals) - len(outputs)
@@ -272,14 +270,14 @@ class TickEstimator:
         return updated(v, plus, minus, measured[fix.reader], fix.correction, var)
 
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
-        band, term, where = self.bands[k]
-        now = {}
-        for sig, is_output, i in where:
+        band, factors, absolute = self.bands[k]
+        u = 1.0
+        for is_output, i, power in factors:  # the partner term (lag 0) as online_lmn.narx.term_value computes it
             v = measured[i] if is_output else tick.values[0, i] if tick.measured[0, i] else math.nan
             if not math.isfinite(v):
                 return lo, hi  # the partner is not measured at this tick: the envelope alone
-            now[sig] = v
-        return banded(lo, hi, term_value(term, lambda sig, lag: now[sig]), band)
+            u = u * v if power > 0 else u * (1.0 / max(v, V_MIN))
+        return banded(lo, hi, abs(u) if absolute else u, band)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:
         """The tick enters the history: each measured output, or where it is missing the network's estimate (the
