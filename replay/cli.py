@@ -130,8 +130,9 @@ def main(argv=None) -> int:
                   "all sent on this one bus: where they share ids, a receiver reads them as one (--log-channel sends "
                   "one)", file=sys.stderr, flush=True)
         if rear:  # (after the first line, which says which bus it opened)
-            print(f"replay: {args.source} has no {' or '.join(rear)}: LMN_WHEEL_SLIP carries 0 there, which a "
-                  "model of a rear- or all-wheel-drive car reads as measured", file=sys.stderr, flush=True)
+            print(f"replay: {args.source} has no {' or '.join(rear)}: LMN_WHEEL_SLIP sends them as not available "
+                  "(SNA); a model of a rear- or all-wheel-drive car on the bus holds its estimates without them",
+                  file=sys.stderr, flush=True)
         summary = daemon.run()
     finally:
         for s, h in old.items():

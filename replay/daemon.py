@@ -32,8 +32,8 @@ def is_drive_csv(path) -> bool:
 
 
 def missing_rear_slips(path) -> list[str]:
-    """The rear slips a drive CSV lacks (our DBC's slip frame carries all four: those go out as 0, which a model of
-    a rear- or all-wheel-drive car on the bus reads as measured)."""
+    """The rear slips a drive CSV lacks (our DBC's slip frame carries all four: those go out as not available, SNA,
+    which a model of a rear- or all-wheel-drive car on the bus reads as missing: it holds its estimates)."""
     header = set(_header(path))
     return [c for c in ("slip_rl", "slip_rr") if c not in header]
 

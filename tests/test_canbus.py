@@ -259,6 +259,60 @@ def test_a_pause_of_the_frames_is_a_gap_on_the_grid_not_a_burst_of_stale_ticks(d
     assert abs(ticks[21].sample["vx"] - ticks[20].sample["vx"]) < 0.1  # the drive's own rows, one per tick
 
 
+def test_a_measurement_marked_invalid_on_the_grid_is_missing_not_held(default_df, codec, tmp_path):
+    """Grid timing skipped a NaN value (a measurement marked invalid by its validity bit): a tick whose frames of ay
+    all said "invalid" held the last valid ay for up to its timeout, measured as far as the learner could tell. It
+    is missing now (NaN, not stale: its frames came), held as missing, and measured again with the next valid frame."""
+    m = tmp_path / "grid.toml"
+    m.write_text(load_signal_map("identity").path.read_text().replace('timing = "cycle"', 'timing = "resample"'))
+    df = default_df.iloc[:40].copy()
+    df.loc[10:14, "ay"] = float("nan")  # sent with AY_VALID = 0
+    ticks = []
+    TickAdapter(load_signal_map(m), codec.db, ticks.append, codec=codec).feed(drive_frames(df, LMNCodec()))
+    assert len(ticks) == 40 and not any(t.stale for t in ticks)
+    ay = [t.sample["ay"] for t in ticks]
+    assert all(math.isnan(v) for v in ay[10:15]) and not any(math.isnan(v) for v in ay[:10] + ay[15:])
+    assert ay[15] == pytest.approx(df["ay"][15], abs=1e-3)
+
+
+def test_a_slip_not_available_goes_out_as_sna_and_arrives_missing_not_zero(default_df, codec):
+    """Our slip frame carries four slips and no validity bits: a drive table without the rear slips (a front-wheel-
+    drive car's) went out with 0 for them, which a receiver read as measured; a NaN slip dropped the whole frame, so
+    the other three went stale with it. The DBC now reserves raw -4096 of each slip, "SNA" (signal not available),
+    as car makers' DBCs do: it goes out for a missing slip, and arrives as that slip alone missing."""
+    from online_lmn.canbus.convert import convert_messages
+    from online_lmn.canbus.decode import FrameDecoder
+    front = default_df.iloc[:40].drop(columns=[c for c in ("slip_rl", "slip_rr") if c in default_df.columns])
+    front.loc[5, "slip_fr"] = float("nan")
+    frames = list(drive_frames(front, LMNCodec()))
+    slip = [f for f in frames if f.arbitration_id == codec.frame_id["LMN_WHEEL_SLIP"]]
+    assert len(slip) == 40 and len(frames) == 120  # every cycle's, the one with a NaN too
+    raw = codec.messages["LMN_WHEEL_SLIP"].decode(slip[5].data, decode_choices=True)
+    assert raw["SLIP_RL"] == raw["SLIP_RR"] == raw["SLIP_FR"] == "SNA" and raw["SLIP_FL"] != "SNA"
+    _, values, _, _ = FrameDecoder(load_signal_map("identity"), codec.db, codec).decode(slip[5])
+    assert [math.isnan(values[s]) for s in ("slip_fl", "slip_fr", "slip_rl", "slip_rr")] == [False, True, True, True]
+    assert values["slip_fl"] == pytest.approx(front["slip_fl"][5], abs=1e-4)
+    ticks = []
+    adapter = TickAdapter(load_signal_map("identity"), codec.db, ticks.append, codec=codec)
+    adapter.feed(frames)
+    assert adapter.stats["decoded"] == 120 and adapter.stats["rejected_range"] == 0
+    assert all(t.complete and not t.stale for t in ticks) and math.isnan(ticks[5].sample["slip_fr"])
+    assert ticks[5].sample["slip_fl"] == pytest.approx(front["slip_fl"][5], abs=1e-4)
+    # convert: the rear slips, never available, are no columns (they were columns of 0); the NaN front slip
+    # interrupts the drive, and says so
+    table, _ = convert_messages(frames[18:], load_signal_map("identity"), codec.db, codec)  # (rows 6 ..)
+    assert "slip_rl" not in table.columns and "slip_rr" not in table.columns and len(table) == 34
+    with pytest.raises(online_lmn.DataValidationError,
+                       match=r"slip_fr without a measurement \(marked invalid or not available\) in 1 tick"):
+        convert_messages(frames, load_signal_map("identity"), codec.db, codec)
+    # the DBC's range keeps its other values: the most negative slip that is one goes out clamped, as before
+    low = LMNCodec()
+    f = low.encode("LMN_WHEEL_SLIP", {"SLIP_FL": -0.6, "SLIP_FR": 0.0, "SLIP_RL": 0.0, "SLIP_RR": 0.0}, 0)
+    assert low.clamped == 1 and low.decode("LMN_WHEEL_SLIP", f.data)["SLIP_FL"] == pytest.approx(-0.511875)
+    with pytest.raises(ValueError, match="LMN_STEERING.STEER: cannot encode nan"):  # no SNA there: the frame drops
+        low.encode("LMN_STEERING", {"STEER": float("nan")}, 0)
+
+
 def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog, tmp_path):
     df = default_df.iloc[1700:1760].reset_index(drop=True)
     frames = list(drive_frames(df, LMNCodec()))

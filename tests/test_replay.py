@@ -191,8 +191,9 @@ def test_a_log_with_no_frame_or_a_folder_is_a_clear_error(tmp_path, capsys):
 
 def test_a_drive_csv_with_a_bom_replays_and_one_without_rear_slips_says_what_it_sends(tmp_path, default_df, capsys):
     """A spreadsheet's "CSV UTF-8" export starts with a byte-order mark: ``fit`` read such a drive, ``lmn-replay``
-    refused it ("misses column(s) ['t']"). And a drive without the rear slips is sent with 0 for them (the slip
-    frame carries four and has no validity bits): the replay now says so, since a rear-wheel-drive model reads them."""
+    refused it ("misses column(s) ['t']"). And a drive without the rear slips is sent with them not available (the
+    slip frame carries four; they went out as 0, which a rear-wheel-drive model read as measured): the replay says
+    so."""
     from replay.cli import main
     front = default_df.iloc[:20].drop(columns=[c for c in ("slip_rl", "slip_rr") if c in default_df.columns])
     path = tmp_path / "excel.csv"
@@ -201,7 +202,7 @@ def test_a_drive_csv_with_a_bom_replays_and_one_without_rear_slips_says_what_it_
     assert len(load_source(path)) == 60
     assert main([str(path), "-i", "virtual", "-c", "bom", "--rate", "0", "-q"]) == 0
     err = capsys.readouterr().err
-    assert "excel.csv has no slip_rl or slip_rr: LMN_WHEEL_SLIP carries 0 there" in err
+    assert "excel.csv has no slip_rl or slip_rr: LMN_WHEEL_SLIP sends them as not available (SNA)" in err
     online_lmn.write_drive_csv(online_lmn.simulate(20, seed=2, params="rwd"), tmp_path / "rwd.csv")
     assert main([str(tmp_path / "rwd.csv"), "-i", "virtual", "-c", "bom", "--rate", "0", "-q"]) == 0
     assert "has no slip" not in capsys.readouterr().err

@@ -141,6 +141,43 @@ def test_serve_refuses_a_map_that_does_not_give_the_models_inputs(tmp_path, caps
                           codec.db, codec)
 
 
+def test_a_front_wheel_drive_table_replayed_to_a_rear_wheel_drive_model_publishes_nothing_valid(tmp_path):
+    """A drive table without the rear slips went on the bus with 0 for them (the slip frame had no way to say "not
+    available"), and a rear-wheel-drive model served there read the zeros as measured slips: valid estimates of a car
+    that, to it, never spun its driven wheels. The slips go out as not available (SNA) now: the model holds, and no
+    estimate on the bus is marked valid. The same rows with the rear slips given as 0 do publish valid ones (what the
+    bus carried before)."""
+    import can
+    from online_lmn import OnlineIdentifier, simulate
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    from online_lmn.canbus.service import IdentifierService
+    drive = simulate(300, seed=3, params="rwd")
+    ident = VehicleIdentifier("paper", training="one-step", drive="rwd").fit(drive)
+    rows = drive.iloc[200:260].reset_index(drop=True)
+
+    def served(table, channel):
+        codec = LMNCodec()
+        with can.Bus(interface="virtual", channel=channel) as tx, \
+                can.Bus(interface="virtual", channel=channel) as rx:
+            est = []
+            service = IdentifierService(OnlineIdentifier(ident), load_signal_map("identity"), codec.db, codec,
+                                        bus=tx, on_estimate=lambda t, e: est.append(e))
+            service.process(drive_frames(table, LMNCodec()))
+            sent = []
+            while (msg := rx.recv(timeout=0.2)) is not None:
+                if msg.arbitration_id == codec.frame_id["LMN_ESTIMATE"]:
+                    sent.append(codec.decode("LMN_ESTIMATE", msg.data))
+        return est, sent
+
+    est, sent = served(rows.drop(columns=["slip_rl", "slip_rr"]), "rwd-no-rear")
+    assert len(sent) == len(est) == 60
+    assert all(e[o].mode == "held" for e in est[5:] for o in ident.outputs)
+    assert not any(f[f"{s}_EST_VALID"] for f in sent for s in ("VX", "AY", "YAW_RATE"))
+    est, sent = served(rows.assign(slip_rl=0.0, slip_rr=0.0), "rwd-zero-rear")
+    assert sum(f["VX_EST_VALID"] for f in sent) > 40  # zeros are measurements
+
+
 # ---------------------------------------------------------------- 9. too few rows: one rule, one message
 def test_too_few_rows_one_rule_one_message(files, tmp_path, capsys):
     df = pd.read_csv(files / "drive.csv")

@@ -215,13 +215,22 @@ def drive_stretches(ticks, signal_map) -> tuple[list[pd.DataFrame], list[dict]]:
     is a table of its own. ``t`` is on the 10 Hz grid from the first complete tick: the first
     stretch starts at 0, a later one at its first tick's frame time from there (to the 0.1 s). Per interruption: its
     ``start`` and ``end`` (s, the last complete tick before it and the first after it), the ticks it spans
-    (``ticks``, those missing a signal; 0 for a gap alone), the ``stale`` signals and whether a ``gap`` is in it."""
+    (``ticks``, those missing a signal; 0 for a gap alone), the ``stale`` signals, those whose frames came but
+    carried no measurement (``unavailable``: marked invalid, or sent as not available) and whether a ``gap`` is in
+    it. An optional signal (the rear slips) that no tick has a value of (sent as not available throughout: a
+    front-wheel-drive car's drive replayed from a table without them) is not a column of the tables."""
     cols = [c for c in INPUTS + OUTPUTS + OPTIONAL if c in signal_map.provides]  # the rear slips where the map has them
     missing_cols = [c for c in INPUTS + OUTPUTS if c not in signal_map.provides]
     if missing_cols:
         raise DataValidationError(f"the signal map provides no {missing_cols}: cannot make a drive table")
     ticks = list(ticks)
     data = np.array([[t.sample.get(c, math.nan) for c in cols] for t in ticks], dtype=float).reshape(-1, len(cols))
+    never = [k for k, c in enumerate(cols) if c in OPTIONAL and not np.isfinite(data[:, k]).any()]
+    if never and len(ticks):
+        logger.info("%s: no value in the log (not available): not a column of the drive table",
+                    ", ".join(cols[k] for k in never))
+        keep = [k for k in range(len(cols)) if k not in never]
+        cols, data = [cols[k] for k in keep], data[:, keep]
     good = np.isfinite(data).all(axis=1)
     if not good.any():
         raise DataValidationError("no tick has every signal: is it the right DBC and map for this log?")
@@ -238,9 +247,11 @@ def drive_stretches(ticks, signal_map) -> tuple[list[pd.DataFrame], list[dict]]:
         j = i  # ticks i .. j - 1 miss a signal (none for a gap alone); j resumes (good: tick last - 1 is)
         while not good[j]:
             j += 1
+        missing = [c for k, c in enumerate(cols) if not np.isfinite(data[i:j, k]).all()]
+        stale = set().union(*(ticks[k].stale for k in range(i, j)))
         interruptions.append({"start": round(ticks[i - 1].t - t0, 3), "end": round(ticks[j].t - t0, 3),
-                              "ticks": j - i, "first_tick": i,
-                              "stale": [c for k, c in enumerate(cols) if not np.isfinite(data[i:j, k]).all()],
+                              "ticks": j - i, "first_tick": i, "stale": [c for c in missing if c in stale],
+                              "unavailable": [c for c in missing if c not in stale],
                               "gap": any(ticks[k].gap for k in range(i, j + 1))})
         start, i = j, j + 1
     return tables, interruptions
@@ -260,6 +271,9 @@ def interrupted(interruptions: list[dict], shown: int = 5) -> str:
         why = []
         if it["stale"]:
             why.append(f"{', '.join(it['stale'])} stale for {it['ticks']} tick(s) from tick {it['first_tick']}")
+        if it.get("unavailable"):
+            why.append(f"{', '.join(it['unavailable'])} without a measurement (marked invalid or not available) in "
+                       f"{it['ticks']} tick(s) from tick {it['first_tick']}")
         if it["gap"] and it["end"] < it["start"]:
             why.append(f"frame time goes back {it['start'] - it['end']:.3g} s: two logs joined, or a clock reset")
         elif it["gap"]:

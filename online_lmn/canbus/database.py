@@ -19,7 +19,7 @@ from ..schema import SAMPLE_PERIOD
 from .e2e import COUNTER_MODULO, e2e_crc
 
 __all__ = ["load_dbc", "default_dbc_path", "LMNCodec", "INPUT_MESSAGES", "OUTPUT_MESSAGES",
-           "signal_timeout", "message_cycle_time"]
+           "signal_timeout", "message_cycle_time", "unavailable_values", "UNAVAILABLE_NAMES"]
 
 INPUT_MESSAGES = ("LMN_WHEEL_SLIP", "LMN_STEERING", "LMN_MOTION")
 OUTPUT_MESSAGES = ("LMN_ESTIMATE", "LMN_STATUS")
@@ -50,6 +50,21 @@ def load_dbc(path=None, strict: bool = True):
                 pass
         raise BusError(f"{path}: cannot load DBC strictly: {err}{hint}" if hint else
                        f"{path}: cannot load DBC: {type(err).__name__}: {err}") from err
+
+
+UNAVAILABLE_NAMES = ("sna", "signal not available", "not available", "invalid", "error", "fault")
+"""Names of a signal's value-table entry (``VAL_``, case and spaces aside) that mark a raw value as no measurement:
+the automotive convention of a reserved value, ``SNA`` ("signal not available"), for a sender that cannot give the
+signal (a wheel-speed sensor failed, a value not yet initialised)."""
+
+
+def unavailable_values(signal) -> tuple[float, ...]:
+    """The physical values (as cantools decodes them with ``decode_choices=False``) of the signal's raw values that
+    its DBC names not available (:data:`UNAVAILABLE_NAMES`): a frame with such a value carries no measurement of
+    the signal."""
+    choices = signal.choices or {}
+    return tuple(raw * signal.scale + signal.offset for raw, name in choices.items()
+                 if " ".join(str(name).lower().split()) in UNAVAILABLE_NAMES)
 
 
 def _attr(obj, name):
@@ -114,9 +129,12 @@ class LMNCodec:
             raise ConfigurationError(f"frame ids collide: {self.frame_id}")
         self.by_frame_id = {fid: name for name, fid in self.frame_id.items()}
         self._counter = {name: 0 for name in self.messages}
-        # the physical range of every signal, to clamp on encode (and report how often)
+        # the physical range of every signal, to clamp on encode (and report how often), and the value that says
+        # a signal is not available (NaN goes out as it), where the DBC names one
         self._ranges = {name: {s.name: (s.minimum, s.maximum) for s in msg.signals}
                         for name, msg in self.messages.items()}
+        self._unavailable = {name: {s.name: unavailable_values(s)[0] for s in msg.signals if unavailable_values(s)}
+                             for name, msg in self.messages.items()}
         self.clamped = 0
 
     def next_counter(self, name: str) -> int:
@@ -127,18 +145,22 @@ class LMNCodec:
     def encode(self, name: str, values: dict, counter: int | None = None, timestamp: float = 0.0) -> can.Message:
         """A frame of message ``name`` with alive counter (next in sequence unless given) and CRC.
 
-        Values outside the DBC range are clamped to it (counted in ``clamped``); NaN must not be passed (use the
-        message's validity bits).
+        Values outside the DBC range are clamped to it (counted in ``clamped``). NaN goes out as the signal's
+        not-available value (``SNA``: :func:`unavailable_values`, the slips'); a signal that has none cannot be sent
+        so (use the message's validity bits).
         """
         msg = self.messages[name]
         vals = {}
-        ranges = self._ranges[name]
+        ranges, unavailable = self._ranges[name], self._unavailable[name]
         for sig in msg.signals:
             if sig.name in ("COUNTER", "CRC"):
                 continue
             v = float(values.get(sig.name, 0.0))
             if not math.isfinite(v):
-                raise ValueError(f"{name}.{sig.name}: cannot encode {v}")
+                if not (v != v and sig.name in unavailable):
+                    raise ValueError(f"{name}.{sig.name}: cannot encode {v}")
+                vals[sig.name] = unavailable[sig.name]  # (outside the range: strict=False below lets it through)
+                continue
             lo, hi = ranges[sig.name]
             if lo is not None and v < lo:
                 v, self.clamped = lo, self.clamped + 1

@@ -11,14 +11,16 @@
 
 Checks, in this order (a corrupt frame's counter and values mean nothing): length; CRC (our E2E messages); decoding;
 the alive counter (AUTOSAR E2E profile 1, :func:`~online_lmn.canbus.e2e.counter_check`); the DBC's ranges; the
-map's plausible ranges. The only state is each E2E message's last counter. No I/O, no logging, no locks.
+map's plausible ranges. A signal sent as its DBC's not-available value (``SNA``:
+:func:`~online_lmn.canbus.database.unavailable_values`) is NaN, no measurement, in a frame that is otherwise good
+(the other signals in it are). The only state is each E2E message's last counter. No I/O, no logging, no locks.
 """
 
 from __future__ import annotations
 
 import math
 
-from .database import message_cycle_time, signal_timeout
+from .database import message_cycle_time, signal_timeout, unavailable_values
 from .e2e import counter_check, e2e_crc
 
 __all__ = ["FrameDecoder", "Rejected", "REJECT_REASONS", "IGNORED", "DECODED"]
@@ -39,14 +41,14 @@ class Rejected:
 
 DECODED = ("message", "values", "counter", "lost")
 """The fields of a decoded frame's tuple: the message's name; our signal -> value in our units (NaN: marked invalid
-by its validity bit); the alive counter (E2E messages, else None); the frames missing before it within the
-tolerated counter step."""
+by its validity bit, or sent as not available); the alive counter (E2E messages, else None); the frames missing
+before it within the tolerated counter step."""
 
 
 class _Handler:
     """Everything about one configured frame id, precompiled."""
 
-    __slots__ = ("name", "message", "length", "sources", "slip", "checks", "e2e", "data_id", "decode")
+    __slots__ = ("name", "message", "length", "sources", "slip", "checks", "unavailable", "e2e", "data_id", "decode")
 
     def __init__(self, name, message, sources, slip, e2e, data_id, check_ranges=True):
         self.name = name
@@ -61,6 +63,9 @@ class _Handler:
             used |= set(s.signals)
         if slip is not None:
             used |= {slip.fl, slip.fr, slip.rl, slip.rr}
+        # the signals read that the DBC gives a not-available value, and those values (decoded: NaN)
+        self.unavailable = [(sig.name, unavailable_values(sig)) for sig in message.signals
+                            if sig.name in used and unavailable_values(sig)]
         self.checks = []
         for sig in message.signals if check_ranges else ():
             if sig.name not in used:
@@ -149,9 +154,12 @@ class FrameDecoder:
             if status == "wrong_sequence":
                 return Rejected("counter", f"{h.name} (0x{fid:X}): counter {previous} -> {counter}, beyond the "
                                            f"tolerated step {self.max_delta_counter}", lost)
+        for name, values in h.unavailable:
+            if decoded[name] in values:
+                decoded[name] = math.nan
         for name, lo, hi in h.checks:
             v = decoded[name]
-            if not lo <= v <= hi:
+            if not lo <= v <= hi and v == v:  # (NaN: not available)
                 return Rejected("range", f"{h.name}.{name} = {v} outside [{lo:g}, {hi:g}]", lost)
         values = {}
         for src in h.sources:
@@ -161,7 +169,7 @@ class FrameDecoder:
             values[src.name] = v
         if h.slip is not None:
             for name, v in h.slip.values(decoded).items():
-                if not h.slip.lo <= v <= h.slip.hi:
+                if not h.slip.lo <= v <= h.slip.hi and v == v:  # (NaN: a wheel speed not available)
                     return Rejected("range", f"{h.name}: {name} = {v:g} outside [{h.slip.lo:g}, {h.slip.hi:g}]",
                                     lost)
                 values[name] = v

@@ -1,9 +1,10 @@
 """A drive table (our schema) as frames of our DBC: what a car running online_lmn's messages would put on the bus.
 
 Each row is one 100 ms cycle: LMN_WHEEL_SLIP, LMN_STEERING and LMN_MOTION, sharing the alive counter (row number
-modulo 16), 1 ms apart. A NaN measured output is sent with its validity bit 0; a NaN input drops that frame (a lost
-frame: the receiver sees the signal go stale, and the next frame's counter jump). A table without the rear slips
-(a front-wheel-drive car's) sends 0 for them: the slip frame carries all four, and has no validity bits.
+modulo 16), 1 ms apart. A NaN measured output is sent with its validity bit 0. A NaN slip, and the rear slips of a
+table without them (a front-wheel-drive car's), are sent as not available (the DBC's ``SNA``), which the receiver
+reads as missing; the other slips of the frame stay measured. A NaN steering angle drops its frame (a lost frame:
+the receiver sees the signal go stale, and the next frame's counter jump).
 """
 
 from __future__ import annotations
@@ -24,15 +25,14 @@ _MOTION = (("VX", "vx"), ("AY", "ay"), ("YAW_RATE", "yaw_rate"))
 def drive_frames(df: pd.DataFrame, codec: LMNCodec | None = None, t0: float | None = None):
     """Yield the frames of a drive, timestamps ``t0 + t`` (default: the table's own ``t``)."""
     codec = codec or LMNCodec()
-    cols = {c: df[c].to_numpy(dtype=float) if c in df.columns else np.zeros(len(df))
+    cols = {c: df[c].to_numpy(dtype=float) if c in df.columns else np.full(len(df), 0.0 if c == "t" else np.nan)
             for c in ("t", "slip_fl", "slip_fr", "slip_rl", "slip_rr", "steer", "vx", "ay", "yaw_rate")}
     base = 0.0 if t0 is None else t0
     for k in range(len(df)):
         t = float(base + cols["t"][k])
         counter = k % 16
-        slips = {sig: cols[col][k] for sig, col in _SLIP}
-        if all(math.isfinite(v) for v in slips.values()):
-            yield codec.encode("LMN_WHEEL_SLIP", slips, counter, t)
+        slips = {sig: v if math.isfinite(v) else math.nan for sig, col in _SLIP for v in (cols[col][k],)}
+        yield codec.encode("LMN_WHEEL_SLIP", slips, counter, t)  # (NaN: not available)
         steer = cols["steer"][k]
         if math.isfinite(steer):
             yield codec.encode("LMN_STEERING", {"STEER": steer}, counter, t + 0.001)

@@ -4,7 +4,9 @@
 :class:`GridAssembler` (``resample``, a car's DBC): ticks on a 100 ms grid of frame time; staleness counts seconds.
 
 Both call ``emit(t, sample, stale, complete, counter, gap)`` for every tick, in order. A signal without a fresh value
-is held until its timeout, then stale (NaN in the sample, named in ``stale``). ``gap`` marks a tick that does not
+is held until its timeout, then stale (NaN in the sample, named in ``stale``). A fresh NaN (marked invalid by its
+validity bit, or sent as not available) is no measurement: NaN in the sample (not stale: its frames arrive), and
+held as NaN; on the grid, a tick whose frames of a signal were all NaN. ``gap`` marks a tick that does not
 follow the one before it: an unknown stretch of time is missing in between, which no tick stands for, so no lag
 history may reach across it:
 
@@ -154,7 +156,7 @@ class GridAssembler:
     def reset(self) -> None:
         self._value = {s: math.nan for s in self.signals}
         self._value_time = {s: -math.inf for s in self.signals}
-        self._acc = {s: [0.0, 0, math.nan] for s in self.signals}
+        self._acc = {s: [0.0, 0, math.nan, 0] for s in self.signals}  # sum, count, last value, count of NaN
         self._t_next = None
         self._gap = False  # the next tick follows a pause, or time went back
 
@@ -170,17 +172,18 @@ class GridAssembler:
             self._emit(self._t_next)
             self._t_next += self.period
         for name, v in values.items():
-            if not math.isfinite(v):
-                continue
             acc = self._acc[name]
-            acc[0] += v
-            acc[1] += 1
-            acc[2] = v
+            if math.isfinite(v):
+                acc[0] += v
+                acc[1] += 1
+                acc[2] = v
+            else:  # no measurement: the tick's value if no frame in its interval has one
+                acc[3] += 1
             self._value_time[name] = t
 
     def finish(self) -> None:
         """End of a recording: emit the last, partial interval."""
-        if self._t_next is not None and any(a[1] for a in self._acc.values()):
+        if self._t_next is not None and any(a[1] or a[3] for a in self._acc.values()):
             self._emit(self._t_next)
             self._t_next += self.period
 
@@ -188,10 +191,10 @@ class GridAssembler:
         sample, stale = {}, []
         for s in self.signals:
             acc = self._acc[s]
-            if acc[1]:
-                v = acc[0] / acc[1] if self.mean else acc[2]
+            if acc[1] or acc[3]:
+                v = (acc[0] / acc[1] if self.mean else acc[2]) if acc[1] else math.nan
                 self._value[s] = v
-                acc[0], acc[1] = 0.0, 0
+                acc[0], acc[1], acc[3] = 0.0, 0, 0
                 sample[s] = v
             elif t - self._value_time[s] <= self.timeout[s] + 1e-9:
                 sample[s] = self._value[s]
