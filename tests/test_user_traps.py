@@ -806,6 +806,47 @@ def test_a_foreign_replay_package_gets_a_clear_message(tmp_path):
     assert ours.returncode == 0 and ours.stdout.startswith("lmn-replay")
 
 
+def test_serve_says_when_another_node_sends_on_its_output_ids(files, caplog):
+    """On a car's bus another ECU may already send on 0x6B0 or 0x6B1, our estimate and status ids: what the service
+    published collided with it, and the service counted that node's frames as its own echo (``own``, which
+    ``udp_multicast`` gives back) without a word. Ours carry an E2E CRC over their data ID, which another node's fail:
+    they are counted (``own_id_collisions``) and logged, rate-limited; our own echo is not."""
+    import threading
+
+    import can
+
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    from online_lmn.canbus.service import IdentifierService
+    from online_lmn.online import OnlineIdentifier
+    codec = LMNCodec()
+    service = IdentifierService(OnlineIdentifier(VehicleIdentifier.load(files / "model.json")),
+                                load_signal_map("identity"), codec.db, codec)
+    rng = np.random.default_rng(5)
+    ready = threading.Event()
+    drive = pd.read_csv(files / "drive.csv").iloc[:30]
+    ours = codec.encode("LMN_ESTIMATE", {"VX_EST": 20.0}, 3)  # as udp_multicast echoes what we publish
+    with can.Bus(interface="virtual", channel="collide") as rx, can.Bus(interface="virtual", channel="collide") as tx:
+        th = threading.Thread(target=service.serve, args=(rx,), kwargs={"max_ticks": 30, "ready": ready.set})
+        th.start()
+        assert ready.wait(10)
+        with caplog.at_level("WARNING", logger="online_lmn.canbus.adapter"):
+            for k, f in enumerate(drive_frames(drive, LMNCodec())):
+                tx.send(f)
+                if k % 3 == 2:  # another ECU's frame on our estimate id every cycle, and our own echo
+                    tx.send(can.Message(arbitration_id=0x6B0, data=rng.integers(0, 256, 8, np.uint8).tobytes(),
+                                        is_extended_id=False))
+                    tx.send(ours)
+            th.join(timeout=30)
+    assert not th.is_alive()
+    frames = service.stats()["frames"]
+    assert frames["own"] == 60 and 28 <= frames["own_id_collisions"] <= 30  # (a random CRC checks 1 time in 256)
+    assert frames["decoded"] == 90 and frames["rejected_total"] == 0
+    lines = [r.getMessage() for r in caplog.records if "own_id_collision" in r.getMessage()]
+    assert 1 <= len(lines) <= 2 and "0x6B0, our LMN_ESTIMATE's id, carries another node's frames" in lines[0]
+    assert "--frame-id LMN_ESTIMATE=<an id free on this bus>" in lines[0]
+
+
 def test_serve_warns_when_frames_arrive_but_none_decodes(files, caplog):
     import threading
     import time as _time

@@ -30,6 +30,9 @@ carries them: a log of several buses) are counted (``other_channel``) and droppe
 raise: unknown ids are counted and dropped after one dictionary lookup; wrong length, undecodable
 payloads, out-of-range values, a wrong counter step or CRC are counted by reason and logged at most once per second
 per reason. ``frames == decoded + unknown + own + not_data + other_channel + sum(rejected)`` holds at all times.
+Of the frames on our output ids (``own``: ``udp_multicast`` echoes ours back), those that are not ours (their E2E CRC
+fails: another node sends on the id, where ours would collide with it) are counted (``own_id_collisions``) and
+logged, at most once a second: move ours with ``--frame-id``.
 
 The parts: :class:`~online_lmn.canbus.decode.FrameDecoder` (frame -> values or a rejection, pure),
 :mod:`~online_lmn.canbus.ticks` (values -> ticks, one assembler per timing) and :class:`TickAdapter` here, the
@@ -80,7 +83,8 @@ def frame_report(stats: dict) -> dict:
     ``rejected`` by reason, ``rejected_total``, ``lost``, errors) and ``ticks``."""
     st = dict(stats)
     rejected = {r: st.pop(f"rejected_{r}") for r in REJECT_REASONS}
-    frames = {k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "not_data", "other_channel")}
+    frames = {k: st.pop(k) for k in ("frames", "decoded", "unknown", "own", "own_id_collisions", "not_data",
+                                     "other_channel")}
     frames.update(rejected=rejected, rejected_total=sum(rejected.values()), lost=st.pop("frames_lost"),
                   recv_errors=st.pop("recv_errors"), sink_errors=st.pop("sink_errors"),
                   internal_errors=st.pop("internal_errors"))
@@ -115,7 +119,7 @@ class TickAdapter(can.Listener):
         self.log_interval = log_interval
         self.wall_deadline = wall_deadline
         self._lock = threading.RLock()
-        self.stats = {"frames": 0, "decoded": 0, "unknown": 0, "own": 0, "not_data": 0,
+        self.stats = {"frames": 0, "decoded": 0, "unknown": 0, "own": 0, "own_id_collisions": 0, "not_data": 0,
                       **{f"rejected_{r}": 0 for r in REJECT_REASONS},
                       "other_channel": 0,
                       "frames_lost": 0, "recv_errors": 0, "sink_errors": 0, "internal_errors": 0, "ticks": 0,
@@ -185,7 +189,16 @@ class TickAdapter(can.Listener):
         st = self.stats
         st["frames"] += 1
         if msg.arbitration_id not in self._handled:  # most of a car's bus: counted without a call (10 % of the rate)
-            st["own" if msg.arbitration_id in self.decoder.own_ids else "unknown"] += 1
+            if msg.arbitration_id not in self.decoder.own_ids or msg.is_extended_id:
+                st["unknown"] += 1
+                return
+            st["own"] += 1
+            if not self.decoder.ours(msg):
+                st["own_id_collisions"] += 1
+                name = self.decoder.own_message(msg.arbitration_id)
+                self._report("own_id_collision", f"0x{msg.arbitration_id:X}, our {name}'s id, carries another node's "
+                                                 f"frames on this bus: ours collide with them there (move ours: "
+                                                 f"--frame-id {name}=<an id free on this bus>)", "frame")
             return
         if msg.channel is not None and str(msg.channel) != self.channel:  # (a log of several buses)
             if self.channel is None:
@@ -214,13 +227,13 @@ class TickAdapter(can.Listener):
             st[f"rejected_{out.reason}"] += 1
             self._report(out.reason, out.detail)
 
-    def _report(self, reason: str, detail: str) -> None:
+    def _report(self, reason: str, detail: str, what: str = "rejected frame") -> None:
         """Rate-limited log line: at most one per ``log_interval`` per reason, with the count since the last."""
         now = time.monotonic()
         self._since_log[reason] = self._since_log.get(reason, 0) + 1
         if now - self._last_log.get(reason, -math.inf) >= self.log_interval:
             n = self._since_log[reason]
-            logger.warning("rejected frame (%s): %s%s", reason, detail, f" (+{n - 1} more)" if n > 1 else "")
+            logger.warning("%s (%s): %s%s", what, reason, detail, f" (+{n - 1} more)" if n > 1 else "")
             self._last_log[reason] = now
             self._since_log[reason] = 0
 

@@ -116,11 +116,23 @@ class FrameDecoder:
                 for name in slip.provides:
                     self.timeout[name] = signal_timeout(msg, slip.fl, tick_period)
                     self.cycle_time[name] = cycle
-        own = frozenset(codec.frame_id[n] for n in ("LMN_ESTIMATE", "LMN_STATUS")) if codec else frozenset()
-        self.own_ids = own - set(self.handlers)
+        own = {codec.frame_id[n]: (n, codec.data_id[n]) for n in ("LMN_ESTIMATE", "LMN_STATUS")} if codec else {}
+        self._own = {fid: name_and_id for fid, name_and_id in own.items() if fid not in self.handlers}
+        self.own_ids = frozenset(self._own)
         self.messages = frozenset(h.name for h in self.handlers.values())
         self.without_counters = sorted(h.name for h in self.handlers.values() if not h.e2e)
         self.reset()
+
+    def ours(self, msg) -> bool:
+        """Whether a standard frame on one of our output ids (:attr:`own_ids`) is one of ours, as ``udp_multicast``
+        echoes them back: 8 bytes whose E2E CRC checks. Another node sending on the id fails that (but
+        for one frame in 256 of random payloads): the ids collide on this bus."""
+        data = msg.data
+        return len(data) == 8 and data[7] == e2e_crc(self._own[msg.arbitration_id][1], data)
+
+    def own_message(self, frame_id: int) -> str:
+        """The name of our output message on ``frame_id`` (one of :attr:`own_ids`)."""
+        return self._own[frame_id][0]
 
     def reset(self) -> None:
         """Forget the last alive counters (a new drive)."""

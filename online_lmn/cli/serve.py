@@ -114,6 +114,11 @@ def run(args) -> int:
               f"{stats['ticks']['incomplete_cycles']} incomplete cycle(s), {gaps} gap(s) that no tick stands for "
               "(the lag history started afresh after each): the sender ran faster than the bus or this process "
               "carried, or frames were dropped", file=sys.stderr)
+    if fr["own_id_collisions"]:  # another node sends on our output ids: what we publish collides with it
+        print(f"serve: {fr['own_id_collisions']} frame(s) of another node on our output ids "
+              f"({', '.join(f'0x{i:X}' for i in sorted(service.adapter.decoder.own_ids))}): the estimates published "
+              "there collide with them; move ours to ids free on this bus with --frame-id (e.g. "
+              "LMN_ESTIMATE=0x7B0 LMN_STATUS=0x7B1, if those are)", file=sys.stderr)
     print(json.dumps({"ticks": stats["ticks_processed"], "estimates_published": stats["estimates_published"],
                       "frames": fr["frames"], "rejected": fr["rejected_total"], "lost": fr["lost"],
                       "incomplete_cycles": stats["ticks"]["incomplete_cycles"], "gaps": gaps}), file=sys.stderr)
