@@ -12,7 +12,7 @@ from pathlib import Path
 from online_lmn.cli.canopts import add_bus_arguments, open_bus, parse_frame_ids
 from online_lmn.exceptions import ConfigurationError, LMNError
 
-from .daemon import ReplayDaemon, is_drive_csv, load_source, missing_rear_slips
+from .daemon import LOOP_PAUSE, ReplayDaemon, is_drive_csv, load_source, missing_rear_slips
 
 ENCODING_OPTIONS = ("--dbc", "--map", "--frame-id", "--allow-implausible")  # what encodes a drive CSV
 
@@ -34,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=_rate, default=1.0,
                    help="speed factor (default 1: real time; 2 = twice real time; 0 = no pacing, which loses frames "
                         "on udp_multicast: up to 100 loses none here, see bench/udp_rate.py)")
-    p.add_argument("--loop", action="store_true", help="repeat the source until stopped")
+    p.add_argument("--loop", action="store_true",
+                   help=f"repeat the source until stopped, {LOOP_PAUSE:g} s apart (a receiver reads each lap as a "
+                        "drive of its own)")
     p.add_argument("--dbc", help="DBC to encode a drive CSV (default: online_lmn's vehicle_dynamics.dbc)")
     p.add_argument("--map", help="signal map whose [frame_ids] place our messages (drive CSV only)")
     p.add_argument("--frame-id", nargs="+", default=[], metavar="MESSAGE=ID", help="move one of our messages")

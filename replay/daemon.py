@@ -6,7 +6,11 @@ signals' 100 ms cycle, alive counters and CRCs included.
 
 Pacing: the frames' timestamps divided by ``rate`` drive ``can.MessageSync``, which sleeps towards absolute targets
 measured from the start of the replay, so lateness does not accumulate over long replays; ``rate=0`` sends as fast
-as the bus takes them. ``--loop`` repeats the source, shifting timestamps so time keeps increasing.
+as the bus takes them. ``--loop`` repeats the source, shifting timestamps so time keeps increasing, with a pause of
+:data:`LOOP_PAUSE` of frame time between laps: to a receiver each lap is a drive of its own (the end of one and the
+start of the next are different moments of the car; a lag history must not reach across). Without it a lap's last
+cycle and the next lap's first read as consecutive ticks where the alive counters happened to step on (a drive CSV
+of a multiple of 16 rows) and always on a car's log, whose frames are timed.
 """
 
 from __future__ import annotations
@@ -19,7 +23,13 @@ import can
 
 from online_lmn.canbus.pacing import paced
 
-__all__ = ["ReplayDaemon", "load_source", "is_drive_csv", "missing_rear_slips"]
+__all__ = ["ReplayDaemon", "load_source", "is_drive_csv", "missing_rear_slips", "LOOP_PAUSE"]
+
+LOOP_PAUSE = 2.0
+"""Seconds of frame time between two laps of ``--loop``: longer than the receiver's gap rules (cycle timing: a
+counter period of 16 cycles, 1.6 s; the grid: the longest signal timeout, 250 ms in our DBC), so it starts the lag
+history afresh (:attr:`online_lmn.canbus.adapter.Tick.gap`). Paced, it is a pause of ``LOOP_PAUSE / rate`` on the
+bus; with ``rate=0`` only the timestamps carry it, which a receiver that stamps frames on receipt does not see."""
 
 
 def _header(path) -> list[str]:
@@ -96,11 +106,12 @@ class ReplayDaemon:
         self.stop()
 
     def _timeline(self):
-        """Frames with timestamps scaled by 1 / rate and shifted per loop so that time keeps increasing."""
+        """Frames with timestamps scaled by 1 / rate and shifted per loop so that time keeps increasing, each lap
+        :data:`LOOP_PAUSE` after the last."""
         if not self.frames:
             return
         t0 = self.frames[0].timestamp
-        span = self.frames[-1].timestamp - t0 + 0.1
+        span = self.frames[-1].timestamp - t0 + LOOP_PAUSE
         shift = 0.0
         while not self._stopping:
             for f in self.frames:

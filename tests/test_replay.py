@@ -101,6 +101,43 @@ def test_loop_repeats_with_increasing_time(frames):
         assert rx.recv(0.1) is not None
 
 
+def _laps(frames, smap, codec, laps: int):
+    """The receiver's ticks of ``laps`` laps of ``lmn-replay --loop`` over a virtual bus (timestamps kept)."""
+    from online_lmn.canbus.adapter import TickAdapter
+    ticks = []
+    adapter = TickAdapter(smap, codec.db, ticks.append, codec=codec)
+    with can.Bus(interface="virtual", channel="laps", preserve_timestamps=True) as tx, \
+            can.Bus(interface="virtual", channel="laps") as rx:
+        daemon = ReplayDaemon(frames, tx, rate=0, loop=True)
+        tx_send = tx.send
+
+        def send(msg, timeout=None):
+            tx_send(msg)
+            adapter.on_message_received(rx.recv(1.0))
+            if daemon.sent + 1 >= laps * len(frames):
+                daemon.stop()
+        tx.send = send
+        daemon.run()
+    adapter.finish()
+    return ticks, adapter.stats
+
+
+def test_a_loop_lap_is_a_drive_of_its_own_to_the_receiver(default_df):
+    """``--loop`` sent the next lap 100 ms after the last: a drive CSV of 32 rows (a multiple of 16) stepped its alive
+    counters on from 15 to 0, and a car's log is timed, so the receiver read the drive's end and its start as two
+    consecutive ticks and its lag history reached across. The laps are LOOP_PAUSE apart now: a gap each."""
+    from online_lmn.canbus.signal_map import load_signal_map
+    from replay.daemon import LOOP_PAUSE
+    codec = LMNCodec()
+    frames = list(drive_frames(default_df.iloc[:32], codec))
+    resampled = load_signal_map("identity")
+    resampled.timing = "resample"
+    for smap in (load_signal_map("identity"), resampled):
+        ticks, stats = _laps(frames, smap, codec, 3)
+        assert len(ticks) == 96 and [t.index for t in ticks if t.gap] == [32, 64], smap.timing
+        assert ticks[32].t - ticks[31].t > LOOP_PAUSE and stats["rejected_counter"] == 0
+
+
 def test_lmn_replay_cli_runs_and_stops_on_sigterm(tmp_path, default_df):
     path = tmp_path / "drive.csv"
     online_lmn.write_drive_csv(default_df.iloc[:30], path)
