@@ -17,6 +17,7 @@ Optional: ``slip_rl``, ``slip_rr``. Other columns are kept and ignored.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -25,7 +26,8 @@ import pandas as pd
 from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidationError
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
-           "read_drive_csv", "write_drive_csv", "warn_if_constant"]
+           "read_drive_csv", "write_drive_csv", "warn_if_constant", "kinematic_mixup", "KINEMATIC_SLOPE",
+           "KINEMATIC_ROWS"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -42,6 +44,53 @@ PLAUSIBLE = {
 """Physical limits per column (low, high, the likely mix-up when a value leaves them). A drive beyond them is
 refused by :func:`validate_drive`: a unit mix-up (degrees, km/h, a steering-wheel angle) would otherwise pass
 silently. ``df.attrs["allow_implausible"] = True`` (the commands' ``--allow-implausible``) accepts it."""
+KINEMATIC_SLOPE = (0.6, 1.6)
+"""The plausible least-squares slope of ``ay`` on ``vx * yaw_rate`` over a drive's turns (rows with
+``|vx * yaw_rate| >= 1 m/s^2``, at least :data:`KINEMATIC_ROWS`): ISO 8855's ``ay = dvy/dt + vx r`` gives about 1
+(0.84-1.00 over the 242 drives of ``bench/virtual_sensor.py``, both simulated cars in every scenario and the race
+car's log). A unit mix-up gives another (the yaw rate in deg/s 0.017, ay in g 0.10, vx in km/h 0.28 or mph 0.45, ay in
+ft/s^2 3.3), a sign convention a negative one; each within :data:`PLAUSIBLE`'s ranges on gentle drives."""
+KINEMATIC_ROWS = 30
+
+_MIXUPS = (("the yaw rate in deg/s (multiply by pi/180)", 1 / 57.29578), ("ay in g (multiply by 9.81)", 1 / 9.80665),
+           ("vx in km/h (divide by 3.6)", 1 / 3.6), ("vx in mph (multiply by 0.44704)", 0.44704),
+           ("ay in ft/s^2 (multiply by 0.3048)", 1 / 0.3048))
+
+
+def kinematic_mixup(df) -> str | None:
+    """What a drive's kinematics say is mixed up, or None: ``ay`` against ``vx * yaw_rate`` in its turns
+    (:data:`KINEMATIC_SLOPE`), and the yaw rate against the steering's ``steer * vx`` (ISO 8855: both positive to the
+    left, so their correlation is positive: 0.68-1.00 over the bench's drives). A drive with too few turns to tell
+    (fewer than :data:`KINEMATIC_ROWS` rows) says nothing."""
+    if not {"vx", "ay", "yaw_rate"} <= set(df.columns):
+        return None
+    vx, ay, r = (df[c].to_numpy(dtype=float) for c in ("vx", "ay", "yaw_rate"))
+    u = vx * r
+    turns = np.isfinite(ay) & np.isfinite(u) & (np.abs(u) >= 1.0)
+    if np.count_nonzero(turns) >= KINEMATIC_ROWS:
+        k = float(ay[turns] @ u[turns] / (u[turns] @ u[turns]))
+        lo, hi = KINEMATIC_SLOPE
+        if k < 0:
+            return (f"in its turns ay = {k:.2f} x vx*yaw_rate, where ISO 8855 (x forward, y left, z up) gives about +1 "
+                    "(ay = dvy/dt + vx*yaw_rate, both positive in a left turn): ay or the yaw rate has the other sign "
+                    "(an axis the other way, as SAE J670's y right, z down; Toyota's ACCEL_Y is positive to the "
+                    "right)")
+        if not lo <= k <= hi:
+            hint = min(_MIXUPS, key=lambda m: abs(math.log(k / m[1])))
+            return (f"in its turns ay = {k:.3g} x vx*yaw_rate, where the kinematics (ay = dvy/dt + vx*yaw_rate) give "
+                    f"about 1 in SI units: a unit is off (the nearest mix-up: {hint[0]}, which gives {hint[1]:.3g})")
+    if "steer" in df.columns:
+        w = df["steer"].to_numpy(dtype=float) * vx
+        yawing = np.isfinite(r) & np.isfinite(w) & (np.abs(r) >= 0.02)
+        if np.count_nonzero(yawing) >= KINEMATIC_ROWS and np.std(w[yawing]) > 0 and np.std(r[yawing]) > 0:
+            c = float(np.corrcoef(r[yawing], w[yawing])[0, 1])
+            if c < -0.3:
+                return (f"its yaw rate follows -steer*vx (correlation {c:.2f} where the yaw rate turns): the steering "
+                        "angle or the yaw rate has the other sign, where ISO 8855 has both positive to the left (SAE "
+                        "J670's axes, y right and z down, flip the yaw rate and ay together)")
+    return None
+
+
 UNITS = {"t": "s", "slip_fl": "1", "slip_fr": "1", "slip_rl": "1", "slip_rr": "1", "steer": "rad",
          "vx": "m/s", "ay": "m/s^2", "yaw_rate": "rad/s"}
 SAMPLE_PERIOD = 0.1
@@ -133,6 +182,11 @@ def validate_drive(df: pd.DataFrame, *, min_rows: int = 1, period: float = SAMPL
                     f"[{lo:g}, {hi:g}] {UNITS[c]} ({int(bad.sum())} such value(s), largest |value| "
                     f"{float(np.nanmax(np.abs(vals))):g}); {hint} To use the values as they are: "
                     f"--allow-implausible (df.attrs['allow_implausible'] = True)")
+        if set(OUTPUTS) <= set(columns):
+            mixup = kinematic_mixup(out)
+            if mixup is not None:
+                raise DataValidationError(f"{source}: {mixup}. To use the values as they are: --allow-implausible "
+                                          "(df.attrs['allow_implausible'] = True)")
     t = out["t"].to_numpy()
     if len(t) >= 2:
         dt = np.diff(t)

@@ -41,6 +41,7 @@ def test_no_lag_reaches_across_a_drive_boundary(drives):
     b["vx"] += 20.0
     b["ay"] += 3.0
     b["yaw_rate"] += 0.3
+    b.attrs["allow_implausible"] = True  # (ay is no longer about vx * yaw_rate: a check would refuse the drive)
     both = VehicleIdentifier("paper", training="one-step", max_leaves=1, criterion="aicc").fit([a, b])
     spec = both.specs_["vx"]
     lag = both.max_lag_
@@ -56,8 +57,9 @@ def test_no_lag_reaches_across_a_drive_boundary(drives):
     joined = b.copy()
     joined["t"] += a["t"].iloc[-1] + 0.1
     import pandas as pd
-    crossed = VehicleIdentifier("paper", training="one-step", max_leaves=1, criterion="aicc").fit(
-        pd.concat([a, joined], ignore_index=True))
+    crossed = pd.concat([a, joined], ignore_index=True)
+    crossed.attrs["allow_implausible"] = True
+    crossed = VehicleIdentifier("paper", training="one-step", max_leaves=1, criterion="aicc").fit(crossed)
     assert both.noise_var_["vx"] < 0.2 * crossed.noise_var_["vx"]  # the one boundary row a crossing fit sees
 
 

@@ -18,6 +18,7 @@ from online_lmn.canbus.signal_map import load_signal_map
 from online_lmn.cli import main
 
 from conftest import cli_drive_and_model, write_can_log
+import online_lmn.schema as online_lmn_schema
 from online_lmn.schema import read_drive_csv, write_drive_csv
 
 GOOD_MAP = ('[signals.slip_fl]\nmessage = "LMN_WHEEL_SLIP"\nsignal = "SLIP_FL"\n'
@@ -382,6 +383,49 @@ def test_implausible_units_are_refused_with_the_likely_mix_up(files, tmp_path, c
     summary = json.loads(rep.stdout)
     clamped = int((np.abs(wheel_deg["steer"]) > 0.65).sum())
     assert summary["values_clamped"] == clamped > 0 and "sent clamped" in rep.stderr
+
+
+def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(files, tmp_path, capsys):
+    """The ranges catch a unit mix-up only where it leaves them: a town drive in km/h (up to 50), a gentle drive's
+    yaw rate in deg/s, ay in g, and a sign convention (SAE J670's y right, Toyota's ACCEL_Y) all passed, and fitted
+    a model whose kinematic terms (ay/vx, vx*yaw_rate) and bands then held the virtual sensors to the wrong relation.
+    ISO 8855's ay = dvy/dt + vx*yaw_rate says so: in a drive's turns ay is about 1 x vx*yaw_rate (0.84-1.00 over the
+    bench's 242 drives), and the yaw rate follows steer*vx."""
+    df = pd.read_csv(files / "drive.csv")
+    assert online_lmn_schema.kinematic_mixup(df) is None
+    cases = {"kmh": (df.assign(vx=df["vx"] * 3.6), "vx in km/h (divide by 3.6)"),
+             "mph": (df.assign(vx=df["vx"] / 0.44704), "vx in mph"),
+             "g": (df.assign(ay=df["ay"] / 9.80665), "ay in g (multiply by 9.81)"),
+             "sae": (df.assign(ay=-df["ay"]), "ay or the yaw rate has the other sign"),
+             "steer": (df.assign(steer=-df["steer"]), "the steering angle or the yaw rate has the other sign")}
+    for name, (bad, message) in cases.items():
+        plausible = {c: (lo, hi) for c, (lo, hi, _) in online_lmn_schema.PLAUSIBLE.items()}
+        assert all(bad[c].between(*plausible[c]).all() for c in ("vx", "ay", "yaw_rate", "steer")), name
+        write_drive_csv(bad, tmp_path / f"{name}.csv")
+        assert main(["fit", str(tmp_path / f"{name}.csv"), "-o", str(tmp_path / "m.json")]) == 2, name
+        err = capsys.readouterr().err
+        assert f"{name}.csv: in its turns ay = " in err or f"{name}.csv: its yaw rate follows -steer*vx" in err, err
+        assert message in err and "--allow-implausible" in err, err
+    assert main(["evaluate", str(files / "model.json"), str(tmp_path / "sae.csv")]) == 2
+    assert "ISO 8855" in capsys.readouterr().err
+    with pytest.raises(DataValidationError, match="the nearest mix-up: vx in km/h"):
+        VehicleIdentifier("paper").fit(cases["kmh"][0])
+    assert main(["evaluate", str(files / "model.json"), str(tmp_path / "kmh.csv"), "--allow-implausible",
+                 "--json"]) == 0
+    capsys.readouterr()
+    straight = df.assign(ay=df["ay"] * 0.0 + 0.01, yaw_rate=df["yaw_rate"] * 0.0 + 1e-3)  # no turn: nothing to tell
+    assert online_lmn_schema.kinematic_mixup(straight) is None
+    # convert, where a map's sign is set: the table is written as decoded, with a warning naming the map
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    write_can_log(tmp_path / "d.log", drive_frames(df, LMNCodec()))
+    text = load_signal_map("identity").path.read_text().replace('name = "identity"', 'name = "flipped"')
+    (tmp_path / "flipped.toml").write_text(text.replace('signal = "AY"\n', 'signal = "AY"\nsign = -1\n'))
+    assert main(["convert", str(tmp_path / "d.log"), "--map", str(tmp_path / "flipped.toml"), "-o",
+                 str(tmp_path / "d.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the drive decoded with the map 'flipped': in its turns ay = -" in err, err
+    assert "Check the map's scale, unit and sign of those signals" in err and (tmp_path / "d.csv").exists()
 
 
 # ---------------------------------------------------------------- 16. import weight

@@ -54,6 +54,18 @@ def numbered(output, n: int) -> Path:
     return p.with_name(f"{p.stem}.{n}{p.suffix}") if p.suffix.lower() == ".csv" else p.with_name(f"{p.name}.{n}")
 
 
+def _check_kinematics(tables, smap) -> None:
+    """A warning where a converted drive's kinematics say a sign or a unit of the map is off
+    (:func:`online_lmn.schema.kinematic_mixup`): the table is written as decoded, and ``fit`` would refuse it."""
+    from ..schema import kinematic_mixup
+    for df in tables:
+        mixup = kinematic_mixup(df)
+        if mixup is not None:
+            print(f"warning: the drive decoded with the map {smap.name!r}: {mixup}. Check the map's scale, unit and "
+                  "sign of those signals; fit refuses the drive as it is", file=sys.stderr)
+            return
+
+
 def run(args) -> int:
     from ..canbus.adapter import frame_report
     from ..canbus.convert import convert_log, convert_log_stretches, long_enough
@@ -71,6 +83,7 @@ def run(args) -> int:
         smap.channel = check_channel("--log-channel", args.log_channel)
     if not args.split:
         df, stats = convert_log(args.log, smap, db, codec)
+        _check_kinematics([df], smap)
         write_drive_csv(df, args.output)
         print(json.dumps({"rows": len(df), "output": args.output, **frame_report(stats)}))  # serve's layout
         return 0
@@ -80,6 +93,7 @@ def run(args) -> int:
     skipped = [{"start": float(df["t"].iloc[0]), "rows": len(df)} for df, keep in zip(tables, ok) if not keep]
     paths = [numbered(args.output, n) for n in range(1, len(kept) + 1)]
     check_outputs(inputs, {f"-o (stretch {n})": p for n, p in enumerate(paths, 1)})
+    _check_kinematics(kept, smap)
     for df, p in zip(kept, paths):
         write_drive_csv(df, p)
     left = numbered(args.output, len(kept) + 1)
