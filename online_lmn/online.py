@@ -39,7 +39,7 @@ import math
 import numpy as np
 
 from .change import ChangeDetector
-from .exceptions import ConfigurationError, NotFittedError
+from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .excitation import ExcitationMonitor
 from .flags import WARMUP_FLAGS, Flags, OutputEstimate, mode_and_flags
 from .identifier import VehicleIdentifier
@@ -49,6 +49,7 @@ from .parallel import ParallelModel, free_run_outputs, learning_modes
 from .params import Hyperparameters, Interval, Options
 from .persistence import OnlineStateFile
 from .regressors import signals_used
+from .schema import SAMPLE_PERIOD
 from .stability import stability_margins
 from .stack import NetworkStack
 from .tick import Tick, TickEstimator, as_float
@@ -56,7 +57,8 @@ from .tick import Tick, TickEstimator, as_float
 __all__ = ["OnlineIdentifier", "OutputEstimate", "Flags"]
 
 COUNTERS = ("ticks", "estimates", "warmup", "held", "virtual", "invalid_inputs", "missing_outputs", "updates",
-            "leaf_updates", "rejected_updates", "unexcited", "implausible", "projected_updates", "covariance_resets")
+            "leaf_updates", "rejected_updates", "unexcited", "implausible", "projected_updates", "covariance_resets",
+            "gaps")
 _MISSING = int(Flags.OUTPUT_MISSING)
 
 
@@ -221,6 +223,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         self.correction_var_ = [0.0] * len(self.outputs)  # per network: its correction's error variance
         self.parallel_.reset()
         self.change_.new_drive()
+        self.last_t_ = None  # the time of the last sample that carried one (_follow)
 
     def reset(self) -> None:
         """Learned state back to the offline fit (parameters, covariances, history, counters, the change
@@ -456,7 +459,29 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         reads at the same tick: its measurement, else its estimate), then learn from the tick's measured outputs
         (any of ``vx``, ``ay``, ``yaw_rate`` in ``sample``; missing or NaN: virtual sensor)."""
         measured = self._measured(sample, "step's sample")
+        self._follow(sample, "step's sample")
         return self._commit(self._estimate(sample, measured), measured)
+
+    def _follow(self, sample, what: str) -> None:
+        """A sample that carries its time ``t`` (a drive table's row) must follow the last one by a tick. One that
+        comes more than 1.5 ticks after it (a gap: rows missing) or not after it (time going back: two drives
+        joined, a replay restarted) starts a new drive (:meth:`new_drive`, counted in ``gaps``), so that no lag
+        reaches across, as the CAN service does at a gap; one within half a tick of it is data of another rate (100 Hz
+        rows), a :class:`~online_lmn.exceptions.DataValidationError` before anything of the tick changes state."""
+        t = as_float(sample.get("t"))
+        if not math.isfinite(t):
+            return
+        last = self.last_t_
+        if last is not None:
+            dt = t - last
+            if 0.0 < dt < 0.5 * SAMPLE_PERIOD:
+                raise DataValidationError(f"{what}: t = {t:g} s comes {dt:.3g} s after the last sample's: the model "
+                                          f"runs at {1 / SAMPLE_PERIOD:g} Hz, a sample every {SAMPLE_PERIOD:g} s; "
+                                          "resample the data to that rate")
+            if not 0.0 < dt <= 1.5 * SAMPLE_PERIOD:
+                self.new_drive()
+                self.counters_["gaps"] += 1
+        self.last_t_ = t
 
     def predict_one(self, x) -> dict[str, float]:
         """Estimates for a tick with inputs ``x`` (mapping of the input signals; any measured output in it is
@@ -472,6 +497,7 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         """Advance one tick with inputs ``x`` and measured outputs ``y`` (mappings), updating the leaves."""
         measured = self._measured(y, "learn_one's y")
         _mapping(x, "learn_one's x")
+        self._follow(x, "learn_one's x")
         self._commit(self._estimate(x, measured), measured)
 
     def _measured(self, sample, what: str) -> list[float]:

@@ -543,6 +543,45 @@ def test_new_drive_forgets_the_lags_and_keeps_what_was_learned(ident, test_rows)
     assert learner.lags_.filled == 0
 
 
+def test_a_sample_whose_time_does_not_follow_starts_a_new_drive(ident, test_rows):
+    """Rows fed one by one (``step(row)`` over a table, the API's way) carry their time, which the learner ignored:
+    rows missing in between, or two drives one after the other, were read as consecutive ticks and the lags reached
+    across (as a CAN log with a dropout was before the service marked gaps). A sample more than 1.5 ticks after the
+    last, or not after it, now starts a new drive (counted in ``gaps``), which estimates exactly as new_drive() does;
+    one within half a tick (100 Hz data) is an error that changes nothing."""
+    rows = test_rows.to_dict("records")
+    a, b = rows[:100], rows[130:200]  # 30 rows missing in between
+    glued = OnlineIdentifier(ident, learn=False)
+    out = [glued.step(r) for r in a + b]
+    assert glued.counters_["gaps"] == 1
+    told = OnlineIdentifier(ident, learn=False)
+    for r in a:
+        told.step(r)
+    told.new_drive()
+    expected = [told.step(r) for r in b]
+    assert [e["ay"].mode for e in out[100:]] == [e["ay"].mode for e in expected]
+    assert out[100]["ay"].mode == "warmup"
+    for e, f in zip(out[100 + ident.max_lag_:], expected[ident.max_lag_:]):
+        assert e["ay"].value == f["ay"].value and e["vx"].value == f["vx"].value
+    again = OnlineIdentifier(ident, learn=False)  # time going back: the drive replayed after itself
+    for r in a + a:
+        again.step(r)
+    assert again.counters_["gaps"] == 1
+    learner = OnlineIdentifier(ident)
+    for r in a[:50]:
+        learner.step(r)
+    before = online_state_to_dict(learner)
+    with pytest.raises(online_lmn.DataValidationError, match="comes 0.01 s after the last sample's: the model runs "
+                                                             "at 10 Hz"):
+        learner.step(dict(a[50], t=a[49]["t"] + 0.01))
+    assert json.dumps(online_state_to_dict(learner), sort_keys=True) == json.dumps(before, sort_keys=True)
+    learner.step(a[50])  # and goes on
+    untimed = OnlineIdentifier(ident, learn=False)  # samples without t: nothing to check
+    for r in a + b:
+        untimed.step({k: v for k, v in r.items() if k != "t"})
+    assert untimed.counters_["gaps"] == 0
+
+
 def test_the_error_can_be_changed_between_ticks(ident, test_rows):
     rows = test_rows.to_dict("records")
     kept, switched = OnlineIdentifier(ident, error="local"), OnlineIdentifier(ident, error="local")
