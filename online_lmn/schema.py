@@ -26,8 +26,8 @@ import pandas as pd
 from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidationError
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
-           "read_drive_csv", "write_drive_csv", "warn_if_constant", "kinematic_mixup", "KINEMATIC_SLOPE",
-           "KINEMATIC_ROWS"]
+           "read_drive_csv", "write_drive_csv", "warn_if_constant", "kinematic_mixup", "KinematicCheck",
+           "KINEMATIC_SLOPE", "KINEMATIC_ROWS"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -57,38 +57,89 @@ _MIXUPS = (("the yaw rate in deg/s (multiply by pi/180)", 1 / 57.29578), ("ay in
            ("ay in ft/s^2 (multiply by 0.3048)", 1 / 0.3048))
 
 
+class KinematicCheck:
+    """What a drive's kinematics say is mixed up (:meth:`verdict`), from running sums over its rows (:meth:`add`),
+    so that a table and a live stream of ticks are judged alike: ``ay`` against ``vx * yaw_rate`` in its turns
+    (rows with ``|vx * yaw_rate| >= 1 m/s^2``; the slope within :data:`KINEMATIC_SLOPE`), and the yaw rate against the
+    steering's ``steer * vx`` where the yaw rate turns (``|yaw_rate| >= 0.02 rad/s``; ISO 8855 has both positive to the
+    left, so their correlation is positive: 0.68-1.00 over the bench's drives, refused below -0.3). Each needs
+    :data:`KINEMATIC_ROWS` such rows; with fewer it says nothing."""
+
+    def __init__(self):
+        self.turns = self.s_au = self.s_uu = 0.0
+        self.yawing = self.s_r = self.s_w = self.s_rr = self.s_ww = self.s_rw = 0.0
+
+    def add(self, vx, ay, yaw_rate, steer=math.nan) -> "KinematicCheck":
+        """Rows (arrays, or one row's floats); non-finite values leave a row out of what they take part in."""
+        vx, ay, r, d = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (vx, ay, yaw_rate, steer))
+        u = vx * r
+        t = np.isfinite(ay) & np.isfinite(u) & (np.abs(u) >= 1.0)
+        if t.any():
+            self.turns += np.count_nonzero(t)
+            self.s_au += float(ay[t] @ u[t])
+            self.s_uu += float(u[t] @ u[t])
+        w = d * vx
+        y = np.isfinite(r) & np.isfinite(w) & (np.abs(r) >= 0.02)
+        if y.any():
+            ry, wy = r[y], w[y]
+            self.yawing += np.count_nonzero(y)
+            self.s_r += float(ry.sum())
+            self.s_w += float(wy.sum())
+            self.s_rr += float(ry @ ry)
+            self.s_ww += float(wy @ wy)
+            self.s_rw += float(ry @ wy)
+        return self
+
+    def add_one(self, vx: float, ay: float, yaw_rate: float, steer: float = math.nan) -> None:
+        """One row, in scalar arithmetic (a live tick's: numpy's per-call cost would be most of it)."""
+        u = vx * yaw_rate
+        if abs(u) >= 1.0 and math.isfinite(ay) and math.isfinite(u):
+            self.turns += 1
+            self.s_au += ay * u
+            self.s_uu += u * u
+        w = steer * vx
+        if abs(yaw_rate) >= 0.02 and math.isfinite(yaw_rate) and math.isfinite(w):
+            self.yawing += 1
+            self.s_r += yaw_rate
+            self.s_w += w
+            self.s_rr += yaw_rate * yaw_rate
+            self.s_ww += w * w
+            self.s_rw += yaw_rate * w
+
+    def verdict(self) -> str | None:
+        """The mix-up the rows so far show, or None."""
+        if self.turns >= KINEMATIC_ROWS and self.s_uu > 0:
+            k = self.s_au / self.s_uu
+            lo, hi = KINEMATIC_SLOPE
+            if k < 0:
+                return (f"in its turns ay = {k:.2f} x vx*yaw_rate, where ISO 8855 (x forward, y left, z up) gives "
+                        "about +1 (ay = dvy/dt + vx*yaw_rate, both positive in a left turn): ay or the yaw rate has "
+                        "the other sign (an axis the other way, as SAE J670's y right, z down; Toyota's ACCEL_Y is "
+                        "positive to the right)")
+            if not lo <= k <= hi:
+                hint = min(_MIXUPS, key=lambda m: abs(math.log(k / m[1])))
+                return (f"in its turns ay = {k:.3g} x vx*yaw_rate, where the kinematics (ay = dvy/dt + vx*yaw_rate) "
+                        f"give about 1 in SI units: a unit is off (the nearest mix-up: {hint[0]}, which gives "
+                        f"{hint[1]:.3g})")
+        n = self.yawing
+        if n >= KINEMATIC_ROWS:
+            var_r, var_w = n * self.s_rr - self.s_r ** 2, n * self.s_ww - self.s_w ** 2
+            if var_r > 0 and var_w > 0:
+                c = (n * self.s_rw - self.s_r * self.s_w) / math.sqrt(var_r * var_w)
+                if c < -0.3:
+                    return (f"its yaw rate follows -steer*vx (correlation {c:.2f} where the yaw rate turns): the "
+                            "steering angle or the yaw rate has the other sign, where ISO 8855 has both positive to "
+                            "the left (SAE J670's axes, y right and z down, flip the yaw rate and ay together)")
+        return None
+
+
 def kinematic_mixup(df) -> str | None:
-    """What a drive's kinematics say is mixed up, or None: ``ay`` against ``vx * yaw_rate`` in its turns
-    (:data:`KINEMATIC_SLOPE`), and the yaw rate against the steering's ``steer * vx`` (ISO 8855: both positive to the
-    left, so their correlation is positive: 0.68-1.00 over the bench's drives). A drive with too few turns to tell
-    (fewer than :data:`KINEMATIC_ROWS` rows) says nothing."""
+    """What a drive table's kinematics say is mixed up, or None (:class:`KinematicCheck` over its rows)."""
     if not {"vx", "ay", "yaw_rate"} <= set(df.columns):
         return None
-    vx, ay, r = (df[c].to_numpy(dtype=float) for c in ("vx", "ay", "yaw_rate"))
-    u = vx * r
-    turns = np.isfinite(ay) & np.isfinite(u) & (np.abs(u) >= 1.0)
-    if np.count_nonzero(turns) >= KINEMATIC_ROWS:
-        k = float(ay[turns] @ u[turns] / (u[turns] @ u[turns]))
-        lo, hi = KINEMATIC_SLOPE
-        if k < 0:
-            return (f"in its turns ay = {k:.2f} x vx*yaw_rate, where ISO 8855 (x forward, y left, z up) gives about +1 "
-                    "(ay = dvy/dt + vx*yaw_rate, both positive in a left turn): ay or the yaw rate has the other sign "
-                    "(an axis the other way, as SAE J670's y right, z down; Toyota's ACCEL_Y is positive to the "
-                    "right)")
-        if not lo <= k <= hi:
-            hint = min(_MIXUPS, key=lambda m: abs(math.log(k / m[1])))
-            return (f"in its turns ay = {k:.3g} x vx*yaw_rate, where the kinematics (ay = dvy/dt + vx*yaw_rate) give "
-                    f"about 1 in SI units: a unit is off (the nearest mix-up: {hint[0]}, which gives {hint[1]:.3g})")
-    if "steer" in df.columns:
-        w = df["steer"].to_numpy(dtype=float) * vx
-        yawing = np.isfinite(r) & np.isfinite(w) & (np.abs(r) >= 0.02)
-        if np.count_nonzero(yawing) >= KINEMATIC_ROWS and np.std(w[yawing]) > 0 and np.std(r[yawing]) > 0:
-            c = float(np.corrcoef(r[yawing], w[yawing])[0, 1])
-            if c < -0.3:
-                return (f"its yaw rate follows -steer*vx (correlation {c:.2f} where the yaw rate turns): the steering "
-                        "angle or the yaw rate has the other sign, where ISO 8855 has both positive to the left (SAE "
-                        "J670's axes, y right and z down, flip the yaw rate and ay together)")
-    return None
+    cols = [df[c].to_numpy(dtype=float) for c in ("vx", "ay", "yaw_rate")]
+    steer = df["steer"].to_numpy(dtype=float) if "steer" in df.columns else np.full(len(df), np.nan)
+    return KinematicCheck().add(*cols, steer).verdict()
 
 
 UNITS = {"t": "s", "slip_fl": "1", "slip_fr": "1", "slip_rl": "1", "slip_rr": "1", "steer": "rad",

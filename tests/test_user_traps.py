@@ -385,7 +385,7 @@ def test_implausible_units_are_refused_with_the_likely_mix_up(files, tmp_path, c
     assert summary["values_clamped"] == clamped > 0 and "sent clamped" in rep.stderr
 
 
-def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(files, tmp_path, capsys):
+def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(files, tmp_path, capsys, caplog):
     """The ranges catch a unit mix-up only where it leaves them: a town drive in km/h (up to 50), a gentle drive's
     yaw rate in deg/s, ay in g, and a sign convention (SAE J670's y right, Toyota's ACCEL_Y) all passed, and fitted
     a model whose kinematic terms (ay/vx, vx*yaw_rate) and bands then held the virtual sensors to the wrong relation.
@@ -426,6 +426,21 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
     err = capsys.readouterr().err
     assert "warning: the drive decoded with the map 'flipped': in its turns ay = -" in err, err
     assert "Check the map's scale, unit and sign of those signals" in err and (tmp_path / "d.csv").exists()
+    # serve, where the model came from elsewhere: the live ticks are checked alike, and it is said once
+    from online_lmn.canbus.service import IdentifierService
+    from online_lmn.online import OnlineIdentifier
+    codec = LMNCodec()
+    for name, expect in (("identity", None), (str(tmp_path / "flipped.toml"), "in its turns ay = -")):
+        service = IdentifierService(OnlineIdentifier(VehicleIdentifier.load(files / "model.json")),
+                                    load_signal_map(name), codec.db, codec)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="online_lmn.canbus.service"):
+            service.process(drive_frames(df, LMNCodec()))
+        said = [r.getMessage() for r in caplog.records if "the decoded signals' kinematics" in r.getMessage()]
+        if expect is None:
+            assert service.stats()["kinematics"] is None and not said
+        else:
+            assert expect in service.stats()["kinematics"] and len(said) == 1 and "Check the signal map" in said[0]
 
 
 # ---------------------------------------------------------------- 16. import weight

@@ -17,6 +17,7 @@ import can
 
 from ..exceptions import ConfigurationError
 from ..online import OnlineIdentifier
+from ..schema import KinematicCheck
 from .adapter import REJECT_REASONS, Tick, TickAdapter, frame_report
 from .database import LMNCodec
 from .publish import EST_SIGNALS, estimate_signals, status_signals
@@ -94,6 +95,10 @@ class IdentifierService:
         self._stopping = False  # a plain flag: stop() runs in signal handlers, where a lock may deadlock (below)
         self._last_estimates: dict = {}
         self._gap_logged, self._gaps_unlogged = -math.inf, 0
+        # the decoded signals' kinematics (online_lmn.schema.KinematicCheck), as fit checks a drive's: a map's sign or
+        # unit off shows there, and is said once (kinematic_mixup)
+        self.kinematics = KinematicCheck()
+        self.kinematic_mixup: str | None = None
 
     # ------------------------------------------------------------------ one tick
     def _on_tick(self, tick: Tick) -> None:
@@ -109,6 +114,8 @@ class IdentifierService:
         est = self.online.step(tick.sample)
         self._last_estimates = est
         self.counters["ticks_processed"] += 1
+        if self.kinematic_mixup is None:
+            self._check_kinematics(tick)
         if self.bus is not None:
             self._publish(tick, est)
         if self.recorder is not None:
@@ -116,6 +123,19 @@ class IdentifierService:
         self.counters["estimates_published"] += 1
         if self.on_estimate is not None:
             self.on_estimate(tick, est)
+
+    def _check_kinematics(self, tick: Tick) -> None:
+        """The tick's signals into the kinematic check; every 50 ticks its verdict, said once where it finds a
+        mix-up."""
+        s, nan = tick.sample, math.nan
+        self.kinematics.add_one(s.get("vx", nan), s.get("ay", nan), s.get("yaw_rate", nan), s.get("steer", nan))
+        if self.counters["ticks_processed"] % 50 == 0:
+            mixup = self.kinematics.verdict()
+            if mixup is not None:
+                self.kinematic_mixup = mixup
+                logger.warning("the decoded signals' kinematics, over %d ticks: %s. Check the signal map's scale, "
+                               "unit and sign of those signals: the model's estimates rest on them",
+                               self.counters["ticks_processed"], mixup)
 
     def _publish(self, tick: Tick, est: dict) -> None:
         leaf_updates = self.online.counters_["leaf_updates"]
@@ -204,4 +224,4 @@ class IdentifierService:
         """Frames seen, decoded, rejected by reason, ticks and estimates; the online identifier's counters."""
         report = frame_report(self.adapter.stats)
         return {**report, **self.counters, "identifier": dict(self.online.counters_),
-                "clamped_on_encode": self.codec.clamped}
+                "clamped_on_encode": self.codec.clamped, "kinematics": self.kinematic_mixup}

@@ -114,6 +114,9 @@ def run(args) -> int:
               f"{stats['ticks']['incomplete_cycles']} incomplete cycle(s), {gaps} gap(s) that no tick stands for "
               "(the lag history started afresh after each): the sender ran faster than the bus or this process "
               "carried, or frames were dropped", file=sys.stderr)
+    if stats["kinematics"]:  # the map's sign or unit of a signal looks off
+        print(f"serve: the decoded signals' kinematics: {stats['kinematics']}; check the signal map",
+              file=sys.stderr)
     if fr["own_id_collisions"]:  # another node sends on our output ids: what we publish collides with it
         print(f"serve: {fr['own_id_collisions']} frame(s) of another node on our output ids "
               f"({', '.join(f'0x{i:X}' for i in sorted(service.adapter.decoder.own_ids))}): the estimates published "
