@@ -467,7 +467,9 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
         comes more than 1.5 ticks after it (a gap: rows missing) or not after it (time going back: two drives
         joined, a replay restarted) starts a new drive (:meth:`new_drive`, counted in ``gaps``), so that no lag
         reaches across, as the CAN service does at a gap; one within half a tick of it is data of another rate (100 Hz
-        rows), a :class:`~online_lmn.exceptions.DataValidationError` before anything of the tick changes state."""
+        rows), a :class:`~online_lmn.exceptions.DataValidationError` before anything of the tick changes state. The
+        last time is part of a saved state (a checkpoint resumed on the next drive's rows, from t = 0 again, starts
+        that drive afresh)."""
         t = as_float(sample.get("t"))
         if not math.isfinite(t):
             return

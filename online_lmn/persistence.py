@@ -306,7 +306,7 @@ def online_state_to_dict(online) -> dict:
     state.update(history=_plain(lags.values), history_measured=_plain(lags.measured), filled=lags.filled,
                  input_mean=_plain(exc.mean_), input_var=_plain(exc.var_), input_seen=exc.seen_,
                  counters=dict(online.counters_), parallel=_plain(online.parallel_.estimates),
-                 correction_var=_plain(online.correction_var_))
+                 correction_var=_plain(online.correction_var_), last_t=online.last_t_)
     det = online.change_
     state["change"] = {"mean_square": _plain(det.mean_square_), "alarm": list(det.alarm_),
                        "recent": _plain(det.recent_), "position": det.position_}
@@ -397,6 +397,11 @@ def online_state_from_dict(cls, d: dict, identifier=None, source: str = "<dict>"
         obj.counters_ = dict(obj.counters_, **{k: int(v) for k, v in st["counters"].items()})
         if d["version"] >= 3:
             obj.parallel_.estimates = arr("parallel", obj.parallel_.estimates)
+        if st.get("last_t") is not None:  # (the time of the last sample that carried one; older files: none)
+            last_t = float(st["last_t"])
+            if not math.isfinite(last_t):
+                raise ValueError(f"state 'last_t' must be a finite time or null, got {st['last_t']!r}")
+            obj.last_t_ = last_t
         if "correction_var" in st:
             var = arr("correction_var", obj.correction_var_)
             if not np.all(var >= 0.0):  # (NaN fails too)

@@ -543,12 +543,12 @@ def test_new_drive_forgets_the_lags_and_keeps_what_was_learned(ident, test_rows)
     assert learner.lags_.filled == 0
 
 
-def test_a_sample_whose_time_does_not_follow_starts_a_new_drive(ident, test_rows):
+def test_a_sample_whose_time_does_not_follow_starts_a_new_drive(ident, test_rows, tmp_path):
     """Rows fed one by one (``step(row)`` over a table, the API's way) carry their time, which the learner ignored:
     rows missing in between, or two drives one after the other, were read as consecutive ticks and the lags reached
     across (as a CAN log with a dropout was before the service marked gaps). A sample more than 1.5 ticks after the
     last, or not after it, now starts a new drive (counted in ``gaps``), which estimates exactly as new_drive() does;
-    one within half a tick (100 Hz data) is an error that changes nothing."""
+    one within half a tick (100 Hz data) is an error that changes nothing. A saved state keeps the last time."""
     rows = test_rows.to_dict("records")
     a, b = rows[:100], rows[130:200]  # 30 rows missing in between
     glued = OnlineIdentifier(ident, learn=False)
@@ -576,6 +576,14 @@ def test_a_sample_whose_time_does_not_follow_starts_a_new_drive(ident, test_rows
         learner.step(dict(a[50], t=a[49]["t"] + 0.01))
     assert json.dumps(online_state_to_dict(learner), sort_keys=True) == json.dumps(before, sort_keys=True)
     learner.step(a[50])  # and goes on
+    # a saved state knows its last sample's time: resumed on the next drive's table (t from 0 again), that drive
+    # starts afresh rather than reading the last drive's lags
+    learner.save(tmp_path / "state.json")
+    resumed = OnlineIdentifier.load(tmp_path / "state.json", ident)
+    assert resumed.last_t_ == a[50]["t"] and resumed.counters_["gaps"] == learner.counters_["gaps"]
+    nxt = dict(b[0], t=0.0)
+    assert resumed.step(nxt)["ay"].mode == "warmup" and resumed.counters_["gaps"] == learner.counters_["gaps"] + 1
+    assert learner.step(dict(a[51]))["ay"].mode == "one-step"  # (the saved one, stepped on in time, goes on)
     untimed = OnlineIdentifier(ident, learn=False)  # samples without t: nothing to check
     for r in a + b:
         untimed.step({k: v for k, v in r.items() if k != "t"})
