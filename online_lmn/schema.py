@@ -70,7 +70,7 @@ class KinematicCheck:
         self.yawing = self.s_r = self.s_w = self.s_rr = self.s_ww = self.s_rw = 0.0
 
     def add(self, vx, ay, yaw_rate, steer=math.nan) -> "KinematicCheck":
-        """Rows (arrays, or one row's floats); non-finite values leave a row out of what they take part in."""
+        """Rows (arrays); a non-finite value leaves its row out of what it takes part in."""
         vx, ay, r, d = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (vx, ay, yaw_rate, steer))
         u = vx * r
         t = np.isfinite(ay) & np.isfinite(u) & (np.abs(u) >= 1.0)
@@ -89,22 +89,6 @@ class KinematicCheck:
             self.s_ww += float(wy @ wy)
             self.s_rw += float(ry @ wy)
         return self
-
-    def add_one(self, vx: float, ay: float, yaw_rate: float, steer: float = math.nan) -> None:
-        """One row, in scalar arithmetic (a live tick's: numpy's per-call cost would be most of it)."""
-        u = vx * yaw_rate
-        if abs(u) >= 1.0 and math.isfinite(ay) and math.isfinite(u):
-            self.turns += 1
-            self.s_au += ay * u
-            self.s_uu += u * u
-        w = steer * vx
-        if abs(yaw_rate) >= 0.02 and math.isfinite(yaw_rate) and math.isfinite(w):
-            self.yawing += 1
-            self.s_r += yaw_rate
-            self.s_w += w
-            self.s_rr += yaw_rate * yaw_rate
-            self.s_ww += w * w
-            self.s_rw += yaw_rate * w
 
     def verdict(self) -> str | None:
         """The mix-up the rows so far show, or None."""

@@ -9,7 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
-from online_lmn.cli.canopts import add_bus_arguments, open_bus, parse_frame_ids
+from online_lmn.cli.canopts import add_bus_arguments, add_log_channel_argument, open_bus, parse_frame_ids
 from online_lmn.exceptions import ConfigurationError, LMNError
 
 from .daemon import LOOP_PAUSE, ReplayDaemon, is_drive_csv, load_source, missing_rear_slips
@@ -43,9 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-implausible", action="store_true",
                    help="encode a drive CSV whose values are beyond the plausible physical limits (refused by "
                         "default as a likely unit mix-up; values beyond the DBC's ranges are clamped and counted)")
-    p.add_argument("--log-channel", metavar="CH",
-                   help="of a CAN log of several buses, send only this channel's frames, as python-can's reader "
-                        "names it (can0 in a candump log, a number in an ASC or BLF one)")
+    add_log_channel_argument(p, "send")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     from online_lmn import __version__

@@ -271,7 +271,7 @@ def interrupted(interruptions: list[dict], shown: int = 5) -> str:
         why = []
         if it["stale"]:
             why.append(f"{', '.join(it['stale'])} stale for {it['ticks']} tick(s) from tick {it['first_tick']}")
-        if it.get("unavailable"):
+        if it["unavailable"]:
             why.append(f"{', '.join(it['unavailable'])} without a measurement (marked invalid or not available) in "
                        f"{it['ticks']} tick(s) from tick {it['first_tick']}")
         if it["gap"] and it["end"] < it["start"]:

@@ -133,8 +133,8 @@ class LMNCodec:
         # a signal is not available (NaN goes out as it), where the DBC names one
         self._ranges = {name: {s.name: (s.minimum, s.maximum) for s in msg.signals}
                         for name, msg in self.messages.items()}
-        self._unavailable = {name: {s.name: unavailable_values(s)[0] for s in msg.signals if unavailable_values(s)}
-                             for name, msg in self.messages.items()}
+        self._unavailable = {name: {s.name: values[0] for s in msg.signals for values in (unavailable_values(s),)
+                                    if values} for name, msg in self.messages.items()}
         self.clamped = 0
 
     def next_counter(self, name: str) -> int:

@@ -64,8 +64,8 @@ class _Handler:
         if slip is not None:
             used |= {slip.fl, slip.fr, slip.rl, slip.rr}
         # the signals read that the DBC gives a not-available value, and those values (decoded: NaN)
-        self.unavailable = [(sig.name, unavailable_values(sig)) for sig in message.signals
-                            if sig.name in used and unavailable_values(sig)]
+        self.unavailable = [(sig.name, values) for sig in message.signals if sig.name in used
+                            for values in (unavailable_values(sig),) if values]
         self.checks = []
         for sig in message.signals if check_ranges else ():
             if sig.name not in used:

@@ -96,9 +96,10 @@ class IdentifierService:
         self._last_estimates: dict = {}
         self._gap_logged, self._gaps_unlogged = -math.inf, 0
         # the decoded signals' kinematics (online_lmn.schema.KinematicCheck), as fit checks a drive's: a map's sign or
-        # unit off shows there, and is said once (kinematic_mixup)
+        # unit off shows there, and is said once (kinematic_mixup); the ticks' values are taken in batches
         self.kinematics = KinematicCheck()
         self.kinematic_mixup: str | None = None
+        self._kinematic_rows: list[tuple] = []
 
     # ------------------------------------------------------------------ one tick
     def _on_tick(self, tick: Tick) -> None:
@@ -125,11 +126,14 @@ class IdentifierService:
             self.on_estimate(tick, est)
 
     def _check_kinematics(self, tick: Tick) -> None:
-        """The tick's signals into the kinematic check; every 50 ticks its verdict, said once where it finds a
-        mix-up."""
+        """The tick's signals kept for the kinematic check; every 50 ticks they go into it at once and its verdict
+        is taken, said once where it finds a mix-up."""
         s, nan = tick.sample, math.nan
-        self.kinematics.add_one(s.get("vx", nan), s.get("ay", nan), s.get("yaw_rate", nan), s.get("steer", nan))
-        if self.counters["ticks_processed"] % 50 == 0:
+        rows = self._kinematic_rows
+        rows.append((s.get("vx", nan), s.get("ay", nan), s.get("yaw_rate", nan), s.get("steer", nan)))
+        if len(rows) >= 50:
+            self.kinematics.add(*zip(*rows))
+            rows.clear()
             mixup = self.kinematics.verdict()
             if mixup is not None:
                 self.kinematic_mixup = mixup

@@ -38,6 +38,14 @@ def add_map_arguments(p: argparse.ArgumentParser, dbc_required: bool = False) ->
                    help="move one of our messages to another frame id, e.g. LMN_ESTIMATE=0x7B0")
 
 
+def add_log_channel_argument(p: argparse.ArgumentParser, what: str, default: str = "") -> None:
+    """``--log-channel CH``: of a CAN log of several buses, the one channel whose frames the command ``what``s
+    (checked where it is used: :func:`online_lmn.canbus.signal_map.check_channel`)."""
+    p.add_argument("--log-channel", metavar="CH",
+                   help=f"of a CAN log of several buses, {what} only this channel's frames, as python-can's reader "
+                        f"names it (can0 in a candump log, a number in an ASC or BLF one{default})")
+
+
 def _value(text: str):
     low = text.lower()
     if low in ("true", "false"):

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from ..canbus.convert import MIN_STRETCH
-from .canopts import add_map_arguments, load_map_and_dbc
+from .canopts import add_log_channel_argument, add_map_arguments, load_map_and_dbc
 
 
 def _seconds(text: str) -> float:
@@ -36,9 +36,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("-o", "--output", required=True,
                    help="drive CSV to write (with --split: OUTPUT's name numbered, drive.csv -> drive.1.csv, "
                         "drive.2.csv, ...)")
-    p.add_argument("--log-channel", metavar="CH",
-                   help="read the frames of this channel of a log of several buses, as python-can's reader names it "
-                        "(can0 in a candump log, a number in an ASC or BLF one; default: the map's [bus] channel)")
+    add_log_channel_argument(p, "read", "; default: the map's [bus] channel")
     p.add_argument("--split", action="store_true",
                    help="write each uninterrupted stretch of the drive as a drive CSV of its own ('fit' takes "
                         "them together; no lag reaches across an interruption)")
