@@ -89,11 +89,12 @@ def _load() -> SimpleNamespace | None:
     return _COMPILED
 
 
-def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, scale, v_min, z,
+def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, scale, v_min, term_net, z,
                margin):  # pragma: no cover
     """``z_all`` of :meth:`NetworkStack.regressors`, written into ``z``: each term's first factor, times its
-    further factors (a quotient's divisor floored at ``v_min``), absolute values where asked, scaled. Returns
-    whether every one lies inside the training range widened by ``margin`` (``-margin <= z <= 1 + margin``)."""
+    further factors (a quotient's divisor floored at ``v_min``), absolute values where asked, scaled. Returns the
+    networks with a term outside the training range widened by ``margin`` (``z < -margin`` or ``z > 1 + margin``)
+    as bits (``1 << network``; 0: none)."""
     for t in range(first.size):
         z[t] = flat[first[t]]
     for k in range(prod_term.size):
@@ -101,12 +102,12 @@ def regressors(flat, first, prod_term, prod_pos, prod_neg, absolute, offset, sca
         z[prod_term[k]] *= 1.0 / max(v, v_min) if prod_neg[k] else v
     for t in absolute:
         z[t] = abs(z[t])
-    inside = True
+    outside = 0
     for t in range(first.size):
         z[t] = (z[t] - offset[t]) / scale[t]
-        if not (-margin <= z[t] <= 1.0 + margin):
-            inside = False
-    return inside
+        if z[t] < -margin or z[t] > 1.0 + margin:
+            outside |= 1 << term_net[t]
+    return outside
 
 
 def forward(z, feature, center, steepness, paths, leaf_x, theta, leaf_net, phi, x, f, y_hat):  # pragma: no cover
@@ -343,7 +344,7 @@ def _warm_up(k: SimpleNamespace) -> None:
     ip = np.zeros(1, dtype=np.intp)
     z = np.zeros(1)
     k.regressors(np.zeros(2), ip, ip[:0], ip[:0], np.zeros(0, dtype=np.bool_), ip[:0], np.zeros(1), np.ones(1), 1.0,
-                 z, 0.1)
+                 ip, z, 0.1)
     one, yes = np.ones(1), np.ones(1, dtype=np.bool_)
     k.forward(z, ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1), dtype=np.intp),
               np.zeros((1, 1)), ip, np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.zeros(1))

@@ -113,7 +113,7 @@ class NetworkStack:
             self._kernel_regressors = (self._first.astype(np.intp), np.array([f[0] for f in flat], dtype=np.intp),
                                        np.array([f[1] for f in flat], dtype=np.intp),
                                        np.array([f[2] for f in flat], dtype=bool), self._absolute.astype(np.intp),
-                                       self.offset, self.scale, float(V_MIN))
+                                       self.offset, self.scale, float(V_MIN), self.term_net)
             t = self.tree
             self._kernel_tree = (t.feature.astype(np.intp), t.center, t.steepness, t.paths.astype(np.intp))
             self._kernels = kernels.compiled()
@@ -152,12 +152,12 @@ class NetworkStack:
         out[:, nat[:, None], nat[None, :]] = p[:, used[:, None], used[None, :]]
         return out
 
-    def regressors(self, flat_values: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
+    def regressors(self, flat_values: np.ndarray, margin: float) -> tuple[np.ndarray, int]:
         """Every network's scaled regressors ``z_all`` from the flattened lag buffer (each term's factors
         multiplied, a quotient's divisor floored at ``V_MIN``, absolute values where asked, scaled by the
-        network's offset and scale), and whether all lie inside the training range widened by ``margin``
-        (``-margin <= z <= 1 + margin``). Compiled, ``z_all`` is the stack's own array, overwritten by the next
-        call."""
+        network's offset and scale), and the networks with a regressor outside the training range widened by
+        ``margin`` (``z < -margin`` or ``z > 1 + margin``) as bits, ``1 << k`` for network k (0: none).
+        Compiled, ``z_all`` is the stack's own array, overwritten by the next call."""
         if self.compiled:
             return self._z, self._kernels.regressors(flat_values, *self._kernel_regressors, self._z, float(margin))
         u = flat_values[self._first]
@@ -168,7 +168,12 @@ class NetworkStack:
         if self._absolute.size:
             u[self._absolute] = np.abs(u[self._absolute])
         z = (u - self.offset) / self.scale
-        return z, bool(z.min() >= -margin and z.max() <= 1 + margin)
+        outside = (z < -margin) | (z > 1 + margin)
+        return z, sum(1 << int(k) for k in np.unique(self.term_net[outside])) if outside.any() else 0
+
+    def outside(self, bits: int) -> tuple:
+        """Per network, whether it is among ``bits`` (:meth:`regressors`' networks outside the range)."""
+        return tuple(bool(bits >> k & 1) for k in range(self.n_nets))
 
     def stand_ins(self, flat_measured: np.ndarray) -> tuple[tuple, tuple]:
         """Per network, from which entries of the flattened lag buffer are measurements: whether one of its terms

@@ -123,6 +123,7 @@ class TickEstimator:
         self.input_terms = np.flatnonzero(~stack.term_is_output)
         self.columns = {sig: i for i, sig in enumerate(signals)}
         self._stand_ins = {}  # measured pattern of the history (bytes) -> NetworkStack.stand_ins
+        self._extrapolating = {}  # NetworkStack.regressors' bits -> per network whether it extrapolates
         # per network: its virtual-sensor correction (online_lmn.observer), or None
         self.corrections = []
         for o in outputs:
@@ -164,15 +165,20 @@ class TickEstimator:
         if not self.lags.full:
             return Tick(values, measured, bad)
         st = self.stack
-        z, inside = st.regressors(values.ravel(), margin)
+        z, outside = st.regressors(values.ravel(), margin)
         common = bad == 0 and same_measured and self.lags.history_measured  # every regressor is a measurement
         phi, x, f, y_hat = st.forward(z, theta)
         if refill:  # a same-tick output read after it is estimated is missing: its estimate stands in, in order
             for _ in range(self.passes):
+                moved = False
                 for k, col in self.estimated_first:
                     if not measured[0, col]:
-                        values[0, col] = saturate(float(y_hat[k]), *self.bounds[k])[0]
-                z, inside = st.regressors(values.ravel(), margin)
+                        v = saturate(float(y_hat[k]), *self.bounds[k])[0]
+                        moved = moved or not v == values[0, col]  # (NaN counts as moved)
+                        values[0, col] = v
+                if not moved:  # the stand-ins are those of the pass before: so would every estimate be
+                    break
+                z, outside = st.regressors(values.ravel(), margin)
                 phi, x, f, y_hat = st.forward(z, theta)
         none = (False,) * st.n_nets
         if common:
@@ -185,10 +191,9 @@ class TickEstimator:
                     self._stand_ins.clear()
                 flags = self._stand_ins[key] = st.stand_ins(measured.ravel())
             held, virtual = flags
-        if inside:
-            extra = none
-        else:
-            extra = tuple((((z < -margin) | (z > 1 + margin)).astype(float) @ st.term_onehot.T > 0).tolist())
+        extra = none if not outside else self._extrapolating.get(outside)
+        if extra is None:  # (at most one entry per set of networks)
+            extra = self._extrapolating[outside] = st.outside(outside)
         return Tick(values, measured, bad, z, phi, x, f, y_hat, held, virtual, extra, theta)
 
     def bounded(self, tick: Tick, last: list, measured: list, variance: list) -> tuple[list, list, list, list]:

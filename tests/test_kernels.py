@@ -25,12 +25,16 @@ def _pair(monkeypatch, ident, **kw):
     return fast, slow
 
 
-def _run_both(fast, slow, rows):
+def _run_both(fast, slow, rows, extrapolating=None):
+    """The largest relative difference of the estimates; ``extrapolating``: a dict counting, per output, the ticks
+    flagged as extrapolating."""
     worst = 0.0
     for row in rows:
         a, b = fast.step(row), slow.step(row)
         for o in a:
             assert (a[o].mode, a[o].flags) == (b[o].mode, b[o].flags), (o, a[o], b[o])
+            if extrapolating is not None and a[o].flags & Flags.EXTRAPOLATION:
+                extrapolating[o] = extrapolating.get(o, 0) + 1
             if math.isfinite(b[o].value):
                 worst = max(worst, abs(a[o].value - b[o].value) / (1.0 + abs(b[o].value)))
             else:
@@ -61,8 +65,10 @@ def test_compiled_tick_equals_numpy(monkeypatch, train_test, fitted_extended, fi
         rows[i] = dict(rows[i], yaw_rate=math.nan)
     for i in range(300, 304):
         rows[i] = dict(rows[i], steer=math.nan)
-    worst = _run_both(fast, slow, rows)
+    extrapolating = {}
+    worst = _run_both(fast, slow, rows, extrapolating)
     assert worst < 1e-9
+    assert len(extrapolating) == 3, extrapolating  # (each network outside its range on ticks of its own)
     assert fast.counters_["leaf_updates"] > 1000 and fast.counters_["virtual"] >= 30 and fast.counters_["held"] > 0
     _same_state(fast, slow)
 
