@@ -309,8 +309,47 @@ def test_a_slip_not_available_goes_out_as_sna_and_arrives_missing_not_zero(defau
     low = LMNCodec()
     f = low.encode("LMN_WHEEL_SLIP", {"SLIP_FL": -0.6, "SLIP_FR": 0.0, "SLIP_RL": 0.0, "SLIP_RR": 0.0}, 0)
     assert low.clamped == 1 and low.decode("LMN_WHEEL_SLIP", f.data)["SLIP_FL"] == pytest.approx(-0.511875)
-    with pytest.raises(ValueError, match="LMN_STEERING.STEER: cannot encode nan"):  # no SNA there: the frame drops
-        low.encode("LMN_STEERING", {"STEER": float("nan")}, 0)
+    with pytest.raises(ValueError, match="LMN_MOTION.VX: cannot encode nan"):  # no SNA there: its validity bit
+        low.encode("LMN_MOTION", {"VX": float("nan")}, 0)
+
+
+def test_a_steering_angle_not_available_goes_out_as_sna_and_arrives_missing_not_held(default_df, ident, codec):
+    """A NaN steering angle dropped its frame: the receiver held the last angle as measured until the timeout (the
+    learner learned from it), counted the next frame's counter step as a frame lost, and left the cycle incomplete.
+    It goes out as SNA (raw -32768) now: the tick is complete, its steering angle missing, the input held (flagged,
+    nothing learned), and measured again with the next frame."""
+    df = default_df.iloc[1750:1800].reset_index(drop=True).copy()
+    df.loc[20:22, "steer"] = float("nan")
+    frames = list(drive_frames(df, LMNCodec()))
+    assert len(frames) == 150  # every cycle's three
+    steering = [f for f in frames if f.arbitration_id == codec.frame_id["LMN_STEERING"]]
+    assert codec.messages["LMN_STEERING"].decode(steering[21].data, decode_choices=True)["STEER"] == "SNA"
+    adapter, ticks = _adapter(codec)
+    adapter.feed(frames)
+    st = adapter.stats
+    assert st["frames_lost"] == st["incomplete_cycles"] == st["rejected_range"] == st["stale_signals"] == 0
+    assert all(t.complete and not t.stale for t in ticks) and len(ticks) == 50
+    assert [math.isnan(t.sample["steer"]) for t in ticks[19:24]] == [False, True, True, True, False]
+    assert ticks[23].sample["steer"] == pytest.approx(df["steer"][23], abs=1e-5)
+    # served: the steering angle is held at its last value, flagged, and no network learns from those ticks
+    est = []
+    online = online_lmn.OnlineIdentifier(ident)
+    service = IdentifierService(online, load_signal_map("identity"), codec.db, LMNCodec(),
+                                on_estimate=lambda t, e: est.append(e))
+    service.process(frames)
+    assert len(est) == 50 and online.counters_["invalid_inputs"] == 3
+    from online_lmn import Flags
+    steered = [o for o, spec in ident.specs_.items() if "steer" in {s for t in spec.terms for s, _, _ in t.parts}]
+    assert set(steered) == {"ay", "yaw_rate"}  # (the extended preset's vx reads no steering angle)
+    for e in est[20:23]:
+        assert all(e[o].mode == "held" and e[o].flags & Flags.INPUT_INVALID and e[o].flags & Flags.NOT_UPDATED
+                   for o in steered), e
+        assert e["vx"].mode == "one-step" and e["vx"].flags == 0
+    assert all(e[o].mode == "one-step" for e in est[30:] for o in e)
+    # the DBC's range keeps its other values: the most negative angle that is one goes out clamped
+    low = LMNCodec()
+    f = low.encode("LMN_STEERING", {"STEER": -0.7}, 0)
+    assert low.clamped == 1 and low.decode("LMN_STEERING", f.data)["STEER"] == pytest.approx(-0.65534)
 
 
 def test_the_service_starts_the_lag_history_afresh_after_a_gap(default_df, ident, codec, caplog, tmp_path):

@@ -3,8 +3,9 @@
 Each row is one 100 ms cycle: LMN_WHEEL_SLIP, LMN_STEERING and LMN_MOTION, sharing the alive counter (row number
 modulo 16), 1 ms apart. A NaN measured output is sent with its validity bit 0. A NaN slip, and the rear slips of a
 table without them (a front-wheel-drive car's), are sent as not available (the DBC's ``SNA``), which the receiver
-reads as missing; the other slips of the frame stay measured. A NaN steering angle drops its frame (a lost frame:
-the receiver sees the signal go stale, and the next frame's counter jump).
+reads as missing; the other slips of the frame stay measured. A NaN steering angle is sent as ``SNA`` too (until
+2026-12-25 its frame was dropped: the receiver held the last angle as measured until the timeout, counted the next
+frame's counter jump as frames lost, and completed the cycle only when the next one came).
 """
 
 from __future__ import annotations
@@ -34,8 +35,7 @@ def drive_frames(df: pd.DataFrame, codec: LMNCodec | None = None, t0: float | No
         slips = {sig: v if math.isfinite(v) else math.nan for sig, col in _SLIP for v in (cols[col][k],)}
         yield codec.encode("LMN_WHEEL_SLIP", slips, counter, t)  # (NaN: not available)
         steer = cols["steer"][k]
-        if math.isfinite(steer):
-            yield codec.encode("LMN_STEERING", {"STEER": steer}, counter, t + 0.001)
+        yield codec.encode("LMN_STEERING", {"STEER": steer if math.isfinite(steer) else math.nan}, counter, t + 0.001)
         motion = {}
         for sig, col in _MOTION:
             v = cols[col][k]
