@@ -75,9 +75,9 @@ from .exceptions import ConfigurationError
 from .narx import narx_design
 from .regressors import RegressorSpec, Term
 
-__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER", "output_bounds", "check_ranges",
-           "saturate", "partner_signals", "partner_values", "kinematic_widths", "KinematicBand", "BAND_SHORTFALL",
-           "kinematic_bands", "banded"]
+__all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "EXTRAPOLATION_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER",
+           "output_bounds", "check_ranges", "saturate", "partner_signals", "partner_values", "kinematic_widths",
+           "KinematicBand", "BAND_SHORTFALL", "kinematic_bands", "banded"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -87,6 +87,11 @@ SYMMETRIC = ("ay", "yaw_rate")
 
 RANGE_MARGIN = 0.25
 """Default widening of the training range, as a share of its span, on each side."""
+
+EXTRAPOLATION_MARGIN = 0.1
+"""A regressor further outside its training range than this share of the range's span is extrapolated
+(``Flags.EXTRAPOLATION`` online, :meth:`~online_lmn.identifier.NARXPredictions.outside_training_range` offline): the
+local models say nothing out there."""
 
 KINEMATIC_PARTNER = {"yaw_rate": Term("ay", 0, (("vx", 0, -1),)), "ay": Term("vx", 0, (("yaw_rate", 0, 1),))}
 """Per output, its kinematic partner as a regressor term of the same tick, computed as the regressors are

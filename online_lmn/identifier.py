@@ -53,7 +53,7 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from .envelope import RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
+from .envelope import EXTRAPOLATION_MARGIN, RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
 from .exceptions import ConfigurationError, DataValidationError, NotFittedError, ShortDataWarning
 from .freerun import free_run
 from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, globally_estimated, validation_rows
@@ -260,6 +260,34 @@ class NARXPredictions:
         if not return_predictions:
             return scores
         return scores, (tables if isinstance(df, (list, tuple)) else tables[0])
+
+    def outside_training_range(self, df, margin: float = EXTRAPOLATION_MARGIN) -> dict:
+        """Where a drive lies outside what the model was fitted on: per output, over the rows with an estimate
+        (the first ``max_lag_`` give the initial conditions), how many have a regressor, computed from the
+        measured signals, further outside its training range than ``margin`` of the range's span (``rows``, of
+        ``n``; the online flag ``Flags.EXTRAPOLATION`` by the same rule), and per regressor on how many rows it is
+        (``terms``, those outside on any row, most first). The local models say nothing out there: a drive with
+        many such rows (another car, another speed range, a unit off) is scored on the networks' extrapolation.
+        ``df`` may be a list of drives (their rows pooled); a missing output (NaN) is no regressor's value there,
+        so it counts on neither side."""
+        self._check_fitted()
+        if not margin >= 0:
+            raise ConfigurationError(f"margin must be >= 0, got {margin}")
+        lag, out = self.max_lag_, {}
+        for d in as_drives(df):
+            _, signals = self._signals(d, lag + 1, allow_missing_outputs=True)  # (a NaN regressor is neither)
+            for name, net in self.networks_.items():
+                z = net.transform(narx_design(signals, self.specs_[name], lag))
+                outside = (z < -margin) | (z > 1.0 + margin)  # (NaN regressors are neither)
+                o = out.setdefault(name, {"rows": 0, "n": 0, "terms": np.zeros(z.shape[1], dtype=int)})
+                o["rows"] += int(outside.any(axis=1).sum())
+                o["n"] += int(z.shape[0])
+                o["terms"] += outside.sum(axis=0)
+        for name, o in out.items():
+            names = self.specs_[name].names
+            order = np.argsort(-o["terms"], kind="stable")
+            o["terms"] = {names[j]: int(o["terms"][j]) for j in order if o["terms"][j] > 0}
+        return out
 
     def _virtual_sensor_var(self, drives, lag) -> dict:
         """Per output, the mean square error of its uncorrected virtual sensor over the training drives' rows."""

@@ -39,6 +39,7 @@ import math
 import numpy as np
 
 from .change import ChangeDetector
+from .envelope import EXTRAPOLATION_MARGIN
 from .exceptions import ConfigurationError, DataValidationError, NotFittedError
 from .excitation import ExcitationMonitor
 from .flags import WARMUP_FLAGS, Flags, OutputEstimate, mode_and_flags
@@ -152,7 +153,8 @@ class OnlineIdentifier(OnlineStateFile, Hyperparameters):
 
     def __init__(self, identifier: VehicleIdentifier, *, forgetting: float = 0.995,
                  activity_threshold: float = 0.01, trace_factor: float = 100.0, error: str = "auto",
-                 seed_ridge: float = 1e-4, extrapolation_margin: float = 0.1, min_excitation: float = 1e-4,
+                 seed_ridge: float = 1e-4, extrapolation_margin: float = EXTRAPOLATION_MARGIN,
+                 min_excitation: float = 1e-4,
                  learn: bool = True, training: str | dict = "auto", reset_factor: float = 10.0,
                  change_threshold: float = 4.0):
         self.identifier = identifier

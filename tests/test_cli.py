@@ -373,3 +373,38 @@ def test_fit_estimation_is_the_identifier_s(files, capsys, tmp_path):
     assert {r["estimation"] for r in back.training_report_.values()} == {"local"}
     with pytest.raises(SystemExit):
         main(["fit", str(files / "drive.csv"), "--estimation", "both", "-o", str(local)])
+
+
+def test_evaluate_says_where_the_drive_leaves_the_training_range(files, capsys, tmp_path):
+    """A model applied to a drive unlike its training drives (a slow town drive, for a model of a default drive)
+    scores its networks' extrapolation: evaluate counts the rows whose measured regressors lie outside the training
+    range by more than the online flag's margin, names the regressors, and says so in the text."""
+    import numpy as np
+
+    from online_lmn import VehicleIdentifier
+    from online_lmn.envelope import EXTRAPOLATION_MARGIN
+    model = str(files / "model.json")
+    ident = VehicleIdentifier.load(model)
+    own = ident.outside_training_range(pd.read_csv(files / "drive.csv"))  # (the range: its rows less the hold-out)
+    assert all(v["n"] == 598 and v["rows"] < 0.05 * v["n"] for v in own.values()), own
+    town = tmp_path / "town.csv"
+    assert main(["simulate", "-n", "300", "--seed", "5", "--scenario", "city", "-o", str(town)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", model, str(town), "--json"]) == 0
+    outside = json.loads(capsys.readouterr().out)["outside_training_range"]
+    assert set(outside) == {"vx", "ay", "yaw_rate"} and all(v["n"] == 298 for v in outside.values())
+    vx = outside["vx"]
+    assert vx["rows"] >= 0.5 * vx["n"] and {"vx(k-1)", "yaw_rate(k-1)"} <= set(vx["terms"])  # slower, tighter turns
+    counts = list(vx["terms"].values())
+    assert counts == sorted(counts, reverse=True) and max(counts) <= vx["rows"]  # most often first
+    # the count of one regressor by hand: vx(k-1) scaled as the network scales it
+    df, net = pd.read_csv(town), ident.networks_["vx"]
+    j = ident.specs_["vx"].names.index("vx(k-1)")
+    z = (df["vx"].to_numpy()[1:-1] - net.offset[j]) / net.scale[j]
+    m = EXTRAPOLATION_MARGIN
+    assert vx["terms"]["vx(k-1)"] == int(np.count_nonzero((z < -m) | (z > 1 + m)))
+    assert main(["evaluate", model, str(town)]) == 0
+    text = capsys.readouterr().out
+    assert "outside the training range" in text and "is the drive like those the model was fitted on" in text
+    assert main(["evaluate", model, str(files / "drive.csv")]) == 0
+    assert "is the drive like those" not in capsys.readouterr().out

@@ -12,7 +12,8 @@ def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("evaluate", help="score a model on a drive CSV",
                               description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
                                           "|estimate| and how many estimates were saturated to the plausibility "
-                                          "envelope. Without --mode, an LMN is scored as a virtual sensor and one "
+                                          "envelope, and (an LMN) the rows where the drive leaves the model's "
+                                          "training range. Without --mode, an LMN is scored as a virtual sensor and one "
                                           "step ahead beside it (with --online: the learner one step ahead, and "
                                           "each output's sensor out in turn beside it).")
     p.add_argument("model", help="model JSON written by 'online-lmn fit' (an LMN, the single-track model or its EKF)")
@@ -204,6 +205,8 @@ def run(args) -> int:
                                            if o in theirs and theirs[o]["rmse"] > 0}}
     if args.predictions:
         write_predictions(pred[["t"] + list(model.outputs)], args.predictions)
+    if hasattr(model, "outside_training_range"):  # an LMN: where the drive leaves what it was fitted on
+        extra["outside_training_range"] = model.outside_training_range(df)
     report = {"model": str(args.model), "data": str(args.data), "mode": mode, "rows": len(df),
               **({} if args.outage is None else {"outage_s": args.outage}), "outputs": scores, **extra}
     if args.json:
@@ -222,4 +225,29 @@ def run(args) -> int:
         print(f"\nagainst {args.compare} ({mode}{outages(mode)}):")
         for o, r in extra["compare"]["rmse_ratio"].items():
             print(f"{o:<9} {extra['compare']['outputs'][o]['rmse']:>10.5f}   RMSE ratio {r:.3f}")
+    if "outside_training_range" in extra:
+        _print_outside(extra["outside_training_range"])
     return 0
+
+
+FAR_OUTSIDE = 0.2
+"""Share of a drive's rows outside the model's training range from which evaluate says that the drive is unlike
+the training drives."""
+
+
+def _print_outside(outside: dict, shown: int = 3) -> None:
+    """The rows whose measured regressors lie outside the training range (``outside_training_range``), per output
+    with any, and its regressors most often outside."""
+    from ..envelope import EXTRAPOLATION_MARGIN
+    some = {o: v for o, v in outside.items() if v["rows"]}
+    if not some:
+        return
+    print(f"\noutside the training range (a regressor beyond it by more than {EXTRAPOLATION_MARGIN:.0%} of its span, "
+          f"as measured): the networks extrapolate there")
+    for o, v in some.items():
+        terms = ", ".join(f"{t} {c / v['n']:.0%}" for t, c in list(v["terms"].items())[:shown])
+        print(f"{o:<9} {v['rows'] / v['n']:>5.1%} of {v['n']} rows   ({terms})")
+    far = [o for o, v in some.items() if v["rows"] >= FAR_OUTSIDE * v["n"]]
+    if far:
+        print(f"{', '.join(far)}: {FAR_OUTSIDE:.0%} or more of the rows: is the drive like those the model was fitted "
+              f"on (the car, its speed range, the units)?")
