@@ -27,7 +27,7 @@ from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidatio
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
            "read_drive_csv", "write_drive_csv", "warn_if_constant", "kinematic_mixup", "KinematicCheck",
-           "KINEMATIC_SLOPE", "KINEMATIC_ROWS"]
+           "KINEMATIC_SLOPE", "KINEMATIC_ROWS", "KINEMATIC_WHEELBASE"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -51,10 +51,23 @@ KINEMATIC_SLOPE = (0.6, 1.6)
 car's log). A unit mix-up gives another (the yaw rate in deg/s 0.017, ay in g 0.10, vx in km/h 0.28 or mph 0.45, ay in
 ft/s^2 3.3), a sign convention a negative one; each within :data:`PLAUSIBLE`'s ranges on gentle drives."""
 KINEMATIC_ROWS = 30
+KINEMATIC_WHEELBASE = (0.5, 12.0)
+"""The plausible least-squares slope, in m, of ``steer * vx`` on the yaw rate where the yaw rate turns (rows with
+``|yaw_rate| >= 0.02 rad/s``, at least :data:`KINEMATIC_ROWS`): the steady-state single-track relation
+``steer = (wheelbase + understeer vx^2) yaw_rate / vx`` makes it the wheelbase lengthened by the understeer, 1.9-3.6 m
+over the 242 drives of ``bench/virtual_sensor.py`` (2.1 on the race car's log) and a few metres more for a heavily
+understeering van on a motorway. A steering-wheel angle in place of the road-wheel angle makes it the steering ratio
+(12-20) times that, 24 m and more; degrees in place of radians 57 times, both within :data:`PLAUSIBLE`'s steering
+range on gentle drives."""
 
 _MIXUPS = (("the yaw rate in deg/s (multiply by pi/180)", 1 / 57.29578), ("ay in g (multiply by 9.81)", 1 / 9.80665),
            ("vx in km/h (divide by 3.6)", 1 / 3.6), ("vx in mph (multiply by 0.44704)", 0.44704),
            ("ay in ft/s^2 (multiply by 0.3048)", 1 / 0.3048))
+_STEER_MIXUPS = (("the steering-wheel angle, not the road-wheel angle (divide by the steering ratio)", 16.0),
+                 ("in degrees (multiply by pi/180)", 57.29578),
+                 ("the steering-wheel angle in degrees (multiply by pi/180, divide by the steering ratio)", 16 * 57.3),
+                 ("divided by the steering ratio twice (it was the road-wheel angle already)", 1 / 16.0))
+_TYPICAL_WHEELBASE = 2.8  # m, what the mix-ups above are measured from
 
 
 class KinematicCheck:
@@ -62,7 +75,8 @@ class KinematicCheck:
     so that a table and a live stream of ticks are judged alike: ``ay`` against ``vx * yaw_rate`` in its turns
     (rows with ``|vx * yaw_rate| >= 1 m/s^2``; the slope within :data:`KINEMATIC_SLOPE`), and the yaw rate against the
     steering's ``steer * vx`` where the yaw rate turns (``|yaw_rate| >= 0.02 rad/s``; ISO 8855 has both positive to the
-    left, so their correlation is positive: 0.68-1.00 over the bench's drives, refused below -0.3). Each needs
+    left, so their correlation is positive: 0.68-1.00 over the bench's drives, refused below -0.3), and its size: the
+    slope of ``steer * vx`` on the yaw rate there, a length (:data:`KINEMATIC_WHEELBASE`). Each needs
     :data:`KINEMATIC_ROWS` such rows; with fewer it says nothing."""
 
     def __init__(self):
@@ -114,6 +128,13 @@ class KinematicCheck:
                     return (f"its yaw rate follows -steer*vx (correlation {c:.2f} where the yaw rate turns): the "
                             "steering angle or the yaw rate has the other sign, where ISO 8855 has both positive to "
                             "the left (SAE J670's axes, y right and z down, flip the yaw rate and ay together)")
+            length = self.s_rw / self.s_rr if self.s_rr > 0 else math.nan
+            lo, hi = KINEMATIC_WHEELBASE
+            if length > 0 and not lo <= length <= hi:
+                hint = min(_STEER_MIXUPS, key=lambda m: abs(math.log(length / (m[1] * _TYPICAL_WHEELBASE))))
+                return (f"where the yaw rate turns, steer*vx = {length:.3g} m x yaw_rate, where a car's steady "
+                        f"turns (steer = (wheelbase + understeer*vx^2) * yaw_rate / vx) give {lo:g}-{hi:g} m: the "
+                        f"steering angle is off (the nearest mix-up: {hint[0]})")
         return None
 
 

@@ -390,21 +390,26 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
     yaw rate in deg/s, ay in g, and a sign convention (SAE J670's y right, Toyota's ACCEL_Y) all passed, and fitted
     a model whose kinematic terms (ay/vx, vx*yaw_rate) and bands then held the virtual sensors to the wrong relation.
     ISO 8855's ay = dvy/dt + vx*yaw_rate says so: in a drive's turns ay is about 1 x vx*yaw_rate (0.84-1.00 over the
-    bench's 242 drives), and the yaw rate follows steer*vx."""
+    bench's 242 drives), and the yaw rate follows steer*vx, about a wheelbase times the yaw rate (a steering-wheel
+    angle in place of the road-wheel angle, or degrees, make that 16 or 57 times as long)."""
     df = pd.read_csv(files / "drive.csv")
     assert online_lmn_schema.kinematic_mixup(df) is None
     cases = {"kmh": (df.assign(vx=df["vx"] * 3.6), "vx in km/h (divide by 3.6)"),
              "mph": (df.assign(vx=df["vx"] / 0.44704), "vx in mph"),
              "g": (df.assign(ay=df["ay"] / 9.80665), "ay in g (multiply by 9.81)"),
              "sae": (df.assign(ay=-df["ay"]), "ay or the yaw rate has the other sign"),
-             "steer": (df.assign(steer=-df["steer"]), "the steering angle or the yaw rate has the other sign")}
+             "steer": (df.assign(steer=-df["steer"]), "the steering angle or the yaw rate has the other sign"),
+             "wheel": (df.assign(steer=df["steer"] * 16.0), "the steering-wheel angle, not the road-wheel angle"),
+             "deg": (df.assign(steer=np.degrees(df["steer"])), "the steering angle is off (the nearest mix-up: in "
+                                                               "degrees (multiply by pi/180))")}
     for name, (bad, message) in cases.items():
         plausible = {c: (lo, hi) for c, (lo, hi, _) in online_lmn_schema.PLAUSIBLE.items()}
         assert all(bad[c].between(*plausible[c]).all() for c in ("vx", "ay", "yaw_rate", "steer")), name
         write_drive_csv(bad, tmp_path / f"{name}.csv")
         assert main(["fit", str(tmp_path / f"{name}.csv"), "-o", str(tmp_path / "m.json")]) == 2, name
         err = capsys.readouterr().err
-        assert f"{name}.csv: in its turns ay = " in err or f"{name}.csv: its yaw rate follows -steer*vx" in err, err
+        assert any(f"{name}.csv: {what}" in err for what in ("in its turns ay = ", "its yaw rate follows -steer*vx",
+                                                                 "where the yaw rate turns, steer*vx = ")), err
         assert message in err and "--allow-implausible" in err, err
     assert main(["evaluate", str(files / "model.json"), str(tmp_path / "sae.csv")]) == 2
     assert "ISO 8855" in capsys.readouterr().err
@@ -426,6 +431,10 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
     err = capsys.readouterr().err
     assert "warning: the drive decoded with the map 'flipped': in its turns ay = -" in err, err
     assert "Check the map's scale, unit and sign of those signals" in err and (tmp_path / "d.csv").exists()
+    (tmp_path / "wheel.toml").write_text(text.replace('signal = "STEER"\n', 'signal = "STEER"\nscale = 16.0\n'))
+    assert main(["convert", str(tmp_path / "d.log"), "--map", str(tmp_path / "wheel.toml"), "-o",
+                 str(tmp_path / "w.csv")]) == 0  # (a steering ratio left out of a car's map)
+    assert "the nearest mix-up: the steering-wheel angle" in capsys.readouterr().err
     # serve, where the model came from elsewhere: the live ticks are checked alike, and it is said once
     from online_lmn.canbus.service import IdentifierService
     from online_lmn.online import OnlineIdentifier

@@ -13,9 +13,9 @@ def add_subparser(subparsers) -> None:
                               description="RMSE and NMSE (eqs. 15-17) of each output on a drive, with the largest "
                                           "|estimate| and how many estimates were saturated to the plausibility "
                                           "envelope, and (an LMN) the rows where the drive leaves the model's "
-                                          "training range. Without --mode, an LMN is scored as a virtual sensor and one "
-                                          "step ahead beside it (with --online: the learner one step ahead, and "
-                                          "each output's sensor out in turn beside it).")
+                                          "training range. Without --mode, an LMN is scored as a virtual sensor "
+                                          "and one step ahead beside it (with --online: the learner one step "
+                                          "ahead, and each output's sensor out in turn beside it).")
     p.add_argument("model", help="model JSON written by 'online-lmn fit' (an LMN, the single-track model or its EKF)")
     p.add_argument("data", help="drive CSV in the data schema")
     p.add_argument("--mode", choices=["one-step", "virtual-sensor", "simulation"], default=None,
