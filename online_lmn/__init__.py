@@ -9,8 +9,8 @@ scikit-learn, matplotlib or the identification code they do not need.
 
 from importlib import import_module
 
-from .exceptions import (BusError, ConfigurationError, ConstantSignalWarning, DataValidationError, LMNError,
-                         LMNWarning, ModelFileError, NotFittedError, ShortDataWarning)
+from .exceptions import (BusError, ConfigurationError, ConstantSignalWarning, DataValidationError, DriveAxleWarning,
+                         LMNError, LMNWarning, ModelFileError, NotFittedError, ShortDataWarning)
 
 __version__ = "0.1.0"
 
@@ -24,7 +24,7 @@ _LAZY = {
 
 __all__ = sorted(_LAZY) + ["LMNError", "DataValidationError", "ModelFileError", "NotFittedError",
                            "ConfigurationError", "BusError", "LMNWarning", "ShortDataWarning", "ConstantSignalWarning",
-                           "__version__"]
+                           "DriveAxleWarning", "__version__"]
 
 
 def __getattr__(name: str):

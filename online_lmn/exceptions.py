@@ -15,6 +15,7 @@ and one of warnings, rooted at :class:`LMNWarning` (a ``UserWarning``)::
     LMNWarning
      +-- ShortDataWarning                   a fit had fewer rows than its networks' parameters need
      +-- ConstantSignalWarning              a signal the networks read never changed over the training rows
+     +-- DriveAxleWarning                   the slips say another axle drives the car than the model's ``drive``
 """
 
 from __future__ import annotations
@@ -58,3 +59,10 @@ class ConstantSignalWarning(LMNWarning):
     """A signal the networks read (an input, or an output) has one value over every training row: the fit cannot
     tell how the outputs depend on it, and a constant output's plausibility envelope is that value widened by a little
     (:func:`online_lmn.envelope.output_bounds`): estimates beyond it are saturated and flagged implausible."""
+
+
+class DriveAxleWarning(LMNWarning):
+    """The training drives' slips say that another axle drives the car than the one the model reads as driven
+    (``drive``): under traction the other axle's slips follow the acceleration much more
+    (:func:`online_lmn.schema.warn_if_other_axle`). A front-wheel-drive model of a rear-wheel-drive car reads its
+    undriven wheels' slips, which carry no traction, and its vx network learns little."""

@@ -67,7 +67,7 @@ from .outage import outage_rows, outage_windows
 from .params import Hyperparameters, Interval, Options
 from .persistence import MODEL_FORMAT, MODEL_READS, JSONFile, identifier_from_dict, identifier_to_dict
 from .regressors import DEFAULT_PRESET, DRIVES, RegressorSpec, max_lag, resolve_regressors, signals_used
-from .schema import OUTPUTS, validate_drive, warn_if_constant
+from .schema import OUTPUTS, validate_drive, warn_if_constant, warn_if_other_axle
 from .stability import ARPart, stability_margins
 from .wls import information_matrix
 
@@ -472,17 +472,19 @@ class VehicleIdentifier(NARXPredictions, Hyperparameters, JSONFile):
         if mirror:
             columns += tuple(sorted(partners(columns)))
         frames = as_drives(df)
-        drives = []
+        drives, tables = [], []
         for i, d in enumerate(frames):
             source = "training data" if len(frames) == 1 else f"training drive {i}"
             d = validate_drive(d, min_rows=lag + 20, source=source, columns=columns,
                                needed_for=f"{lag} of initial conditions and 20 to fit"
                                + (" (the mirror image needs both wheels of an axle)" if mirror else ""))
             drives.append({c: d[c].to_numpy(dtype=float) for c in columns[1:]})
+            tables.append(d)
         source = (frames[0].attrs.get("source") or "training data") if len(frames) == 1 \
             else f"{len(frames)} training drives"
         _warn_if_short(specs, drives, lag, source)
         warn_if_constant(drives, signals_used(specs), specs, source, "networks")
+        warn_if_other_axle(tables, self.drive, source)  # (the tables: the other axle's slips are no regressors)
         # with the mirror, the odd outputs' networks may see each drive and its image (mirrored about its own
         # sensors' zero, online_lmn.mirror.sensor_zero), and the training range holds both (the envelope of ay and
         # the yaw rate is symmetric about zero anyway); the bands come from the drives alone, the images'

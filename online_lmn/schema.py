@@ -23,11 +23,12 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidationError
+from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidationError, DriveAxleWarning
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
-           "read_drive_csv", "write_drive_csv", "warn_if_constant", "kinematic_mixup", "KinematicCheck",
-           "KINEMATIC_SLOPE", "KINEMATIC_ROWS", "KINEMATIC_WHEELBASE"]
+           "read_drive_csv", "write_drive_csv", "warn_if_constant", "warn_if_other_axle", "kinematic_mixup",
+           "KinematicCheck", "KINEMATIC_SLOPE", "KINEMATIC_ROWS", "KINEMATIC_WHEELBASE", "KINEMATIC_SLIP_ROWS",
+           "KINEMATIC_SLIP_STIFFNESS"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -63,6 +64,15 @@ range on gentle drives."""
 _MIXUPS = (("the yaw rate in deg/s (multiply by pi/180)", 1 / 57.29578), ("ay in g (multiply by 9.81)", 1 / 9.80665),
            ("vx in km/h (divide by 3.6)", 1 / 3.6), ("vx in mph (multiply by 0.44704)", 0.44704),
            ("ay in ft/s^2 (multiply by 0.3048)", 1 / 0.3048))
+KINEMATIC_SLIP_ROWS = 100
+KINEMATIC_SLIP_STIFFNESS = 10.0
+"""The smallest plausible least-squares slope, in m/s^2 per unit of slip, of the acceleration ``dvx/dt`` on the
+mean of a drive's slips, where the car speeds up and slows down (the acceleration's standard deviation at least
+0.2 m/s^2, the correlation at least 0.3, over :data:`KINEMATIC_SLIP_ROWS` rows or more): a tyre's longitudinal
+stiffness makes it 37-245 over the 242 drives of ``bench/virtual_sensor.py`` and 30 fresh ones (140 on the race car's
+log, 162 on the RAV4's); slips in percent make it a hundredth of that, within :data:`PLAUSIBLE`'s slip range on gentle
+drives. The slips' sign is checked there too: the correlation is 0.26-0.99 (ours, ``(v_wheel - v_ref) / v_ref``,
+is positive under traction and negative under braking), refused below -0.3."""
 _STEER_MIXUPS = (("the steering-wheel angle, not the road-wheel angle (divide by the steering ratio)", 16.0),
                  ("in degrees (multiply by pi/180)", 57.29578),
                  ("the steering-wheel angle in degrees (multiply by pi/180, divide by the steering ratio)", 16 * 57.3),
@@ -77,15 +87,30 @@ class KinematicCheck:
     steering's ``steer * vx`` where the yaw rate turns (``|yaw_rate| >= 0.02 rad/s``; ISO 8855 has both positive to the
     left, so their correlation is positive: 0.68-1.00 over the bench's drives, refused below -0.3), and its size: the
     slope of ``steer * vx`` on the yaw rate there, a length (:data:`KINEMATIC_WHEELBASE`). Each needs
-    :data:`KINEMATIC_ROWS` such rows; with fewer it says nothing."""
+    :data:`KINEMATIC_ROWS` such rows; with fewer it says nothing. And the slips against the acceleration: their sign
+    and their unit (:data:`KINEMATIC_SLIP_STIFFNESS`), where the car speeds up and slows down; the acceleration is
+    ``dvx/dt`` from the rows before and after, so the rows of one :meth:`add` must be consecutive ticks."""
 
     def __init__(self):
         self.turns = self.s_au = self.s_uu = 0.0
         self.yawing = self.s_r = self.s_w = self.s_rr = self.s_ww = self.s_rw = 0.0
+        self.slipping = self.s_a = self.s_s = self.s_aa = self.s_ss = self.s_as = 0.0
 
-    def add(self, vx, ay, yaw_rate, steer=math.nan) -> "KinematicCheck":
-        """Rows (arrays); a non-finite value leaves its row out of what it takes part in."""
-        vx, ay, r, d = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (vx, ay, yaw_rate, steer))
+    def add(self, vx, ay, yaw_rate, steer=math.nan, slip=math.nan) -> "KinematicCheck":
+        """Consecutive rows (arrays; ``slip``: the mean of the row's slips); a non-finite value leaves its row out of
+        what it takes part in."""
+        vx, ay, r, d, sl = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (vx, ay, yaw_rate, steer, slip))
+        if vx.size >= 3 and sl.size == vx.size:
+            a, sm = (vx[2:] - vx[:-2]) / (2.0 * SAMPLE_PERIOD), sl[1:-1]
+            k = np.isfinite(a) & np.isfinite(sm)
+            if k.any():
+                a, sm = a[k], sm[k]
+                self.slipping += np.count_nonzero(k)
+                self.s_a += float(a.sum())
+                self.s_s += float(sm.sum())
+                self.s_aa += float(a @ a)
+                self.s_ss += float(sm @ sm)
+                self.s_as += float(a @ sm)
         u = vx * r
         t = np.isfinite(ay) & np.isfinite(u) & (np.abs(u) >= 1.0)
         if t.any():
@@ -135,6 +160,25 @@ class KinematicCheck:
                 return (f"where the yaw rate turns, steer*vx = {length:.3g} m x yaw_rate, where a car's steady "
                         f"turns (steer = (wheelbase + understeer*vx^2) * yaw_rate / vx) give {lo:g}-{hi:g} m: the "
                         f"steering angle is off (the nearest mix-up: {hint[0]})")
+        return self._slip_verdict()
+
+    def _slip_verdict(self) -> str | None:
+        n = self.slipping
+        if n < KINEMATIC_SLIP_ROWS:
+            return None
+        var_a, var_s = n * self.s_aa - self.s_a ** 2, n * self.s_ss - self.s_s ** 2
+        if not (var_a >= (0.2 * n) ** 2 and var_s > 0):  # (the acceleration's std below 0.2 m/s^2: too steady)
+            return None
+        cov = n * self.s_as - self.s_a * self.s_s
+        c, k = cov / math.sqrt(var_a * var_s), cov / var_s
+        if c < -0.3:
+            return (f"its slips fall as the car speeds up (correlation {c:.2f} with dvx/dt): a slip has the other "
+                    "sign; ours is (v_wheel - v_ref) / v_ref, positive when a wheel turns faster than the car goes "
+                    "(traction), negative under braking")
+        if c >= 0.3 and k < KINEMATIC_SLIP_STIFFNESS:
+            return (f"the car speeds up by {k:.3g} m/s^2 per unit of slip, where a tyre's longitudinal stiffness "
+                    f"gives {KINEMATIC_SLIP_STIFFNESS:g} and more (about 40-250): the slips look like percent (divide "
+                    "by 100)")
         return None
 
 
@@ -144,7 +188,13 @@ def kinematic_mixup(df) -> str | None:
         return None
     cols = [df[c].to_numpy(dtype=float) for c in ("vx", "ay", "yaw_rate")]
     steer = df["steer"].to_numpy(dtype=float) if "steer" in df.columns else np.full(len(df), np.nan)
-    return KinematicCheck().add(*cols, steer).verdict()
+    return KinematicCheck().add(*cols, steer, mean_slip(df)).verdict()
+
+
+def mean_slip(table) -> np.ndarray:
+    """Per row, the mean of the slips a table (or a mapping of arrays) has; NaN where one is missing."""
+    cols = [np.asarray(table[c], dtype=float) for c in INPUTS[:2] + OPTIONAL if c in table]
+    return np.mean(cols, axis=0) if cols else np.full(len(table[next(iter(table))]), np.nan)
 
 
 UNITS = {"t": "s", "slip_fl": "1", "slip_fr": "1", "slip_rl": "1", "slip_rr": "1", "steer": "rad",
@@ -154,6 +204,57 @@ SAMPLE_PERIOD = 0.1
 
 def _rows(n: int) -> str:
     return f"{n} row" if n == 1 else f"{n} rows"
+
+
+AXLES = {"front": ("slip_fl", "slip_fr"), "rear": ("slip_rl", "slip_rr")}
+TRACTION = 0.3  # m/s^2: rows where the car speeds up at least this much (dvx/dt) are under traction
+OTHER_AXLE_RATIO = 1.5
+"""How many times as much the other axle's slips must follow the acceleration under traction as the driven ones'
+for :func:`warn_if_other_axle` (the race car's log, rear-wheel drive: its rear slips 1.9 times its front ones; the
+simulated cars' undriven slips do not move under traction)."""
+
+
+def axle_traction(drives) -> dict[str, float]:
+    """Per axle whose slips the drives (tables, or mappings of arrays) have: how much its mean slip rises per m/s^2
+    of acceleration under traction (the least-squares slope over the rows with ``dvx/dt >= TRACTION``, from the
+    rows before and after, pooled over the drives; NaN with fewer than 50 such rows)."""
+    sums = {}
+    for d in drives:
+        vx = np.asarray(d["vx"], dtype=float)
+        if vx.size < 3:
+            continue
+        a = (vx[2:] - vx[:-2]) / (2.0 * SAMPLE_PERIOD)
+        for axle, cols in AXLES.items():
+            if not all(c in d for c in cols):
+                continue
+            s = np.mean([np.asarray(d[c], dtype=float)[1:-1] for c in cols], axis=0)
+            t = (a >= TRACTION) & np.isfinite(s)
+            acc = sums.setdefault(axle, np.zeros(5))
+            acc += (np.count_nonzero(t), a[t].sum(), s[t].sum(), a[t] @ a[t], a[t] @ s[t])
+    out = {}
+    for axle, (n, sa, ss, saa, sas) in sums.items():
+        var = n * saa - sa ** 2
+        out[axle] = float((n * sas - sa * ss) / var) if n >= 50 and var > 0 else math.nan
+    return out
+
+
+def warn_if_other_axle(drives, drive: str, source: str = "training data") -> None:
+    """A :class:`~online_lmn.exceptions.DriveAxleWarning` where the drives' slips say another axle drives the car
+    than ``drive`` ("fwd" or "rwd"; "awd" reads both): under traction the other axle's slips follow the
+    acceleration at least :data:`OTHER_AXLE_RATIO` times as much as the driven ones' (:func:`axle_traction`)."""
+    driven = {"fwd": "front", "rwd": "rear"}.get(drive)
+    if driven is None:
+        return
+    other = "rear" if driven == "front" else "front"
+    k = axle_traction(drives)
+    mine, theirs = k.get(driven, math.nan), k.get(other, math.nan)
+    if not (theirs >= 0.001 and math.isfinite(mine)) or theirs < OTHER_AXLE_RATIO * mine:
+        return  # (0.001 per m/s^2: the driven axles of the drives looked at moved 0.004-0.03)
+    ratio = f"{theirs / mine:.1f} times as much as" if mine > 0 else "more than"
+    warnings.warn(f"{source}: under traction the {other} slips follow the acceleration {ratio} the {driven} "
+                  f"ones, which the networks read as the driven wheels (drive={drive!r}): is it a "
+                  f"{other}-wheel-drive car (--drive {'rwd' if other == 'rear' else 'fwd'}; --drive awd reads both "
+                  f"axles)?", DriveAxleWarning, stacklevel=3)
 
 
 def warn_if_constant(drives: list, signals, held=(), source: str = "training data", model: str = "model") -> None:

@@ -347,13 +347,20 @@ def test_contradictory_evaluate_options_are_errors(files, capsys, extra, message
 
 def test_simulate_another_vehicle_and_fit_its_driven_axle(tmp_path, capsys):
     drive = tmp_path / "rwd.csv"
-    assert main(["simulate", "-n", "400", "--vehicle", "rwd", "--scenario", "city", "-o", str(drive)]) == 0
+    assert main(["simulate", "-n", "600", "--vehicle", "rwd", "--scenario", "city", "-o", str(drive)]) == 0
     assert json.loads(capsys.readouterr().out)["vehicle"] == "rwd"
     assert {"slip_rl", "slip_rr"} <= set(pd.read_csv(drive).columns)
     model = tmp_path / "m.json"
     assert main(["fit", str(drive), "-o", str(model), "--regressors", "extended", "--drive", "rwd",
                  "--training", "one-step"]) == 0
     assert json.loads(model.read_text())["params"]["drive"] == "rwd"
+    assert "warning" not in capsys.readouterr().err
+    # the front-wheel-drive default on this car reads its undriven wheels: the fit says so, and goes on
+    assert main(["fit", str(drive), "-o", str(model), "--training", "one-step"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: " in err and "under traction the rear slips follow the acceleration" in err, err
+    assert "is it a rear-wheel-drive car (--drive rwd" in err
+    assert json.loads(model.read_text())["params"]["drive"] == "fwd"
 
 
 def test_fit_estimation_is_the_identifier_s(files, capsys, tmp_path):

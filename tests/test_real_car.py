@@ -5,6 +5,7 @@ import json
 import math
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import can
@@ -58,6 +59,11 @@ def test_every_relevant_frame_is_decoded(frames, rav4):
 
 def test_signals_are_si_and_iso_8855(rav4):
     df = rav4[0]
+    # the kinematics agree (online_lmn.schema.KinematicCheck), and would catch the slips the other way or in percent
+    from online_lmn.schema import kinematic_mixup
+    assert kinematic_mixup(df) is None
+    assert "a slip has the other sign" in kinematic_mixup(df.assign(slip_fl=-df["slip_fl"], slip_fr=-df["slip_fr"]))
+    assert "percent" in kinematic_mixup(df.assign(slip_fl=df["slip_fl"] * 100, slip_fr=df["slip_fr"] * 100))
     assert 8 < df["vx"].min() and df["vx"].max() < 21  # 29-73 km/h
     assert np.abs(df["steer"]).max() < math.radians(5.0) / 16.88 * 1.01 + 1e-9  # |steering wheel| <= 4.5 deg
     # ISO 8855: yaw rate follows the (left-positive) steering, lateral acceleration follows vx * yaw rate
@@ -85,9 +91,15 @@ def test_virtual_sensors_on_the_real_drives_are_bounded(rav4):
     plus a margin, and the yaw-rate virtual sensor (ay measured) beats the mean. Figures: bench/virtual_sensor.py."""
     race = REAL / "iac_lvms_drive.csv"
     drives = [("rav4", rav4[0], "fwd")] + ([("race", online_lmn.read_drive_csv(race), "rwd")] if race.exists() else [])
+    from online_lmn.schema import warn_if_other_axle
     for name, df, drive in drives:
         n = int(0.7 * len(df))
-        ident = online_lmn.VehicleIdentifier("extended", drive=drive).fit(df.iloc[:n])
+        if name == "race":  # its slips say which axle drives it: the rear (1.9 x the front's under traction)
+            with pytest.warns(online_lmn.DriveAxleWarning, match=r"rear slips .* 1\.9 times as much"):
+                warn_if_other_axle([df], "fwd")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", online_lmn.DriveAxleWarning)  # (the right axle: no warning)
+            ident = online_lmn.VehicleIdentifier("extended", drive=drive).fit(df.iloc[:n])
         test = df.iloc[n:]
         scores = ident.score(test, "virtual-sensor")
         for out, s in scores.items():

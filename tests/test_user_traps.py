@@ -401,7 +401,8 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
              "steer": (df.assign(steer=-df["steer"]), "the steering angle or the yaw rate has the other sign"),
              "wheel": (df.assign(steer=df["steer"] * 16.0), "the steering-wheel angle, not the road-wheel angle"),
              "deg": (df.assign(steer=np.degrees(df["steer"])), "the steering angle is off (the nearest mix-up: in "
-                                                               "degrees (multiply by pi/180))")}
+                                                               "degrees (multiply by pi/180))"),
+             "slip": (df.assign(slip_fl=-df["slip_fl"], slip_fr=-df["slip_fr"]), "a slip has the other sign")}
     for name, (bad, message) in cases.items():
         plausible = {c: (lo, hi) for c, (lo, hi, _) in online_lmn_schema.PLAUSIBLE.items()}
         assert all(bad[c].between(*plausible[c]).all() for c in ("vx", "ay", "yaw_rate", "steer")), name
@@ -409,7 +410,8 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
         assert main(["fit", str(tmp_path / f"{name}.csv"), "-o", str(tmp_path / "m.json")]) == 2, name
         err = capsys.readouterr().err
         assert any(f"{name}.csv: {what}" in err for what in ("in its turns ay = ", "its yaw rate follows -steer*vx",
-                                                                 "where the yaw rate turns, steer*vx = ")), err
+                                                                 "where the yaw rate turns, steer*vx = ",
+                                                                 "its slips fall as the car speeds up")), err
         assert message in err and "--allow-implausible" in err, err
     assert main(["evaluate", str(files / "model.json"), str(tmp_path / "sae.csv")]) == 2
     assert "ISO 8855" in capsys.readouterr().err
@@ -420,6 +422,12 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
     capsys.readouterr()
     straight = df.assign(ay=df["ay"] * 0.0 + 0.01, yaw_rate=df["yaw_rate"] * 0.0 + 1e-3)  # no turn: nothing to tell
     assert online_lmn_schema.kinematic_mixup(straight) is None
+    # slips in percent: on this drive beyond the slip range too (up to 2 %), which says so first; the kinematics
+    # alone, for a drive gentle enough to stay within it
+    percent = df.assign(slip_fl=df["slip_fl"] * 100, slip_fr=df["slip_fr"] * 100)
+    assert "the slips look like percent (divide by 100)" in online_lmn_schema.kinematic_mixup(percent)
+    steady = df.assign(vx=20.0 + 0.001 * np.arange(len(df)))  # no speeding up or slowing down: nothing to tell
+    assert online_lmn_schema.kinematic_mixup(steady.assign(slip_fl=-df["slip_fl"], slip_fr=-df["slip_fr"])) is None
     # convert, where a map's sign is set: the table is written as decoded, with a warning naming the map
     from online_lmn.canbus.database import LMNCodec
     from online_lmn.canbus.encode import drive_frames
@@ -439,7 +447,12 @@ def test_unit_and_sign_mix_ups_within_the_ranges_are_refused_by_the_kinematics(f
     from online_lmn.canbus.service import IdentifierService
     from online_lmn.online import OnlineIdentifier
     codec = LMNCodec()
-    for name, expect in (("identity", None), (str(tmp_path / "flipped.toml"), "in its turns ay = -")):
+    slips = text
+    for sig in ("SLIP_FL", "SLIP_FR", "SLIP_RL", "SLIP_RR"):  # (a braking slip, (v - v_wheel) / v as ABS texts have it)
+        slips = slips.replace(f'signal = "{sig}"\n', f'signal = "{sig}"\nsign = -1\n')
+    (tmp_path / "slips.toml").write_text(slips)
+    for name, expect in (("identity", None), (str(tmp_path / "flipped.toml"), "in its turns ay = -"),
+                         (str(tmp_path / "slips.toml"), "its slips fall as the car speeds up")):
         service = IdentifierService(OnlineIdentifier(VehicleIdentifier.load(files / "model.json")),
                                     load_signal_map(name), codec.db, codec)
         caplog.clear()

@@ -18,6 +18,7 @@ import can
 from ..exceptions import ConfigurationError
 from ..online import OnlineIdentifier
 from ..schema import KinematicCheck
+from .signal_map import SLIPS
 from .adapter import REJECT_REASONS, Tick, TickAdapter, frame_report
 from .database import LMNCodec
 from .publish import EST_SIGNALS, estimate_signals, status_signals
@@ -126,11 +127,17 @@ class IdentifierService:
             self.on_estimate(tick, est)
 
     def _check_kinematics(self, tick: Tick) -> None:
-        """The tick's signals kept for the kinematic check; every 50 ticks they go into it at once and its verdict
-        is taken, said once where it finds a mix-up."""
+        """The tick's signals kept for the kinematic check; every 50 ticks, and before a gap (its acceleration is
+        taken from consecutive ticks), they go into it at once and its verdict is taken, said once where it finds a
+        mix-up."""
         s, nan = tick.sample, math.nan
         rows = self._kinematic_rows
-        rows.append((s.get("vx", nan), s.get("ay", nan), s.get("yaw_rate", nan), s.get("steer", nan)))
+        if tick.gap and rows:
+            self.kinematics.add(*zip(*rows))
+            rows.clear()
+        slips = [s[c] for c in SLIPS if c in s]
+        rows.append((s.get("vx", nan), s.get("ay", nan), s.get("yaw_rate", nan), s.get("steer", nan),
+                     sum(slips) / len(slips) if slips else nan))
         if len(rows) >= 50:
             self.kinematics.add(*zip(*rows))
             rows.clear()
