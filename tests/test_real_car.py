@@ -163,3 +163,45 @@ def test_real_log_replays_through_the_service(frames, rav4, tmp_path):
     assert st["frames"]["rejected_total"] == 0
     assert st["ticks_processed"] >= stats["ticks"] - 1
     assert service.online.counters_["estimates"] > 500
+
+
+def test_an_all_wheel_drive_map_takes_the_slips_against_the_measured_speed(frames, rav4, tmp_path):
+    """An all-wheel-drive car has no undriven axle to take the slips against: ``reference = "vx"`` takes all four
+    against the map's measured vx (the newest SPEED frame, within its timeout), so that ``--drive awd`` can be fitted
+    from a car's wheel speeds. On the RAV4's log the front slips so taken, less the rear ones, are the shipped map's
+    (rear-referenced) front slips to within the speed signal's calibration (it reads 2-3 % above the wheels)."""
+    from online_lmn.canbus.decode import FrameDecoder
+    from online_lmn.exceptions import ConfigurationError
+    shipped, _, smap, db = rav4
+    text = smap.path.read_text()
+    awd = tmp_path / "awd.toml"
+    awd.write_text(text.replace("range = [-1.0, 1.0]\n", 'range = [-1.0, 1.0]\nreference = "vx"\n', 1))
+    amap = load_signal_map(awd)
+    assert amap.slip.reference == "vx" and amap.provides >= {"slip_fl", "slip_fr", "slip_rl", "slip_rr"}
+    df, _ = convert_messages(frames, amap, db, LMNCodec())
+    assert len(df) == len(shipped) and df[["slip_rl", "slip_rr"]].notna().all().all()
+    front = 0.5 * (df["slip_fl"] + df["slip_fr"]) - 0.5 * (df["slip_rl"] + df["slip_rr"])
+    ref = 0.5 * (shipped["slip_fl"] + shipped["slip_fr"])
+    slope, _ = np.polyfit(ref, front, 1)  # (v_front - v_rear) / SPEED against / v_rear: SPEED reads ~2.5 % high
+    assert np.corrcoef(front, ref)[0, 1] > 0.999 and 0.95 < slope < 1.0 and abs(df["slip_rl"].mean() + 0.02) < 0.005
+    online_lmn.VehicleIdentifier("extended", drive="awd", training="one-step").fit(df)  # the four slips read
+    # the reference's age: none yet, fresh, then older than the signal's timeout -> the slips are missing
+    dec = FrameDecoder(amap, db, LMNCodec())
+    wheels, speed = db.get_message_by_name("WHEEL_SPEEDS"), db.get_message_by_name("SPEED")
+
+    def frame(msg, t, **values):
+        full = {s.name: 0 for s in msg.signals} | values
+        return can.Message(arbitration_id=msg.frame_id, data=msg.encode(full, strict=False), timestamp=t,
+                           is_extended_id=False)
+    w = {f"WHEEL_SPEED_{k}": 72.0 for k in ("FL", "FR")} | {f"WHEEL_SPEED_{k}": 70.0 for k in ("RL", "RR")}
+    assert all(math.isnan(v) for k, v in dec.decode(frame(wheels, 0.0, **w))[1].items() if k.startswith("slip"))
+    assert dec.decode(frame(speed, 0.01, SPEED=70.0))[1]["vx"] == pytest.approx(70.0 / 3.6)
+    fresh = dec.decode(frame(wheels, 0.02, **w))[1]
+    assert fresh["slip_fl"] == pytest.approx(2.0 / 70.0, abs=1e-3) and fresh["slip_rr"] == pytest.approx(0, abs=1e-3)
+    late = dec.decode(frame(wheels, 0.01 + dec.timeout["vx"] + 0.01, **w))[1]
+    assert all(math.isnan(late[k]) for k in ("slip_fl", "slip_fr", "slip_rl", "slip_rr"))
+    # a map without a vx to take them against is refused
+    before, after = awd.read_text().split("[signals.vx]")
+    (tmp_path / "novx.toml").write_text(before + "[signals.ay]" + after.split("[signals.ay]")[1])  # (no vx table)
+    with pytest.raises(ConfigurationError, match="reference = 'vx' takes the slips against the map's vx"):
+        load_signal_map(tmp_path / "novx.toml")

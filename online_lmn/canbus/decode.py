@@ -13,7 +13,9 @@ Checks, in this order (a corrupt frame's counter and values mean nothing): lengt
 the alive counter (AUTOSAR E2E profile 1, :func:`~online_lmn.canbus.e2e.counter_check`); the DBC's ranges; the
 map's plausible ranges. A signal sent as its DBC's not-available value (``SNA``:
 :func:`~online_lmn.canbus.database.unavailable_values`) is NaN, no measurement, in a frame that is otherwise good
-(the other signals in it are). The only state is each E2E message's last counter. No I/O, no logging, no locks.
+(the other signals in it are). The only state is each E2E message's last counter, and for slips taken against the
+measured speed (a map's ``reference = "vx"``, an all-wheel-drive car's) the newest vx and its frame's time. No I/O,
+no logging, no locks.
 """
 
 from __future__ import annotations
@@ -135,8 +137,9 @@ class FrameDecoder:
         return self._own[frame_id][0]
 
     def reset(self) -> None:
-        """Forget the last alive counters (a new drive)."""
+        """Forget the last alive counters and the slips' reference speed (a new drive)."""
         self._last_counter: dict[str, int | None] = {h.name: None for h in self.handlers.values()}
+        self._vx = (math.nan, -math.inf)  # the newest measured vx and its frame's time (reference = "vx")
 
     def decode(self, msg):
         """``"unknown"`` / ``"own"`` / ``"not_data"``, a :class:`Rejected` or ``(message, values, counter, lost)``."""
@@ -179,8 +182,14 @@ class FrameDecoder:
             if not src.lo <= v <= src.hi and not math.isnan(v):  # NaN: marked invalid by its validity bit
                 return Rejected("range", f"{h.name}: {src.name} = {v:g} outside [{src.lo:g}, {src.hi:g}]", lost)
             values[src.name] = v
+        if "vx" in values:
+            self._vx = (values["vx"], float(msg.timestamp))
         if h.slip is not None:
-            for name, v in h.slip.values(decoded).items():
+            vx = math.nan
+            if h.slip.reference == "vx":  # the newest vx, if its frame is no older than the signal's timeout
+                v, t = self._vx
+                vx = v if abs(float(msg.timestamp) - t) <= self.timeout["vx"] else math.nan
+            for name, v in h.slip.values(decoded, vx).items():
                 if not h.slip.lo <= v <= h.slip.hi and v == v:  # (NaN: a wheel speed not available)
                     return Rejected("range", f"{h.name}: {name} = {v:g} outside [{h.slip.lo:g}, {h.slip.hi:g}]",
                                     lost)

@@ -33,7 +33,9 @@ A map is a TOML file (read with ``tomllib``)::
     v_min = 1.0               # m/s
     reference = "rear"        # the undriven axle: "rear" (default) for a front-wheel-drive car, giving the front
                               # slips; "front" for a rear-wheel-drive one, giving the rear slips (and the front ones,
-                              # against their own mean: a turn's left/right difference, near 0)
+                              # against their own mean: a turn's left/right difference, near 0); "vx" for an
+                              # all-wheel-drive car, which has no undriven axle: the four slips against the map's
+                              # measured vx ([signals.vx], its newest frame within the signal's timeout)
 
     [frame_ids]               # optional: where our own messages sit on this bus (DBC ids otherwise)
     LMN_ESTIMATE = 0x6B0
@@ -90,7 +92,7 @@ class SignalSource:
 
 
 SLIPS = ("slip_fl", "slip_fr", "slip_rl", "slip_rr")
-REFERENCES = ("rear", "front")
+REFERENCES = ("rear", "front", "vx")
 
 
 @dataclass(frozen=True)
@@ -99,7 +101,9 @@ class SlipSource:
     undriven one): ``s = (v_wheel - v_ref) / max(v_ref, v_min)``. With the rear axle as reference (a front-wheel-drive
     car, the paper's data) the front slips; with the front axle (a rear-wheel-drive car) the rear slips and the front
     ones too, which a drive table must have: the front wheels against their own mean, only a turn's left/right
-    difference, near 0."""
+    difference, near 0. An all-wheel-drive car has no undriven axle: with ``reference = "vx"`` the four slips are
+    taken against the measured vx of the map (the decoder's newest, :class:`~online_lmn.canbus.decode.FrameDecoder`),
+    as an ESC's slip control takes them against its vehicle-speed estimate."""
 
     message: str
     fl: str
@@ -116,12 +120,16 @@ class SlipSource:
     def provides(self) -> tuple[str, ...]:
         return SLIPS[:2] if self.reference == "rear" else SLIPS
 
-    def values(self, decoded: dict) -> dict[str, float]:
-        """The slips of one decoded frame (:attr:`provides`)."""
+    def values(self, decoded: dict, vx: float = math.nan) -> dict[str, float]:
+        """The slips of one decoded frame (:attr:`provides`); ``vx``: the reference of ``reference = "vx"`` (m/s,
+        NaN where there is none: every slip NaN)."""
         f = self.factor
-        a, b = (self.rl, self.rr) if self.reference == "rear" else (self.fl, self.fr)
-        v_ref = 0.5 * (decoded[a] + decoded[b]) * f
-        den = max(v_ref, self.v_min)
+        if self.reference == "vx":
+            v_ref = vx
+        else:
+            a, b = (self.rl, self.rr) if self.reference == "rear" else (self.fl, self.fr)
+            v_ref = 0.5 * (decoded[a] + decoded[b]) * f
+        den = max(v_ref, self.v_min) if v_ref == v_ref else math.nan
         wheels = (self.fl, self.fr, self.rl, self.rr)
         return {name: (decoded[w] * f - v_ref) / den for name, w in zip(self.provides, wheels)}
 
@@ -346,7 +354,11 @@ def load_signal_map(path) -> SignalMap:
         reference = t.get("reference", "rear")
         if reference not in REFERENCES:
             raise ConfigurationError(f"{where}: reference must be 'rear' (the undriven axle of a front-wheel-drive "
-                                     f"car) or 'front' (of a rear-wheel-drive one), got {reference!r}")
+                                     f"car), 'front' (of a rear-wheel-drive one) or 'vx' (the measured speed, for "
+                                     f"an all-wheel-drive car), got {reference!r}")
+        if reference == "vx" and "vx" not in sources:
+            raise ConfigurationError(f"{where}: reference = 'vx' takes the slips against the map's vx: it needs "
+                                     f"[signals.vx]")
         slip = SlipSource(*(_text(where, t, k) for k in ("message", "fl", "fr", "rl", "rr")),
                           UNIT_FACTORS["m/s"][unit], v_min, lo, hi, reference)
         both = sorted(set(slip.provides) & set(sources))
