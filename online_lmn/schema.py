@@ -28,7 +28,7 @@ from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidatio
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
            "read_drive_csv", "write_drive_csv", "warn_if_constant", "warn_if_other_axle", "kinematic_mixup",
            "KinematicCheck", "KINEMATIC_SLOPE", "KINEMATIC_ROWS", "KINEMATIC_WHEELBASE", "KINEMATIC_SLIP_ROWS",
-           "KINEMATIC_SLIP_STIFFNESS"]
+           "KINEMATIC_SLIP_STIFFNESS", "PairSums"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -80,6 +80,45 @@ _STEER_MIXUPS = (("the steering-wheel angle, not the road-wheel angle (divide by
 _TYPICAL_WHEELBASE = 2.8  # m, what the mix-ups above are measured from
 
 
+class PairSums:
+    """Running sums over pairs ``(x, y)`` (:meth:`add`): their count, sums, sums of squares and of products, from
+    which least squares and the correlation follow without keeping the rows."""
+
+    __slots__ = ("n", "x", "y", "xx", "yy", "xy")
+
+    def __init__(self):
+        self.n = self.x = self.y = self.xx = self.yy = self.xy = 0.0
+
+    def add(self, x: np.ndarray, y: np.ndarray) -> None:
+        self.n += x.size
+        self.x += float(x.sum())
+        self.y += float(y.sum())
+        self.xx += float(x @ x)
+        self.yy += float(y @ y)
+        self.xy += float(x @ y)
+
+    def _spread(self) -> tuple[float, float, float]:  # n^2 times the variances of x and y and their covariance
+        n = self.n
+        return n * self.xx - self.x ** 2, n * self.yy - self.y ** 2, n * self.xy - self.x * self.y
+
+    def std_y(self) -> float:
+        return math.sqrt(max(self._spread()[1], 0.0)) / self.n if self.n else math.nan
+
+    def correlation(self) -> float:
+        """NaN where x or y does not vary."""
+        vx, vy, c = self._spread()
+        return c / math.sqrt(vx * vy) if vx > 0 and vy > 0 else math.nan
+
+    def slope(self) -> float:
+        """The least-squares slope of y on x (with an intercept); NaN where x does not vary."""
+        vx, _, c = self._spread()
+        return c / vx if vx > 0 else math.nan
+
+    def slope_through_zero(self) -> float:
+        """The least-squares slope of y on x through the origin; NaN where x is 0 throughout."""
+        return self.xy / self.xx if self.xx > 0 else math.nan
+
+
 class KinematicCheck:
     """What a drive's kinematics say is mixed up (:meth:`verdict`), from running sums over its rows (:meth:`add`),
     so that a table and a live stream of ticks are judged alike: ``ay`` against ``vx * yaw_rate`` in its turns
@@ -92,9 +131,9 @@ class KinematicCheck:
     ``dvx/dt`` from the rows before and after, so the rows of one :meth:`add` must be consecutive ticks."""
 
     def __init__(self):
-        self.turns = self.s_au = self.s_uu = 0.0
-        self.yawing = self.s_r = self.s_w = self.s_rr = self.s_ww = self.s_rw = 0.0
-        self.slipping = self.s_a = self.s_s = self.s_aa = self.s_ss = self.s_as = 0.0
+        self.turns = PairSums()  # (vx * yaw_rate, ay) in the turns
+        self.yawing = PairSums()  # (yaw_rate, steer * vx) where the yaw rate turns
+        self.slipping = PairSums()  # (mean slip, dvx/dt)
 
     def add(self, vx, ay, yaw_rate, steer=math.nan, slip=math.nan) -> "KinematicCheck":
         """Consecutive rows (arrays; ``slip``: the mean of the row's slips); a non-finite value leaves its row out of
@@ -103,36 +142,19 @@ class KinematicCheck:
         if vx.size >= 3 and sl.size == vx.size:
             a, sm = (vx[2:] - vx[:-2]) / (2.0 * SAMPLE_PERIOD), sl[1:-1]
             k = np.isfinite(a) & np.isfinite(sm)
-            if k.any():
-                a, sm = a[k], sm[k]
-                self.slipping += np.count_nonzero(k)
-                self.s_a += float(a.sum())
-                self.s_s += float(sm.sum())
-                self.s_aa += float(a @ a)
-                self.s_ss += float(sm @ sm)
-                self.s_as += float(a @ sm)
+            self.slipping.add(sm[k], a[k])
         u = vx * r
         t = np.isfinite(ay) & np.isfinite(u) & (np.abs(u) >= 1.0)
-        if t.any():
-            self.turns += np.count_nonzero(t)
-            self.s_au += float(ay[t] @ u[t])
-            self.s_uu += float(u[t] @ u[t])
+        self.turns.add(u[t], ay[t])
         w = d * vx
         y = np.isfinite(r) & np.isfinite(w) & (np.abs(r) >= 0.02)
-        if y.any():
-            ry, wy = r[y], w[y]
-            self.yawing += np.count_nonzero(y)
-            self.s_r += float(ry.sum())
-            self.s_w += float(wy.sum())
-            self.s_rr += float(ry @ ry)
-            self.s_ww += float(wy @ wy)
-            self.s_rw += float(ry @ wy)
+        self.yawing.add(r[y], w[y])
         return self
 
     def verdict(self) -> str | None:
         """The mix-up the rows so far show, or None."""
-        if self.turns >= KINEMATIC_ROWS and self.s_uu > 0:
-            k = self.s_au / self.s_uu
+        k = self.turns.slope_through_zero()
+        if self.turns.n >= KINEMATIC_ROWS and k == k:
             lo, hi = KINEMATIC_SLOPE
             if k < 0:
                 return (f"in its turns ay = {k:.2f} x vx*yaw_rate, where ISO 8855 (x forward, y left, z up) gives "
@@ -144,16 +166,13 @@ class KinematicCheck:
                 return (f"in its turns ay = {k:.3g} x vx*yaw_rate, where the kinematics (ay = dvy/dt + vx*yaw_rate) "
                         f"give about 1 in SI units: a unit is off (the nearest mix-up: {hint[0]}, which gives "
                         f"{hint[1]:.3g})")
-        n = self.yawing
-        if n >= KINEMATIC_ROWS:
-            var_r, var_w = n * self.s_rr - self.s_r ** 2, n * self.s_ww - self.s_w ** 2
-            if var_r > 0 and var_w > 0:
-                c = (n * self.s_rw - self.s_r * self.s_w) / math.sqrt(var_r * var_w)
-                if c < -0.3:
-                    return (f"its yaw rate follows -steer*vx (correlation {c:.2f} where the yaw rate turns): the "
-                            "steering angle or the yaw rate has the other sign, where ISO 8855 has both positive to "
-                            "the left (SAE J670's axes, y right and z down, flip the yaw rate and ay together)")
-            length = self.s_rw / self.s_rr if self.s_rr > 0 else math.nan
+        if self.yawing.n >= KINEMATIC_ROWS:
+            c = self.yawing.correlation()
+            if c < -0.3:
+                return (f"its yaw rate follows -steer*vx (correlation {c:.2f} where the yaw rate turns): the "
+                        "steering angle or the yaw rate has the other sign, where ISO 8855 has both positive to "
+                        "the left (SAE J670's axes, y right and z down, flip the yaw rate and ay together)")
+            length = self.yawing.slope_through_zero()
             lo, hi = KINEMATIC_WHEELBASE
             if length > 0 and not lo <= length <= hi:
                 hint = min(_STEER_MIXUPS, key=lambda m: abs(math.log(length / (m[1] * _TYPICAL_WHEELBASE))))
@@ -163,14 +182,10 @@ class KinematicCheck:
         return self._slip_verdict()
 
     def _slip_verdict(self) -> str | None:
-        n = self.slipping
-        if n < KINEMATIC_SLIP_ROWS:
+        pairs = self.slipping
+        if pairs.n < KINEMATIC_SLIP_ROWS or not pairs.std_y() >= 0.2:  # (a steadier speed: nothing to tell)
             return None
-        var_a, var_s = n * self.s_aa - self.s_a ** 2, n * self.s_ss - self.s_s ** 2
-        if not (var_a >= (0.2 * n) ** 2 and var_s > 0):  # (the acceleration's std below 0.2 m/s^2: too steady)
-            return None
-        cov = n * self.s_as - self.s_a * self.s_s
-        c, k = cov / math.sqrt(var_a * var_s), cov / var_s
+        c, k = pairs.correlation(), pairs.slope()  # (k: dvx/dt per unit of slip)
         if c < -0.3:
             return (f"its slips fall as the car speeds up (correlation {c:.2f} with dvx/dt): a slip has the other "
                     "sign; ours is (v_wheel - v_ref) / v_ref, positive when a wheel turns faster than the car goes "
@@ -229,13 +244,8 @@ def axle_traction(drives) -> dict[str, float]:
                 continue
             s = np.mean([np.asarray(d[c], dtype=float)[1:-1] for c in cols], axis=0)
             t = (a >= TRACTION) & np.isfinite(s)
-            acc = sums.setdefault(axle, np.zeros(5))
-            acc += (np.count_nonzero(t), a[t].sum(), s[t].sum(), a[t] @ a[t], a[t] @ s[t])
-    out = {}
-    for axle, (n, sa, ss, saa, sas) in sums.items():
-        var = n * saa - sa ** 2
-        out[axle] = float((n * sas - sa * ss) / var) if n >= 50 and var > 0 else math.nan
-    return out
+            sums.setdefault(axle, PairSums()).add(a[t], s[t])
+    return {axle: pairs.slope() if pairs.n >= 50 else math.nan for axle, pairs in sums.items()}
 
 
 def warn_if_other_axle(drives, drive: str, source: str = "training data") -> None:
