@@ -103,7 +103,8 @@ def test_a_rear_wheel_drive_cars_slips_come_from_wheel_speeds_and_through_conver
     assert slips == pytest.approx({"slip_fl": 0.0, "slip_fr": 0.0, "slip_rl": 0.03, "slip_rr": 0.01})
     assert load_signal_map("toyota_rav4").provides.isdisjoint({"slip_rl", "slip_rr"})  # (front-wheel drive)
     (tmp_path / "bad.toml").write_text(text.replace('reference = "front"', 'reference = "left"'))
-    with pytest.raises(ConfigurationError, match=r"\[slip\]: reference must be 'rear' .* or 'front' .*, got 'left'"):
+    with pytest.raises(ConfigurationError,
+                       match=r"\[slip\]: reference must be 'rear' .*, 'front' .* or 'vx' .*, got 'left'"):
         load_signal_map(tmp_path / "bad.toml")
     # our own DBC carries the rear slips: a rear-wheel-drive drive, sent and converted back, keeps them
     drive = online_lmn.simulate(60, seed=3, params="rwd")
