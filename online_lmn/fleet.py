@@ -33,8 +33,8 @@ vehicle at a time (one thread per worker process). Every vehicle's result depend
 scores are the same to the last bit whatever the number of workers and the order of completion.
 
 Outputs in ``OUT/``: ``models/<vehicle>.json``, ``scores.csv`` (``vehicle, drive, output, mode, rmse, nmse,
-n``), ``fleet.json`` (per-vehicle summary, drift flags, failures, timings, peak memory per worker) and
-``fleet.png``.
+n``), ``fleet.json`` (per-vehicle summary, drift flags, failures, the fits' warnings, timings, peak memory per
+worker) and ``fleet.png``.
 """
 
 from __future__ import annotations
@@ -44,13 +44,14 @@ import csv
 import os
 import re
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .exceptions import ConfigurationError, DataValidationError
+from .exceptions import ConfigurationError, DataValidationError, LMNWarning
 from .persistence import dump_json_atomic, json_safe
 from .schema import OUTPUTS
 
@@ -232,10 +233,14 @@ def _vehicle_task(vehicle, entries, options, online_options) -> dict:
         return result
     t1 = time.perf_counter()
     try:
-        ident = VehicleIdentifier(**options).fit([df for e in train for df in drives[e.drive]])
+        with warnings.catch_warnings(record=True) as caught:  # (a worker's stderr is no one's: into the report)
+            warnings.simplefilter("always", LMNWarning)
+            ident = VehicleIdentifier(**options).fit([df for e in train for df in drives[e.drive]])
     except (DataValidationError, ConfigurationError, ValueError, np.linalg.LinAlgError) as err:
         failures.append({"vehicle": vehicle, "drive": None, "path": None, "stage": "fit", "reason": str(err)})
         return result
+    result["warnings"] = [{"vehicle": vehicle, "stage": "fit", "warning": w.category.__name__,
+                           "message": str(w.message)} for w in caught if issubclass(w.category, LMNWarning)]
     timings["fit_s"] = time.perf_counter() - t1
     result["model"] = ident.to_dict()
     result["leaves"] = {o: net.n_leaves for o, net in ident.networks_.items()}
@@ -286,6 +291,7 @@ def _summary(res: dict) -> dict:
             "test": res["test"], "leaves": res.get("leaves"),
             "online_offline_rmse_ratio": ratio, "drifted": bool(drifted), "drifted_outputs": drifted,
             "virtual_sensor_rmse": vs, f"virtual_sensor_rmse_outages_{FLEET_OUTAGE:g}s": outage,
+            "warnings": [w["message"] for w in res.get("warnings", [])],
             "timings_s": res["timings_s"], "worker_pid": res["pid"], "peak_rss_mib": res["peak_rss_mib"]}
 
 
@@ -441,11 +447,12 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
     from .canbus.convert import MIN_STRETCH
     out.mkdir(parents=True, exist_ok=True)
     (out / "models").mkdir(exist_ok=True)
-    rows, failures, split, vehicles, taken = [], [], [], {}, set()
+    rows, failures, split, vehicles, taken, cautions = [], [], [], {}, set(), []
     for vehicle in groups:  # manifest order, whatever the order of completion
         res = results[vehicle]
         rows += res["scores"]
         failures += res["failures"]
+        cautions += res.get("warnings", [])
         split += res.get("split", [])
         summary = _summary(res)
         if res["model"] is not None:
@@ -455,6 +462,8 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
         vehicles[vehicle] = summary
     for f in failures:
         print(f"fleet: {f['vehicle']}: {f['stage']} failed: {f['reason']}", file=sys.stderr)  # reasons name files
+    for w in cautions:
+        print(f"fleet: {w['vehicle']}: {w['stage']}: warning: {w['message']}", file=sys.stderr)
     for c in split:
         short = f"; {c['too_short']} shorter than {MIN_STRETCH:g} s left out" if c["too_short"] else ""
         print(f"fleet: {c['vehicle']}: {c['path']} is interrupted {len(c['interruptions'])} time(s) inside: its "
@@ -471,7 +480,7 @@ def _write(out: Path, manifest, groups, results, options, cluster_info, wall, fi
     report = {"format": FORMAT, "version": VERSION, "manifest": str(manifest), "options": options,
               "cluster": cluster_info, "drift_ratio_threshold": DRIFT_RATIO,
               "vehicles": vehicles, "drifted": [v for v, s in vehicles.items() if s["drifted"]],
-              "failures": failures, "split_drives": split, "n_vehicles": len(vehicles),
+              "failures": failures, "warnings": cautions, "split_drives": split, "n_vehicles": len(vehicles),
               "n_fitted": sum(s["status"] == "fitted" for s in vehicles.values()),
               "timings_s": {"wall": wall, "tasks": sum(s["timings_s"].get("total_s", 0.0) for s in vehicles.values())},
               "peak_rss_mib_per_worker": peak, "figure": None}

@@ -11,6 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+import online_lmn
 from online_lmn import ConfigurationError, DataValidationError
 from online_lmn.canbus.database import LMNCodec
 from online_lmn.canbus.encode import drive_frames
@@ -134,6 +135,26 @@ def test_a_vehicle_without_a_readable_train_drive_fails_alone(tmp_path, fleet_da
     why = {f["vehicle"]: f["reason"] for f in report["failures"] if f["stage"] == "fit"}
     assert why["lost"].startswith("none of its train drives could be read")
     assert why["single"].startswith("the manifest gives it no train drive") and "role train" in why["single"]
+
+
+def test_a_fits_warnings_reach_the_fleet_report(tmp_path, fleet_data, capsys):
+    """A warning of a vehicle's fit (here: a rear-wheel-drive car fitted with the front-wheel-drive default, whose
+    model reads its undriven slips) went to the worker's stderr, which no one reads on a cluster: it is in
+    ``fleet.json`` now, per vehicle and in a list of all, and on the command's stderr."""
+    folder = fleet_data.parent
+    for k in range(2):
+        online_lmn.simulate(600, seed=7 + k, params="rwd").to_csv(tmp_path / f"rwd{k}.csv", index=False)
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"vehicle,drive\nrwd,{tmp_path / 'rwd0.csv'}\nrwd,{tmp_path / 'rwd1.csv'}\n"
+                        f"car000,{folder / 'car000_drive0.csv'}\ncar000,{folder / 'car000_drive2.csv'}\n")
+    run(manifest, tmp_path / "out", options=FAST, sequential=True, figure=False)
+    report = json.loads((tmp_path / "out" / "fleet.json").read_text())
+    (w,) = report["warnings"]
+    assert w["vehicle"] == "rwd" and w["stage"] == "fit" and w["warning"] == "DriveAxleWarning"
+    assert "is it a rear-wheel-drive car (--drive rwd" in w["message"]
+    assert report["vehicles"]["rwd"]["warnings"] == [w["message"]] and report["vehicles"]["car000"]["warnings"] == []
+    assert report["vehicles"]["rwd"]["status"] == "fitted"  # (a warning: the fit goes on)
+    assert "fleet: rwd: fit: warning: " in capsys.readouterr().err
 
 
 def test_an_interrupted_log_is_its_stretches_each_a_drive(tmp_path, fleet_data, capsys):

@@ -60,6 +60,7 @@ def run(args) -> int:
     with open(f"{args.output}/fleet.json") as f:
         report = json.load(f)
     print(json.dumps({"output": args.output, "vehicles": report["n_vehicles"], "fitted": report["n_fitted"],
-                      "drifted": report["drifted"], "failures": len(report["failures"]), "score_rows": len(scores),
+                      "drifted": report["drifted"], "failures": len(report["failures"]),
+                      "warnings": len(report["warnings"]), "score_rows": len(scores),
                       "wall_s": round(report["timings_s"]["wall"], 2)}))
     return 0
