@@ -18,10 +18,10 @@ import can
 from ..exceptions import ConfigurationError
 from ..online import OnlineIdentifier
 from ..schema import KinematicCheck
-from .signal_map import SLIPS
 from .adapter import REJECT_REASONS, Tick, TickAdapter, frame_report
 from .database import LMNCodec
 from .publish import EST_SIGNALS, estimate_signals, status_signals
+from .signal_map import SLIPS
 
 __all__ = ["IdentifierService", "EST_SIGNALS", "check_inputs"]
 
