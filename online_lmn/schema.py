@@ -26,9 +26,9 @@ import pandas as pd
 from .exceptions import ConfigurationError, ConstantSignalWarning, DataValidationError, DriveAxleWarning
 
 __all__ = ["INPUTS", "OUTPUTS", "REQUIRED", "OPTIONAL", "UNITS", "SAMPLE_PERIOD", "validate_drive", "PLAUSIBLE",
-           "read_drive_csv", "write_drive_csv", "warn_if_constant", "warn_if_other_axle", "kinematic_mixup",
-           "KinematicCheck", "KINEMATIC_SLOPE", "KINEMATIC_ROWS", "KINEMATIC_WHEELBASE", "KINEMATIC_SLIP_ROWS",
-           "KINEMATIC_SLIP_STIFFNESS", "PairSums"]
+           "read_drive_csv", "write_drive_csv", "warn_if_constant", "warn_if_other_axle", "driven_axle",
+           "kinematic_mixup", "KinematicCheck", "KINEMATIC_SLOPE", "KINEMATIC_ROWS", "KINEMATIC_WHEELBASE",
+           "KINEMATIC_SLIP_ROWS", "KINEMATIC_SLIP_STIFFNESS", "PairSums"]
 
 INPUTS = ("slip_fl", "slip_fr", "steer")
 OUTPUTS = ("vx", "ay", "yaw_rate")
@@ -248,23 +248,40 @@ def axle_traction(drives) -> dict[str, float]:
     return {axle: pairs.slope() if pairs.n >= 50 else math.nan for axle, pairs in sums.items()}
 
 
-def warn_if_other_axle(drives, drive: str, source: str = "training data") -> None:
-    """A :class:`~online_lmn.exceptions.DriveAxleWarning` where the drives' slips say another axle drives the car
-    than ``drive`` ("fwd" or "rwd"; "awd" reads both): under traction the other axle's slips follow the
-    acceleration at least :data:`OTHER_AXLE_RATIO` times as much as the driven ones' (:func:`axle_traction`)."""
-    driven = {"fwd": "front", "rwd": "rear"}.get(drive)
-    if driven is None:
-        return
-    other = "rear" if driven == "front" else "front"
+def driven_axle(drives) -> str | None:
+    """Which axle the drives' slips say drives the car: ``"front"`` or ``"rear"`` where under traction one axle's
+    slips follow the acceleration at least :data:`OTHER_AXLE_RATIO` times as much as the other's (and by 0.001 per
+    m/s^2 or more: the driven axles of the drives looked at moved 0.004-0.03), ``"both"`` where both move and
+    neither so much more, None where the drives cannot tell (an axle's slips missing, too few rows under traction,
+    neither moving) (:func:`axle_traction`)."""
     k = axle_traction(drives)
-    mine, theirs = k.get(driven, math.nan), k.get(other, math.nan)
-    if not (theirs >= 0.001 and math.isfinite(mine)) or theirs < OTHER_AXLE_RATIO * mine:
-        return  # (0.001 per m/s^2: the driven axles of the drives looked at moved 0.004-0.03)
+    front, rear = k.get("front", math.nan), k.get("rear", math.nan)
+    if not (math.isfinite(front) and math.isfinite(rear)):
+        return None
+    if rear >= 0.001 and not rear < OTHER_AXLE_RATIO * front:
+        return "rear"
+    if front >= 0.001 and not front < OTHER_AXLE_RATIO * rear:
+        return "front"
+    return "both" if min(front, rear) >= 0.001 else None
+
+
+DRIVES_OF_AXLE = {"front": "fwd", "rear": "rwd", "both": "awd"}
+
+
+def warn_if_other_axle(drives, drive: str, source: str = "training data") -> None:
+    """A :class:`~online_lmn.exceptions.DriveAxleWarning` where the drives' slips say the other axle drives the car
+    than ``drive`` ("fwd" or "rwd"; "awd" reads both) reads as driven (:func:`driven_axle`)."""
+    driven = {"fwd": "front", "rwd": "rear"}.get(drive)
+    other = {"front": "rear", "rear": "front"}.get(driven)
+    if other is None or driven_axle(drives) != other:
+        return
+    k = axle_traction(drives)
+    mine, theirs = k[driven], k[other]
     ratio = f"{theirs / mine:.1f} times as much as" if mine > 0 else "more than"
     warnings.warn(f"{source}: under traction the {other} slips follow the acceleration {ratio} the {driven} "
                   f"ones, which the networks read as the driven wheels (drive={drive!r}): is it a "
-                  f"{other}-wheel-drive car (--drive {'rwd' if other == 'rear' else 'fwd'}; --drive awd reads both "
-                  f"axles)?", DriveAxleWarning, stacklevel=3)
+                  f"{other}-wheel-drive car (--drive {DRIVES_OF_AXLE[other]}; --drive awd reads both axles)?",
+                  DriveAxleWarning, stacklevel=3)
 
 
 def warn_if_constant(drives: list, signals, held=(), source: str = "training data", model: str = "model") -> None:

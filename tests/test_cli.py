@@ -3,9 +3,10 @@ import json
 import pandas as pd
 import pytest
 
+from online_lmn import simulate
 from online_lmn.cli import main
 
-from conftest import cli_drive_and_model
+from conftest import cli_drive_and_model, write_can_log
 
 
 @pytest.fixture(scope="module")
@@ -415,3 +416,18 @@ def test_evaluate_says_where_the_drive_leaves_the_training_range(files, capsys, 
     assert "outside the training range" in text and "is the drive like those the model was fitted on" in text
     assert main(["evaluate", model, str(files / "drive.csv")]) == 0
     assert "is the drive like those" not in capsys.readouterr().out
+
+
+def test_convert_says_which_axle_the_slips_say_drives_the_car(tmp_path, capsys):
+    """A converted log with both axles' slips says which axle drives the car (``driven_axle``), and, where it is
+    not the presets' front-wheel-drive default, the ``--drive`` to fit it with."""
+    from online_lmn.canbus.database import LMNCodec
+    from online_lmn.canbus.encode import drive_frames
+    for vehicle, axle in (("rwd", "rear"), ("v70", "front")):
+        drive = simulate(600, seed=7, params=vehicle)
+        write_can_log(tmp_path / f"{vehicle}.log", drive_frames(drive, LMNCodec()))
+        capsys.readouterr()
+        assert main(["convert", str(tmp_path / f"{vehicle}.log"), "-o", str(tmp_path / f"{vehicle}.csv")]) == 0
+        out = capsys.readouterr()
+        assert json.loads(out.out)["driven_axle"] == axle
+        assert ("fit it with --drive rwd" in out.err) == (axle == "rear"), out.err

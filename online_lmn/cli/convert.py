@@ -64,6 +64,18 @@ def _check_kinematics(tables, smap) -> None:
             return
 
 
+def _driven_axle(tables) -> str | None:
+    """Which axle the converted drives' slips say drives the car (:func:`online_lmn.schema.driven_axle`), said on
+    stderr where it is not the presets' default (the front), with the ``--drive`` to fit with."""
+    from ..schema import DRIVES_OF_AXLE, driven_axle
+    axle = driven_axle(tables)
+    if axle in ("rear", "both"):
+        wheels = "rear wheels" if axle == "rear" else "wheels of both axles"
+        print(f"the slips say the car drives its {wheels}: fit it with --drive {DRIVES_OF_AXLE[axle]} (the default, "
+              f"fwd, reads the front slips as the driven ones)", file=sys.stderr)
+    return axle
+
+
 def run(args) -> int:
     from ..canbus.adapter import frame_report
     from ..canbus.convert import convert_log, convert_log_stretches, long_enough
@@ -83,7 +95,9 @@ def run(args) -> int:
         df, stats = convert_log(args.log, smap, db, codec)
         _check_kinematics([df], smap)
         write_drive_csv(df, args.output)
-        print(json.dumps({"rows": len(df), "output": args.output, **frame_report(stats)}))  # serve's layout
+        axle = _driven_axle([df])
+        print(json.dumps({"rows": len(df), "output": args.output, "driven_axle": axle,
+                          **frame_report(stats)}))  # serve's layout
         return 0
     tables, interruptions, stats = convert_log_stretches(args.log, smap, db, codec)
     ok = long_enough(tables, shortest)
@@ -105,7 +119,8 @@ def run(args) -> int:
         from ..exceptions import DataValidationError
         raise DataValidationError(f"{args.log}: no stretch of the drive lasts --min-duration {shortest:g} s "
                                   f"(the longest: {max(len(df) for df in tables) * SAMPLE_PERIOD:g} s)")
-    print(json.dumps({"rows": sum(len(df) for df in kept), "output": [str(p) for p in paths],
+    axle = _driven_axle(kept)
+    print(json.dumps({"rows": sum(len(df) for df in kept), "output": [str(p) for p in paths], "driven_axle": axle,
                       "drives": [{"output": str(p), "rows": len(df), "start": float(df["t"].iloc[0])}
                                  for df, p in zip(kept, paths)],
                       "interruptions": interruptions, "skipped": skipped, **frame_report(stats)}))
