@@ -269,8 +269,8 @@ DRIVES_OF_AXLE = {"front": "fwd", "rear": "rwd", "both": "awd"}
 
 
 def warn_if_other_axle(drives, drive: str, source: str = "training data") -> None:
-    """A :class:`~online_lmn.exceptions.DriveAxleWarning` where the drives' slips say the other axle drives the car
-    than ``drive`` ("fwd" or "rwd"; "awd" reads both) reads as driven (:func:`driven_axle`)."""
+    """A :class:`~online_lmn.exceptions.DriveAxleWarning` where the drives' slips say that the axle which ``drive``
+    ("fwd" or "rwd"; "awd" reads both) does not read as driven is the one that drives the car (:func:`driven_axle`)."""
     driven = {"fwd": "front", "rwd": "rear"}.get(drive)
     other = {"front": "rear", "rear": "front"}.get(driven)
     if other is None or driven_axle(drives) != other:
