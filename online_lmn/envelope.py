@@ -76,8 +76,8 @@ from .narx import narx_design
 from .regressors import RegressorSpec, Term
 
 __all__ = ["PLAUSIBLE_RANGE", "RANGE_MARGIN", "EXTRAPOLATION_MARGIN", "SYMMETRIC", "KINEMATIC_PARTNER",
-           "output_bounds", "check_ranges", "saturate", "partner_signals", "partner_values", "kinematic_widths",
-           "KinematicBand", "BAND_SHORTFALL", "kinematic_bands", "banded"]
+           "outside_range", "output_bounds", "check_ranges", "saturate", "partner_signals", "partner_values",
+           "kinematic_widths", "KinematicBand", "BAND_SHORTFALL", "kinematic_bands", "banded"]
 
 PLAUSIBLE_RANGE = {"vx": (0.0, 90.0), "ay": (-15.0, 15.0), "yaw_rate": (-2.5, 2.5)}
 """Physical range per output (m/s, m/s^2, rad/s)."""
@@ -92,6 +92,13 @@ EXTRAPOLATION_MARGIN = 0.1
 """A regressor further outside its training range than this share of the range's span is extrapolated
 (``Flags.EXTRAPOLATION`` online, :meth:`~online_lmn.identifier.NARXPredictions.outside_training_range` offline): the
 local models say nothing out there."""
+
+
+def outside_range(z: np.ndarray, margin: float = EXTRAPOLATION_MARGIN) -> np.ndarray:
+    """Which scaled regressors ``z`` (the training range is [0, 1]) lie further outside it than ``margin``: the rule
+    of ``Flags.EXTRAPOLATION`` (a NaN is neither inside nor outside; the compiled tick's
+    :func:`online_lmn.kernels.regressors` has the same comparisons)."""
+    return (z < -margin) | (z > 1.0 + margin)
 
 KINEMATIC_PARTNER = {"yaw_rate": Term("ay", 0, (("vx", 0, -1),)), "ay": Term("vx", 0, (("yaw_rate", 0, 1),))}
 """Per output, its kinematic partner as a regressor term of the same tick, computed as the regressors are

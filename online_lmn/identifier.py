@@ -53,7 +53,8 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from .envelope import EXTRAPOLATION_MARGIN, RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths, output_bounds
+from .envelope import (EXTRAPOLATION_MARGIN, RANGE_MARGIN, check_ranges, kinematic_bands, kinematic_widths,
+                       output_bounds, outside_range)
 from .exceptions import ConfigurationError, DataValidationError, NotFittedError, ShortDataWarning
 from .freerun import free_run
 from .hbt import DIVISIONS, MIN_SAMPLES_PER_PARAMETER, fit_hbt, globally_estimated, validation_rows
@@ -278,7 +279,7 @@ class NARXPredictions:
             _, signals = self._signals(d, lag + 1, allow_missing_outputs=True)  # (a NaN regressor is neither)
             for name, net in self.networks_.items():
                 z = net.transform(narx_design(signals, self.specs_[name], lag))
-                outside = (z < -margin) | (z > 1.0 + margin)  # (NaN regressors are neither)
+                outside = outside_range(z, margin)  # (NaN regressors are neither)
                 o = out.setdefault(name, {"rows": 0, "n": 0, "terms": np.zeros(z.shape[1], dtype=int)})
                 o["rows"] += int(outside.any(axis=1).sum())
                 o["n"] += int(z.shape[0])

@@ -171,7 +171,7 @@ def network_outputs(z_rows, feature, center, steepness, paths, leaf_x, theta, le
 
 
 def rls(theta, p, x, measured, f, y_hat, blended, phi, learn, threshold, forgetting, r, trace_max, ar_inv, ar_scale,
-        used, rho, leaf_net, n_nets, lambda_, innovation_, n_updates_, status):  # pragma: no cover
+        used, n_used, rho, leaf_net, n_nets, lambda_, innovation_, n_updates_, status):  # pragma: no cover
     """:meth:`LeafEstimators.update <online_lmn.leaves.LeafEstimators.update>`: of the active leaves (validity
     ``phi >= threshold``, in a network that may ``learn``), the error of their network's ``measured`` output
     against the prediction (the leaf's own output ``f``, or where ``blended`` its network's ``y_hat``), the
@@ -181,8 +181,9 @@ def rls(theta, p, x, measured, f, y_hat, blended, phi, learn, threshold, forgett
     :func:`online_lmn.stability.is_stable`) and the projection of an unstable one
     (:func:`online_lmn.stability.project_posterior`); ``lambda_``, ``innovation_`` and ``n_updates_`` of the
     updated leaves are written in place, and so are ``theta`` and ``p`` (a discarded leaf gets its own back). A
-    leaf's arithmetic runs up to its last ``used`` slot (the stacked layout's padding after it has ``x = 0`` and
-    rows and columns of ``P`` that are 0, which the update leaves as they are): the same numbers, without it.
+    leaf's arithmetic runs up to its last ``used`` slot (``n_used``, per leaf; the stacked layout's padding after it
+    has ``x = 0`` and rows and columns of ``P`` that are 0, which the update leaves as they are): the same numbers,
+    without it.
 
     ``status`` receives per leaf: 0 not updated (inactive, or its error not finite), 1 updated, 2 updated and
     projected back to stability, 3 a non-finite result, 4 discarded with its network. Returns the number of
@@ -210,10 +211,7 @@ def rls(theta, p, x, measured, f, y_hat, blended, phi, learn, threshold, forgett
         lam_new[i], err[i] = lam, e
         # up to the leaf's last slot alone: the padding after it has x = 0 and rows and columns of P that are 0,
         # which the update keeps (so do unused slots before it, which the loops run over)
-        n = 0
-        for a in range(q):
-            if used[i, a]:
-                n = a + 1
+        n = n_used[i]
         s = 0.0
         for a in range(n):
             th_old[i, a] = th[i, a]
@@ -304,10 +302,7 @@ def rls(theta, p, x, measured, f, y_hat, blended, phi, learn, threshold, forgett
             else:
                 status[i] = 4
             rejected_bits |= 1 << leaf_net[i]
-            n = 0
-            for a in range(q):
-                if used[i, a]:
-                    n = a + 1
+            n = n_used[i]
             for a in range(n):
                 th[i, a] = th_old[i, a]
                 for b in range(n):
@@ -351,6 +346,6 @@ def _warm_up(k: SimpleNamespace) -> None:
     k.network_outputs(np.zeros((2, 1)), ip[:0], np.zeros(0), np.zeros(0), np.zeros((1, 1), dtype=np.intp),
                       np.zeros((1, 1), dtype=np.intp), np.zeros((1, 1)), ip, 0, np.zeros(2))
     k.rls(np.zeros((1, 3)), np.eye(3)[None].copy(), np.ones((1, 3)), one, one, one, yes, one, yes, 0.01, 0.995, one,
-          one, np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), one, ip, 1, np.ones(1), np.ones(1),
-          np.zeros(1, np.int64), np.zeros(1, np.int8))
+          one, np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 3), dtype=np.bool_), np.full(1, 3, dtype=np.intp), one,
+          ip, 1, np.ones(1), np.ones(1), np.zeros(1, np.int64), np.zeros(1, np.int8))
     k.excitation(one, ip, np.ones(1), np.ones(1), 0.995, ip, 1e-4, True, np.zeros(1, dtype=np.bool_))

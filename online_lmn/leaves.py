@@ -170,7 +170,7 @@ class LeafEstimators:
         n_updated, n_rejected, n_projected, rejected, projected = self._kernels.rls(  # theta_, P_ updated in place
             self.theta_, self.P_, x, np.asarray(measured, dtype=float), f, y_hat, blended, phi, mask,
             float(threshold), float(forgetting), self.r, self.trace_bound(trace_factor), st.ar_inv_scale, st.ar_scale,
-            st.used, self.rho_max, st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_,
+            st.used, st.n_used, self.rho_max, st.leaf_net, st.n_nets, self.lambda_, self.innovation_, self.n_updates_,
             self._status)
         if not (rejected or projected):  # the common case: nothing discarded or projected
             return LeafUpdate(self._none, self._none, n_updated)

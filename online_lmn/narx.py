@@ -15,19 +15,24 @@ import numpy as np
 
 from .regressors import V_MIN
 
-__all__ = ["narx_design", "term_value", "LagBuffer"]
+__all__ = ["narx_design", "term_value", "factor", "LagBuffer"]
 
 
 def _factor(values, power: int):
     return values if power > 0 else 1.0 / np.maximum(values, V_MIN)
 
 
+def factor(v: float, power: int) -> float:
+    """One factor of a term from its value: ``v``, or for a divisor (``power < 0``) ``1 / max(v, V_MIN)``; the
+    scalar arithmetic of :func:`narx_design`'s (every scalar path of the tick computes a term's factors with it)."""
+    return v if power > 0 else 1.0 / max(v, V_MIN)
+
+
 def term_value(term, value_of) -> float:
     """One term from ``value_of(signal, lag)``."""
     out = 1.0
     for sig, lag, power in term.parts:
-        v = value_of(sig, lag)
-        out *= v if power > 0 else 1.0 / max(v, V_MIN)
+        out *= factor(value_of(sig, lag), power)
     return abs(out) if term.absolute else out
 
 

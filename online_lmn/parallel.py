@@ -38,7 +38,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .exceptions import ConfigurationError
-from .regressors import V_MIN
+from .narx import factor
 
 __all__ = ["AUTO", "ParallelModel", "TRAININGS", "free_run_outputs", "learning_modes"]
 
@@ -142,8 +142,7 @@ class ParallelModel:
         for term in self.terms:  # scalar arithmetic: a handful of terms, where numpy's per-call cost would dominate
             u = 1.0
             for is_own, lag, column, power in term.parts:
-                v = float(own[term.net, lag - 1]) if is_own else float(values[lag, column])
-                u = u * v if power > 0 else u * (1.0 / max(v, V_MIN))
+                u = u * factor(float(own[term.net, lag - 1]) if is_own else float(values[lag, column]), power)
             if term.absolute:
                 u = abs(u)
             out[term.index] = (u - term.offset) / term.scale

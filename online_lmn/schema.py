@@ -69,10 +69,12 @@ KINEMATIC_SLIP_STIFFNESS = 10.0
 """The smallest plausible least-squares slope, in m/s^2 per unit of slip, of the acceleration ``dvx/dt`` on the
 mean of a drive's slips, where the car speeds up and slows down (the acceleration's standard deviation at least
 0.2 m/s^2, the correlation at least 0.3, over :data:`KINEMATIC_SLIP_ROWS` rows or more): a tyre's longitudinal
-stiffness makes it 37-245 over the 242 drives of ``bench/virtual_sensor.py`` and 30 fresh ones (140 on the race car's
-log, 162 on the RAV4's); slips in percent make it a hundredth of that, within :data:`PLAUSIBLE`'s slip range on gentle
-drives. The slips' sign is checked there too: the correlation is 0.26-0.99 (ours, ``(v_wheel - v_ref) / v_ref``,
-is positive under traction and negative under braking), refused below -0.3."""
+stiffness makes it 73-244 as the check computes it over the 240 drives ``bench/virtual_sensor.py`` caches, 30 fresh
+ones, both real logs and the default data (the mean of the slips a table has: the bench's front-wheel-drive tables
+carry rear slips of 0, which halve it; with its front slips alone a ``limit`` drive goes down to 37); slips in percent
+make it a hundredth of that, within :data:`PLAUSIBLE`'s slip range on gentle drives. The slips' sign is checked
+there too: the correlation is 0.26-0.99 (ours, ``(v_wheel - v_ref) / v_ref``, is positive under traction and
+negative under braking), refused below -0.3."""
 _STEER_MIXUPS = (("the steering-wheel angle, not the road-wheel angle (divide by the steering ratio)", 16.0),
                  ("in degrees (multiply by pi/180)", 57.29578),
                  ("the steering-wheel angle in degrees (multiply by pi/180, divide by the steering ratio)", 16 * 57.3),
@@ -140,7 +142,7 @@ class KinematicCheck:
         what it takes part in."""
         vx, ay, r, d, sl = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (vx, ay, yaw_rate, steer, slip))
         if vx.size >= 3 and sl.size == vx.size:
-            a, sm = (vx[2:] - vx[:-2]) / (2.0 * SAMPLE_PERIOD), sl[1:-1]
+            a, sm = acceleration(vx), sl[1:-1]
             k = np.isfinite(a) & np.isfinite(sm)
             self.slipping.add(sm[k], a[k])
         u = vx * r
@@ -192,8 +194,8 @@ class KinematicCheck:
                     "(traction), negative under braking")
         if c >= 0.3 and k < KINEMATIC_SLIP_STIFFNESS:
             return (f"the car speeds up by {k:.3g} m/s^2 per unit of slip, where a tyre's longitudinal stiffness "
-                    f"gives {KINEMATIC_SLIP_STIFFNESS:g} and more (about 40-250): the slips look like percent (divide "
-                    "by 100)")
+                    f"gives {KINEMATIC_SLIP_STIFFNESS:g} and more (35-250 on the drives looked at): the slips look "
+                    "like percent (divide by 100)")
         return None
 
 
@@ -204,6 +206,11 @@ def kinematic_mixup(df) -> str | None:
     cols = [df[c].to_numpy(dtype=float) for c in ("vx", "ay", "yaw_rate")]
     steer = df["steer"].to_numpy(dtype=float) if "steer" in df.columns else np.full(len(df), np.nan)
     return KinematicCheck().add(*cols, steer, mean_slip(df)).verdict()
+
+
+def acceleration(vx: np.ndarray) -> np.ndarray:
+    """``dvx/dt`` of consecutive rows from the rows before and after (central differences): rows 1 .. n-2."""
+    return (vx[2:] - vx[:-2]) / (2.0 * SAMPLE_PERIOD)
 
 
 def mean_slip(table) -> np.ndarray:
@@ -238,7 +245,7 @@ def axle_traction(drives) -> dict[str, float]:
         vx = np.asarray(d["vx"], dtype=float)
         if vx.size < 3:
             continue
-        a = (vx[2:] - vx[:-2]) / (2.0 * SAMPLE_PERIOD)
+        a = acceleration(vx)
         for axle, cols in AXLES.items():
             if not all(c in d for c in cols):
                 continue
@@ -248,13 +255,13 @@ def axle_traction(drives) -> dict[str, float]:
     return {axle: pairs.slope() if pairs.n >= 50 else math.nan for axle, pairs in sums.items()}
 
 
-def driven_axle(drives) -> str | None:
+def driven_axle(drives, traction: dict | None = None) -> str | None:
     """Which axle the drives' slips say drives the car: ``"front"`` or ``"rear"`` where under traction one axle's
     slips follow the acceleration at least :data:`OTHER_AXLE_RATIO` times as much as the other's (and by 0.001 per
     m/s^2 or more: the driven axles of the drives looked at moved 0.004-0.03), ``"both"`` where both move and
     neither so much more, None where the drives cannot tell (an axle's slips missing, too few rows under traction,
-    neither moving) (:func:`axle_traction`)."""
-    k = axle_traction(drives)
+    neither moving) (:func:`axle_traction`, or ``traction`` where it is known already)."""
+    k = axle_traction(drives) if traction is None else traction
     front, rear = k.get("front", math.nan), k.get("rear", math.nan)
     if not (math.isfinite(front) and math.isfinite(rear)):
         return None
@@ -273,9 +280,11 @@ def warn_if_other_axle(drives, drive: str, source: str = "training data") -> Non
     ("fwd" or "rwd"; "awd" reads both) does not read as driven is the one that drives the car (:func:`driven_axle`)."""
     driven = {"fwd": "front", "rwd": "rear"}.get(drive)
     other = {"front": "rear", "rear": "front"}.get(driven)
-    if other is None or driven_axle(drives) != other:
+    if other is None:
         return
     k = axle_traction(drives)
+    if driven_axle(drives, k) != other:
+        return
     mine, theirs = k[driven], k[other]
     ratio = f"{theirs / mine:.1f} times as much as" if mine > 0 else "more than"
     warnings.warn(f"{source}: under traction the {other} slips follow the acceleration {ratio} the {driven} "

@@ -11,8 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 from . import kernels
-from .regressors import V_MIN
+from .envelope import outside_range
+from .narx import factor
 from .network import stack_trees, validities
+from .regressors import V_MIN
 from .stability import ARPart
 
 __all__ = ["NetworkStack"]
@@ -109,6 +111,8 @@ class NetworkStack:
         self.compiled = kernels.enabled()
         if self.compiled:
             self.used = np.array([self.slots[k] >= 0 for k in self.leaf_net], dtype=bool)
+            # per leaf, one past its last used slot: where the compiled update's arithmetic ends
+            self.n_used = np.array([np.flatnonzero(u)[-1] + 1 if u.any() else 0 for u in self.used], dtype=np.intp)
             flat = [(i, q, pw < 0) for i, factors in self._products for q, pw in factors]
             self._kernel_regressors = (self._first.astype(np.intp), np.array([f[0] for f in flat], dtype=np.intp),
                                        np.array([f[1] for f in flat], dtype=np.intp),
@@ -163,12 +167,11 @@ class NetworkStack:
         u = flat_values[self._first]
         for i, factors in self._products:
             for q, pw in factors:
-                v = float(flat_values[q])
-                u[i] *= v if pw > 0 else 1.0 / max(v, V_MIN)
+                u[i] *= factor(float(flat_values[q]), pw)
         if self._absolute.size:
             u[self._absolute] = np.abs(u[self._absolute])
         z = (u - self.offset) / self.scale
-        outside = (z < -margin) | (z > 1 + margin)
+        outside = outside_range(z, margin)
         return z, sum(1 << int(k) for k in np.unique(self.term_net[outside])) if outside.any() else 0
 
     def outside(self, bits: int) -> tuple:

@@ -32,8 +32,9 @@ from typing import NamedTuple
 import numpy as np
 
 from .envelope import KINEMATIC_PARTNER, banded, partner_signals, saturate
+from .narx import factor
 from .observer import EPS, Correction, updated
-from .regressors import V_MIN, deferred_reads, evaluation_order, same_tick_outputs
+from .regressors import deferred_reads, evaluation_order, same_tick_outputs
 
 __all__ = ["Tick", "TickEstimator", "as_float"]
 
@@ -263,10 +264,7 @@ class TickEstimator:
                 a = b = float(values[lag, column])
                 if moved:
                     a, b = (at_plus, at_minus) if lag == 0 else (a + EPS, a - EPS)
-                if power > 0:
-                    plus, minus = plus * a, minus * b
-                else:
-                    plus, minus = plus * (1.0 / max(a, V_MIN)), minus * (1.0 / max(b, V_MIN))
+                plus, minus = plus * factor(a, power), minus * factor(b, power)
             if term.absolute:
                 plus, minus = abs(plus), abs(minus)
             z_plus[term.index] = (plus - term.offset) / term.scale
@@ -277,11 +275,11 @@ class TickEstimator:
     def _banded(self, k: int, lo: float, hi: float, tick: Tick, measured: list) -> tuple[float, float]:
         band, factors, absolute = self.bands[k]
         u = 1.0
-        for is_output, i, power in factors:  # the partner term (lag 0) as online_lmn.narx.term_value computes it
+        for is_output, i, power in factors:  # the partner term (lag 0), factor by factor as term_value has it
             v = measured[i] if is_output else tick.values[0, i] if tick.measured[0, i] else math.nan
             if not math.isfinite(v):
                 return lo, hi  # the partner is not measured at this tick: the envelope alone
-            u = u * v if power > 0 else u * (1.0 / max(v, V_MIN))
+            u = u * factor(v, power)
         return banded(lo, hi, abs(u) if absolute else u, band)
 
     def store(self, tick: Tick, measured: list, estimates: list, last_valid: np.ndarray) -> np.ndarray:

@@ -97,6 +97,7 @@ class FrameDecoder:
     def __init__(self, signal_map, db, codec=None, tick_period: float = 0.1):
         signal_map.check_against(db)
         self.max_delta_counter = signal_map.max_delta_counter
+        self._slips_on_vx = signal_map.slip is not None and signal_map.slip.reference == "vx"
         remap = dict(signal_map.frame_ids)
         self.handlers: dict[int, _Handler] = {}
         self.timeout: dict[str, float] = {}  #: our signal -> seconds without a fresh value before it is stale
@@ -182,7 +183,7 @@ class FrameDecoder:
             if not src.lo <= v <= src.hi and not math.isnan(v):  # NaN: marked invalid by its validity bit
                 return Rejected("range", f"{h.name}: {src.name} = {v:g} outside [{src.lo:g}, {src.hi:g}]", lost)
             values[src.name] = v
-        if "vx" in values:
+        if self._slips_on_vx and "vx" in values:  # (only a map that takes the slips against vx keeps it)
             self._vx = (values["vx"], float(msg.timestamp))
         if h.slip is not None:
             vx = math.nan
